@@ -1,0 +1,1 @@
+"""Benchmarks: each module has ``main(words, argv)`` taking ``--json FILE`` and ``--quick``."""
