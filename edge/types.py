@@ -114,3 +114,67 @@ class DriverEvent:
     t_ns: int
     message: str
     data: dict[str, Any] = field(default_factory=dict)
+
+
+# --- body frames and subject measurements --------------------------------------------------------
+# Segment frame convention (every layer relies on it; the sim's ground truth is expressed in it).
+# At the reference pose (N-pose: standing upright, arms hanging at the sides, palms facing the
+# thighs) every segment frame is parallel to the torso frame, and the torso frame is
+# x forward (out of the chest), y to the subject's left, z up. So in the reference pose a subject
+# facing world +x (east) has every segment orientation equal to the identity quaternion.
+# The model's points, with q_s the orientation of segment s (v_world = q_s v q_s*):
+#   neck      = root + q_torso * (0, 0, torso_m)            root = base of the spine (pelvis top)
+#   shoulder  = neck + q_torso * (0, +-shoulder_width_m/2, 0)   (+ left, - right)
+#   elbow     = shoulder + q_upper_arm * (0, 0, -upper_arm_m)
+#   hand      = elbow + q_forearm * (0, 0, -forearm_m)
+# That is the paper's Eq. 6 body-segment vector V for each link.
+BONE_DIRECTIONS: dict[str, tuple[float, float, float]] = {
+    "torso": (0.0, 0.0, 1.0),
+    "left_girdle": (0.0, 1.0, 0.0),
+    "right_girdle": (0.0, -1.0, 0.0),
+    "left_upper_arm": (0.0, 0.0, -1.0),
+    "left_forearm": (0.0, 0.0, -1.0),
+    "right_upper_arm": (0.0, 0.0, -1.0),
+    "right_forearm": (0.0, 0.0, -1.0),
+}
+
+
+@dataclass(frozen=True, slots=True)
+class SubjectMeasurements:
+    """The paper's subject measurements, in metres (shoulder_width_m is shoulder to shoulder)."""
+
+    shoulder_width_m: float
+    upper_arm_m: float
+    forearm_m: float
+    torso_m: float
+
+
+# --- raw chip output, as the simulated rig produces it for virtual nodes and fake chips ----------
+@dataclass(frozen=True, slots=True)
+class ImuScales:
+    """Full-scale ranges and LSB-to-SI scales a node announces (HELLO) or a driver configures."""
+
+    chip: str
+    acc_fs_g: float
+    gyro_fs_dps: float
+    acc_mps2_per_lsb: float
+    gyro_rps_per_lsb: float
+    mag_ut_per_lsb: float
+    odr_hz: float
+
+
+@dataclass(frozen=True)
+class RawImuBlock:
+    """A block of N raw samples of one node, as its chip would produce them.
+
+    ``t_true_ns`` is the true measurement time on the simulation's ideal clock (the virtual node
+    or fake chip applies its own imperfect clock); the count arrays are int16 (N, 3) in the sensor
+    frame; ``temp_c`` float (N,); ``flags`` uint8 (N,) of :class:`SampleFlags`.
+    """
+
+    t_true_ns: NDArray[np.int64]
+    acc: NDArray[np.int16]
+    gyro: NDArray[np.int16]
+    mag: NDArray[np.int16]
+    temp_c: NDArray[np.float64]
+    flags: NDArray[np.uint8]
