@@ -1,0 +1,1 @@
+"""The MCAP recorder (see :mod:`edge.recorder.recorder`)."""
