@@ -1,0 +1,100 @@
+"""LSST: least soft-threshold squares tracking (Wang, Lu & Yang, CVPR 2013).
+
+The observation model is a PCA subspace plus i.i.d. Gaussian-Laplacian noise,
+``y - mu = U z + e + n`` with ``e`` sparse (Laplacian, occlusion) and ``n`` Gaussian. A candidate
+``y`` is scored by the least soft-threshold squares distance
+``d(y) = min_{z,e} 1/2 ||y - mu - U z - e||^2 + lambda ||e||_1``, solved by alternating
+``z = U^T (y - mu - e)`` (U orthonormal) and ``e = S_lambda(y - mu - U z)`` (soft threshold)
+for all particles at once; for the final ``z`` the minimum over ``e`` is the Huber function of the
+residual, which is what we sum. The particle weight is ``exp(-d / likelihood_sigma)``.
+
+Occlusion-aware update: in the chosen patch, pixels with ``e != 0`` are replaced by the
+reconstruction ``mu + U z`` before the sample goes to the incremental PCA (the same sequential
+Karhunen-Loeve update as IVT). A patch more than ``max_occlusion`` occluded is not learned at all.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+
+import numpy as np
+
+from edge.vision.base import TrackResult, VisionInputError
+from edge.vision.particles import F32, F64, AffineParticleTracker, ParticleParams
+from edge.vision.subspace import Subspace
+
+#: The likelihood's distance carries the 1/2 of the LSS objective, so the weight sharpness
+#: matching IVT's ``exp(-||r||^2 / 0.25)`` is ``exp(-d / 0.125)``.
+LSST_DEFAULTS = ParticleParams(likelihood_sigma=0.125)
+
+
+@dataclass(frozen=True)
+class LsstParams:
+    """lam: the soft threshold lambda, in intensity units ([0, 1] grey). iterations: alternations
+    of z and e. max_occlusion: share of occluded pixels above which a patch is not learned."""
+
+    lam: float = 0.1
+    iterations: int = 5
+    max_occlusion: float = 0.5
+
+    def __post_init__(self) -> None:
+        if not (self.lam > 0 and self.iterations >= 1 and 0 < self.max_occlusion <= 1):
+            raise VisionInputError(f"bad LSST parameters {self}")
+
+
+class LsstTracker(AffineParticleTracker):
+    """LSST; ``LsstTracker(ParticleParams(...), LsstParams(...))``."""
+
+    name = "lsst"
+
+    def __init__(self, params: ParticleParams | None = None,
+                 lsst: LsstParams | None = None) -> None:
+        super().__init__(params if params is not None else LSST_DEFAULTS)
+        self.lsst = lsst if lsst is not None else LsstParams()
+
+    def _distance(self, obs: F32, model: Subspace) -> tuple[F64, object]:
+        lam = np.float32(self.lsst.lam)
+        yc = obs - model.mean.astype(np.float32)
+        c = np.empty_like(yc)
+        if model.rank == 0:
+            r = yc
+        else:
+            u = model.basis.astype(np.float32)
+            ut = np.ascontiguousarray(u.T)
+            zy = yc @ u
+            r = np.empty_like(yc)
+            z = zy
+            for it in range(self.lsst.iterations):
+                # z = U^T (y - mu - e); r = y - mu - U z; e = S_lambda(r) = r - clip(r).
+                if it:
+                    np.subtract(r, c, out=c)  # c <- e
+                    z = zy - c @ u
+                np.matmul(z, ut, out=r)
+                np.subtract(yc, r, out=r)
+                if it + 1 < self.lsst.iterations:
+                    np.minimum(np.maximum(r, -lam, out=c), lam, out=c)
+        # min over e of 1/2 (r - e)^2 + lambda |e| is Huber's function of r, which with
+        # c = clip(r, -lambda, lambda) is c (r - c/2).
+        np.minimum(np.maximum(r, -lam, out=c), lam, out=c)
+        dist = np.einsum("ij,ij->i", c, r - 0.5 * c).astype(np.float64)
+        return dist, (r, dist)
+
+    def _finish(self, best: int, obs: F32, aux: object,
+                model: Subspace) -> tuple[float, float, F32]:
+        r, dist = aux  # type: ignore[misc]
+        rb = r[best]
+        occluded = np.abs(rb) > self.lsst.lam
+        # Occluded pixels take the reconstruction mu + U z = y - r.
+        sample = np.where(occluded, obs[best] - rb, obs[best]).astype(np.float32)
+        return 2.0 * float(dist[best]) / obs.shape[1], float(occluded.mean()), sample
+
+    def _accept(self, result: TrackResult) -> bool:
+        return result.occlusion <= self.lsst.max_occlusion
+
+
+def lsst(n_particles: int = 300, seed: int = 0, lam: float = 0.1,
+         **overrides: object) -> LsstTracker:
+    """An LSST tracker with the default parameters, ``n_particles``, ``lam`` and overrides."""
+    return LsstTracker(replace(LSST_DEFAULTS, n_particles=n_particles, seed=seed,
+                               **overrides),  # type: ignore[arg-type]
+                       LsstParams(lam=lam))
