@@ -1,0 +1,566 @@
+"""The camera: projection matrix by normalised DLT, or known intrinsics plus PnP (paper Sec. II.B).
+
+The paper finds the 3x4 projection matrix ``P`` by the direct linear transformation from 3D points
+of the IMU pose and the matching 2D points, and projects with Eq. 1:
+``[x, y, 1]' = P X / (P X)_3``. Here:
+
+* :func:`dlt` is Hartley's normalised DLT (Hartley & Zisserman, *Multiple View Geometry*, 2nd ed.,
+  Alg. 7.1): points are translated to their centroid and scaled (2D mean distance sqrt 2, 3D
+  sqrt 3) before the SVD, which is what makes the algebraic solution usable with pixel-sized
+  coordinates.
+* :func:`dlt_free_root` solves the same problem when the 3D points are known only relative to a
+  root that moves by an unknown amount between frames. That is the real situation: the IMUs give
+  the body's orientations but not where the subject stands. With ``x ~ M X_rel + m_f`` (``M`` the
+  left 3x3 of P, ``m_f = M r_f + p4`` per frame ``f``), the unknowns ``M`` and every ``m_f`` enter
+  linearly, so one SVD solves them all; the world origin is put at the first frame's root and the
+  roots follow as ``r_f = M^-1 (m_f - m_0)``. One frame's six joints are nearly coplanar (and with a
+  free translation they fix nothing), so frames are accumulated while the subject moves its arms
+  (:class:`DltAccumulator`), and the conditioning is checked before anything is returned.
+* :func:`pnp` (and :func:`pnp_free_root`) use intrinsics from a checkerboard calibration
+  (``kinefuse calibrate camera``) and solve only the pose.
+
+Degenerate input raises :class:`CameraModelError` with a message that says what is wrong and what
+to do. Everything is pure numpy (OpenCV only for solvePnP / undistortPoints).
+"""
+
+from __future__ import annotations
+
+import functools
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+import scipy.linalg
+from numpy.typing import ArrayLike, NDArray
+
+F64 = NDArray[np.float64]
+
+
+class CameraModelError(ValueError):
+    """The correspondences cannot determine a camera (too few, degenerate, or inconsistent)."""
+
+
+# --- normalisation (Hartley) ---------------------------------------------------------------------
+def _norm_2d(x: F64) -> F64:
+    """3x3 similarity taking 2D points to centroid 0 and mean distance sqrt(2)."""
+    c = x.mean(axis=0)
+    d = np.mean(np.linalg.norm(x - c, axis=1))
+    if not np.isfinite(d) or d < 1e-9:
+        raise CameraModelError("all 2D points coincide: the image points carry no information")
+    s = np.sqrt(2.0) / d
+    return np.array([[s, 0.0, -s * c[0]], [0.0, s, -s * c[1]], [0.0, 0.0, 1.0]])
+
+
+def _norm_3d(xyz: F64) -> F64:
+    """4x4 similarity taking 3D points to centroid 0 and mean distance sqrt(3)."""
+    c = xyz.mean(axis=0)
+    d = np.mean(np.linalg.norm(xyz - c, axis=1))
+    if not np.isfinite(d) or d < 1e-9:
+        raise CameraModelError("all 3D points coincide: the pose carries no information")
+    s = np.sqrt(3.0) / d
+    u = np.eye(4) * s
+    u[3, 3] = 1.0
+    u[:3, 3] = -s * c
+    return u
+
+
+def _h(x: F64) -> F64:
+    return np.concatenate([x, np.ones(x.shape[:-1] + (1,))], axis=-1)
+
+
+def spread_ratio(points: ArrayLike, groups: ArrayLike | None = None) -> float:
+    """How far from planar a 3D point set is: smallest / largest singular value of the centred set.
+
+    With ``groups`` (one integer per point), each group is centred on its own mean first (what a
+    free per-frame translation can absorb does not count). 0 means coplanar (or collinear).
+    """
+    p = np.asarray(points, dtype=np.float64)
+    if groups is None:
+        c = p - p.mean(axis=0)
+    else:
+        g = np.asarray(groups)
+        c = p.copy()
+        for k in np.unique(g):
+            sel = g == k
+            c[sel] -= p[sel].mean(axis=0)
+    sv = np.linalg.svd(c, compute_uv=False)
+    return float(sv[-1] / sv[0]) if sv[0] > 0 else 0.0
+
+
+# --- the camera ----------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class CameraModel:
+    """A calibrated camera: ``P`` (3, 4) world metres -> pixels, plus what produced it.
+
+    ``K``/``dist``/``R``/``t`` are set when intrinsics are known (PnP); then :meth:`project` applies
+    the lens distortion too. ``rms_px`` is the reprojection RMS error on the calibration points.
+    """
+
+    P: F64
+    rms_px: float = float("nan")
+    n_points: int = 0
+    method: str = "dlt"
+    K: F64 | None = None
+    dist: F64 | None = None
+    R: F64 | None = None
+    t: F64 | None = None
+
+    def project(self, xyz: ArrayLike) -> F64:
+        """Pixels (..., 2) of world points (..., 3): paper Eq. 1 (plus distortion when known)."""
+        X = np.asarray(xyz, dtype=np.float64)
+        if self.dist is not None and self.R is not None and self.t is not None and self.K is not None \
+                and np.any(self.dist != 0):
+            xc = X @ self.R.T + self.t
+            xn = xc[..., :2] / xc[..., 2:3]
+            xd = distort_normalised(xn, self.dist)
+            return xd @ self.K[:2, :2].T + self.K[:2, 2]
+        ph = X @ self.P[:, :3].T + self.P[:, 3]
+        return ph[..., :2] / ph[..., 2:3]
+
+    def depth(self, xyz: ArrayLike) -> F64:
+        """Signed depth (..., ) of world points along the optical axis (positive in front), m."""
+        X = np.asarray(xyz, dtype=np.float64)
+        m = self.P[:, :3]
+        w = X @ self.P[2, :3] + self.P[2, 3]
+        # Hartley & Zisserman Eq. 6.15: depth = sign(det M) w / (T |m3|), T = 1 for inhomogeneous X
+        return np.sign(np.linalg.det(m)) * w / np.linalg.norm(m[2])
+
+    def reprojection_errors(self, xyz: ArrayLike, uv: ArrayLike) -> F64:
+        """Pixel distance (...,) between projected ``xyz`` and observed ``uv``."""
+        return np.asarray(np.linalg.norm(self.project(xyz) - np.asarray(uv, dtype=np.float64),
+                                         axis=-1), dtype=np.float64)
+
+    def decompose(self) -> tuple[F64, F64, F64]:
+        """(K, R, C): intrinsics (K[2,2] = 1, positive focal lengths), rotation, camera centre."""
+        return decompose(self.P)
+
+    @functools.cached_property
+    def focal_px(self) -> float:
+        """Mean focal length in pixels (from the RQ decomposition)."""
+        k, _, _ = self.decompose()
+        return float(0.5 * (abs(k[0, 0]) + abs(k[1, 1])))
+
+    def jacobian_scale(self, xyz: ArrayLike) -> F64:
+        """Approximate pixels per metre at world points (..., 3) (focal length over depth)."""
+        f = self.focal_px
+        return np.asarray(f / np.maximum(np.abs(self.depth(xyz)), 1e-6), dtype=np.float64)
+
+
+def distort_normalised(xn: F64, dist: ArrayLike) -> F64:
+    """OpenCV's radial-tangential model (k1, k2, p1, p2[, k3]) on normalised coordinates."""
+    d = np.zeros(5)
+    dd = np.asarray(dist, dtype=np.float64).ravel()
+    d[: min(5, dd.size)] = dd[:5]
+    k1, k2, p1, p2, k3 = d
+    x, y = xn[..., 0], xn[..., 1]
+    r2 = x * x + y * y
+    radial = 1 + k1 * r2 + k2 * r2 * r2 + k3 * r2 * r2 * r2
+    xd = x * radial + 2 * p1 * x * y + p2 * (r2 + 2 * x * x)
+    yd = y * radial + p1 * (r2 + 2 * y * y) + 2 * p2 * x * y
+    return np.stack([xd, yd], axis=-1)
+
+
+def decompose(P: ArrayLike) -> tuple[F64, F64, F64]:
+    """RQ-decompose ``P = K [R | -R C]`` into (K, R, C) with a positive-diagonal K, K[2,2] = 1."""
+    p = np.asarray(P, dtype=np.float64)
+    m = p[:, :3]
+    if abs(np.linalg.det(m)) < 1e-12 * np.linalg.norm(m) ** 3:
+        raise CameraModelError("projection matrix has a singular left 3x3 block (camera at infinity)")
+    c = -np.linalg.solve(m, p[:, 3])
+    if np.linalg.det(m) < 0:
+        m = -m
+    k, r = scipy.linalg.rq(m)
+    s = np.diag(np.sign(np.diag(k)))
+    k = k @ s
+    r = s @ r
+    return k / k[2, 2], r, c
+
+
+def _check_inputs(xyz: ArrayLike, uv: ArrayLike) -> tuple[F64, F64]:
+    X = np.asarray(xyz, dtype=np.float64).reshape(-1, 3)
+    x = np.asarray(uv, dtype=np.float64).reshape(-1, 2)
+    if X.shape[0] != x.shape[0]:
+        raise CameraModelError(f"{X.shape[0]} 3D points but {x.shape[0]} 2D points")
+    if not (np.all(np.isfinite(X)) and np.all(np.isfinite(x))):
+        raise CameraModelError("correspondences contain NaN or infinite values")
+    return X, x
+
+
+def _rms(cam: CameraModel, X: F64, x: F64) -> float:
+    return float(np.sqrt(np.mean(cam.reprojection_errors(X, x) ** 2)))
+
+
+def dlt(xyz: ArrayLike, uv: ArrayLike, min_spread: float = 0.05) -> CameraModel:
+    """Normalised DLT from N >= 6 correspondences of world points (N, 3) m and pixels (N, 2).
+
+    Raises CameraModelError when there are fewer than 6 points, when the 3D points are (nearly)
+    coplanar (``spread_ratio < min_spread``) or when the solution is not unique.
+    """
+    X, x = _check_inputs(xyz, uv)
+    if X.shape[0] < 6:
+        raise CameraModelError(f"DLT needs at least 6 correspondences, got {X.shape[0]}")
+    ratio = spread_ratio(X)
+    if ratio < min_spread:
+        raise CameraModelError(
+            f"3D points are nearly coplanar (spread ratio {ratio:.3f} < {min_spread}): a plane "
+            "does not determine a 3x4 camera; collect points from more varied poses")
+    t2 = _norm_2d(x)
+    u3 = _norm_3d(X)
+    xn = _h(x) @ t2.T
+    Xn = _h(X) @ u3.T
+    n = X.shape[0]
+    a = np.zeros((2 * n, 12))
+    a[0::2, 0:4] = Xn
+    a[0::2, 8:12] = -xn[:, 0:1] * Xn
+    a[1::2, 4:8] = Xn
+    a[1::2, 8:12] = -xn[:, 1:2] * Xn
+    _, sv, vt = np.linalg.svd(a)
+    _check_null_space(sv)
+    pn = vt[-1].reshape(3, 4)
+    p = np.linalg.solve(t2, pn @ u3)
+    p = _orient(p, X)
+    cam = CameraModel(P=p / np.linalg.norm(p[2, :3]), n_points=n, method="dlt")
+    return CameraModel(P=cam.P, rms_px=_rms(cam, X, x), n_points=n, method="dlt")
+
+
+def _check_null_space(sv: F64) -> None:
+    # A unique solution has one singular value far below the rest; two small ones mean a whole
+    # family of cameras fits (e.g. points on one plane or one line).
+    if sv.size < 2 or sv[-2] < 1e-6 * sv[0]:
+        raise CameraModelError(
+            "the DLT system is rank deficient (more than one camera fits these points); the "
+            "points are degenerate: collect more varied poses")
+
+
+def _orient(p: F64, X: F64) -> F64:
+    """Choose the sign of a homogeneous P so the points lie in front of the camera."""
+    w = _h(X) @ p[2]
+    if np.sign(np.linalg.det(p[:, :3])) * np.median(w) < 0:
+        return -p
+    return p
+
+
+@dataclass(frozen=True)
+class FreeRootSolution:
+    """A camera found with per-frame unknown root translations.
+
+    ``roots`` (F, 3) are the roots of the calibration frames in the camera's world frame, whose
+    origin is the first frame's root (the IMUs cannot say where the subject stood, so the world
+    is anchored to where the subject was when calibration began); ``frames`` their frame ids.
+    """
+
+    camera: CameraModel
+    roots: F64
+    frames: tuple[int, ...]
+    per_point_error_px: F64 = field(default_factory=lambda: np.zeros(0))
+
+
+def _free_root_system(Xr: F64, xn: F64, fidx: NDArray[np.int64], nf: int) -> F64:
+    n = Xr.shape[0]
+    a = np.zeros((2 * n, 9 + 3 * nf))
+    rows = np.arange(n)
+    # unknowns: M row 1 (0:3), row 2 (3:6), row 3 (6:9), then m_f (3 each)
+    a[2 * rows, 0:3] = Xr
+    a[2 * rows, 6:9] = -xn[:, 0:1] * Xr
+    a[2 * rows + 1, 3:6] = Xr
+    a[2 * rows + 1, 6:9] = -xn[:, 1:2] * Xr
+    base = 9 + 3 * fidx
+    a[2 * rows, base] = 1.0
+    a[2 * rows, base + 2] = -xn[:, 0]
+    a[2 * rows + 1, base + 1] = 1.0
+    a[2 * rows + 1, base + 2] = -xn[:, 1]
+    return a
+
+
+def dlt_free_root(xyz_rel: ArrayLike, uv: ArrayLike, frame_ids: ArrayLike,
+                  min_spread: float = 0.05, min_frames: int = 3) -> FreeRootSolution:
+    """Normalised DLT when each frame's root translation is unknown.
+
+    ``xyz_rel`` (N, 3) are joint positions relative to the root (world orientation, metres), ``uv``
+    (N, 2) their pixels and ``frame_ids`` (N,) which frame each belongs to. Needs >= ``min_frames``
+    frames with >= 3 points each, and points that are not coplanar once every frame is centred.
+    """
+    X, x = _check_inputs(xyz_rel, uv)
+    fid = np.asarray(frame_ids).reshape(-1)
+    if fid.shape[0] != X.shape[0]:
+        raise CameraModelError(f"{fid.shape[0]} frame ids for {X.shape[0]} points")
+    _, inv0, counts = np.unique(fid, return_inverse=True, return_counts=True)
+    keep = counts[inv0] >= 3
+    X, x = X[keep], x[keep]
+    frames, inv = np.unique(fid[keep], return_inverse=True)
+    nf = frames.size
+    if nf < min_frames:
+        raise CameraModelError(
+            f"free-root DLT needs at least {min_frames} frames with 3+ joints each, got {nf}")
+    if X.shape[0] < 6 + nf:
+        raise CameraModelError(f"too few points ({X.shape[0]}) for {nf} frames")
+    ratio = spread_ratio(X, inv)
+    if ratio < min_spread:
+        raise CameraModelError(
+            f"the body poses seen so far are too alike (spread ratio {ratio:.3f} < {min_spread}): "
+            "six joints of one pose are nearly coplanar and a moving root hides their offset; "
+            "keep collecting while the subject moves the arms")
+    t2 = _norm_2d(x)
+    # 3D: scale only (a translation of relative points would be absorbed by the m_f anyway, but
+    # keeping the origin at the root keeps r_f interpretable).
+    s3 = np.sqrt(3.0) / np.mean(np.linalg.norm(X, axis=1))
+    xn = _h(x) @ t2.T
+    xn = xn[:, :2] / xn[:, 2:3]
+    a = _free_root_system(s3 * X, xn, inv, nf)
+    _, sv, vt = np.linalg.svd(a, full_matrices=False)
+    _check_null_space(sv)
+    v = vt[-1]
+    m_n = v[:9].reshape(3, 3)
+    mf_n = v[9:].reshape(nf, 3)
+    # undo the normalisation: P_f = T^-1 [M s3 | m_f]
+    t2i = np.linalg.inv(t2)
+    m = t2i @ (m_n * s3)
+    mf = mf_n @ t2i.T
+    p0 = np.concatenate([m, mf[0:1].T], axis=1)
+    if abs(np.linalg.det(m)) < 1e-12:
+        raise CameraModelError("free-root DLT gave a singular camera; collect more varied poses")
+    roots = np.linalg.solve(m, (mf - mf[0]).T).T
+    Xw = X + roots[inv]
+    p0 = _orient(p0, Xw)
+    p0 = p0 / np.linalg.norm(p0[2, :3])
+    cam0 = CameraModel(P=p0, n_points=X.shape[0], method="dlt_free_root")
+    err = cam0.reprojection_errors(Xw, x)
+    cam = CameraModel(P=p0, rms_px=float(np.sqrt(np.mean(err**2))), n_points=X.shape[0],
+                      method="dlt_free_root")
+    return FreeRootSolution(cam, roots, tuple(int(f) for f in frames), err)
+
+
+def refine_free_root(sol: FreeRootSolution, xyz_rel: ArrayLike, uv: ArrayLike,
+                     frame_ids: ArrayLike, floor_sigma_m: float | None = 0.05,
+                     pixel_sigma: float = 2.0) -> FreeRootSolution:
+    """Minimise the geometric reprojection error over P and the roots (Levenberg-Marquardt-like).
+
+    The algebraic DLT weights points unevenly and is sensitive to pixel noise; this refinement
+    (Hartley & Zisserman Sec. 7.2, the "gold standard" after a DLT start) fixes that. With
+    ``floor_sigma_m`` the roots' heights are softly tied to the first frame's (the subject walks on
+    a flat floor), which settles the depth/scale ambiguity a distant camera leaves.
+    Only P of a plain DLT solution (no known intrinsics) is refined.
+    """
+    from scipy.optimize import least_squares
+    from scipy.sparse import lil_matrix
+
+    X, x = _check_inputs(xyz_rel, uv)
+    fid = np.asarray(frame_ids).reshape(-1)
+    fmap = {f: i for i, f in enumerate(sol.frames)}
+    sel = np.array([f in fmap for f in fid])
+    X, x = X[sel], x[sel]
+    idx = np.array([fmap[f] for f in fid[sel]])
+    nf = len(sol.frames)
+    p0 = sol.camera.P / np.linalg.norm(sol.camera.P)
+    z0 = np.concatenate([p0.ravel(), sol.roots[1:].ravel()])
+    n = X.shape[0]
+
+    def fun(z: F64) -> F64:
+        p = z[:12].reshape(3, 4)
+        roots = np.concatenate([np.zeros((1, 3)), z[12:].reshape(-1, 3)])
+        Xw = X + roots[idx]
+        ph = Xw @ p[:, :3].T + p[:, 3]
+        r = ((ph[:, :2] / ph[:, 2:3]) - x).ravel() / pixel_sigma
+        extra = [np.array([np.sum(p * p) - 1.0])]  # fixes the homogeneous scale
+        if floor_sigma_m is not None:
+            extra.append(roots[1:, 2] / floor_sigma_m)
+        return np.concatenate([r] + extra)
+
+    m = 2 * n + 1 + (nf - 1 if floor_sigma_m is not None else 0)
+    sp = lil_matrix((m, 12 + 3 * (nf - 1)), dtype=int)
+    rows = np.arange(n)
+    sp[: 2 * n, :12] = 1
+    for k in range(3):
+        good = idx > 0
+        cols = 12 + 3 * (idx[good] - 1) + k
+        sp[2 * rows[good], cols] = 1
+        sp[2 * rows[good] + 1, cols] = 1
+    sp[2 * n, :12] = 1
+    if floor_sigma_m is not None:
+        for f in range(1, nf):
+            sp[2 * n + f, 12 + 3 * (f - 1) + 2] = 1
+    res = least_squares(fun, z0, jac_sparsity=sp, method="trf", x_scale="jac", max_nfev=200)
+    p = res.x[:12].reshape(3, 4)
+    roots = np.concatenate([np.zeros((1, 3)), res.x[12:].reshape(-1, 3)])
+    Xw = X + roots[idx]
+    p = _orient(p, Xw)
+    p = p / np.linalg.norm(p[2, :3])
+    cam0 = CameraModel(P=p, n_points=n, method=sol.camera.method + "+refined")
+    err = cam0.reprojection_errors(Xw, x)
+    cam = CameraModel(P=p, rms_px=float(np.sqrt(np.mean(err**2))), n_points=n,
+                      method=cam0.method)
+    return FreeRootSolution(cam, roots, sol.frames, err)
+
+
+def pnp(K: ArrayLike, dist: ArrayLike | None, xyz: ArrayLike, uv: ArrayLike) -> CameraModel:
+    """Camera pose from known intrinsics ``K`` (3, 3) and distortion by OpenCV's solvePnP.
+
+    Needs >= 6 correspondences (the iterative solver with a DLT start); raises CameraModelError.
+    """
+    import cv2
+
+    X, x = _check_inputs(xyz, uv)
+    if X.shape[0] < 6:
+        raise CameraModelError(f"PnP needs at least 6 correspondences here, got {X.shape[0]}")
+    k = np.asarray(K, dtype=np.float64)
+    d = np.zeros(5) if dist is None else np.asarray(dist, dtype=np.float64).ravel()
+    ok, rvec, tvec = cv2.solvePnP(X, x, k, d, flags=cv2.SOLVEPNP_ITERATIVE)
+    if not ok:
+        raise CameraModelError("solvePnP failed on these correspondences")
+    r, _ = cv2.Rodrigues(rvec)
+    return _pose_camera(k, d, r, tvec.ravel(), X, x, "pnp")
+
+
+def _pose_camera(k: F64, d: F64, r: F64, t: F64, X: F64, x: F64, method: str) -> CameraModel:
+    p = k @ np.concatenate([r, t[:, None]], axis=1)
+    p = p / np.linalg.norm(p[2, :3])
+    cam = CameraModel(P=p, n_points=X.shape[0], method=method, K=k, dist=d, R=r, t=t)
+    return CameraModel(P=p, rms_px=_rms(cam, X, x), n_points=X.shape[0], method=method, K=k,
+                       dist=d, R=r, t=t)
+
+
+def pnp_free_root(K: ArrayLike, dist: ArrayLike | None, xyz_rel: ArrayLike, uv: ArrayLike,
+                  frame_ids: ArrayLike, min_spread: float = 0.05) -> FreeRootSolution:
+    """Known intrinsics, unknown per-frame root: the free-root DLT on undistorted normalised
+    coordinates, its 3x3 block projected onto the nearest rotation, then the per-frame
+    translations re-solved linearly with that rotation fixed."""
+    import cv2
+
+    X, x = _check_inputs(xyz_rel, uv)
+    k = np.asarray(K, dtype=np.float64)
+    d = np.zeros(5) if dist is None else np.asarray(dist, dtype=np.float64).ravel()
+    xn = cv2.undistortPoints(x.reshape(-1, 1, 2), k, d).reshape(-1, 2)
+    sol = dlt_free_root(X, xn, frame_ids, min_spread=min_spread)
+    m = sol.camera.P[:, :3]
+    u, _, vt = np.linalg.svd(m)
+    r = u @ vt
+    if np.linalg.det(r) < 0:
+        r = -r
+    fid = np.asarray(frame_ids).reshape(-1)
+    frames = sol.frames
+    ts = []
+    for f in frames:
+        sel = fid == f
+        rx = X[sel] @ r.T
+        a = np.zeros((2 * sel.sum(), 3))
+        b = np.zeros(2 * sel.sum())
+        a[0::2, 0] = 1.0
+        a[0::2, 2] = -xn[sel, 0]
+        a[1::2, 1] = 1.0
+        a[1::2, 2] = -xn[sel, 1]
+        b[0::2] = xn[sel, 0] * rx[:, 2] - rx[:, 0]
+        b[1::2] = xn[sel, 1] * rx[:, 2] - rx[:, 1]
+        ts.append(np.linalg.lstsq(a, b, rcond=None)[0])
+    tt = np.array(ts)
+    roots = (tt - tt[0]) @ r  # r^T (c_f - c_0)
+    fmap = {f: i for i, f in enumerate(frames)}
+    sel_all = np.array([f in fmap for f in fid])
+    Xw = X[sel_all] + roots[[fmap[f] for f in fid[sel_all]]]
+    cam = _pose_camera(k, d, r, tt[0], Xw, x[sel_all], "pnp_free_root")
+    return FreeRootSolution(cam, roots, frames, cam.reprojection_errors(Xw, x[sel_all]))
+
+
+# --- accumulating correspondences over the first frames -----------------------------------------
+@dataclass(frozen=True)
+class DltParams:
+    """When the accumulated calibration frames are good enough.
+
+    ``min_frames``: frames before a solve is tried; ``max_frames``: give up after this many (the
+    caller decides what to do: keep the error and retry with a sliding window);
+    ``min_spread``: see :func:`spread_ratio`; ``max_rms_px``: a solve whose reprojection RMS is
+    above this is refused; ``outlier_px``: after a first solve, points whose error exceeds
+    max(outlier_px, 3 x median) are dropped and the solve repeated (a tracker that slipped during
+    calibration must not bend the camera); ``refine``: follow the linear solve by
+    :func:`refine_free_root` with the floor prior ``floor_sigma_m`` (None: no prior).
+    """
+
+    min_frames: int = 20
+    max_frames: int = 100
+    min_spread: float = 0.12
+    max_rms_px: float = 12.0
+    outlier_px: float = 8.0
+    refine: bool = True
+    floor_sigma_m: float | None = 0.05
+
+
+class DltAccumulator:
+    """Collects (root-relative 3D joints, 2D joints) per frame and solves the free-root DLT."""
+
+    def __init__(self, params: DltParams | None = None,
+                 K: ArrayLike | None = None, dist: ArrayLike | None = None) -> None:
+        self.params = params or DltParams()
+        self.K = None if K is None else np.asarray(K, dtype=np.float64)
+        self.dist = None if dist is None else np.asarray(dist, dtype=np.float64)
+        self._X: list[F64] = []
+        self._x: list[F64] = []
+        self._f: list[NDArray[np.int64]] = []
+        self._frames: list[int] = []
+
+    @property
+    def n_frames(self) -> int:
+        return len(self._frames)
+
+    @property
+    def frames(self) -> tuple[int, ...]:
+        return tuple(self._frames)
+
+    def add(self, frame_id: int, xyz_rel: ArrayLike, uv: ArrayLike,
+            valid: Sequence[bool] | NDArray[np.bool_] | None = None) -> None:
+        """Add one frame's joints: root-relative 3D (J, 3) m, pixels (J, 2), optional mask (J,)."""
+        X = np.asarray(xyz_rel, dtype=np.float64).reshape(-1, 3)
+        x = np.asarray(uv, dtype=np.float64).reshape(-1, 2)
+        ok = np.ones(X.shape[0], bool) if valid is None else np.asarray(valid, bool).copy()
+        ok &= np.all(np.isfinite(X), axis=1) & np.all(np.isfinite(x), axis=1)
+        if ok.sum() < 3:
+            return
+        self._X.append(X[ok])
+        self._x.append(x[ok])
+        self._f.append(np.full(int(ok.sum()), frame_id, dtype=np.int64))
+        self._frames.append(frame_id)
+
+    def spread(self) -> float:
+        if not self._X:
+            return 0.0
+        return spread_ratio(np.concatenate(self._X), np.concatenate(self._f))
+
+    def ready(self) -> bool:
+        return self.n_frames >= self.params.min_frames and self.spread() >= self.params.min_spread
+
+    def solve(self) -> FreeRootSolution:
+        """Solve with outlier rejection; raises CameraModelError if not (yet) well conditioned."""
+        p = self.params
+        if self.n_frames < p.min_frames:
+            raise CameraModelError(
+                f"only {self.n_frames} calibration frames, need {p.min_frames}")
+        X = np.concatenate(self._X)
+        x = np.concatenate(self._x)
+        f = np.concatenate(self._f)
+        keep = np.ones(X.shape[0], bool)
+        sol = None
+        for _ in range(3):
+            sol = self._solve(X[keep], x[keep], f[keep])
+            err = np.full(X.shape[0], np.inf)
+            fmap = {fr: i for i, fr in enumerate(sol.frames)}
+            have = np.array([fr in fmap for fr in f]) & keep
+            idx = np.array([fmap.get(int(fr), 0) for fr in f])
+            err[have] = sol.camera.reprojection_errors(X[have] + sol.roots[idx[have]], x[have])
+            lim = max(p.outlier_px, 3.0 * float(np.median(err[have])))
+            new_keep = keep & (err <= lim)
+            if new_keep.sum() == keep.sum():
+                break
+            keep = new_keep
+        assert sol is not None
+        if not sol.camera.rms_px <= p.max_rms_px:
+            raise CameraModelError(
+                f"calibration reprojection RMS {sol.camera.rms_px:.1f} px exceeds "
+                f"{p.max_rms_px} px: the 2D joints and the IMU pose disagree (a tracker lost its "
+                "part, or the sensor-to-segment calibration is wrong)")
+        return sol
+
+    def _solve(self, X: F64, x: F64, f: NDArray[np.int64]) -> FreeRootSolution:
+        if self.K is not None:
+            return pnp_free_root(self.K, self.dist, X, x, f, min_spread=self.params.min_spread)
+        sol = dlt_free_root(X, x, f, min_spread=self.params.min_spread)
+        if self.params.refine:
+            sol = refine_free_root(sol, X, x, f, floor_sigma_m=self.params.floor_sigma_m)
+        return sol

@@ -1,0 +1,1 @@
+"""The fusion of paper Sec. II.C: the appearance-update gate and the pose UKF."""

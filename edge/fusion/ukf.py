@@ -1,0 +1,359 @@
+"""The unscented Kalman filter that corrects the IMU pose from tracked 2D joints (paper Eqs. 3-6).
+
+State (filterpy ``UnscentedKalmanFilter`` with ``MerweScaledSigmaPoints``)::
+
+    x = [e_torso, e_left_upper_arm, e_left_forearm, e_right_upper_arm, e_right_forearm,  (5 x 3)
+         root_position (3), root_velocity (3)]
+
+``e_s`` is the rotation vector of segment s's error rotation relative to the IMU orientation:
+``q_s = exp(e_s) * q_imu_s`` (a world-frame error, the form heading drift takes). The paper's
+process model (Eqs. 3, 5) is ``q_t = q_{t-1} x dq`` with ``dq = q_imu_{t-1}^-1 q_imu_t`` from the
+orientation filter. Applied to ``q_{t-1} = exp(e) q_imu_{t-1}`` it gives ``exp(e) q_imu_t``: the
+error is carried over unchanged, so the process on ``e`` is the identity plus a random walk
+(:func:`apply_eq5` checks this equivalence literally) and the IMU's ``dq`` enters by moving the
+nominal orientation the state is relative to. The mean and residual of the rotation part are
+quaternion-aware (:func:`rotvec_mean`, :func:`rotvec_residual`): rotation vectors are not a vector
+space, and errors reach tens of degrees when a magnetometer is disturbed.
+
+The root (base of the spine): IMUs measure no position and the subject walks freely, so the root
+translation is estimated here from the image, with a constant-velocity model, from the same 2D
+measurements (mostly the shoulders, whose position depends on the torso orientation and the root
+only). A soft pseudo-measurement keeps the root at the floor height found at calibration (the
+subject walks on a flat floor), which removes the depth-along-the-ray ambiguity of a single camera.
+
+Measurement (Eqs. 4, 6): the accepted joints' pixels ``perspectiveProj(P (q V q^-1))`` through the
+skeleton, ``R`` per part from the tracker confidence. Only gated parts update.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from filterpy.kalman import MerweScaledSigmaPoints, UnscentedKalmanFilter
+from numpy.typing import ArrayLike, NDArray
+
+from edge import quat
+from edge.camera_model import CameraModel
+from edge.skeleton import TRACKED_ROWS, Skeleton
+from edge.types import SEGMENTS, SubjectMeasurements
+
+F64 = NDArray[np.float64]
+NSEG = len(SEGMENTS)
+
+
+@dataclass(frozen=True)
+class UkfParams:
+    """Noise model. Angles in rad, positions in m, pixels in px, times in s."""
+
+    rot_walk_rps: float = 0.03  # error-rotation random walk, rad/sqrt(s) (IMU drift rate)
+    rot_init_rad: float = 0.05  # initial error-rotation sd (camera and IMU share one world)
+    accel_mps2: float = 1.5  # root acceleration sd (constant-velocity model), m/s^2
+    root_init_m: float = 0.10
+    vel_init_mps: float = 0.3
+    floor_sigma_m: float | None = 0.05  # root height pseudo-measurement sd (None: off)
+    sigma_px_min: float = 3.0  # measurement sd of a fully confident part
+    sigma_px_max: float = 25.0  # ... of a part with confidence 0
+    max_innovation_sigma: float | None = 4.0  # drop a part whose innovation exceeds this many sd
+    alpha: float = 0.3
+    beta: float = 2.0
+    kappa: float = 0.0
+    correct_orientation: bool = True  # False: root only (the IMU-only baseline's root)
+
+    def sigma_px(self, confidence: float) -> float:
+        c = float(np.clip(confidence if np.isfinite(confidence) else 0.0, 0.0, 1.0))
+        return self.sigma_px_max + (self.sigma_px_min - self.sigma_px_max) * c
+
+
+def rotvec_residual(a: F64, b: F64) -> F64:
+    """``log(exp(a) exp(b)^-1)`` per 3-vector block; a, b (..., k*3)."""
+    qa = quat.from_rotvec(a.reshape(a.shape[:-1] + (-1, 3)))
+    qb = quat.from_rotvec(b.reshape(b.shape[:-1] + (-1, 3)))
+    return quat.to_rotvec(quat.mul(qa, quat.conj(qb))).reshape(a.shape)
+
+
+def rotvec_mean(rv: F64, w: F64) -> F64:
+    """Weighted mean rotation of rotation vectors ``rv`` (S, k*3) with weights ``w`` (S,).
+
+    Iterative intrinsic (Karcher) mean, started at the sigma point of largest weight; the Merwe
+    weights may be negative, which the tangent-space average handles (a chordal eigen-mean does
+    not).
+    """
+    s = rv.shape[0]
+    blocks = rv.reshape(s, -1, 3)
+    q = quat.from_rotvec(blocks)  # (S, k, 4)
+    mean = q[int(np.argmax(w))]
+    for _ in range(4):
+        d = quat.to_rotvec(quat.mul(quat.conj(mean)[None], q))  # (S, k, 3) in the mean's frame
+        step = np.tensordot(w, d, axes=1) / np.sum(w)
+        mean = quat.normalize(quat.mul(mean, quat.from_rotvec(step)))
+        if np.max(np.abs(step)) < 1e-10:
+            break
+    return np.asarray(quat.to_rotvec(mean).reshape(-1), dtype=np.float64)
+
+
+def apply_eq5(e: F64, q_imu_prev: F64, q_imu_now: F64) -> F64:
+    """Paper Eq. 5 applied literally: ``q_t = q_{t-1} x dq``, returned as the new error state.
+
+    ``dq = q_imu_prev^-1 q_imu_now`` (Eq. 5's rearrangement). Equal to ``e`` up to rounding; the
+    filter uses the identity and this function exists to test that claim.
+    """
+    q_prev = quat.mul(quat.from_rotvec(e.reshape(NSEG, 3)), q_imu_prev)
+    dq = quat.mul(quat.conj(q_imu_prev), q_imu_now)
+    q_now = quat.mul(q_prev, dq)
+    return np.asarray(quat.to_rotvec(quat.mul(q_now, quat.conj(q_imu_now))).reshape(-1))
+
+
+class _BatchSigmaPoints(MerweScaledSigmaPoints):  # type: ignore[misc]
+    """Merwe's scaled sigma points, built in one batched call of the state's ``add``."""
+
+    def __init__(self, n: int, alpha: float, beta: float, kappa: float, add: object) -> None:
+        super().__init__(n, alpha=alpha, beta=beta, kappa=kappa)
+        self._add = add
+
+    def sigma_points(self, x: F64, P: F64) -> F64:
+        n = self.n
+        lam = self.alpha**2 * (n + self.kappa) - n
+        u = np.linalg.cholesky((lam + n) * P).T  # rows are the scaled square-root columns
+        dx = np.concatenate([np.zeros((1, n)), u, -u])
+        return np.asarray(self._add(np.broadcast_to(x, dx.shape), dx))  # type: ignore[operator]
+
+
+class _VectorisedUKF(UnscentedKalmanFilter):  # type: ignore[misc]
+    """filterpy's UKF with the per-sigma-point Python loops batched (same maths and weights).
+
+    ``fx``/``hx`` and the state algebra receive all sigma points at once (S, dim). Only the loops
+    are replaced; predict(), the weights, the unscented-transform structure and the update
+    equations are filterpy's.
+    """
+
+    def __init__(self, *args: object, batch_residual_x: object, **kwargs: object) -> None:
+        super().__init__(*args, **kwargs)
+        self._batch_residual_x = batch_residual_x
+
+    def batch_ut(self, sigmas: F64, wm: F64, wc: F64, noise: F64 | None,
+                 mean_fn: object = None, residual_fn: object = None) -> tuple[F64, F64]:
+        x = self.x_mean(sigmas, wm)
+        y = self._batch_residual_x(sigmas, x)  # type: ignore[operator]
+        cov = (y * wc[:, None]).T @ y
+        if noise is not None:
+            cov = cov + noise
+        return x, cov
+
+    def compute_process_sigmas(self, dt: float, fx: object = None, **fx_args: object) -> None:
+        sigmas = self.points_fn.sigma_points(self.x, self.P)
+        self.sigmas_f = (fx or self.fx)(sigmas, dt, **fx_args)
+
+    def predict(self, dt: float | None = None, UT: object = None, fx: object = None,
+                **fx_args: object) -> None:
+        super().predict(dt=dt, UT=self.batch_ut, fx=fx, **fx_args)
+
+    def update(self, z: F64, R: F64 | None = None, UT: object = None, hx: object = None,
+               **hx_args: object) -> None:
+        hx = hx or self.hx
+        R = self.R if R is None else R
+        self.sigmas_h = np.atleast_2d((hx)(self.sigmas_f, **hx_args))
+        zp = self.Wm @ self.sigmas_h
+        dz = self.sigmas_h - zp
+        self.S = (dz * self.Wc[:, None]).T @ dz + R
+        self.SI = self.inv(self.S)
+        Pxz = self.cross_variance(self.x, zp, self.sigmas_f, self.sigmas_h)
+        self.K = Pxz @ self.SI
+        self.y = z - zp
+        self.x = self.state_add(self.x, self.K @ self.y)
+        self.P = self.P - self.K @ self.S @ self.K.T
+        self.z = np.array(z, copy=True)
+        self.x_post = self.x.copy()
+        self.P_post = self.P.copy()
+        self._log_likelihood = None
+        self._likelihood = None
+        self._mahalanobis = None
+
+    def cross_variance(self, x: F64, z: F64, sigmas_f: F64, sigmas_h: F64) -> F64:
+        dx = self._batch_residual_x(sigmas_f, x)  # type: ignore[operator]
+        dz = sigmas_h - z
+        return np.asarray((dx * self.Wc[:, None]).T @ dz)
+
+
+@dataclass(frozen=True)
+class UpdateResult:
+    """What one update did: the parts used and dropped (and why), the innovations in px."""
+
+    used: tuple[str, ...]
+    rejected_innovation: tuple[str, ...]
+    innovation_px: dict[str, float]
+
+
+class PoseUKF:
+    """The fused pose filter. ``predict(dt, q_imu)`` then ``update(observations)`` per frame.
+
+    ``q_imu`` (5, 4) are the orientation filter's segment orientations at the frame's time.
+    Observations are ``{joint: (u, v, confidence)}`` for the parts the gate accepted.
+    """
+
+    def __init__(self, subject: SubjectMeasurements, camera: CameraModel, root0: ArrayLike,
+                 q_imu0: ArrayLike, params: UkfParams | None = None, floor_z_m: float | None = None,
+                 vel0: ArrayLike | None = None) -> None:
+        self.params = p = params or UkfParams()
+        self.skeleton = Skeleton(subject)
+        self.camera = camera
+        self.nrot = 3 * NSEG if p.correct_orientation else 0
+        self.dim = self.nrot + 6
+        # sigma points are exp(U_k) * exp(x): the same left composition as state_add/residual_x
+        points = _BatchSigmaPoints(self.dim, alpha=p.alpha, beta=p.beta, kappa=p.kappa,
+                                   add=self._add_x)
+        self.ukf = _VectorisedUKF(dim_x=self.dim, dim_z=2, dt=0.04, hx=self._hx, fx=self._fx,
+                                  points=points, x_mean_fn=self._mean_x,
+                                  residual_x=self._residual_x, state_add=self._add_x,
+                                  batch_residual_x=self._batch_residual_x)
+        x = np.zeros(self.dim)
+        x[self.nrot:self.nrot + 3] = np.asarray(root0, dtype=np.float64)
+        if vel0 is not None:
+            x[self.nrot + 3:] = np.asarray(vel0, dtype=np.float64)
+        self.ukf.x = x
+        diag = np.concatenate([np.full(self.nrot, p.rot_init_rad**2),
+                               np.full(3, p.root_init_m**2), np.full(3, p.vel_init_mps**2)])
+        self.ukf.P = np.diag(diag)
+        self.q_imu = quat.normalize(np.asarray(q_imu0, dtype=np.float64))
+        self.floor_z = floor_z_m if floor_z_m is not None else float(np.asarray(root0)[2])
+        self._obs_rows: NDArray[np.int64] = np.zeros(0, dtype=np.int64)
+        self._with_floor = False
+
+    # --- state algebra (quaternion-aware on the rotation block) ----------------------------------
+    def _residual_x(self, a: F64, b: F64) -> F64:
+        if self.nrot == 0:
+            return np.asarray(a - b)
+        out = np.asarray(a - b, dtype=np.float64).copy()
+        bb = np.broadcast_to(b, np.shape(a))
+        out[..., : self.nrot] = rotvec_residual(np.asarray(a)[..., : self.nrot],
+                                                np.ascontiguousarray(bb[..., : self.nrot]))
+        return out
+
+    def _batch_residual_x(self, sig: F64, x: F64) -> F64:
+        return self._residual_x(sig, np.broadcast_to(x, sig.shape))
+
+    def _add_x(self, x: F64, dx: F64) -> F64:
+        out = np.asarray(x + dx, dtype=np.float64)
+        if self.nrot:
+            lead = out.shape[:-1]
+            qx = quat.from_rotvec(np.asarray(x)[..., : self.nrot].reshape(lead + (NSEG, 3)))
+            qd = quat.from_rotvec(np.asarray(dx)[..., : self.nrot].reshape(lead + (NSEG, 3)))
+            out[..., : self.nrot] = quat.to_rotvec(quat.mul(qd, qx)).reshape(lead + (-1,))
+        return out
+
+    def _mean_x(self, sigmas: F64, wm: F64) -> F64:
+        out = np.asarray(wm @ sigmas, dtype=np.float64)
+        if self.nrot:
+            out[: self.nrot] = rotvec_mean(sigmas[:, : self.nrot], wm)
+        return out
+
+    # --- models ---------------------------------------------------------------------------------
+    def _fx(self, x: F64, dt: float) -> F64:
+        # Eq. 5 on the error state is the identity (module doc); the root moves at constant velocity
+        out = np.array(x, dtype=np.float64, copy=True)
+        out[..., self.nrot:self.nrot + 3] += dt * out[..., self.nrot + 3:]
+        return out
+
+    def orientations(self, x: F64 | None = None) -> F64:
+        """Fused segment orientations (..., 5, 4) for state(s) ``x`` (default: the estimate)."""
+        xx = np.asarray(self.ukf.x if x is None else x)
+        if self.nrot == 0:
+            return np.broadcast_to(self.q_imu, xx.shape[:-1] + self.q_imu.shape)
+        e = xx[..., : self.nrot].reshape(xx.shape[:-1] + (NSEG, 3))
+        return quat.mul(quat.from_rotvec(e), self.q_imu)
+
+    def _hx(self, x: F64) -> F64:
+        """Eq. 6 for the observed parts, batched over sigma points x (S, dim) -> (S, dim_z)."""
+        joints = self.skeleton.forward(self.orientations(x), x[..., self.nrot:self.nrot + 3])
+        uv = self.camera.project(joints[..., self._obs_rows, :])
+        uv = uv.reshape(uv.shape[:-2] + (-1,))
+        if self._with_floor:
+            return np.concatenate([uv, x[..., self.nrot + 2:self.nrot + 3]], axis=-1)
+        return np.asarray(uv)
+
+    # --- the two steps --------------------------------------------------------------------------
+    def predict(self, dt: float, q_imu: ArrayLike) -> None:
+        """Advance by ``dt`` s; ``q_imu`` (5, 4) the IMU's segment orientations at the new time."""
+        p = self.params
+        dt = max(float(dt), 1e-4)
+        q = np.zeros((self.dim, self.dim))
+        if self.nrot:
+            q[: self.nrot, : self.nrot] = np.eye(self.nrot) * p.rot_walk_rps**2 * dt
+        # constant-velocity (white-acceleration) model for each axis
+        g = np.array([[dt**3 / 3, dt**2 / 2], [dt**2 / 2, dt]]) * p.accel_mps2**2
+        for k in range(3):
+            i, j = self.nrot + k, self.nrot + 3 + k
+            q[i, i], q[i, j], q[j, i], q[j, j] = g[0, 0], g[0, 1], g[1, 0], g[1, 1]
+        self.ukf.Q = q
+        self.ukf.predict(dt=dt)
+        self.q_imu = quat.normalize(np.asarray(q_imu, dtype=np.float64))
+
+    def predicted_joints(self) -> F64:
+        """Model joints (8, 3) of the current state estimate."""
+        return self.skeleton.forward(self.orientations(), self.ukf.x[self.nrot:self.nrot + 3])
+
+    def predicted_pixels(self) -> F64:
+        """The six tracked joints' pixels (6, 2) of the current estimate (JOINTS order)."""
+        return self.camera.project(self.predicted_joints()[list(TRACKED_ROWS)])
+
+    def update(self, observations: dict[str, tuple[float, float, float]]) -> UpdateResult:
+        """Fuse the accepted parts ``{joint: (u_px, v_px, confidence)}``; others are skipped."""
+        from edge.types import JOINTS
+
+        p = self.params
+        names = [j for j in JOINTS if j in observations]
+        innov: dict[str, float] = {}
+        rejected: list[str] = []
+        if p.max_innovation_sigma is not None and names:
+            joints = self.predicted_joints()
+            pred = self.camera.project(joints[list(TRACKED_ROWS)])
+            keep = []
+            for j in names:
+                u, v, c = observations[j]
+                i = JOINTS.index(j)
+                d = float(np.hypot(u - pred[i, 0], v - pred[i, 1]))
+                innov[j] = d
+                # compare with the part's measurement sd plus the prior's spread in pixels
+                s = np.hypot(p.sigma_px(c), self._prior_px_sd(i, joints))
+                if d > p.max_innovation_sigma * s:
+                    rejected.append(j)
+                else:
+                    keep.append(j)
+            names = keep
+        self._obs_rows = np.array([TRACKED_ROWS[JOINTS.index(j)] for j in names], dtype=np.int64)
+        self._with_floor = p.floor_sigma_m is not None
+        if not names and not self._with_floor:
+            return UpdateResult((), tuple(rejected), innov)
+        z = [observations[j][:2] for j in names]
+        zvec = np.array(z, dtype=np.float64).reshape(-1)
+        var = np.repeat([p.sigma_px(observations[j][2]) ** 2 for j in names], 2)
+        if self._with_floor:
+            assert p.floor_sigma_m is not None
+            zvec = np.concatenate([zvec, [self.floor_z]])
+            var = np.concatenate([var, [p.floor_sigma_m**2]])
+        self.ukf.update(zvec, R=np.diag(var))
+        # keep P symmetric (rounding in P - K S K^T accumulates over thousands of frames)
+        self.ukf.P = 0.5 * (self.ukf.P + self.ukf.P.T)
+        return UpdateResult(tuple(names), tuple(rejected), innov)
+
+    def _prior_px_sd(self, joint_row: int, joints: F64) -> float:
+        """Rough pixel sd of a joint under the current covariance (a few metres-to-px terms)."""
+        pos_var = float(np.trace(self.ukf.P[self.nrot:self.nrot + 3, self.nrot:self.nrot + 3]))
+        rot_var = float(np.trace(self.ukf.P[: self.nrot, : self.nrot])) / max(NSEG, 1)
+        reach = 0.6  # m, a typical lever arm from the root/shoulder to an elbow or hand
+        scale = float(self.camera.jacobian_scale(joints[TRACKED_ROWS[joint_row]]))
+        return float(scale * np.sqrt(pos_var / 3.0 + rot_var * reach**2))
+
+    @property
+    def root(self) -> F64:
+        return np.asarray(self.ukf.x[self.nrot:self.nrot + 3].copy())
+
+    @property
+    def velocity(self) -> F64:
+        return np.asarray(self.ukf.x[self.nrot + 3:].copy())
+
+    def error_rotations(self) -> F64:
+        """Current error rotation vectors (5, 3) in rad (zeros when orientation is not corrected)."""
+        if self.nrot == 0:
+            return np.zeros((NSEG, 3))
+        return np.asarray(self.ukf.x[: self.nrot].reshape(NSEG, 3).copy())
