@@ -1,0 +1,448 @@
+"""``imu+i2c://BUS/0xADDR?model=icm20948&mux=0x70&channel=3#left_forearm``: a 9-axis IMU on a
+Linux I2C bus (smbus2), optionally behind a TCA9548A.
+
+URI parts
+    ``BUS``        the /dev/i2c-BUS number (the parent bus when a mux is named)
+    ``0xADDR``     the chip's 7-bit address (ICM-20948: 0x68/0x69; LSM6DSO: 0x6A/0x6B)
+    ``model``      ``icm20948`` (default) or ``lsm6dso`` (LSM6DSO + LIS3MDL, ``mag=0x1c``)
+    ``mux``        TCA9548A address (0x70..0x77) and ``channel`` 0..7; ``muxmode`` auto|kernel|user
+                   (see :mod:`drivers.imu.mux`)
+    ``odr``        Hz (ICM-20948: nearest 1125/(1+div); LSM6DSO: 104/208/416...), default 225/208
+    ``acc_fs``     g, ``gyro_fs`` dps (defaults 8 and 2000)
+    ``poll_ms``    how often the FIFO is drained (default 20 ms: ~5 records, ~115 bytes, one
+                   ``i2c_rdwr`` per chip, so five chips use ~30 % of a 400 kHz bus)
+    ``#fragment``  the node name carried by every sample (default ``i2c1-0x68-ch3``)
+
+Timestamps (``t_sample_ns``)
+    The chips' FIFOs carry no time, so each drained batch is stamped from the host clock:
+    ``t_read`` is ``time.monotonic_ns()`` taken just before the FIFO count is read (the count
+    is latched by that read, so every record counted was complete by then), and record ``i`` of
+    ``n`` (0 = oldest) gets ``t_read - (n - 1 - i) / ODR``. The newest record was measured
+    between one sample period and zero before ``t_read``, so the stamps are late by half a period
+    on average (2.2 ms at 225 Hz) and jitter by up to one period plus the bus latency;
+    the clock-sync layer, which sees the true sample rate over minutes, can remove both.
+    ``t_device_us`` is the record counter times the nominal period (a synthetic device clock,
+    since the chip has none), wrapping at 2**32 like a node's u32 microsecond clock.
+
+The bus is injected: ``bus_factory(n)`` returns an ``smbus2.SMBus``-like object for /dev/i2c-n
+(default: ``smbus2.SMBus``); the chip drivers get a :class:`SmbusPort` and never open a bus.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import time
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass
+from typing import Any, Protocol
+from urllib.parse import parse_qs, urlsplit
+
+import numpy as np
+from smbus2 import i2c_msg
+
+from drivers.base import ImuDriver
+from drivers.errors import DeviceNotFound, DriverError
+from drivers.imu import icm20948 as icm
+from drivers.imu.mux import (
+    UserSpaceMux,
+    bus_lock,
+    check_channel,
+    check_mux_address,
+    kernel_channel_bus,
+)
+from edge.types import DriverEvent, EventKind, ImuSample, ImuScales
+
+SMBUS_BLOCK_MAX = 32
+MODELS = ("icm20948", "lsm6dso")
+RECONNECT_BACKOFF_S = (0.5, 1.0, 2.0, 5.0)
+
+
+class ChipDriver(Protocol):
+    """What :class:`I2cImuDriver` needs from a chip driver."""
+
+    chip: str
+
+    def probe(self) -> int: ...
+
+    def init(self) -> ImuScales: ...
+
+    def read_fifo(self, max_records: int | None = None) -> icm.FifoBatch: ...
+
+    def close(self) -> None: ...
+
+
+def default_bus_factory(number: int) -> Any:
+    """Open /dev/i2c-``number`` with smbus2 (raises DeviceNotFound when it does not exist)."""
+    from smbus2 import SMBus
+
+    try:
+        return SMBus(number)
+    except (FileNotFoundError, PermissionError, OSError) as exc:
+        hint = ("; is I2C enabled (raspi-config / dtparam=i2c_arm=on) and is the user in the "
+                "i2c group?")
+        raise DeviceNotFound(f"cannot open /dev/i2c-{number}: {exc}{hint}") from exc
+
+
+#: Replaced by tests and by ``kinefuse doctor --sim`` to run against the emulator.
+DEFAULT_BUS_FACTORY: Callable[[int], Any] = default_bus_factory
+
+
+class SmbusPort:
+    """A :class:`drivers.imu.registers.RegisterPort` over an smbus2-like bus.
+
+    Blocks above 32 bytes (the SMBus limit) go as one combined write-register/read transfer
+    through ``i2c_rdwr``. With a user-space mux, the outermost ``transaction()`` selects the
+    channel, under the bus's process-wide lock.
+    """
+
+    def __init__(self, bus: Any, addr: int, *, where: str, lock_id: str,
+                 mux: UserSpaceMux | None = None, channel: int | None = None) -> None:
+        self.bus = bus
+        self.addr = addr
+        self.where = where
+        self._lock = bus_lock(lock_id)
+        self._mux = mux
+        self._channel = channel
+        self._depth = 0
+
+    @contextlib.contextmanager
+    def transaction(self) -> Iterator[None]:
+        with self._lock:
+            if self._depth == 0 and self._mux is not None and self._channel is not None:
+                self._mux.select(self._channel)
+            self._depth += 1
+            try:
+                yield
+            finally:
+                self._depth -= 1
+
+    def read_byte(self, reg: int) -> int:
+        with self.transaction():
+            value: int = self.bus.read_byte_data(self.addr, reg)
+            return value
+
+    def write_byte(self, reg: int, value: int) -> None:
+        with self.transaction():
+            self.bus.write_byte_data(self.addr, reg, value)
+
+    def read_block(self, reg: int, length: int) -> bytes:
+        if length <= 0:
+            return b""
+        with self.transaction():
+            if length <= SMBUS_BLOCK_MAX:
+                return bytes(self.bus.read_i2c_block_data(self.addr, reg, length))
+            wr = i2c_msg.write(self.addr, [reg])
+            rd = i2c_msg.read(self.addr, length)
+            self.bus.i2c_rdwr(wr, rd)
+            return bytes(rd)
+
+
+@dataclass(frozen=True, slots=True)
+class I2cUri:
+    """A parsed ``imu+i2c://`` URI (see the module docstring); raises DriverError when bad."""
+
+    bus: int
+    addr: int
+    model: str = "icm20948"
+    mux: int | None = None
+    channel: int | None = None
+    muxmode: str = "auto"
+    odr_hz: float | None = None
+    acc_fs_g: float = 8.0
+    gyro_fs_dps: float = 2000.0
+    poll_ms: float = 20.0
+    mag_addr: int | None = None
+    node: str = ""
+
+    @staticmethod
+    def parse(uri: str) -> I2cUri:
+        parts = urlsplit(uri)
+        if parts.scheme.lower() != "imu+i2c":
+            raise DriverError(f"{uri!r}: not an imu+i2c:// URI")
+        try:
+            bus = int(parts.netloc)
+        except ValueError:
+            raise DriverError(f"{uri!r}: the bus must be a number (imu+i2c://1/0x68)") from None
+        try:
+            addr = int(parts.path.strip("/"), 0)
+        except ValueError:
+            raise DriverError(
+                f"{uri!r}: the address must be like 0x68 (imu+i2c://1/0x68)") from None
+        q = {k: v[-1] for k, v in parse_qs(parts.query, keep_blank_values=True).items()}
+        known = {"model", "mux", "channel", "muxmode", "odr", "acc_fs", "gyro_fs", "poll_ms",
+                 "mag", "node"}
+        unknown = sorted(set(q) - known)
+        if unknown:
+            raise DriverError(f"{uri!r}: unknown option(s) {', '.join(unknown)}; "
+                              f"known: {', '.join(sorted(known))}")
+        model = q.get("model", "icm20948").lower()
+        if model not in MODELS:
+            raise DriverError(f"{uri!r}: model {model!r} unknown; known: {', '.join(MODELS)}")
+        if not 0x03 <= addr <= 0x77:
+            raise DriverError(f"{uri!r}: {addr:#04x} is not a 7-bit I2C address")
+
+        def num(key: str, conv: Callable[[str], Any]) -> Any:
+            if key not in q:
+                return None
+            try:
+                return conv(q[key])
+            except ValueError:
+                raise DriverError(f"{uri!r}: {key}={q[key]!r} is not a number") from None
+
+        mux = num("mux", lambda s: int(s, 0))
+        channel = num("channel", int)
+        if mux is not None:
+            check_mux_address(mux)
+            if channel is None:
+                raise DriverError(f"{uri!r}: mux= needs channel=0..7")
+            check_channel(channel)
+        elif channel is not None:
+            raise DriverError(f"{uri!r}: channel= needs mux=0x70 (the multiplexer's address)")
+        muxmode = q.get("muxmode", "auto")
+        if muxmode not in ("auto", "kernel", "user"):
+            raise DriverError(f"{uri!r}: muxmode={muxmode!r}; accepted: auto, kernel, user")
+        node = parts.fragment or q.get("node", "") or (
+            f"i2c{bus}-{addr:#04x}" + (f"-ch{channel}" if channel is not None else ""))
+        poll = num("poll_ms", float)
+        if poll is not None and not 1.0 <= poll <= 1000.0:
+            raise DriverError(f"{uri!r}: poll_ms={poll:g} outside 1..1000")
+        return I2cUri(
+            bus=bus, addr=addr, model=model, mux=mux, channel=channel, muxmode=muxmode,
+            odr_hz=num("odr", float), acc_fs_g=num("acc_fs", float) or 8.0,
+            gyro_fs_dps=num("gyro_fs", float) or 2000.0, poll_ms=poll or 20.0,
+            mag_addr=num("mag", lambda s: int(s, 0)), node=node,
+        )
+
+    @property
+    def where(self) -> str:
+        s = f"I2C bus {self.bus} address {self.addr:#04x}"
+        if self.mux is not None:
+            s += f" (TCA9548A {self.mux:#04x} channel {self.channel})"
+        return s
+
+
+def make_chip(u: I2cUri, port: SmbusPort, sleep: Callable[[float], None],
+              clock: Callable[[], float]) -> ChipDriver:
+    if u.model == "icm20948":
+        div = icm.divider_for(u.odr_hz) if u.odr_hz else 4
+        cfg = icm.Icm20948Config(acc_fs_g=u.acc_fs_g, gyro_fs_dps=u.gyro_fs_dps, divider=div)
+        return icm.Icm20948(port, cfg, sleep=sleep, clock=clock)
+    from drivers.imu import lsm6dso
+
+    mag_port = None
+    mag_addr = u.mag_addr if u.mag_addr is not None else lsm6dso.LIS3MDL_ADDRESSES[0]
+    mag_port = SmbusPort(port.bus, mag_addr, where=port.where.replace(
+        f"address {u.addr:#04x}", f"address {mag_addr:#04x}"), lock_id=str(u.bus),
+        mux=port._mux, channel=port._channel)
+    lcfg = lsm6dso.Lsm6dsoConfig(acc_fs_g=u.acc_fs_g, gyro_fs_dps=u.gyro_fs_dps,
+                                 odr_hz=u.odr_hz or 208.0)
+    return lsm6dso.Lsm6dsoLis3mdl(port, mag_port, lcfg, sleep=sleep)
+
+
+class I2cImuDriver(ImuDriver):
+    """ImuDriver for ``imu+i2c://`` (see the module docstring).
+
+    ``read(timeout)`` waits for the next poll time (at most ``timeout`` s), drains the FIFO and
+    returns the records as :class:`edge.types.ImuSample` with raw counts and SI values. A bus
+    failure emits DISCONNECTED and the driver re-initialises the chip with back-off (0.5, 1, 2,
+    5 s); ``read`` returns [] meanwhile. ``open()`` raises DeviceNotFound / DeviceMismatch /
+    DriverError naming bus, address, value read and expected.
+    """
+
+    schemes = ("imu+i2c",)
+
+    def __init__(
+        self,
+        uri: str,
+        *,
+        bus_factory: Callable[[int], Any] | None = None,
+        clock_ns: Callable[[], int] = time.monotonic_ns,
+        sleep: Callable[[float], None] = time.sleep,
+        sysfs_root: str = "/sys",
+    ) -> None:
+        super().__init__(uri)
+        self.cfg = I2cUri.parse(uri)
+        self._factory = bus_factory
+        self._clock_ns = clock_ns
+        self._sleep = sleep
+        self._sysfs = sysfs_root
+        self._bus: Any = None
+        self._chip: ChipDriver | None = None
+        self.scales: ImuScales | None = None
+        self._seq = 0
+        self._next_poll_ns = 0
+        self._last_t_ns: int | None = None
+        self._after_overflow = False
+        self._failures = 0
+        self._retry_at_ns = 0
+        self.bus_number = self.cfg.bus
+        self.mux_mode = "none"
+
+    @property
+    def info(self) -> str:
+        chip = self._chip.chip if self._chip else self.cfg.model
+        extra = ""
+        if self.scales:
+            s = self.scales
+            extra = (f", {s.odr_hz:.1f} Hz, +-{s.acc_fs_g:g} g, +-{s.gyro_fs_dps:g} dps")
+        return f"{chip} {self.cfg.node} on {self.cfg.where} via {self.mux_mode} mux{extra}"
+
+    # -- opening
+    def _open_bus(self) -> tuple[Any, UserSpaceMux | None, str]:
+        u = self.cfg
+        factory = self._factory or DEFAULT_BUS_FACTORY
+        if u.mux is None:
+            self.mux_mode = "no"
+            return factory(u.bus), None, str(u.bus)
+        assert u.channel is not None
+        kbus = None
+        if u.muxmode in ("auto", "kernel"):
+            kbus = kernel_channel_bus(u.bus, u.mux, u.channel, self._sysfs)
+            if kbus is None and u.muxmode == "kernel":
+                raise DeviceNotFound(
+                    f"muxmode=kernel but no kernel i2c-mux is bound at {u.mux:#04x} on bus "
+                    f"{u.bus} (no {self._sysfs}/bus/i2c/devices/{u.bus}-{u.mux:04x}/channel-"
+                    f"{u.channel}); add dtoverlay=i2c-mux,pca9548,addr={u.mux:#04x} or use "
+                    f"muxmode=user"
+                )
+        if kbus is not None:
+            self.mux_mode = f"kernel (/dev/i2c-{kbus})"
+            self.bus_number = kbus
+            return factory(kbus), None, str(kbus)
+        self.mux_mode = "user-space"
+        bus = factory(u.bus)
+        mux = UserSpaceMux(bus, u.mux, where=f"I2C bus {u.bus} address {u.mux:#04x}")
+        return bus, mux, str(u.bus)
+
+    def _open(self) -> None:
+        self._bus, mux, lock_id = self._open_bus()
+        self._mux, self._lock_id = mux, lock_id
+        try:
+            self._init_chip(mux, lock_id)
+        except BaseException:
+            self._close_bus()
+            raise
+
+    def _init_chip(self, mux: UserSpaceMux | None, lock_id: str) -> None:
+        port = SmbusPort(self._bus, self.cfg.addr, where=self.cfg.where, lock_id=lock_id,
+                         mux=mux, channel=self.cfg.channel)
+        self._chip = make_chip(self.cfg, port, self._sleep, lambda: self._clock_ns() / 1e9)
+        self.scales = self._chip.init()
+        now = self._clock_ns()
+        self._next_poll_ns = now + int(self.cfg.poll_ms * 1e6)
+        self._last_t_ns = None
+        self._emit(DriverEvent(self.cfg.node, EventKind.CONNECTED, now, self.info,
+                               {"odr_hz": self.scales.odr_hz, "chip": self.scales.chip}))
+
+    # -- reading
+    def _read(self, timeout: float) -> list[ImuSample]:
+        now = self._clock_ns()
+        if self._chip is None:
+            return self._try_reconnect(now, timeout)
+        wait_ns = self._next_poll_ns - now
+        if wait_ns > timeout * 1e9:
+            self._sleep(max(timeout, 0.0))
+            return []
+        if wait_ns > 0:
+            self._sleep(wait_ns / 1e9)
+        self._next_poll_ns = max(self._next_poll_ns + int(self.cfg.poll_ms * 1e6),
+                                 self._clock_ns())
+        t_read = self._clock_ns()
+        try:
+            batch = self._chip.read_fifo()
+        except DriverError as exc:
+            return self._lost(t_read, exc)
+        t_recv = self._clock_ns()
+        return self._samples(batch, t_read, t_recv)
+
+    def _lost(self, t_ns: int, exc: Exception) -> list[ImuSample]:
+        self._emit(DriverEvent(self.cfg.node, EventKind.DISCONNECTED, t_ns,
+                               f"{self.cfg.node}: lost the chip at {self.cfg.where}: {exc}"))
+        self._chip = None
+        self._failures = 0
+        self._retry_at_ns = t_ns + int(RECONNECT_BACKOFF_S[0] * 1e9)
+        return []
+
+    def _try_reconnect(self, now: int, timeout: float) -> list[ImuSample]:
+        if now < self._retry_at_ns:
+            self._sleep(min(timeout, (self._retry_at_ns - now) / 1e9))
+            return []
+        try:
+            self._init_chip(self._mux, self._lock_id)
+        except DriverError as exc:
+            self._failures += 1
+            back = RECONNECT_BACKOFF_S[min(self._failures, len(RECONNECT_BACKOFF_S) - 1)]
+            self._retry_at_ns = self._clock_ns() + int(back * 1e9)
+            self._emit(DriverEvent(self.cfg.node, EventKind.ERROR, now,
+                                   f"{self.cfg.node}: reconnect failed ({exc}); next try in "
+                                   f"{back:g} s"))
+        return []
+
+    def _samples(self, batch: icm.FifoBatch, t_read: int, t_recv: int) -> list[ImuSample]:
+        assert self.scales is not None
+        n = len(batch)
+        s = self.scales
+        period_ns = 1e9 / s.odr_hz
+        if batch.overflow:
+            self._emit(DriverEvent(self.cfg.node, EventKind.DROPS, t_read,
+                                   f"{self.cfg.node}: FIFO overflowed (the host read too late); "
+                                   f"samples were lost and the FIFO was reset",
+                                   {"fifo_overflow": True}))
+        if n == 0:
+            return []
+        t = (t_read - (n - 1 - np.arange(n)) * period_ns).astype(np.int64)
+        if batch.overflow and self._last_t_ns is not None:
+            # Snapshot mode kept the oldest records and dropped the newest: these follow on
+            # from the last batch, and the gap comes after them.
+            t = (self._last_t_ns + (1 + np.arange(n)) * period_ns).astype(np.int64)
+        elif self._last_t_ns is not None:
+            if self._after_overflow:
+                lost = max(int(round((int(t[0]) - self._last_t_ns) / period_ns)) - 1, 0)
+                self._seq += lost
+                self._emit(DriverEvent(self.cfg.node, EventKind.DROPS, t_read,
+                                       f"{self.cfg.node}: about {lost} sample(s) lost in the "
+                                       f"FIFO overflow", {"lost": lost}))
+            # Stamps must not step back when a late batch was followed by a prompt one.
+            if int(t[0]) <= self._last_t_ns:
+                t = np.maximum(t, self._last_t_ns + 1 + np.arange(n))
+        self._after_overflow = batch.overflow
+        acc_si = batch.acc.astype(np.float64) * s.acc_mps2_per_lsb
+        gyro_si = batch.gyro.astype(np.float64) * s.gyro_rps_per_lsb
+        mag_si = batch.mag.astype(np.float64) * s.mag_ut_per_lsb
+        temps = icm.temp_c(batch.temp_raw) if self.cfg.model == "icm20948" else \
+            batch.temp_raw.astype(np.float64) / 256.0 + 25.0
+        out = []
+        for i in range(n):
+            seq = self._seq + i
+            out.append(ImuSample(
+                node=self.cfg.node,
+                seq=seq,
+                t_device_us=int(round(seq * period_ns / 1e3)) & 0xFFFFFFFF,
+                t_sample_ns=int(t[i]),
+                t_recv_ns=t_recv,
+                acc_raw=(int(batch.acc[i, 0]), int(batch.acc[i, 1]), int(batch.acc[i, 2])),
+                gyro_raw=(int(batch.gyro[i, 0]), int(batch.gyro[i, 1]), int(batch.gyro[i, 2])),
+                mag_raw=(int(batch.mag[i, 0]), int(batch.mag[i, 1]), int(batch.mag[i, 2])),
+                acc_mps2=acc_si[i],
+                gyro_rps=gyro_si[i],
+                mag_ut=mag_si[i],
+                temp_c=float(temps[i]),
+                flags=int(batch.flags[i]),
+            ))
+        self._seq += n
+        self._last_t_ns = int(t[-1])
+        return out
+
+    # -- closing
+    def _close_bus(self) -> None:
+        if self._bus is not None and self._factory is None and DEFAULT_BUS_FACTORY is \
+                default_bus_factory:
+            with contextlib.suppress(OSError):
+                self._bus.close()
+        self._bus = None
+
+    def _close(self) -> None:
+        if self._chip is not None:
+            self._chip.close()
+            self._chip = None
+        self._close_bus()
