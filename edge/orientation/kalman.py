@@ -1,0 +1,576 @@
+"""Per-IMU orientation: an error-state (multiplicative) quaternion Kalman filter with vector selection.
+
+The paper (section II.B) fuses gyroscope, accelerometer and magnetometer in a Kalman filter and
+uses a "vector selection scheme" so that linear acceleration and magnetic disturbance do not
+corrupt the estimate. It gives no equations; this module is our engineering of it:
+
+State
+    ``q``     sensor -> ENU orientation, scalar first (the nominal state).
+    ``bias``  gyroscope bias in the sensor frame, rad/s.
+    ``P``     6x6 covariance of the error state ``[dtheta (world frame, rad), dbias (rad/s)]``
+              with ``q_true = exp(dtheta) * q`` (a left, world-frame error, so the error
+              transition is ``F = [[I, -R dt], [0, I]]`` and every measurement below observes one
+              world-frame component of ``dtheta``: all updates are cheap scalar updates).
+
+Prediction
+    ``q <- q * exp((gyro - bias) dt)``; process noise ``(sigma_g^2 + (k_sf |w|)^2) dt`` per axis
+    (angle random walk plus the scale-factor/misalignment error that grows with the rate).
+
+Accelerometer (tilt) update, gated by vector selection
+    The measured specific force rotated into the world, ``a_w = R a/|a|``, should be ``e_z``;
+    the rotation that takes it there is the measurement of ``dtheta_x, dtheta_y``. Its noise is
+    linear acceleration, modelled as a spectral density (``acc_noise``), and is inflated when
+    ``| |a| - g |`` grows and when the direction disagrees with the gyro-propagated prediction; the
+    sample is rejected outright beyond hard limits (unless the tilt itself is uncertain, so that
+    the filter recovers). At rest (gyro and accelerometer quiet for ``rest_time_s``) the linear
+    acceleration is zero, so the tilt noise drops to the sensor's.
+
+Magnetometer (heading-only) update, gated by field norm and dip
+    The horizontal part of ``R m`` should point north (+y in ENU); its heading angle measures
+    ``dtheta_z`` only, and the update never changes the tilt (the tilt gains are zeroed, the
+    covariance is updated in the exact Joseph form for that gain). The field's norm and dip are
+    compared with a reference learned online; samples outside ``mag_norm_tol`` / ``mag_dip_tol_rad``
+    are rejected. If a different field stays steady for ``mag_new_ref_time_s`` it becomes the new
+    reference (recovery after moving into a new, homogeneous field). While the magnetometer is
+    rejected the heading covariance grows, so the heading comes back quickly once the field is
+    trusted again.
+
+Gyro bias
+    Observable through the cross-covariance during motion; at rest it is measured directly
+    (the raw gyro reading is a measurement of the bias with the gyro's white noise).
+
+Everything is plain Python floats and the ``math`` module: for 6 states, numpy's per-call overhead
+costs more than the arithmetic (see ``kinefuse bench orientation``).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import NamedTuple
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from edge.types import GRAVITY_MPS2
+
+F64 = NDArray[np.float64]
+
+
+class OrientationError(ValueError):
+    """Bad input to the orientation layer (shapes, rates, parameters)."""
+
+
+@dataclass(frozen=True, slots=True)
+class FilterParams:
+    """Noise model and gates of :func:`step`. Units are SI; spectral densities are per sqrt(Hz).
+
+    The defaults are physical, chosen before looking at any evaluation result:
+
+    - ``gyro_noise``: 0.01 rad/s/sqrt(Hz). A MEMS gyro's angle random walk is ~5e-4 rad/s/sqrt(Hz)
+      (ICM-20948 datasheet 0.015 dps/sqrt(Hz)); the remainder stands for the unmodelled errors of a
+      calibrated consumer gyro (bias instability, g-sensitivity, quantisation, timing jitter).
+    - ``gyro_scale_error``: extra process noise proportional to the rate (fraction). Default 0: the
+      first choice, 1 % (an untrimmed consumer gyro), made the filter trust raw accelerometer
+      samples during 25 rad/s rotations in BROAD trial 07 and diverge; a calibrated gyro's
+      residual error is far smaller, so the rate-dependent term is off unless a node needs it.
+    - ``acc_noise``: 0.03 rad/sqrt(Hz) of tilt noise, i.e. about 0.3 m/s^2/sqrt(Hz) of linear
+      acceleration for hand-held or body-worn motion; with ``gyro_noise`` it gives a tilt time
+      constant of sqrt(acc_noise^2/gyro_noise^2) = 3 s.
+    - ``mag_noise``: 0.06 rad/sqrt(Hz) of heading noise (indoor field inhomogeneity), a 6 s heading
+      time constant: the heading is trusted less than the tilt because indoor fields are not clean.
+    - ``acc_rest_noise``: 0.003 rad per sample at rest (accelerometer noise and vibration).
+    - ``bias_walk``: 1e-4 rad/s/sqrt(s) bias random walk; ``bias_init``: 0.02 rad/s (~1 dps)
+      initial bias uncertainty of a factory-calibrated gyro; ``gyro_white``: 1e-3 rad/s/sqrt(Hz)
+      for the direct bias measurement at rest.
+    - The tilt is measured from the specific force low-passed in the world frame over
+      ``acc_lp_tau_s`` 0.5 s (a 0.3 Hz cut-off, below most limb-motion accelerations).
+    - Vector selection: ``acc_norm_soft`` 1 m/s^2 and ``acc_dir_soft_rad`` 10 deg (de-weighting
+      scales of the low-passed vector's norm error and direction disagreement), ``acc_raw_soft``
+      5 m/s^2 (raw sample's norm error), hard limits ``acc_norm_reject`` 5 m/s^2 and
+      ``acc_dir_reject_rad`` 25 deg; magnetometer ``mag_norm_tol`` 10 % and ``mag_dip_tol_rad``
+      10 deg (the usual indoor disturbance thresholds), a field must be acceptable for
+      ``mag_min_ok_time_s`` 0.5 s before it is used again, and its heading innovation must lie
+      within max(10 deg, 3 sigma of the heading); ``mag_new_ref_time_s`` 20 s.
+    - Rest: gyro below 2 dps and acc within 0.5 m/s^2 of its low-pass for 1.5 s.
+    """
+
+    gyro_noise: float = 0.01
+    gyro_scale_error: float = 0.0
+    acc_noise: float = 0.03
+    acc_rest_noise: float = 0.003
+    mag_noise: float = 0.06
+    bias_walk: float = 1e-4
+    bias_init: float = 0.02
+    gyro_white: float = 1e-3
+    tilt_init: float = 0.05
+    heading_init: float = 0.2
+    gravity: float = GRAVITY_MPS2
+    acc_norm_soft: float = 1.0
+    acc_norm_reject: float = 5.0
+    acc_raw_soft: float = 5.0
+    acc_lp_tau_s: float = 0.5
+    acc_dir_soft_rad: float = math.radians(10.0)
+    acc_dir_reject_rad: float = math.radians(25.0)
+    recover_sigma_rad: float = math.radians(10.0)
+    mag_norm_tol: float = 0.10
+    mag_dip_tol_rad: float = math.radians(10.0)
+    mag_ref_tau_s: float = 30.0
+    mag_new_ref_time_s: float = 20.0
+    mag_min_ok_time_s: float = 0.5
+    mag_gate_min_rad: float = math.radians(10.0)
+    mag_gate_sigmas: float = 3.0
+    rest_gyro_rps: float = math.radians(2.0)
+    rest_acc_mps2: float = 0.5
+    rest_time_s: float = 1.5
+    rest_lp_tau_s: float = 0.5
+    use_mag: bool = True
+
+    def __post_init__(self) -> None:
+        for name in ("gyro_noise", "acc_noise", "acc_rest_noise", "mag_noise", "gyro_white",
+                     "gravity", "acc_norm_soft", "acc_norm_reject", "mag_norm_tol",
+                     "mag_ref_tau_s", "rest_time_s", "rest_lp_tau_s", "tilt_init",
+                     "heading_init", "bias_init"):
+            v = getattr(self, name)
+            if not (v > 0.0 and math.isfinite(v)):
+                raise OrientationError(f"FilterParams.{name} must be a positive number, got {v!r}")
+
+
+class FilterState(NamedTuple):
+    """Immutable filter state (a NamedTuple so a step can build the next one cheaply)."""
+
+    q: tuple[float, float, float, float]
+    bias: tuple[float, float, float]
+    P: tuple[float, ...]  # 36 values, row-major 6x6
+    initialized: bool
+    # rest detection
+    gyro_lp: tuple[float, float, float]
+    acc_lp: tuple[float, float, float]
+    rest_time: float
+    # specific force low-passed in the world frame (m/s^2), the tilt measurement
+    accw_lp: tuple[float, float, float]
+    # magnetic reference (norm uT, dip rad) and the candidate for a new one
+    mag_norm: float
+    mag_dip: float
+    mag_ref_valid: bool
+    cand_norm: float
+    cand_dip: float
+    cand_time: float
+    mag_ok_time: float
+    # diagnostics of the last step
+    acc_used: bool
+    mag_used: bool
+    at_rest: bool
+
+
+def initial_state() -> FilterState:
+    """A state that initialises itself from the first accelerometer (+ magnetometer) sample."""
+    z3 = (0.0, 0.0, 0.0)
+    return FilterState((1.0, 0.0, 0.0, 0.0), z3, (0.0,) * 36, False, z3, z3, 0.0, z3,
+                       0.0, 0.0, False, 0.0, 0.0, 0.0, 0.0, False, False, False)
+
+
+def _init_from(params: FilterParams, ax: float, ay: float, az: float,
+               m: tuple[float, float, float] | None) -> tuple[tuple[float, float, float, float],
+                                                              float, float, bool]:
+    """Orientation from one acc (+mag) sample: z from gravity, y towards magnetic north."""
+    na = math.sqrt(ax * ax + ay * ay + az * az)
+    if na < 1e-9:
+        raise OrientationError("cannot initialise from a zero accelerometer reading")
+    zx, zy, zz = ax / na, ay / na, az / na  # world up, in sensor coordinates
+    mag_ok = False
+    if m is not None:
+        mx, my, mz = m
+        # east = m x up, north = up x east (both in sensor coordinates)
+        ex, ey, ez = my * zz - mz * zy, mz * zx - mx * zz, mx * zy - my * zx
+        ne = math.sqrt(ex * ex + ey * ey + ez * ez)
+        mag_ok = ne > 1e-6 * max(1e-12, math.sqrt(mx * mx + my * my + mz * mz))
+    if not mag_ok:
+        # no usable field: any horizontal direction as east (heading is arbitrary then)
+        tx, ty, tz = (1.0, 0.0, 0.0) if abs(zx) < 0.9 else (0.0, 1.0, 0.0)
+        d = tx * zx + ty * zy + tz * zz
+        ex, ey, ez = tx - d * zx, ty - d * zy, tz - d * zz
+        ne = math.sqrt(ex * ex + ey * ey + ez * ez)
+    ex, ey, ez = ex / ne, ey / ne, ez / ne
+    nx, ny, nz = zy * ez - zz * ey, zz * ex - zx * ez, zx * ey - zy * ex
+    # Rows of R (world <- sensor) are east, north, up expressed in sensor coordinates.
+    r00, r01, r02 = ex, ey, ez
+    r10, r11, r12 = nx, ny, nz
+    r20, r21, r22 = zx, zy, zz
+    tr = r00 + r11 + r22
+    if tr > 0.0:
+        s = 2.0 * math.sqrt(tr + 1.0)
+        q = (0.25 * s, (r21 - r12) / s, (r02 - r20) / s, (r10 - r01) / s)
+    elif r00 > r11 and r00 > r22:
+        s = 2.0 * math.sqrt(1.0 + r00 - r11 - r22)
+        q = ((r21 - r12) / s, 0.25 * s, (r01 + r10) / s, (r02 + r20) / s)
+    elif r11 > r22:
+        s = 2.0 * math.sqrt(1.0 + r11 - r00 - r22)
+        q = ((r02 - r20) / s, (r01 + r10) / s, 0.25 * s, (r12 + r21) / s)
+    else:
+        s = 2.0 * math.sqrt(1.0 + r22 - r00 - r11)
+        q = ((r10 - r01) / s, (r02 + r20) / s, (r12 + r21) / s, 0.25 * s)
+    n = math.sqrt(q[0] ** 2 + q[1] ** 2 + q[2] ** 2 + q[3] ** 2)
+    qn = (q[0] / n, q[1] / n, q[2] / n, q[3] / n)
+    if mag_ok and m is not None:
+        mx, my, mz = m
+        nm = math.sqrt(mx * mx + my * my + mz * mz)
+        dip = math.asin(max(-1.0, min(1.0, (mx * zx + my * zy + mz * zz) / nm)))
+        return qn, nm, dip, True
+    return qn, 0.0, 0.0, False
+
+
+def _scalar_update(P: list[float], i: int, innov: float, r: float, dx: list[float],
+                   tilt_locked: bool) -> None:
+    """Kalman update of the error state for a measurement of component ``i`` (H = e_i), in place.
+
+    With ``tilt_locked`` the gains on dtheta_x and dtheta_y are zeroed (the heading-only magnetometer
+    update must not tilt) and ``P`` gets the Joseph-form update for that gain, which differs from the
+    optimal one only in the tilt-tilt block: there ``P`` stays as it is.
+    """
+    c = P[i * 6:i * 6 + 6]  # column i (P is symmetric)
+    s = c[i] + r
+    if s <= 0.0:
+        return
+    y = innov - dx[i]
+    inv = 1.0 / s
+    k = [cj * inv for cj in c]
+    if tilt_locked:
+        k[0] = 0.0
+        k[1] = 0.0
+    for j in range(6):
+        dx[j] += k[j] * y
+    for j in range(6):
+        cj = c[j] * inv
+        row = j * 6
+        for kk in range(2 if (tilt_locked and j < 2) else 0, 6):
+            P[row + kk] -= cj * c[kk]
+
+
+def step(params: FilterParams, st: FilterState,
+         gx: float, gy: float, gz: float,
+         ax: float, ay: float, az: float,
+         mag: tuple[float, float, float] | None, dt: float) -> FilterState:
+    """Advance the filter by one sample (pure: returns a new state).
+
+    Args:
+        params: noise model and gates.
+        st: the previous state (``initial_state()`` before the first sample).
+        gx, gy, gz: gyroscope, rad/s, sensor frame.
+        ax, ay, az: accelerometer (specific force), m/s^2, sensor frame (+g up at rest).
+        mag: magnetometer in uT (any consistent unit), sensor frame, calibrated; or None.
+        dt: time since the previous sample, s (> 0).
+
+    Non-finite gyro samples are treated as zero rotation plus a large process noise; non-finite
+    acc/mag samples are skipped.
+    """
+    p = params
+    mag_ok_in = (mag is not None and p.use_mag and math.isfinite(mag[0]) and math.isfinite(mag[1])
+                 and math.isfinite(mag[2]))
+    acc_finite = math.isfinite(ax) and math.isfinite(ay) and math.isfinite(az)
+    if not st.initialized:
+        if not acc_finite or (ax * ax + ay * ay + az * az) < 1e-6:
+            return st
+        q0, mn, mdip, mvalid = _init_from(p, ax, ay, az, mag if mag_ok_in else None)
+        P0 = [0.0] * 36
+        P0[0] = P0[7] = p.tilt_init ** 2
+        P0[14] = p.heading_init ** 2 if mvalid else (math.pi / 2) ** 2
+        P0[21] = P0[28] = P0[35] = p.bias_init ** 2
+        na0 = math.sqrt(ax * ax + ay * ay + az * az)
+        return FilterState(q0, (0.0, 0.0, 0.0), tuple(P0), True, (gx, gy, gz), (ax, ay, az),
+                           0.0, (0.0, 0.0, na0), mn, mdip, mvalid, mn, mdip, 0.0, 0.0, False, False, False)
+
+    qw, qx, qy, qz = st.q
+    bx, by, bz = st.bias
+    P = list(st.P)
+    gyro_finite = math.isfinite(gx) and math.isfinite(gy) and math.isfinite(gz)
+    if not gyro_finite:
+        gx = gy = gz = 0.0
+        bx = by = bz = 0.0  # so the predicted increment is zero
+    # --- prediction: q <- q * exp(w dt) ---------------------------------------------------------
+    wx, wy, wz = gx - bx, gy - by, gz - bz
+    wn = math.sqrt(wx * wx + wy * wy + wz * wz)
+    th = wn * dt
+    if th > 1e-12:
+        ha = 0.5 * th
+        sk = math.sin(ha) / wn
+        dw, dxq, dyq, dzq = math.cos(ha), wx * sk, wy * sk, wz * sk
+        qw, qx, qy, qz = (qw * dw - qx * dxq - qy * dyq - qz * dzq,
+                          qw * dxq + qx * dw + qy * dzq - qz * dyq,
+                          qw * dyq - qx * dzq + qy * dw + qz * dxq,
+                          qw * dzq + qx * dyq - qy * dxq + qz * dw)
+    if not gyro_finite:
+        bx, by, bz = st.bias
+    # rotation matrix R (world <- sensor)
+    xx, yy, zz = qx * qx, qy * qy, qz * qz
+    xy, xz, yz = qx * qy, qx * qz, qy * qz
+    wxq, wyq, wzq = qw * qx, qw * qy, qw * qz
+    r00, r01, r02 = 1 - 2 * (yy + zz), 2 * (xy - wzq), 2 * (xz + wyq)
+    r10, r11, r12 = 2 * (xy + wzq), 1 - 2 * (xx + zz), 2 * (yz - wxq)
+    r20, r21, r22 = 2 * (xz - wyq), 2 * (yz + wxq), 1 - 2 * (xx + yy)
+    # --- covariance prediction, F = [[I, G], [0, I]] with G = -R dt -----------------------------
+    # A' = A + G C^T + C G^T (+ G B G^T, O(dt^2), dropped), C' = C + G B, B' = B + Qb.
+    g = (-r00 * dt, -r01 * dt, -r02 * dt, -r10 * dt, -r11 * dt, -r12 * dt,
+         -r20 * dt, -r21 * dt, -r22 * dt)
+    C = (P[3], P[4], P[5], P[9], P[10], P[11], P[15], P[16], P[17])
+    B = (P[21], P[22], P[23], P[27], P[28], P[29], P[33], P[34], P[35])
+    GCt = [g[i3] * C[k3] + g[i3 + 1] * C[k3 + 1] + g[i3 + 2] * C[k3 + 2]
+           for i3 in (0, 3, 6) for k3 in (0, 3, 6)]
+    GB = [g[i3] * B[k] + g[i3 + 1] * B[3 + k] + g[i3 + 2] * B[6 + k]
+          for i3 in (0, 3, 6) for k in (0, 1, 2)]
+    qa = (p.gyro_noise ** 2 + (p.gyro_scale_error * wn) ** 2) * dt
+    if not gyro_finite:
+        qa += (0.5 * dt) ** 2 / dt  # a lost gyro sample: up to 0.5 rad/s unknown rotation
+    qb = p.bias_walk ** 2 * dt
+    for i in range(3):
+        for k in range(3):
+            P[i * 6 + k] += GCt[i * 3 + k] + GCt[k * 3 + i]
+            v = P[i * 6 + 3 + k] + GB[i * 3 + k]
+            P[i * 6 + 3 + k] = v
+            P[(3 + k) * 6 + i] = v
+    P[0] += qa
+    P[7] += qa
+    P[14] += qa
+    P[21] += qb
+    P[28] += qb
+    P[35] += qb
+
+    dx = [0.0] * 6
+    # --- rest detection (low-passed gyro and acc) ---------------------------------------------
+    alpha = dt / (p.rest_lp_tau_s + dt)
+    glx, gly, glz = st.gyro_lp
+    alx, aly, alz = st.acc_lp
+    if gyro_finite:
+        glx += alpha * (gx - glx)
+        gly += alpha * (gy - gly)
+        glz += alpha * (gz - glz)
+    if acc_finite:
+        alx += alpha * (ax - alx)
+        aly += alpha * (ay - aly)
+        alz += alpha * (az - alz)
+    quiet = (gyro_finite and acc_finite
+             and glx * glx + gly * gly + glz * glz < p.rest_gyro_rps ** 2
+             and (ax - alx) ** 2 + (ay - aly) ** 2 + (az - alz) ** 2 < p.rest_acc_mps2 ** 2)
+    rest_time = st.rest_time + dt if quiet else 0.0
+    at_rest = rest_time >= p.rest_time_s
+    if at_rest:
+        # the raw gyro measures the bias directly (white noise only)
+        r_b = p.gyro_white ** 2 / dt
+        _scalar_update(P, 3, gx - bx, r_b, dx, False)
+        _scalar_update(P, 4, gy - by, r_b, dx, False)
+        _scalar_update(P, 5, gz - bz, r_b, dx, False)
+
+    # --- accelerometer tilt update with vector selection ---------------------------------------
+    acc_used = False
+    lwx, lwy, lwz = st.accw_lp
+    if acc_finite:
+        # The specific force in the world frame, low-passed there: zero-mean linear acceleration and
+        # vibration average out (the sensor's velocity is bounded), gravity does not. This is the
+        # idea of VQF's inertial-frame low-pass (Laidig & Seel 2023), as a Kalman measurement.
+        gam = dt / (p.acc_lp_tau_s + dt)
+        lwx += gam * (r00 * ax + r01 * ay + r02 * az - lwx)
+        lwy += gam * (r10 * ax + r11 * ay + r12 * az - lwy)
+        lwz += gam * (r20 * ax + r21 * ay + r22 * az - lwz)
+        na = math.sqrt(ax * ax + ay * ay + az * az)
+        nl = math.sqrt(lwx * lwx + lwy * lwy + lwz * lwz)
+        if nl > 1e-6:
+            s = math.sqrt(lwx * lwx + lwy * lwy)
+            ang = math.atan2(s, lwz)  # disagreement with the gyro-propagated prediction
+            # vector selection: the low-passed vector's norm should be g, the raw one close to it
+            dev = abs(nl - p.gravity)
+            dev_raw = abs(na - p.gravity)
+            sig_tilt = math.sqrt(max(P[0], P[7]))
+            recovering = sig_tilt > p.recover_sigma_rad
+            if recovering or (dev < p.acc_norm_reject and ang < p.acc_dir_reject_rad):
+                if at_rest:
+                    r_a = p.acc_rest_noise ** 2
+                else:
+                    r_a = p.acc_noise ** 2 / dt
+                    r_a *= (1.0 + (dev / p.acc_norm_soft) ** 2 + (ang / p.acc_dir_soft_rad) ** 2
+                            + (dev_raw / p.acc_raw_soft) ** 2)
+                if s > 1e-12:
+                    f = ang / s
+                    zx_, zy_ = lwy * f, -lwx * f
+                else:
+                    zx_, zy_ = 0.0, 0.0
+                _scalar_update(P, 0, zx_, r_a, dx, False)
+                _scalar_update(P, 1, zy_, r_a, dx, False)
+                acc_used = True
+
+    # --- magnetometer heading update, gated by norm and dip ------------------------------------
+    mag_used = False
+    mag_norm, mag_dip, mag_ref_valid = st.mag_norm, st.mag_dip, st.mag_ref_valid
+    cand_norm, cand_dip, cand_time = st.cand_norm, st.cand_dip, st.cand_time
+    mag_ok_time = st.mag_ok_time
+    if mag_ok_in and mag is not None:
+        mx, my, mz = mag
+        nm = math.sqrt(mx * mx + my * my + mz * mz)
+        if nm > 1e-9:
+            mwx = r00 * mx + r01 * my + r02 * mz
+            mwy = r10 * mx + r11 * my + r12 * mz
+            mwz = r20 * mx + r21 * my + r22 * mz
+            dip = math.asin(max(-1.0, min(1.0, mwz / nm)))
+            if not mag_ref_valid:
+                mag_norm, mag_dip, mag_ref_valid = nm, dip, True
+                cand_norm, cand_dip, cand_time = nm, dip, 0.0
+            ok = (abs(nm - mag_norm) < p.mag_norm_tol * mag_norm
+                  and abs(dip - mag_dip) < p.mag_dip_tol_rad)
+            # the dip is only meaningful when the tilt is known
+            if ok and acc_used:
+                beta = dt / (p.mag_ref_tau_s + dt)
+                mag_norm += beta * (nm - mag_norm)
+                mag_dip += beta * (dip - mag_dip)
+            if ok:
+                cand_norm, cand_dip, cand_time = nm, dip, 0.0
+                mag_ok_time += dt
+                hx = math.sqrt(mwx * mwx + mwy * mwy)
+                innov = math.atan2(mwx, mwy)
+                # direction check against the gyro prediction: a disturbance that happens to keep
+                # norm and dip still turns the field; the gate widens as the heading gets uncertain
+                gate = max(p.mag_gate_min_rad, p.mag_gate_sigmas * math.sqrt(P[14]))
+                if (hx > 1e-6 * nm and mag_ok_time >= p.mag_min_ok_time_s
+                        and abs(innov - dx[2]) < gate):
+                    r_m = p.mag_noise ** 2 / dt
+                    _scalar_update(P, 2, innov, r_m, dx, True)
+                    mag_used = True
+            else:
+                mag_ok_time = 0.0
+                # a disturbance, or a new homogeneous field: is the field steady at its new value?
+                steady = (abs(nm - cand_norm) < p.mag_norm_tol * cand_norm
+                          and abs(dip - cand_dip) < p.mag_dip_tol_rad)
+                if steady:
+                    beta = dt / (1.0 + dt)
+                    cand_norm += beta * (nm - cand_norm)
+                    cand_dip += beta * (dip - cand_dip)
+                    cand_time += dt
+                    if cand_time >= p.mag_new_ref_time_s:
+                        mag_norm, mag_dip = cand_norm, cand_dip
+                        cand_time = 0.0
+                else:
+                    cand_norm, cand_dip, cand_time = nm, dip, 0.0
+
+    # --- inject the error state and reset ------------------------------------------------------
+    tx, ty, tz = dx[0], dx[1], dx[2]
+    tn = math.sqrt(tx * tx + ty * ty + tz * tz)
+    if tn > 0.0:
+        ha = 0.5 * tn
+        sk = math.sin(ha) / tn
+        ew, ex_, ey_, ez_ = math.cos(ha), tx * sk, ty * sk, tz * sk
+        qw, qx, qy, qz = (ew * qw - ex_ * qx - ey_ * qy - ez_ * qz,
+                          ew * qx + ex_ * qw + ey_ * qz - ez_ * qy,
+                          ew * qy - ex_ * qz + ey_ * qw + ez_ * qx,
+                          ew * qz + ex_ * qy - ey_ * qx + ez_ * qw)
+        # the low-passed world vector is re-expressed in the corrected world estimate
+        lwx, lwy, lwz = (lwx + ty * lwz - tz * lwy, lwy + tz * lwx - tx * lwz,
+                         lwz + tx * lwy - ty * lwx)
+    bx += dx[3]
+    by += dx[4]
+    bz += dx[5]
+    n = math.sqrt(qw * qw + qx * qx + qy * qy + qz * qz)
+    if qw < 0.0:
+        n = -n
+    return FilterState((qw / n, qx / n, qy / n, qz / n), (bx, by, bz), tuple(P), True,
+                       (glx, gly, glz), (alx, aly, alz), rest_time, (lwx, lwy, lwz),
+                       mag_norm, mag_dip, mag_ref_valid, cand_norm, cand_dip, cand_time, mag_ok_time,
+                       acc_used, mag_used, at_rest)
+
+
+class OrientationFilter:
+    """One IMU's orientation filter: a thin stateful shell around the pure :func:`step`.
+
+    ``update`` takes one sample and returns the sensor -> ENU quaternion ``[w, x, y, z]``
+    (identity until the first valid accelerometer sample). ``mag_offset``/``mag_matrix`` apply a
+    hard/soft-iron calibration (``m_cal = M (m_raw - offset)``, see :func:`fit_mag_calibration`).
+    """
+
+    def __init__(self, params: FilterParams | None = None,
+                 mag_offset: ArrayLike | None = None, mag_matrix: ArrayLike | None = None) -> None:
+        self.params = params if params is not None else FilterParams()
+        self.state = initial_state()
+        self._off = (tuple(float(v) for v in np.asarray(mag_offset, float).reshape(3))
+                     if mag_offset is not None else None)
+        self._mat = (tuple(float(v) for v in np.asarray(mag_matrix, float).reshape(9))
+                     if mag_matrix is not None else None)
+
+    def reset(self) -> None:
+        self.state = initial_state()
+
+    def _cal(self, m: tuple[float, float, float]) -> tuple[float, float, float]:
+        x, y, z = m
+        if self._off is not None:
+            x, y, z = x - self._off[0], y - self._off[1], z - self._off[2]
+        if self._mat is not None:
+            a = self._mat
+            x, y, z = (a[0] * x + a[1] * y + a[2] * z, a[3] * x + a[4] * y + a[5] * z,
+                       a[6] * x + a[7] * y + a[8] * z)
+        return x, y, z
+
+    def update(self, gyro_rps: ArrayLike, acc_mps2: ArrayLike, mag_ut: ArrayLike | None,
+               dt_s: float) -> F64:
+        """One sample in (SI, sensor frame), the new orientation out (float64 (4,), scalar first)."""
+        if not dt_s > 0.0:
+            raise OrientationError(f"dt_s must be > 0, got {dt_s!r}")
+        g = [float(v) for v in np.ravel(gyro_rps)]
+        a = [float(v) for v in np.ravel(acc_mps2)]
+        if len(g) != 3 or len(a) != 3:
+            raise OrientationError("gyro_rps and acc_mps2 must each have 3 components")
+        m: tuple[float, float, float] | None = None
+        if mag_ut is not None:
+            mm = [float(v) for v in np.ravel(mag_ut)]
+            if len(mm) != 3:
+                raise OrientationError("mag_ut must have 3 components")
+            m = self._cal((mm[0], mm[1], mm[2]))
+        self.state = step(self.params, self.state, g[0], g[1], g[2], a[0], a[1], a[2], m, dt_s)
+        return np.array(self.state.q)
+
+    @property
+    def quat(self) -> F64:
+        return np.array(self.state.q)
+
+    @property
+    def bias(self) -> F64:
+        return np.array(self.state.bias)
+
+    def run(self, gyr: ArrayLike, acc: ArrayLike, mag: ArrayLike | None,
+            rate_hz: float) -> F64:
+        """Filter a whole recording from the current state; returns (N, 4) quaternions.
+
+        ``gyr``, ``acc``, ``mag`` are (N, 3) arrays (rad/s, m/s^2, uT); ``mag`` may be None (6D).
+        Raises OrientationError on mismatched shapes or a non-positive rate.
+        """
+        g = np.asarray(gyr, dtype=np.float64)
+        a = np.asarray(acc, dtype=np.float64)
+        if g.ndim != 2 or g.shape[1] != 3 or a.shape != g.shape:
+            raise OrientationError(f"gyr and acc must both be (N, 3), got {g.shape} and {a.shape}")
+        mm = None
+        if mag is not None:
+            mm = np.asarray(mag, dtype=np.float64)
+            if mm.shape != g.shape:
+                raise OrientationError(f"mag must be (N, 3) like gyr, got {mm.shape}")
+            if self._off is not None:
+                mm = mm - np.array(self._off)
+            if self._mat is not None:
+                mm = mm @ np.array(self._mat).reshape(3, 3).T
+        if not rate_hz > 0.0:
+            raise OrientationError(f"rate_hz must be > 0, got {rate_hz!r}")
+        dt = 1.0 / float(rate_hz)
+        out = np.empty((g.shape[0], 4))
+        st = self.state
+        p = self.params
+        gl = g.tolist()
+        al = a.tolist()
+        ml = mm.tolist() if mm is not None else None
+        for i in range(g.shape[0]):
+            gi = gl[i]
+            ai = al[i]
+            st = step(p, st, gi[0], gi[1], gi[2], ai[0], ai[1], ai[2],
+                      tuple(ml[i]) if ml is not None else None, dt)  # type: ignore[arg-type]
+            out[i] = st.q
+        self.state = st
+        return out
+
+
+def run(gyr: ArrayLike, acc: ArrayLike, mag: ArrayLike | None, rate_hz: float,
+        params: FilterParams | None = None) -> F64:
+    """Convenience: a fresh :class:`OrientationFilter` over a whole recording, (N, 4) out."""
+    return OrientationFilter(params).run(gyr, acc, mag, rate_hz)
