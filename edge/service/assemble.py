@@ -1,0 +1,55 @@
+"""Build the service's parts from a :class:`edge.config.Config`: the MCAP recorder, the fusion
+engine and the glue that turns their outputs into log records."""
+
+from __future__ import annotations
+
+import platform
+from typing import Any
+
+from edge import __version__
+from edge.config import Config, to_toml
+from edge.recorder.recorder import Recorder, RecorderConfig, SessionMetadata
+from edge.service.core import RecorderLike
+from edge.topics import imu_topic
+
+MB = 1_000_000  # the config's MB are SI megabytes, like df -H and the health monitor
+
+
+def recorder_config(cfg: Config) -> RecorderConfig:
+    r = cfg.recorder
+    return RecorderConfig(
+        directory=r.dir,
+        name=cfg.device.name.replace("/", "_") or "kinefuse",
+        segment_max_bytes=int(r.segment_max_mb * MB),
+        segment_max_s=r.segment_max_s,
+        free_space_floor_bytes=int(r.keep_free_mb * MB),
+        total_size_cap_bytes=int(r.max_total_mb * MB),
+        jpeg_quality=r.jpeg_quality,
+    )
+
+
+def session_metadata(cfg: Config) -> SessionMetadata:
+    rig: dict[str, Any] = {"devices": cfg.device_uris(), "fusion": cfg.fusion.enabled,
+                           "tracker": cfg.fusion.tracker}
+    if cfg.camera is not None:
+        rig["camera"] = {"fps": cfg.camera.fps, "width": cfg.camera.width,
+                         "height": cfg.camera.height, "deinterlace": cfg.camera.deinterlace}
+    return SessionMetadata(
+        device_name=cfg.device.name,
+        rig=rig,
+        subject=cfg.subject.measurements(),
+        software={"kinefuse": __version__, "python": platform.python_version()},
+        config_text=to_toml(cfg),
+    )
+
+
+def make_recorder(cfg: Config) -> Recorder:
+    """An unstarted recorder for ``cfg`` (raises RecorderError on bad parameters)."""
+    return Recorder(recorder_config(cfg), session_metadata(cfg))
+
+
+def write_dropout(rec: RecorderLike, source: str, count: int, t_first_ns: int, t_last_ns: int,
+                  reason: str) -> None:
+    """Service-side losses (inbox overflow) as /dropouts records of the source's topic."""
+    topic = "/camera/image" if source == "camera" else imu_topic(source)
+    rec.write_dropout(topic, count, t_first_ns, t_last_ns, reason, source)  # type: ignore[attr-defined]

@@ -1,0 +1,628 @@
+"""The edge service: readers -> time-ordered bus -> recorder (always) and fusion loop (live).
+
+Threads::
+
+    reader-<device> (one per device, supervised)  --deliver-->  inbox (bounded, dropouts logged)
+    bus       inbox -> ReorderBuffer (t_sample_ns) -> recorder.write_* ; fusion feeder ; health
+    fusion    feeder -> engine.on_imu / engine.on_frame -> recorder.write_pose
+    monitor   (the caller's thread, :meth:`Service.run`): supervision, health, sd_notify, status
+    status    UNIX socket answering ``kinefuse status`` with the latest snapshot (JSON)
+
+The fusion may fall behind: the feeder keeps at most one frame waiting and replaces it by the
+newer one, so a slow or stalled fusion skips frames (each skip is recorded as a ``fusion`` DROPS
+event) while recording goes on untouched. A failing reader is restarted with backoff by its
+supervisor without stopping the others. :meth:`Service.request_stop` (SIGTERM/SIGINT) drains
+what is buffered into the recorder and finishes the active segment.
+
+The recorder and the fusion engine are injected (:class:`ServiceParts`), so the same loop runs
+against the real MCAP recorder and pipeline, against the simulated rig, and against fakes in tests.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import functools
+import json
+import logging
+import os
+import shutil
+import signal
+import socket
+import threading
+import time
+from collections import deque
+from collections.abc import Callable, Mapping
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any, Protocol
+
+import numpy as np
+
+from drivers.base import Driver
+from edge.config import Config
+from edge.service.bus import ReorderBuffer
+from edge.service.health import HealthLimits, HealthMonitor, HealthReport, expected_rate_hz
+from edge.service.readers import Backoff, DeviceReader, Item
+from edge.service.sdnotify import Notifier
+from edge.types import DriverEvent, EventKind, Frame, ImuSample
+
+NS = 1_000_000_000
+log = logging.getLogger("kinefuse.service")
+
+
+class ServiceError(Exception):
+    """The service could not start (no recorder, bad status socket path, ...)."""
+
+
+class RecorderLike(Protocol):
+    """What the service needs of :class:`edge.recorder.Recorder`."""
+
+    def write_imu(self, sample: ImuSample) -> Any: ...
+    def write_frame(self, frame: Frame) -> Any: ...
+    def write_event(self, event: DriverEvent) -> Any: ...
+    def stop(self) -> Any: ...
+
+
+class FusionEngine(Protocol):
+    """The fusion as the service drives it: every IMU sample in time order, and the frames it
+    has time for. ``on_frame`` returns the fused result for that frame (or None while it
+    initialises); the service hands results to ``publish``."""
+
+    def on_imu(self, sample: ImuSample) -> None: ...
+    def on_frame(self, frame: Frame) -> Any: ...
+
+
+@dataclass
+class ServiceParts:
+    """Everything the service loop is built from (injected so tests can substitute pieces).
+
+    ``open_driver(name, uri)`` returns an unopened driver; ``publish(recorder, frame, result)``
+    writes one fusion result; ``dropout(recorder, source, count, t_first_ns, t_last_ns,
+    reason)`` records lost samples (the service's inbox overflow)."""
+
+    recorder: RecorderLike
+    open_driver: Callable[[str, str], Driver[Any]]
+    engine: FusionEngine | None = None
+    publish: Callable[[RecorderLike, Frame, Any], None] | None = None
+    dropout: Callable[[RecorderLike, str, int, int, int, str], None] | None = None
+    notifier: Notifier = field(default_factory=Notifier)
+    clock_ns: Callable[[], int] = time.monotonic_ns
+    backoff: Backoff = field(default_factory=Backoff)
+    limits: HealthLimits | None = None
+
+
+def default_open_driver(name: str, uri: str) -> Driver[Any]:
+    from drivers.registry import open_camera, open_imu
+
+    return open_camera(uri) if name == "camera" else open_imu(uri)
+
+
+# --- the fusion feeder: bounded, frames skipped rather than queued -------------------------------
+class FusionFeeder:
+    """Between the bus and the fusion thread. IMU samples queue (up to ``max_imu``; beyond that
+    the oldest are skipped too); at most ``max_frames`` frames wait, a newer one replaces the
+    oldest waiting one. Thread-safe."""
+
+    def __init__(self, max_frames: int = 1, max_imu: int = 20_000) -> None:
+        self._items: deque[Item | None] = deque()
+        self._frames = 0
+        self._max_frames = max_frames
+        self._max_imu = max_imu
+        self._imu = 0
+        self._cond = threading.Condition()
+        self.skipped_frames = 0
+        self.skipped_imu = 0
+        self._pending_skips: list[Frame] = []
+        self._pending_imu_skips = 0
+
+    def put(self, item: Item) -> None:
+        with self._cond:
+            if isinstance(item, Frame):
+                if self._frames >= self._max_frames:
+                    for i, old in enumerate(self._items):
+                        if isinstance(old, Frame):
+                            self._items[i] = None  # tombstone keeps the IMU order intact
+                            self._frames -= 1
+                            self.skipped_frames += 1
+                            self._pending_skips.append(old)
+                            break
+                self._frames += 1
+            else:
+                if self._imu >= self._max_imu:
+                    while self._items:
+                        old = self._items.popleft()
+                        if isinstance(old, Frame):
+                            self._frames -= 1
+                            self.skipped_frames += 1
+                            self._pending_skips.append(old)
+                        elif old is not None:
+                            self._imu -= 1
+                            self.skipped_imu += 1
+                            self._pending_imu_skips += 1
+                            break
+                self._imu += 1
+            self._items.append(item)
+            self._cond.notify()
+
+    def get(self, timeout_s: float) -> Item | None:
+        with self._cond:
+            deadline = time.monotonic() + timeout_s
+            while True:
+                while self._items:
+                    item = self._items.popleft()
+                    if item is None:
+                        continue
+                    if isinstance(item, Frame):
+                        self._frames -= 1
+                    else:
+                        self._imu -= 1
+                    return item
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    return None
+                self._cond.wait(left)
+
+    def take_skips(self) -> tuple[list[Frame], int]:
+        """Frames and IMU samples skipped since the last call (to record them)."""
+        with self._cond:
+            frames, self._pending_skips = self._pending_skips, []
+            imu, self._pending_imu_skips = self._pending_imu_skips, 0
+            return frames, imu
+
+    def __len__(self) -> int:
+        with self._cond:
+            return self._imu + self._frames
+
+
+@dataclass(frozen=True)
+class ServiceCounters:
+    received: dict[str, int]
+    recorded: dict[str, int]
+    inbox_dropped: dict[str, int]
+    fused_frames: int
+    skipped_frames: int
+    skipped_imu: int
+    fusion_errors: int
+    late: int
+    events: int
+
+
+class Service:
+    """One process that records and (optionally) fuses. Use :meth:`run` in the main thread, or
+    :meth:`start` / :meth:`poll` / :meth:`shutdown` to drive it step by step (tests, bench)."""
+
+    def __init__(self, cfg: Config, parts: ServiceParts, *, fuse: bool | None = None,
+                 inbox_max_imu: int = 50_000, inbox_max_frames: int = 50) -> None:
+        self.cfg = cfg
+        self.parts = parts
+        self.fuse = cfg.fusion.enabled if fuse is None else fuse
+        if self.fuse and parts.engine is None:
+            raise ServiceError("fusion is enabled but no fusion engine was given")
+        self._clock = parts.clock_ns
+        self._stop = threading.Event()
+        self._drain = threading.Event()  # readers are done: the bus flushes and ends
+        self._bus_done = threading.Event()  # the bus has ended: fusion finishes its queue
+        self._tail_until = float("inf")
+        self._lock = threading.Lock()  # counters, health, latencies
+        self._inbox: deque[tuple[str, Item]] = deque()
+        self._events_in: deque[DriverEvent] = deque(maxlen=10_000)
+        self._inbox_cond = threading.Condition()
+        self._inbox_imu = 0
+        self._inbox_frames = 0
+        self._inbox_max_imu = inbox_max_imu
+        self._inbox_max_frames = inbox_max_frames
+        self._drop_pending: dict[str, list[int]] = {}  # source -> [count, t_first, t_last]
+        self._bus = ReorderBuffer[tuple[str, Item]](int(cfg.service.reorder_window_ms * 1e6))
+        self._feeder = FusionFeeder()
+        self._received: dict[str, int] = {}
+        self._recorded: dict[str, int] = {}
+        self._dropped: dict[str, int] = {}
+        self._fused = 0
+        self._fusion_errors = 0
+        self._events = 0
+        self.latencies_ns: deque[int] = deque(maxlen=100_000)
+        self._threads: list[threading.Thread] = []
+        self._status_sock: socket.socket | None = None
+        self._status: dict[str, Any] = {"state": "starting"}
+        self._report: HealthReport | None = None
+        self._cpu_last: tuple[float, float] | None = None
+        self._last_health_ns = 0
+        self._last_watchdog_ns = 0
+        self._ready = False
+        self._started_ns = 0
+        self._warned: set[str] = set()  # health warnings already logged
+        self._warned_writes: set[str] = set()
+
+        now = self._clock()
+        names = list(cfg.device_uris())
+        self._received = dict.fromkeys(names, 0)
+        self._recorded = dict.fromkeys(names, 0)
+        self._dropped = dict.fromkeys(names, 0)
+        rates: dict[str, tuple[str, float]] = {}
+        fps = cfg.camera.fps * (2 if cfg.camera.deinterlace == "bob" else 1) if cfg.camera else None
+        for name in names:
+            rates[name] = expected_rate_hz(name, fps)
+        if self.fuse:
+            rates["fusion"] = expected_rate_hz("fusion", fps)
+        limits = parts.limits or HealthLimits(min_free_mb=cfg.recorder.keep_free_mb,
+                                              stall_s=cfg.service.watchdog_s)
+        loops = ("bus", "fusion") if self.fuse else ("bus",)
+        self.health = HealthMonitor(rates, loops, limits, now)
+        self.readers = {
+            name: DeviceReader(name, uri, functools.partial(parts.open_driver, name, uri),
+                               self._deliver, self._on_event, log=log, backoff=parts.backoff,
+                               clock_ns=self._clock)
+            for name, uri in cfg.device_uris().items()
+        }
+
+    # -- reader side (reader threads) ------------------------------------------------------------
+    def _deliver(self, name: str, items: list[Item]) -> None:
+        now = self._clock()
+        with self._inbox_cond:
+            self._received[name] = self._received.get(name, 0) + len(items)
+            for it in items:
+                is_frame = isinstance(it, Frame)
+                full = (self._inbox_frames >= self._inbox_max_frames if is_frame
+                        else self._inbox_imu >= self._inbox_max_imu)
+                if full:
+                    # The bus thread is not keeping up: count what is lost so it is written as
+                    # a dropout record instead of vanishing.
+                    d = self._drop_pending.setdefault(name, [0, it.t_sample_ns, it.t_sample_ns])
+                    d[0] += 1
+                    d[2] = it.t_sample_ns
+                    self._dropped[name] = self._dropped.get(name, 0) + 1
+                    continue
+                if is_frame:
+                    self._inbox_frames += 1
+                else:
+                    self._inbox_imu += 1
+                self._inbox.append((name, it))
+            self._inbox_cond.notify()
+        with self._lock:
+            self.health.observe(name, now, len(items))
+
+    def _on_event(self, ev: DriverEvent) -> None:
+        with self._inbox_cond:
+            self._events_in.append(ev)
+            self._inbox_cond.notify()
+        if ev.kind is EventKind.CLOCK_FIT:
+            residual = ev.data.get("residual_ns", ev.data.get("rms_ns"))
+            if isinstance(residual, (int, float)):
+                with self._lock:
+                    self.health.observe_clock(ev.source, float(residual))
+
+    # -- bus thread --------------------------------------------------------------------------------
+    def _bus_loop(self) -> None:
+        rec = self.parts.recorder
+        while True:
+            # Only once every reader has stopped: their last deliveries must still be recorded.
+            stopping = self._drain.is_set()
+            with self._inbox_cond:
+                if not self._inbox and not self._events_in and not stopping:
+                    due = self._bus.next_due_ns()
+                    wait = 0.05 if due is None else max(0.0, min(0.05, (due - self._clock()) / NS))
+                    self._inbox_cond.wait(wait)
+                batch = list(self._inbox)
+                self._inbox.clear()
+                self._inbox_imu = self._inbox_frames = 0
+                events = list(self._events_in)
+                self._events_in.clear()
+                drops, self._drop_pending = self._drop_pending, {}
+            now = self._clock()
+            for ev in events:
+                self._safe(rec.write_event, ev)
+                self._events += 1
+            for source, (count, t0, t1) in drops.items():
+                self._record_dropout(source, count, t0, t1, "service inbox full (bus behind)")
+            out: list[tuple[str, Item]] = []
+            for source, it in batch:
+                out.extend(self._bus.push(it.t_sample_ns, (source, it), now, source))
+            out.extend(self._bus.drain() if stopping else self._bus.release(now))
+            if len(out) > 1 and batch:  # late items from push() join the released ones
+                out.sort(key=lambda si: si[1].t_sample_ns)
+            for source, it in out:
+                if isinstance(it, Frame):
+                    ok = self._safe(rec.write_frame, it)
+                else:
+                    ok = self._safe(rec.write_imu, it)
+                if ok:
+                    self._recorded[source] = self._recorded.get(source, 0) + 1
+                if self.fuse:
+                    self._feeder.put(it)
+            if self.fuse:
+                self._record_skips()
+            with self._lock:
+                self.health.progress("bus", now)
+            if stopping and not self._inbox and not len(self._bus):
+                return
+
+    def _safe(self, fn: Callable[..., Any], *args: Any) -> bool:
+        try:
+            fn(*args)
+            return True
+        except Exception as exc:  # noqa: BLE001 - one bad write must not stop recording
+            key = f"{getattr(fn, '__name__', fn)}:{type(exc).__name__}"
+            if key not in self._warned_writes:
+                self._warned_writes.add(key)
+                log.error("recorder %s failed: %s", getattr(fn, "__name__", fn), exc,
+                          exc_info=True)
+            return False
+
+    def _record_dropout(self, source: str, count: int, t0: int, t1: int, reason: str) -> None:
+        rec = self.parts.recorder
+        if self.parts.dropout is not None:
+            self._safe(self.parts.dropout, rec, source, count, t0, t1, reason)
+        else:
+            self._safe(rec.write_event, DriverEvent(source, EventKind.DROPS, self._clock(),
+                                                    f"{count} samples lost: {reason}",
+                                                    {"count": count, "t_first_ns": t0,
+                                                     "t_last_ns": t1, "reason": reason}))
+
+    def _record_skips(self) -> None:
+        frames, imu = self._feeder.take_skips()
+        if not frames and not imu:
+            return
+        now = self._clock()
+        data: dict[str, Any] = {"frames": len(frames), "imu_samples": imu}
+        if frames:
+            data["seqs"] = [f.seq for f in frames]
+            data["t_sample_ns"] = [f.t_sample_ns for f in frames]
+        msg = (f"fusion behind: skipped {len(frames)} frame(s)"
+               + (f" seq {frames[0].seq}..{frames[-1].seq}" if frames else "")
+               + (f" and {imu} IMU samples" if imu else "") + " (they are recorded)")
+        self._safe(self.parts.recorder.write_event,
+                   DriverEvent("fusion", EventKind.DROPS, now, msg, data))
+
+    # -- fusion thread -------------------------------------------------------------------------
+    def _fusion_loop(self) -> None:
+        engine = self.parts.engine
+        assert engine is not None
+        publish = self.parts.publish
+        last_err = 0
+        while True:
+            item = self._feeder.get(0.1)
+            now = self._clock()
+            with self._lock:
+                self.health.progress("fusion", now)
+            if self._bus_done.is_set() and (item is None or time.monotonic() > self._tail_until):
+                return  # the bus is flushed and what it fed is fused (or the tail took too long)
+            if item is None:
+                continue
+            try:
+                if isinstance(item, Frame):
+                    result = engine.on_frame(item)
+                    done = self._clock()
+                    if result is not None:
+                        if publish is not None:
+                            publish(self.parts.recorder, item, result)
+                        with self._lock:
+                            self._fused += 1
+                            self.latencies_ns.append(done - item.t_recv_ns)
+                            self.health.observe("fusion", done)
+                else:
+                    engine.on_imu(item)
+            except Exception as exc:  # noqa: BLE001 - a fusion fault must not stop recording
+                with self._lock:
+                    self._fusion_errors += 1
+                if now - last_err > 5 * NS:  # at most one traceback per 5 s in the journal
+                    last_err = now
+                    log.error("fusion failed on %s: %s", type(item).__name__, exc,
+                              exc_info=True)
+
+    # -- status socket ---------------------------------------------------------------------------
+    def _open_status_socket(self) -> None:
+        path = Path(self.cfg.service.status_socket)
+        try:
+            path.parent.mkdir(parents=True, exist_ok=True)
+            with contextlib.suppress(FileNotFoundError):
+                path.unlink()
+            s = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM | socket.SOCK_CLOEXEC)
+            s.bind(str(path))
+            s.listen(4)
+            s.settimeout(0.2)
+        except OSError as exc:
+            log.warning("status socket %s unavailable (%s); kinefuse status will not work",
+                        path, exc)
+            return
+        self._status_sock = s
+        t = threading.Thread(target=self._status_loop, name="status", daemon=True)
+        t.start()
+        self._threads.append(t)
+
+    def _status_loop(self) -> None:
+        s = self._status_sock
+        assert s is not None
+        while not self._stop.is_set():
+            try:
+                conn, _ = s.accept()
+            except TimeoutError:
+                continue
+            except OSError:
+                return
+            with conn:
+                with self._lock:
+                    body = json.dumps(self._status, default=str).encode() + b"\n"
+                with contextlib.suppress(OSError):
+                    conn.settimeout(1.0)
+                    conn.sendall(body)
+
+    # -- lifecycle -------------------------------------------------------------------------------
+    def start(self) -> None:
+        """Start readers, bus, fusion and status threads (returns at once)."""
+        self._started_ns = self._clock()
+        self._open_status_socket()
+        for name, fn in [("bus", self._bus_loop)] + (
+                [("fusion", self._fusion_loop)] if self.fuse else []):
+            t = threading.Thread(target=fn, name=name, daemon=True)
+            t.start()
+            self._threads.append(t)
+        for r in self.readers.values():
+            r.start()
+        self.parts.notifier.status(f"starting: opening {len(self.readers)} devices")
+
+    def poll(self) -> HealthReport | None:
+        """One monitor step: supervise readers; once a second judge health, notify systemd and
+        refresh the status snapshot. Returns the new report when one was made."""
+        for r in self.readers.values():
+            r.supervise()
+        now = self._clock()
+        if not self._ready and all(r.has_delivered for r in self.readers.values()):
+            self._ready = True
+            self._notify(lambda n: n.ready(f"recording {len(self.readers)} devices"))
+            log.info("all %d devices delivered data: ready", len(self.readers))
+        if now - self._last_health_ns < NS:
+            return None
+        self._last_health_ns = now
+        report = self._evaluate(now)
+        if report.ok and self._ready:
+            self._notify(lambda n: n.watchdog())
+        self._notify(lambda n: n.status(report.summary()))
+        for w in report.warnings:
+            if w not in self._warned:
+                log.warning("health: %s", w)
+        self._warned = set(report.warnings)
+        return report
+
+    def _notify(self, fn: Callable[[Notifier], Any]) -> None:
+        try:
+            fn(self.parts.notifier)
+        except OSError as exc:
+            log.warning("sd_notify failed: %s", exc)
+
+    def _evaluate(self, now: int) -> HealthReport:
+        cpu = time.process_time()
+        if self._cpu_last is not None:
+            dt = (now - self._cpu_last[1]) / NS
+            pct = 100.0 * (cpu - self._cpu_last[0]) / dt if dt > 0 else 0.0
+        else:
+            pct = 0.0
+        self._cpu_last = (cpu, now)
+        free_mb = float("inf")
+        with contextlib.suppress(OSError):
+            free_mb = shutil.disk_usage(self.cfg.recorder.dir).free / 1e6
+        with self._lock:
+            self.health.observe_cpu(pct)
+            self.health.observe_disk(free_mb)
+            report = self.health.evaluate(now)
+            self._report = report
+            self._status = self._snapshot(report)
+        return report
+
+    def _snapshot(self, report: HealthReport) -> dict[str, Any]:
+        lat = np.asarray(self.latencies_ns, dtype=np.float64)[-500:] / 1e6
+        c = self.counters_unlocked()
+        return {
+            "state": ("stopping" if self._stop.is_set()
+                      else "ready" if self._ready else "starting"),
+            "pid": os.getpid(),
+            "device": self.cfg.device.name,
+            "uptime_s": (report.t_ns - self._started_ns) / NS,
+            "ok": report.ok,
+            "healthy": report.healthy,
+            "summary": report.summary(),
+            "warnings": list(report.warnings),
+            "fusion": self.fuse,
+            "recorder_dir": str(self.cfg.recorder.dir),
+            "sources": [asdict(s) for s in report.sources],
+            "readers": [asdict(r.stats()) for r in self.readers.values()],
+            "counters": asdict(c),
+            "latency_ms": ({"p50": float(np.percentile(lat, 50)),
+                            "p99": float(np.percentile(lat, 99))} if lat.size else {}),
+        }
+
+    def counters_unlocked(self) -> ServiceCounters:
+        return ServiceCounters(dict(self._received), dict(self._recorded), dict(self._dropped),
+                               self._fused, self._feeder.skipped_frames,
+                               self._feeder.skipped_imu, self._fusion_errors,
+                               self._bus.stats().late, self._events)
+
+    def counters(self) -> ServiceCounters:
+        with self._lock:
+            return self.counters_unlocked()
+
+    @property
+    def ready(self) -> bool:
+        return self._ready
+
+    def status(self) -> dict[str, Any]:
+        with self._lock:
+            return dict(self._status)
+
+    def request_stop(self) -> None:
+        """Thread- and signal-safe: make :meth:`run` return after a clean shutdown."""
+        self._stop.set()
+
+    @property
+    def stopping(self) -> bool:
+        return self._stop.is_set()
+
+    def shutdown(self, timeout_s: float = 10.0) -> None:
+        """Stop readers, flush the bus into the recorder, stop fusion, finish the segment."""
+        self._stop.set()
+        self._notify(lambda n: n.stopping("stopping: finishing the active log segment"))
+        for r in self.readers.values():
+            r.stop()
+        for r in self.readers.values():
+            if not r.join(timeout_s):
+                log.warning("reader %s did not stop within %.0f s", r.name, timeout_s)
+        with self._inbox_cond:
+            self._drain.set()
+            self._inbox_cond.notify_all()
+        for t in self._threads:
+            if t.name == "fusion":
+                continue
+            t.join(timeout_s)
+            if t.is_alive():
+                log.warning("thread %s did not stop within %.0f s", t.name, timeout_s)
+        # Let the fusion finish what the bus fed it (bounded: a stalled fusion must not hold up
+        # the end of the recording).
+        self._tail_until = time.monotonic() + min(3.0, timeout_s)
+        self._bus_done.set()
+        for t in self._threads:
+            if t.name == "fusion":
+                t.join(timeout_s)
+                if t.is_alive():
+                    log.warning("fusion did not stop within %.0f s", timeout_s)
+        try:
+            self.parts.recorder.stop()
+        finally:
+            if self._status_sock is not None:
+                self._status_sock.close()
+                with contextlib.suppress(OSError):
+                    Path(self.cfg.service.status_socket).unlink()
+            self.parts.notifier.close()
+
+    def run(self, *, duration_s: float | None = None, handle_signals: bool = True) -> int:
+        """Start, monitor until stopped (signal, :meth:`request_stop` or ``duration_s``), shut
+        down cleanly. Returns 0."""
+        previous: dict[signal.Signals, Any] = {}
+        if handle_signals and threading.current_thread() is threading.main_thread():
+            for sig in (signal.SIGTERM, signal.SIGINT):
+                previous[sig] = signal.signal(sig, lambda *_: self._stop.set())
+        try:
+            self.start()
+            deadline = None if duration_s is None else time.monotonic() + duration_s
+            while not self._stop.wait(0.1):
+                self.poll()
+                if deadline is not None and time.monotonic() >= deadline:
+                    break
+        finally:
+            self.shutdown()
+            for sig, handler in previous.items():
+                signal.signal(sig, handler)
+        return 0
+
+
+def status_from_socket(path: str | os.PathLike[str], timeout_s: float = 2.0) -> Mapping[str, Any]:
+    """Ask a running service for its status. Raises OSError when none answers."""
+    with socket.socket(socket.AF_UNIX, socket.SOCK_STREAM) as s:
+        s.settimeout(timeout_s)
+        s.connect(os.fspath(path))
+        chunks = []
+        while True:
+            b = s.recv(65536)
+            if not b:
+                break
+            chunks.append(b)
+    data: Mapping[str, Any] = json.loads(b"".join(chunks))
+    return data

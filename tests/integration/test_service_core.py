@@ -1,0 +1,286 @@
+"""The service loop with small in-test drivers (drivers.base protocol) and the real MCAP recorder:
+ordering, supervision with backoff, skipped frames, accounting, status socket, clean stop."""
+
+from __future__ import annotations
+
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+from drivers.base import CameraDriver, ImuDriver
+from drivers.errors import DeviceNotFound
+from edge.config import load_config
+from edge.service.audit import audit_dir
+from edge.service.bus import ReorderBuffer
+from edge.service.core import FusionFeeder, Service, ServiceParts, status_from_socket
+from edge.service.readers import Backoff
+from edge.service.sdnotify import Notifier
+from edge.types import SEGMENTS, DriverEvent, EventKind, Frame, ImuSample
+
+Z3 = np.zeros(3)
+
+
+def imu(node: str, seq: int, t: int) -> ImuSample:
+    return ImuSample(node, seq, seq * 1000, t, t, (0, 0, 1), (0, 0, 0), (1, 0, 0),
+                     np.array([0.0, 0.0, 9.81]), Z3, np.array([20.0, 0.0, -40.0]))
+
+
+class FakeImu(ImuDriver):
+    """Real-time samples at ``rate`` Hz in 10 ms batches; ``fail_after`` reads raise (unplug);
+    ``absent_s`` makes open() fail for that long after a failure (node being replugged)."""
+
+    schemes = ("imu+fake",)
+    plan: dict[str, dict[str, Any]] = {}
+
+    def __init__(self, uri: str) -> None:
+        super().__init__(uri)
+        self.node = uri.split("#")[-1]
+        self.p = FakeImu.plan.setdefault(self.node, {})
+        self.rate = 200.0
+
+    def _open(self) -> None:
+        if time.monotonic() < self.p.get("absent_until", 0.0):
+            raise DeviceNotFound(f"{self.uri}: no such device")
+        self.next_t = time.monotonic_ns()
+        self.reads = 0
+        self._emit(DriverEvent(self.node, EventKind.CONNECTED, time.monotonic_ns(), "hello"))
+
+    def _read(self, timeout: float) -> list[ImuSample]:
+        self.reads += 1
+        fail = self.p.get("fail_after")
+        if fail is not None and self.reads > fail:
+            self.p["fail_after"] = None
+            self.p["absent_until"] = time.monotonic() + self.p.get("absent_s", 0.0)
+            raise DeviceNotFound(f"{self.uri}: device disappeared")
+        time.sleep(0.01)
+        now = time.monotonic_ns()
+        out = []
+        period = int(1e9 / self.rate)
+        while self.next_t <= now:
+            seq = self.p["seq"] = self.p.get("seq", -1) + 1
+            out.append(imu(self.node, seq, self.next_t))
+            self.next_t += period
+        return out
+
+    def _close(self) -> None:
+        pass
+
+
+class FakeCamera(CameraDriver):
+    schemes = ("cam+fake",)
+
+    def _open(self) -> None:
+        self.seq = 0
+        self.next_t = time.monotonic_ns()
+
+    def _read(self, timeout: float) -> Frame | None:
+        now = time.monotonic_ns()
+        wait = (self.next_t - now) / 1e9
+        if wait > timeout:
+            time.sleep(timeout)
+            return None
+        time.sleep(max(0.0, wait))
+        t = self.next_t
+        self.next_t += 40_000_000
+        self.seq += 1
+        img = np.full((48, 64, 3), self.seq % 255, np.uint8)
+        return Frame("camera", self.seq, t, time.monotonic_ns(), t, img)
+
+    def _close(self) -> None:
+        pass
+
+
+class FakeEngine:
+    def __init__(self, stall: threading.Event | None = None) -> None:
+        self.imu = 0
+        self.frames: list[int] = []
+        self.stall = stall
+        self.last_t = 0
+        self.out_of_order = 0
+
+    def on_imu(self, s: ImuSample) -> None:
+        self.imu += 1
+
+    def on_frame(self, f: Frame) -> Any:
+        if self.stall is not None and self.stall.is_set():
+            time.sleep(1.5)
+        self.frames.append(f.seq)
+        return {"seq": f.seq}
+
+
+def make_config(tmp_path: Path, fuse: bool) -> Any:
+    lines = [f'[imu.{s}]\nuri = "imu+sim://fake#{s}"' for s in SEGMENTS[:2]]
+    lines.append('[camera]\nuri = "cam+sim://fake"\nfps = 25.0')
+    lines.append(f'[recorder]\ndir = "{tmp_path / "logs"}"\nkeep_free_mb = 0')
+    lines.append(f'[service]\nstatus_socket = "{tmp_path / "status.sock"}"\n'
+                 "reorder_window_ms = 50\nwatchdog_s = 5")
+    p = tmp_path / "k.toml"
+    p.write_text("\n".join(lines))
+    # fusion is switched by Service(fuse=...) here: two segments are not a full rig
+    return load_config(p, env={}, overrides={"fusion.enabled": "false"})
+
+
+def open_fake(name: str, uri: str) -> Any:
+    return FakeCamera(uri) if name == "camera" else FakeImu(uri)
+
+
+def make_service(tmp_path: Path, fuse: bool, engine: FakeEngine | None = None,
+                 notify_path: str | None = None) -> tuple[Service, list[tuple[Frame, Any]]]:
+    from edge.service.assemble import make_recorder
+
+    cfg = make_config(tmp_path, fuse)
+    published: list[tuple[Frame, Any]] = []
+    parts = ServiceParts(
+        recorder=make_recorder(cfg),
+        open_driver=open_fake,
+        engine=engine,
+        publish=lambda rec, f, r: published.append((f, r)),
+        notifier=Notifier(env={"NOTIFY_SOCKET": notify_path} if notify_path else {}),
+        backoff=Backoff(initial_s=0.2, max_s=1.0),
+    )
+    return Service(cfg, parts, fuse=fuse), published
+
+
+def run_for(svc: Service, seconds: float, during: Any = None) -> None:
+    svc.parts.recorder.start()  # type: ignore[attr-defined]
+    svc.start()
+    t0 = time.monotonic()
+    try:
+        while time.monotonic() - t0 < seconds:
+            svc.poll()
+            if during is not None:
+                during(time.monotonic() - t0)
+            time.sleep(0.05)
+    finally:
+        svc.shutdown()
+
+
+def test_reorder_buffer_orders_and_bounds() -> None:
+    b: ReorderBuffer[str] = ReorderBuffer(window_ns=100)
+    assert b.push(50, "a50", now_ns=60, source="a") == []
+    assert b.push(20, "b20", now_ns=60, source="b") == []
+    assert b.release(60) == ["b20"]  # every active source is past 20, not yet past 50
+    assert b.push(70, "b70", now_ns=75, source="b") == []
+    assert b.release(75) == ["a50"]
+    assert b.push(10, "late", now_ns=80, source="a") == ["late"]  # after its slot: out at once
+    assert b.stats().late == 1
+    assert b.release(80) == []
+    assert b.release(176) == ["b70"]  # window elapsed
+    small: ReorderBuffer[int] = ReorderBuffer(window_ns=10**9, max_items=2)
+    small.push(3, 3, 0, "x")
+    small.push(1, 1, 0, "y")
+    assert small.push(2, 2, 0, "z") == [1]
+    assert small.stats().forced == 1
+    assert small.drain() == [2, 3]
+    with pytest.raises(ValueError):
+        ReorderBuffer(window_ns=-1)
+
+
+def test_feeder_skips_old_frames_keeps_imu_order() -> None:
+    f = FusionFeeder(max_frames=1)
+    fr = [Frame("camera", i, i * 10, i * 10, 0, np.zeros((2, 2, 3), np.uint8)) for i in range(3)]
+    f.put(imu("torso", 0, 1))
+    f.put(fr[0])
+    f.put(imu("torso", 1, 11))
+    f.put(fr[1])  # replaces fr[0]
+    f.put(fr[2])  # replaces fr[1]
+    got = [f.get(0.01) for _ in range(4)]
+    assert [type(g).__name__ for g in got] == ["ImuSample", "ImuSample", "Frame", "NoneType"]
+    assert isinstance(got[2], Frame) and got[2].seq == 2
+    skipped, imu_skipped = f.take_skips()
+    assert [s.seq for s in skipped] == [0, 1] and imu_skipped == 0
+
+
+def test_record_only_accounts_for_every_sample(tmp_path: Path) -> None:
+    FakeImu.plan = {}
+    svc, _ = make_service(tmp_path, fuse=False)
+    run_for(svc, 2.0)
+    c = svc.counters()
+    a = audit_dir(tmp_path / "logs", imu_seqs=True)
+    assert a.valid, a.invalid
+    for seg in SEGMENTS[:2]:
+        assert c.received[seg] > 200
+        assert a.counts.get(f"/imu/{seg}", 0) + a.dropped(f"/imu/{seg}") == c.received[seg]
+        assert a.imu_seqs[seg] == sorted(a.imu_seqs[seg])  # the bus keeps each node in order
+    assert a.counts["/camera/image"] + a.dropped("/camera/image") == c.received["camera"]
+
+
+def test_unplugged_reader_restarts_with_backoff_others_continue(tmp_path: Path) -> None:
+    FakeImu.plan = {"torso": {"fail_after": 30, "absent_s": 0.8}}
+    svc, _ = make_service(tmp_path, fuse=False)
+    run_for(svc, 3.0)
+    st = {r.name: r for r in (r.stats() for r in svc.readers.values())}
+    assert st["torso"].failures >= 2  # failed read, then at least one open while absent
+    assert st["torso"].starts >= 3 and "DeviceNotFound" in st["torso"].last_error
+    assert st["left_upper_arm"].failures == 0 and st["left_upper_arm"].starts == 1
+    c = svc.counters()
+    a = audit_dir(tmp_path / "logs", imu_seqs=True)
+    assert a.valid
+    assert a.counts["/imu/torso"] + a.dropped("/imu/torso") == c.received["torso"]
+    assert any(src == "torso" and kind == "error" for src, kind, _ in a.events)
+    # samples resumed after the replug
+    assert a.imu_seqs["torso"][-1] > 200
+
+
+def test_stalled_fusion_skips_frames_recording_untouched(tmp_path: Path) -> None:
+    FakeImu.plan = {}
+    stall = threading.Event()
+    engine = FakeEngine(stall)
+    svc, published = make_service(tmp_path, fuse=True, engine=engine)
+
+    def during(t: float) -> None:
+        if 0.8 < t < 2.2:
+            stall.set()
+        else:
+            stall.clear()
+
+    run_for(svc, 3.5, during)
+    c = svc.counters()
+    a = audit_dir(tmp_path / "logs")
+    assert a.valid
+    assert c.skipped_frames > 10
+    assert len(engine.frames) + c.skipped_frames <= c.received["camera"]
+    assert engine.frames == sorted(engine.frames)
+    assert a.counts["/camera/image"] + a.dropped("/camera/image") == c.received["camera"]
+    assert any(src == "fusion" and kind == "drops" for src, kind, _ in a.events)
+    assert len(published) == len(engine.frames)
+    assert engine.imu == sum(c.received[s] for s in SEGMENTS[:2])  # IMU never skipped
+    assert len(svc.latencies_ns) == len(published)
+
+
+def test_ready_watchdog_and_status_socket(tmp_path: Path) -> None:
+    import socket
+
+    FakeImu.plan = {}
+    notify = tmp_path / "notify.sock"
+    server = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+    server.bind(str(notify))
+    server.settimeout(0.05)
+    svc, _ = make_service(tmp_path, fuse=False, notify_path=str(notify))
+    got: list[bytes] = []
+    status: dict[str, Any] = {}
+
+    def during(t: float) -> None:
+        while True:
+            try:
+                got.append(server.recv(4096))
+            except TimeoutError:
+                break
+        if t > 1.5 and not status:
+            status.update(status_from_socket(tmp_path / "status.sock"))
+
+    try:
+        run_for(svc, 2.5, during)
+    finally:
+        server.close()
+    msgs = b"\n".join(got).decode()
+    assert msgs.count("READY=1") == 1
+    assert msgs.index("READY=1") < msgs.index("WATCHDOG=1")
+    assert "STATUS=" in msgs
+    assert status["state"] == "ready" and status["ok"] is True
+    assert {r["name"] for r in status["readers"]} == {"torso", "left_upper_arm", "camera"}
+    assert not (tmp_path / "status.sock").exists()  # removed at shutdown
