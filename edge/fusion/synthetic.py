@@ -92,3 +92,43 @@ def ceiling_camera(seed: int = 0) -> CameraModel:
     h = rng.uniform(2.6, 3.0)
     return look_at(np.array([d * np.cos(az), d * np.sin(az), h]), np.array([0.0, 0.0, 1.1]),
                    focal_px=rng.uniform(650, 900))
+
+
+_LIMBS = ((0, 1), (1, 2), (1, 5), (2, 3), (3, 4), (5, 6), (6, 7))
+_COLOURS = ((60, 60, 200), (200, 80, 40), (40, 160, 60), (60, 60, 200), (200, 80, 40),
+            (40, 160, 60))
+
+
+def background(size: tuple[int, int] = (720, 576), seed: int = 0) -> NDArray[np.uint8]:
+    """A textured static room-like background (BGR)."""
+    rng = np.random.default_rng(seed)
+    w, h = size
+    img = np.full((h, w, 3), 110, np.uint8)
+    import cv2
+
+    for _ in range(40):
+        x, y = int(rng.integers(0, w)), int(rng.integers(0, h))
+        c = tuple(int(v) for v in rng.integers(60, 200, 3))
+        cv2.rectangle(img, (x, y), (x + int(rng.integers(10, 120)), y + int(rng.integers(10, 80))),
+                      c, -1)
+    return img
+
+
+def render(camera: CameraModel, joints: F64, bg: NDArray[np.uint8], rng: np.random.Generator,
+           noise: float = 4.0) -> NDArray[np.uint8]:
+    """Draw the body of model joints (8, 3) as thick limbs with distinct joint blobs over ``bg``."""
+    import cv2
+
+    img = bg.copy()
+    uv = camera.project(joints)
+    scale = float(camera.jacobian_scale(joints[1]))
+    for a, b in _LIMBS:
+        cv2.line(img, tuple(int(v) for v in uv[a]), tuple(int(v) for v in uv[b]),
+                 (150, 130, 120), max(2, int(0.08 * scale)), cv2.LINE_AA)
+    for i, c in enumerate(_COLOURS):
+        p = tuple(int(v) for v in uv[2 + i])
+        r = max(3, int(0.06 * scale))
+        cv2.circle(img, p, r, c, -1, cv2.LINE_AA)
+        cv2.circle(img, p, max(1, r // 2), (240, 240, 240), -1, cv2.LINE_AA)
+    img = img.astype(np.int16) + rng.normal(0, noise, img.shape).astype(np.int16)
+    return np.clip(img, 0, 255).astype(np.uint8)

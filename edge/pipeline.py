@@ -1,0 +1,386 @@
+"""The per-frame fusion loop (paper Fig. 1 and Sec. II.C), the same code live and offline.
+
+Per IMU sample the orientation stage (:class:`ImuFront`) updates the segment orientations. Per
+camera frame (:meth:`FusionPipeline.step`):
+
+1. background mask (MOG2, on a downscaled copy of the frame for speed; the trackers' mask
+   weighting only needs the foreground share of each particle's box);
+2. the UKF predicts with the IMU's new orientations (Eqs. 3, 5) and gives the predicted 2D joints;
+3. each part's tracker searches around that prediction (``Prior``);
+4. the gate (three conditions, :mod:`edge.fusion.gating`) decides per part whether the new
+   appearance is learnt and its position measured; rejected parts keep their old template and
+   fall back to the IMU-predicted position (their tracker is moved there);
+5. the UKF updates with the accepted parts (Eqs. 4, 6) and outputs the fused 3D pose and 2D joints.
+
+Start-up. Tracking is initialised from first-frame boxes (given, from ground truth in an
+evaluation, as in the paper) or, with a known camera, from the projected IMU pose
+(:func:`boxes_from_pose`). The camera: as in the paper, the projection matrix comes from the first
+frames' tracked 2D joints and the IMU's 3D pose by DLT. The IMUs do not say where the subject
+stands, so the DLT is the free-root variant (:func:`edge.camera_model.dlt_free_root`), and the
+world origin is the root at the first calibration frame. Until the camera is solved the output is
+the trackers' positions (gated by conditions 1 and 3 only: condition 2 needs a projection).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field, replace
+
+import cv2
+import numpy as np
+from numpy.typing import NDArray
+
+from edge import quat
+from edge.camera_model import CameraModel, CameraModelError, DltAccumulator, DltParams
+from edge.fusion import gating
+from edge.fusion.gating import GateDecision, GateParams
+from edge.fusion.ukf import PoseUKF, UkfParams
+from edge.skeleton import TRACKED_ROWS, Skeleton
+from edge.types import JOINTS, SEGMENTS, SubjectMeasurements
+
+F64 = NDArray[np.float64]
+Box = tuple[float, float, float, float]
+
+
+class PipelineError(RuntimeError):
+    """The loop was used out of order (a frame before start) or given unusable input."""
+
+
+@dataclass(frozen=True)
+class PipelineParams:
+    """Everything the loop needs besides the subject. Pixel values are for the full frame.
+
+    ``tracker``: "lsst" (the paper's choice), "ivt" or "mil". ``n_particles``: per tracker.
+    ``prior_sigma_min_px``/``prior_sigma_max_px``: bounds of the prior sd handed to the trackers
+    (the UKF's predicted spread in pixels otherwise). ``box_m``: side of a part's box in metres at
+    the subject when boxes are derived from the pose. ``mog_downscale``: MOG2 runs on the frame
+    shrunk by this factor (1: full size). ``recalibrate_after``: frames after which a failing
+    calibration window starts sliding.
+    """
+
+    tracker: str = "lsst"
+    n_particles: int = 200
+    gate: GateParams = field(default_factory=GateParams)
+    ukf: UkfParams = field(default_factory=UkfParams)
+    dlt: DltParams = field(default_factory=DltParams)
+    prior_sigma_min_px: float = 5.0
+    prior_sigma_max_px: float = 40.0
+    box_m: float = 0.2
+    mog_downscale: int = 2
+    seed: int = 0
+
+
+@dataclass(frozen=True)
+class FrameResult:
+    """The loop's output for one frame (pixels full-frame, metres in the camera's world frame).
+
+    ``fused_px`` (6, 2) JOINTS order; ``fused_3d`` (8, 3) MODEL_JOINTS order (None while
+    calibrating); ``tracked_px`` the trackers' raw answers; ``predicted_px`` the IMU prediction
+    before the update (None while calibrating); ``imu_only_px``/``imu_only_3d``: the IMU
+    orientations without vision correction, placed at a root estimated from the same gated parts
+    (the baseline); ``gates`` one decision per part; ``orientations`` fused (5, 4).
+    """
+
+    seq: int
+    t_ns: int
+    calibrated: bool
+    fused_px: F64
+    tracked_px: F64
+    confidence: F64
+    gates: tuple[GateDecision, ...]
+    fused_3d: F64 | None = None
+    predicted_px: F64 | None = None
+    imu_only_px: F64 | None = None
+    imu_only_3d: F64 | None = None
+    orientations: F64 | None = None
+    used: tuple[str, ...] = ()
+    innovation_rejected: tuple[str, ...] = ()
+
+
+TrackerFactory = Callable[[str, int], object]
+
+
+def make_tracker(kind: str, n_particles: int = 200, seed: int = 0) -> object:
+    """A tracker of the vision layer by name ("lsst", "ivt", "mil")."""
+    from edge import vision
+
+    if kind == "lsst":
+        return vision.lsst(n_particles=n_particles, seed=seed)
+    if kind == "ivt":
+        return vision.ivt(n_particles=n_particles, seed=seed)
+    if kind == "mil":
+        return vision.MilTracker(seed=seed)
+    raise PipelineError(f"unknown tracker {kind!r}; choose lsst, ivt or mil")
+
+
+def box_around(center: tuple[float, float] | F64, side_px: float) -> Box:
+    s = float(max(side_px, 12.0))
+    return (float(center[0]) - s / 2, float(center[1]) - s / 2, s, s)
+
+
+def pixels_per_metre_from_2d(uv: F64, subject: SubjectMeasurements) -> float:
+    """A rough image scale from one frame's six joints (no camera yet): the longest limb in pixels
+    over its length in metres (the least foreshortened one says the most)."""
+    j = {n: uv[i] for i, n in enumerate(JOINTS)}
+    pairs = [("left_shoulder", "right_shoulder", subject.shoulder_width_m)]
+    for side in ("left", "right"):
+        pairs += [(f"{side}_shoulder", f"{side}_elbow", subject.upper_arm_m),
+                  (f"{side}_elbow", f"{side}_hand", subject.forearm_m)]
+    return float(max(np.linalg.norm(j[a] - j[b]) / m for a, b, m in pairs))
+
+
+def boxes_from_points(uv: F64, subject: SubjectMeasurements, box_m: float = 0.2) -> dict[str, Box]:
+    """First-frame boxes centred on given joint pixels (6, 2), sized from the body's image scale."""
+    side = box_m * pixels_per_metre_from_2d(uv, subject)
+    return {n: box_around(uv[i], side) for i, n in enumerate(JOINTS)}
+
+
+def boxes_from_pose(camera: CameraModel, skeleton: Skeleton, q: F64, root: F64,
+                    box_m: float = 0.2) -> dict[str, Box]:
+    """Boxes for the six parts from the projected IMU pose (automatic initialisation)."""
+    joints = skeleton.forward(q, root)
+    uv = camera.project(joints[list(TRACKED_ROWS)])
+    scale = camera.jacobian_scale(joints[list(TRACKED_ROWS)])
+    return {n: box_around(uv[i], box_m * float(scale[i])) for i, n in enumerate(JOINTS)}
+
+
+class FusionPipeline:
+    """The loop. ``start(frame, q, boxes)`` once, then ``step(frame, q)`` per frame.
+
+    ``q`` (5, 4) are the segment orientations (after sensor-to-segment calibration) at the frame's
+    capture time. ``camera``: a known camera (skips the DLT); ``K``/``dist``: known intrinsics
+    (the DLT becomes a PnP). ``tracker_factory(joint, seed)`` overrides the tracker choice.
+    """
+
+    def __init__(self, subject: SubjectMeasurements, params: PipelineParams | None = None,
+                 camera: CameraModel | None = None, K: F64 | None = None,
+                 dist: F64 | None = None, tracker_factory: TrackerFactory | None = None,
+                 with_imu_only: bool = True) -> None:
+        from edge.vision import BackgroundModel
+
+        self.subject = subject
+        self.params = params or PipelineParams()
+        self.skeleton = Skeleton(subject)
+        self.camera = camera
+        self._acc = DltAccumulator(self.params.dlt, K=K, dist=dist)
+        self._factory = tracker_factory or (
+            lambda joint, seed: make_tracker(self.params.tracker, self.params.n_particles, seed))
+        self._bg = BackgroundModel()
+        self._trackers: dict[str, object] = {}
+        self._hist: dict[str, NDArray[np.float32]] = {}
+        self._ukf: PoseUKF | None = None
+        self._imu_only: PoseUKF | None = None
+        self._with_imu_only = with_imu_only
+        self._prev_px: F64 | None = None  # previous position estimates (the output)
+        self._prev_proj: F64 | None = None  # previous projected pose
+        self._t_prev: int | None = None
+        self._frame_index = 0
+        self.calibration_info: dict[str, object] = {}
+
+    # --- helpers --------------------------------------------------------------------------------
+    @property
+    def calibrated(self) -> bool:
+        return self._ukf is not None
+
+    @property
+    def ukf(self) -> PoseUKF | None:
+        return self._ukf
+
+    def _mask(self, image: NDArray[np.uint8]) -> NDArray[np.uint8]:
+        k = self.params.mog_downscale
+        if k <= 1:
+            return self._bg.apply(image)
+        h, w = image.shape[:2]
+        small = cv2.resize(image, (w // k, h // k), interpolation=cv2.INTER_AREA)
+        m = self._bg.apply(small)
+        return np.asarray(cv2.resize(m, (w, h), interpolation=cv2.INTER_NEAREST))
+
+    def _appearance_hist(self, joint: str) -> NDArray[np.float32]:
+        from edge.vision import histogram
+
+        tr = self._trackers[joint]
+        return histogram(tr.appearance)  # type: ignore[attr-defined]
+
+    # --- start ----------------------------------------------------------------------------------
+    def start(self, image: NDArray[np.uint8], t_ns: int, q: F64,
+              boxes: Mapping[str, Box] | None = None, root: F64 | None = None) -> FrameResult:
+        """Initialise the trackers on the first frame.
+
+        ``boxes`` per joint (x, y, w, h); without them the camera must be known and ``root`` given
+        (boxes from the projected IMU pose). Raises PipelineError otherwise.
+        """
+        if boxes is None:
+            if self.camera is None or root is None:
+                raise PipelineError(
+                    "first-frame boxes are needed until the camera is calibrated (or pass a "
+                    "known camera and the root position)")
+            boxes = boxes_from_pose(self.camera, self.skeleton, q, root, self.params.box_m)
+        missing = [j for j in JOINTS if j not in boxes]
+        if missing:
+            raise PipelineError(f"first-frame boxes missing for {missing}")
+        self._mask(image)
+        for i, j in enumerate(JOINTS):
+            tr = self._factory(j, self.params.seed + 17 * i)
+            tr.init(image, tuple(float(v) for v in boxes[j]))  # type: ignore[attr-defined]
+            self._trackers[j] = tr
+            self._hist[j] = self._appearance_hist(j)
+        centers = np.array([[b[0] + b[2] / 2, b[1] + b[3] / 2] for b in (boxes[j] for j in JOINTS)])
+        self._prev_px = centers
+        self._t_prev = int(t_ns)
+        self._frame_index = 0
+        if self.camera is not None:
+            self._start_filter(self.camera, q, root if root is not None else np.zeros(3),
+                               np.zeros(3), floor_z=None)
+        else:
+            self._acc.add(0, self._relative(q), centers)
+        return FrameResult(0, int(t_ns), self.calibrated, centers.copy(), centers.copy(),
+                           np.ones(len(JOINTS)), ())
+
+    def _relative(self, q: F64) -> F64:
+        return self.skeleton.relative(q)[list(TRACKED_ROWS)]
+
+    def _start_filter(self, camera: CameraModel, q: F64, root: F64, vel: F64,
+                      floor_z: float | None) -> None:
+        self.camera = camera
+        self._ukf = PoseUKF(self.subject, camera, root, q, self.params.ukf, floor_z_m=floor_z,
+                            vel0=vel)
+        if self._with_imu_only:
+            self._imu_only = PoseUKF(self.subject, camera, root, q,
+                                     replace(self.params.ukf, correct_orientation=False),
+                                     floor_z_m=floor_z, vel0=vel)
+        self._prev_proj = self._ukf.predicted_pixels()
+
+    # --- per frame ------------------------------------------------------------------------------
+    def step(self, image: NDArray[np.uint8], t_ns: int, q: F64) -> FrameResult:
+        """One camera frame at ``t_ns`` with segment orientations ``q`` (5, 4) at that time."""
+        if not self._trackers or self._prev_px is None or self._t_prev is None:
+            raise PipelineError("step() before start()")
+        q = quat.normalize(np.asarray(q, dtype=np.float64))
+        if q.shape != (len(SEGMENTS), 4):
+            raise PipelineError(f"segment orientations must be (5, 4), got {q.shape}")
+        self._frame_index += 1
+        dt = max((int(t_ns) - self._t_prev) * 1e-9, 1e-3)
+        self._t_prev = int(t_ns)
+        mask = self._mask(image)
+        if self._ukf is None:
+            return self._step_calibrating(image, int(t_ns), q, mask)
+        return self._step_fused(image, int(t_ns), q, mask, dt)
+
+    def _track_all(self, image: NDArray[np.uint8], mask: NDArray[np.uint8],
+                   pred: F64 | None, sigma: F64 | None) -> tuple[list[object], F64, F64, F64]:
+        from edge.vision import Prior, compare_histograms
+
+        results = []
+        centers = np.full((len(JOINTS), 2), np.nan)
+        conf = np.zeros(len(JOINTS))
+        app = np.full(len(JOINTS), np.inf)
+        for i, j in enumerate(JOINTS):
+            tr = self._trackers[j]
+            prior = None
+            if pred is not None and sigma is not None and np.all(np.isfinite(pred[i])):
+                prior = Prior((float(pred[i, 0]), float(pred[i, 1])), float(sigma[i]))
+            r = tr.track(image, prior=prior, mask=mask)  # type: ignore[attr-defined]
+            results.append(r)
+            centers[i] = r.center
+            conf[i] = r.confidence
+            app[i] = compare_histograms(r.histogram, self._hist[j])
+        return results, centers, conf, app
+
+    def _learn(self, image: NDArray[np.uint8], joint: str, result: object) -> None:
+        self._trackers[joint].learn(image, result)  # type: ignore[attr-defined]
+        self._hist[joint] = self._appearance_hist(joint)
+
+    def _step_calibrating(self, image: NDArray[np.uint8], t_ns: int, q: F64,
+                          mask: NDArray[np.uint8]) -> FrameResult:
+        assert self._prev_px is not None
+        results, centers, conf, app = self._track_all(image, mask, None, None)
+        # conditions 1 and 3 only (2 needs a projection); the IMU motion is unknown in pixels,
+        # so condition 2 is made vacuous by giving it the tracker's own motion.
+        scale = pixels_per_metre_from_2d(self._prev_px, self.subject) * self.subject.shoulder_width_m
+        gates = gating.evaluate(self.params.gate, centers, self._prev_px, self._prev_px,
+                                centers, app, body_scale_px=scale)
+        ok = np.array([g.accepted for g in gates])
+        for i, j in enumerate(JOINTS):
+            if ok[i]:
+                self._learn(image, j, results[i])
+        out = np.where(np.isfinite(centers), centers, self._prev_px)
+        self._acc.add(self._frame_index, self._relative(q), centers, valid=ok)
+        self._prev_px = out
+        if self._acc.n_frames >= self.params.dlt.min_frames and self._acc.ready():
+            try:
+                sol = self._acc.solve()
+            except CameraModelError as exc:
+                self.calibration_info = {"status": "retrying", "reason": str(exc),
+                                         "frames": self._acc.n_frames}
+                if self._acc.n_frames >= self.params.dlt.max_frames:
+                    self._acc = _slide(self._acc)
+            else:
+                roots = sol.roots
+                vel = (roots[-1] - roots[max(0, len(roots) - 6)]) / max(
+                    1e-3, 0.04 * min(5, len(roots) - 1)) if len(roots) > 1 else np.zeros(3)
+                self._start_filter(sol.camera, q, roots[-1], vel, floor_z=0.0)
+                self.calibration_info = {
+                    "status": "calibrated", "method": sol.camera.method,
+                    "rms_px": sol.camera.rms_px, "frames": len(sol.frames),
+                    "points": sol.camera.n_points, "spread": self._acc.spread(),
+                    "at_frame": self._frame_index,
+                }
+        return FrameResult(self._frame_index, t_ns, False, out.copy(), centers, conf,
+                           tuple(gates))
+
+    def _step_fused(self, image: NDArray[np.uint8], t_ns: int, q: F64,
+                    mask: NDArray[np.uint8], dt: float) -> FrameResult:
+        ukf = self._ukf
+        assert ukf is not None and self._prev_px is not None and self._prev_proj is not None
+        assert self.camera is not None
+        p = self.params
+        ukf.predict(dt, q)
+        joints = ukf.predicted_joints()
+        pred = self.camera.project(joints[list(TRACKED_ROWS)])
+        sig = np.array([ukf._prior_px_sd(i, joints) for i in range(len(JOINTS))])
+        sigma = np.clip(2.0 * sig, p.prior_sigma_min_px, p.prior_sigma_max_px)
+        results, centers, conf, app = self._track_all(image, mask, pred, sigma)
+        neck = joints[1]
+        scale = float(self.camera.jacobian_scale(neck)) * self.subject.shoulder_width_m
+        gates = gating.evaluate(p.gate, centers, self._prev_px, self._prev_proj, pred, app,
+                                body_scale_px=scale)
+        obs: dict[str, tuple[float, float, float]] = {}
+        for i, j in enumerate(JOINTS):
+            if gates[i].accepted:
+                self._learn(image, j, results[i])
+                obs[j] = (float(centers[i, 0]), float(centers[i, 1]), float(conf[i]))
+        upd = ukf.update(obs)
+        fused3 = ukf.predicted_joints()
+        fused = self.camera.project(fused3[list(TRACKED_ROWS)])
+        # parts not used fall back to the (now corrected) IMU-predicted position
+        for i, j in enumerate(JOINTS):
+            if j not in upd.used:
+                tr = self._trackers[j]
+                b = results[i].box  # type: ignore[attr-defined]
+                tr.relocate(box_around(fused[i], max(b[2], b[3])))  # type: ignore[attr-defined]
+        io_px = io_3d = None
+        if self._imu_only is not None:
+            self._imu_only.predict(dt, q)
+            self._imu_only.update({j: obs[j] for j in upd.used if j in obs})
+            io_3d = self._imu_only.predicted_joints()
+            io_px = self.camera.project(io_3d[list(TRACKED_ROWS)])
+        self._prev_px = fused.copy()
+        self._prev_proj = fused.copy()
+        return FrameResult(self._frame_index, t_ns, True, fused, centers, conf, tuple(gates),
+                           fused_3d=fused3, predicted_px=pred, imu_only_px=io_px,
+                           imu_only_3d=io_3d, orientations=ukf.orientations(),
+                           used=upd.used, innovation_rejected=upd.rejected_innovation)
+
+
+def _slide(acc: DltAccumulator) -> DltAccumulator:
+    """A fresh accumulator holding the newer half of ``acc``'s frames (a sliding window)."""
+    new = DltAccumulator(acc.params, K=acc.K, dist=acc.dist)
+    half = acc.n_frames // 2
+    for X, x, f in zip(acc._X[half:], acc._x[half:], acc._frames[half:], strict=True):
+        new.add(f, X, x)
+    return new
+
+
+def angle_deg(a: float) -> float:
+    return math.degrees(a)
