@@ -377,7 +377,7 @@ class FakeIcm20948:
             self.ak.advance(t_ns)
         user = self._reg("USER_CTRL")
         if user & 0x20:
-            self._run_slave0()
+            self._run_slave0(t_ns)
         b0[_addr("INT_STATUS_1")] |= 0x01
         if user & 0x40:
             self._fifo_push()
@@ -427,7 +427,7 @@ class FakeIcm20948:
         self.ak.write_reg(reg, value)
         return True
 
-    def _run_slave0(self) -> None:
+    def _run_slave0(self, t_ns: int | None = None) -> None:
         b3 = self.banks[3]
         ctrl = b3[0x05]
         if not ctrl & 0x80:
@@ -435,8 +435,8 @@ class FakeIcm20948:
         a = b3[0x03]
         reg = b3[0x04]
         n = ctrl & 0x0F
-        if self.ak is not None:
-            self.ak.advance(self.now_ns())
+        if self.ak is not None:  # at the sample's time: catch-up ticks are in the past
+            self.ak.advance(self.now_ns() if t_ns is None else t_ns)
         if a & 0x80:
             data = self._aux_read(a & 0x7F, reg, n)
             if data is None:

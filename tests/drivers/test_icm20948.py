@@ -139,9 +139,10 @@ def test_five_chips_on_one_bus_give_the_right_values_at_the_right_rate() -> None
         for ch, d in enumerate(drivers):
             got[ch] += d.read(0.005)
     for ch, samples in got.items():
-        assert 215 <= len(samples) <= 226, (ch, len(samples))
+        assert 215 <= len(samples) <= 240, (ch, len(samples))
         t = np.array([s.t_sample_ns for s in samples])
         assert np.all(np.diff(t) > 0)
+        assert (t[-1] - t[0]) * 225 / 1e9 == pytest.approx(len(samples) - 1, abs=2)
         dt = np.diff(t) / 1e6
         assert np.median(dt) == pytest.approx(1000 / 225, rel=0.01)
         seq = [s.seq for s in samples]
