@@ -459,7 +459,7 @@ class Recorder:
             if n == 0:
                 if self._stopping and not q:
                     break
-                time.sleep(0.02)
+                time.sleep(0.05)
         self._shutdown()
 
     def _handle_safe(self, kind: int, payload: Any, now: int) -> None:
