@@ -225,26 +225,36 @@ def _scalar_update(P: list[float], i: int, innov: float, r: float, dx: list[floa
     """Kalman update of the error state for a measurement of component ``i`` (H = e_i), in place.
 
     With ``tilt_locked`` the gains on dtheta_x and dtheta_y are zeroed (the heading-only magnetometer
-    update must not tilt) and ``P`` gets the Joseph-form update for that gain, which differs from the
-    optimal one only in the tilt-tilt block: there ``P`` stays as it is.
+    update must not tilt) and ``P`` gets the Joseph-form update for that gain,
+    ``P - K c^T - c K^T + K S K^T`` with ``c = P e_i``; it differs from the optimal
+    ``P - c c^T / S`` only in the tilt-tilt block, which then stays as it is.
     """
-    c = P[i * 6:i * 6 + 6]  # column i (P is symmetric)
-    s = c[i] + r
+    o = i * 6
+    c0, c1, c2, c3, c4, c5 = P[o], P[o + 1], P[o + 2], P[o + 3], P[o + 4], P[o + 5]
+    s = P[o + i] + r
     if s <= 0.0:
         return
-    y = innov - dx[i]
     inv = 1.0 / s
-    k = [cj * inv for cj in c]
-    if tilt_locked:
-        k[0] = 0.0
-        k[1] = 0.0
-    for j in range(6):
-        dx[j] += k[j] * y
-    for j in range(6):
-        cj = c[j] * inv
-        row = j * 6
-        for kk in range(2 if (tilt_locked and j < 2) else 0, 6):
-            P[row + kk] -= cj * c[kk]
+    y = (innov - dx[i]) * inv
+    if not tilt_locked:
+        dx[0] += c0 * y
+        dx[1] += c1 * y
+    dx[2] += c2 * y
+    dx[3] += c3 * y
+    dx[4] += c4 * y
+    dx[5] += c5 * y
+    out: list[float] = []
+    ext = out.extend
+    for j, cj in enumerate((c0, c1, c2, c3, c4, c5)):
+        kj = cj * inv
+        b = j * 6
+        if tilt_locked and j < 2:
+            ext((P[b], P[b + 1], P[b + 2] - kj * c2, P[b + 3] - kj * c3, P[b + 4] - kj * c4,
+                 P[b + 5] - kj * c5))
+        else:
+            ext((P[b] - kj * c0, P[b + 1] - kj * c1, P[b + 2] - kj * c2, P[b + 3] - kj * c3,
+                 P[b + 4] - kj * c4, P[b + 5] - kj * c5))
+    P[:] = out
 
 
 def step(params: FilterParams, st: FilterState,
@@ -282,7 +292,6 @@ def step(params: FilterParams, st: FilterState,
 
     qw, qx, qy, qz = st.q
     bx, by, bz = st.bias
-    P = list(st.P)
     gyro_finite = math.isfinite(gx) and math.isfinite(gy) and math.isfinite(gz)
     if not gyro_finite:
         gx = gy = gz = 0.0
@@ -310,30 +319,53 @@ def step(params: FilterParams, st: FilterState,
     r20, r21, r22 = 2 * (xz - wyq), 2 * (yz + wxq), 1 - 2 * (xx + yy)
     # --- covariance prediction, F = [[I, G], [0, I]] with G = -R dt -----------------------------
     # A' = A + G C^T + C G^T (+ G B G^T, O(dt^2), dropped), C' = C + G B, B' = B + Qb.
-    g = (-r00 * dt, -r01 * dt, -r02 * dt, -r10 * dt, -r11 * dt, -r12 * dt,
-         -r20 * dt, -r21 * dt, -r22 * dt)
-    C = (P[3], P[4], P[5], P[9], P[10], P[11], P[15], P[16], P[17])
-    B = (P[21], P[22], P[23], P[27], P[28], P[29], P[33], P[34], P[35])
-    GCt = [g[i3] * C[k3] + g[i3 + 1] * C[k3 + 1] + g[i3 + 2] * C[k3 + 2]
-           for i3 in (0, 3, 6) for k3 in (0, 3, 6)]
-    GB = [g[i3] * B[k] + g[i3 + 1] * B[3 + k] + g[i3 + 2] * B[6 + k]
-          for i3 in (0, 3, 6) for k in (0, 1, 2)]
     qa = (p.gyro_noise ** 2 + (p.gyro_scale_error * wn) ** 2) * dt
     if not gyro_finite:
-        qa += (0.5 * dt) ** 2 / dt  # a lost gyro sample: up to 0.5 rad/s unknown rotation
+        qa += 0.25 * dt  # a lost gyro sample: up to 0.5 rad/s of unknown rotation
     qb = p.bias_walk ** 2 * dt
-    for i in range(3):
-        for k in range(3):
-            P[i * 6 + k] += GCt[i * 3 + k] + GCt[k * 3 + i]
-            v = P[i * 6 + 3 + k] + GB[i * 3 + k]
-            P[i * 6 + 3 + k] = v
-            P[(3 + k) * 6 + i] = v
-    P[0] += qa
-    P[7] += qa
-    P[14] += qa
-    P[21] += qb
-    P[28] += qb
-    P[35] += qb
+    (a00, a01, a02, c00, c01, c02,
+     _, a11, a12, c10, c11, c12,
+     _, _, a22, c20, c21, c22,
+     _, _, _, b00, b01, b02,
+     _, _, _, _, b11, b12,
+     _, _, _, _, _, b22) = st.P
+    # G = -R dt; GCt = G C^T, GB = G B (B symmetric)
+    g00, g01, g02 = -r00 * dt, -r01 * dt, -r02 * dt
+    g10, g11, g12 = -r10 * dt, -r11 * dt, -r12 * dt
+    g20, g21, g22 = -r20 * dt, -r21 * dt, -r22 * dt
+    h00 = g00 * c00 + g01 * c01 + g02 * c02
+    h01 = g00 * c10 + g01 * c11 + g02 * c12
+    h02 = g00 * c20 + g01 * c21 + g02 * c22
+    h10 = g10 * c00 + g11 * c01 + g12 * c02
+    h11 = g10 * c10 + g11 * c11 + g12 * c12
+    h12 = g10 * c20 + g11 * c21 + g12 * c22
+    h20 = g20 * c00 + g21 * c01 + g22 * c02
+    h21 = g20 * c10 + g21 * c11 + g22 * c12
+    h22 = g20 * c20 + g21 * c21 + g22 * c22
+    a00 += 2.0 * h00 + qa
+    a11 += 2.0 * h11 + qa
+    a22 += 2.0 * h22 + qa
+    a01 += h01 + h10
+    a02 += h02 + h20
+    a12 += h12 + h21
+    c00 += g00 * b00 + g01 * b01 + g02 * b02
+    c01 += g00 * b01 + g01 * b11 + g02 * b12
+    c02 += g00 * b02 + g01 * b12 + g02 * b22
+    c10 += g10 * b00 + g11 * b01 + g12 * b02
+    c11 += g10 * b01 + g11 * b11 + g12 * b12
+    c12 += g10 * b02 + g11 * b12 + g12 * b22
+    c20 += g20 * b00 + g21 * b01 + g22 * b02
+    c21 += g20 * b01 + g21 * b11 + g22 * b12
+    c22 += g20 * b02 + g21 * b12 + g22 * b22
+    b00 += qb
+    b11 += qb
+    b22 += qb
+    P = [a00, a01, a02, c00, c01, c02,
+         a01, a11, a12, c10, c11, c12,
+         a02, a12, a22, c20, c21, c22,
+         c00, c10, c20, b00, b01, b02,
+         c01, c11, c21, b01, b11, b12,
+         c02, c12, c22, b02, b12, b22]
 
     dx = [0.0] * 6
     # --- rest detection (low-passed gyro and acc) ---------------------------------------------
