@@ -1,0 +1,320 @@
+"""Clock synchronisation: map a node's u32 microsecond clock to the host's ``monotonic_ns``.
+
+Pure code (no clocks read, no I/O). The driver records one :class:`SyncExchange` per SYNC_REQ /
+SYNC_RESP round trip and feeds it to a :class:`ClockSync`, which keeps a sliding window of
+exchanges and fits ``host_ns = host_ref_ns + slope * (node_us - node_ref_us)`` to the exchange
+exchanges. The default fit uses the exchanges with the shortest delays: it keeps the line inside
+the causality bounds of every exchange (request received after it was sent, response sent before
+it arrived) with the largest equal margin, so only the fastest exchanges in each direction decide
+it; slow round trips cannot pull it (the minimum-delay / convex-hull method of clock
+synchronisation). What no two-way method can see is a constant asymmetry of the link's minimum
+delays: it biases the offset by half the difference. The result is a frozen :class:`ClockFit`.
+
+Public API (used by the serial driver, the recorder and offline refits):
+
+- :class:`SyncExchange` the raw four timestamps of one exchange (log these; ``to_dict`` /
+  ``from_dict`` give a JSON-ready form).
+- :class:`ClockFitParams` the fit's parameters; :class:`ClockFit` one fit result.
+- :class:`ClockSync` the state: ``add(exchange) -> ClockFit | None``, ``fit``, ``reset(boot)``,
+  ``to_host_ns(t_u32)``.
+- :func:`fit_exchanges` one fit from a list of exchanges; :func:`refit` replays a log.
+- :func:`unwrap_u32` u32 wrap-around (every 2**32 us = 71.6 min).
+
+Node reboots: every exchange carries the node's ``boot`` (the INFO ``boot_count``); a new value
+starts a new window. A jump of the node clock against the current fit by more than
+``reboot_jump_us`` (a reboot the driver has not seen yet) also starts a new window.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+from collections.abc import Iterable
+from dataclasses import asdict, dataclass
+from typing import Any
+
+import numpy as np
+
+U32 = 1 << 32
+_HALF = 1 << 31
+
+
+def unwrap_u32(t_u32: int, near_us: int) -> int:
+    """The integer congruent to ``t_u32`` modulo 2**32 closest to ``near_us`` (unwrapped us).
+
+    Valid while the true value is within 2**31 us (35.8 min) of ``near_us``.
+    """
+    return near_us + ((t_u32 - near_us + _HALF) % U32) - _HALF
+
+
+@dataclass(frozen=True, slots=True)
+class SyncExchange:
+    """One time-sync round trip, as measured (raw, for logs and offline refits).
+
+    ``host_t1_ns`` host monotonic time the request was written, ``node_t2_us`` / ``node_t3_us``
+    the node's raw u32 receive / send times, ``host_t4_ns`` host time the response was read;
+    ``boot`` the node's boot count.
+    """
+
+    boot: int
+    host_t1_ns: int
+    node_t2_us: int
+    node_t3_us: int
+    host_t4_ns: int
+
+    @property
+    def node_turnaround_us(self) -> int:
+        return (self.node_t3_us - self.node_t2_us) % U32
+
+    @property
+    def rtt_ns(self) -> int:
+        """Round trip minus the node's turnaround, ns (the link's two-way delay)."""
+        return (self.host_t4_ns - self.host_t1_ns) - self.node_turnaround_us * 1000
+
+    def to_dict(self) -> dict[str, int]:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> SyncExchange:
+        return cls(int(d["boot"]), int(d["host_t1_ns"]), int(d["node_t2_us"]),
+                   int(d["node_t3_us"]), int(d["host_t4_ns"]))
+
+
+@dataclass(frozen=True, slots=True)
+class ClockFitParams:
+    """Fit parameters.
+
+    window_s: exchanges older than this (host time) leave the window.
+    max_exchanges: hard cap on the window length.
+    best_fraction: the fraction of the window with the lowest round trip that the midpoint
+        method fits (and that the residual is computed on).
+    min_used: fit at least this many exchanges (when the window has them).
+    min_span_s: below this node-time span of the used exchanges only the offset is fitted and
+        the slope is kept from the previous fit (or nominal), since a skew from a short span is
+        mostly noise.
+    max_rtt_ms: exchanges with a longer two-way delay are ignored (a stalled link).
+    reboot_jump_us: a node clock jump against the fit larger than this starts a new window.
+    method: ``"envelope"`` (minimum-delay bounds, default) or ``"midpoint"`` (see
+        :func:`fit_exchanges`).
+    max_skew_ppm: the slope search range of the envelope method.
+    """
+
+    window_s: float = 40.0
+    max_exchanges: int = 256
+    best_fraction: float = 0.25
+    min_used: int = 4
+    min_span_s: float = 2.0
+    max_rtt_ms: float = 100.0
+    reboot_jump_us: int = 2_000_000
+    method: str = "envelope"
+    max_skew_ppm: float = 1000.0
+
+    def __post_init__(self) -> None:
+        if self.method not in ("envelope", "midpoint"):
+            raise ValueError(f"method must be 'envelope' or 'midpoint', got {self.method!r}")
+        if not 0 < self.best_fraction <= 1:
+            raise ValueError(f"best_fraction must be in (0, 1], got {self.best_fraction}")
+        if self.window_s <= 0 or self.max_exchanges < 1 or self.min_used < 1:
+            raise ValueError("window_s, max_exchanges and min_used must be positive")
+
+
+@dataclass(frozen=True, slots=True)
+class ClockFit:
+    """host_ns = host_ref_ns + slope_ns_per_us * (node_us - node_ref_us), node_us unwrapped.
+
+    ``skew_ppm`` is how fast the node clock runs against the host's (+50 = node gains 50 us per
+    second). ``offset_ns`` = host time minus node time (x1000) at the reference point.
+    ``residual_rms_ns`` is the RMS distance of the used exchange midpoints from the line;
+    ``rtt_min_ns`` / ``rtt_max_used_ns`` the round-trip range of the used exchanges;
+    ``t_fit_ns`` the host receive time of the newest exchange in the window.
+    """
+
+    boot: int
+    node_ref_us: int
+    host_ref_ns: int
+    slope_ns_per_us: float
+    residual_rms_ns: float
+    n_used: int
+    n_window: int
+    rtt_min_ns: int
+    rtt_max_used_ns: int
+    t_fit_ns: int
+    skew_fitted: bool
+
+    @property
+    def skew_ppm(self) -> float:
+        return (1000.0 / self.slope_ns_per_us - 1.0) * 1e6
+
+    @property
+    def offset_ns(self) -> int:
+        return self.host_ref_ns - self.node_ref_us * 1000
+
+    def to_host_ns(self, node_us: int) -> int:
+        """Host monotonic ns of an unwrapped node time (us)."""
+        return self.host_ref_ns + round(self.slope_ns_per_us * (node_us - self.node_ref_us))
+
+    def map_u32(self, t_u32: int) -> int:
+        """Host monotonic ns of a raw u32 node time within 35 min of the fit's reference."""
+        return self.to_host_ns(unwrap_u32(t_u32, self.node_ref_us))
+
+    def to_dict(self) -> dict[str, Any]:
+        d = asdict(self)
+        d["skew_ppm"] = self.skew_ppm
+        d["offset_ns"] = self.offset_ns
+        return d
+
+
+@dataclass(frozen=True, slots=True)
+class _Point:
+    ex: SyncExchange
+    t2_us: int  # unwrapped
+    t3_us: int  # unwrapped
+
+
+def _envelope_offset(x2: np.ndarray, x3: np.ndarray, t1: np.ndarray, t4: np.ndarray,
+                     slope: float) -> tuple[float, float]:
+    """For a fixed slope, the intercept y0 that maximises the smaller one-way delay margin.
+
+    Causality: the request reached the node after it left the host, so
+    ``y0 + slope * x2_i - t1_i >= beta`` and the response left before it arrived, so
+    ``t4_i - (y0 + slope * x3_i) >= beta``; with equal minimum delays in both directions the
+    best y0 is midway between the two bounds. Returns (y0, beta).
+    """
+    lo = float(np.max(t1 - slope * x2))
+    hi = float(np.min(t4 - slope * x3))
+    return (lo + hi) / 2.0, (hi - lo) / 2.0
+
+
+def fit_exchanges(points: Iterable[tuple[int, int, int, int]], params: ClockFitParams,
+                  boot: int, prior_slope: float = 1000.0, t_fit_ns: int = 0) -> ClockFit | None:
+    """Fit one line to exchanges given as (t1_ns, t2_us, t3_us, t4_ns), node times unwrapped.
+
+    ``params.method == "envelope"`` (default): the convex-hull / minimum-delay estimate: the line
+    that leaves the largest equal margin to the causality bounds of every exchange (the binding
+    exchanges are the ones with the shortest delay in one direction; long or stalled round
+    trips, and a host that reads the response late, cannot pull it). The slope is found by
+    maximising the (concave) margin over +-``max_skew_ppm``. ``"midpoint"``: least squares through
+    the midpoints of the ``best_fraction`` of exchanges with the lowest round trip (the NTP-style
+    baseline, kept for comparison). Either way, with a node span under ``min_span_s`` only the
+    offset is fitted, keeping ``prior_slope`` (ns per node us).
+
+    The residual reported is the RMS of the lowest-round-trip midpoints around the line.
+    Returns None when no exchange is usable.
+    """
+    pts = [p for p in points if (p[3] - p[0]) - (p[2] - p[1]) * 1000 <= params.max_rtt_ms * 1e6]
+    if not pts:
+        return None
+    arr = np.array(pts, dtype=np.int64)
+    rtt = (arr[:, 3] - arr[:, 0]) - (arr[:, 2] - arr[:, 1]) * 1000
+    n_window = len(pts)
+    k = min(n_window, max(params.min_used, math.ceil(params.best_fraction * n_window)))
+    best = np.argsort(rtt, kind="stable")[:k]
+    # Work relative to integer references so float64 keeps sub-ns resolution.
+    x_ref = int(round(float(np.mean((arr[best, 1] + arr[best, 2]) / 2))))
+    y_base = int(arr[best[0], 0])
+    x2 = (arr[:, 1] - x_ref).astype(np.float64)
+    x3 = (arr[:, 2] - x_ref).astype(np.float64)
+    t1 = (arr[:, 0] - y_base).astype(np.float64)
+    t4 = (arr[:, 3] - y_base).astype(np.float64)
+    xm = (x2 + x3) / 2
+    ym = (t1 + t4) / 2
+    span_us = float(xm.max() - xm.min())
+    fit_slope = n_window >= 2 and span_us >= params.min_span_s * 1e6
+    slope = prior_slope
+    if params.method == "midpoint":
+        xb, yb = xm[best], ym[best]
+        if fit_slope and len(best) >= 2:
+            dx = xb - xb.mean()
+            slope = float(np.dot(dx, yb - yb.mean()) / np.dot(dx, dx))
+        else:
+            fit_slope = False
+        y0 = float(np.mean(yb - slope * xb))
+    else:
+        if fit_slope:
+            # ternary search of the concave margin beta(slope)
+            lo = 1000.0 / (1 + params.max_skew_ppm * 1e-6)
+            hi = 1000.0 / (1 - params.max_skew_ppm * 1e-6)
+            for _ in range(80):
+                m1 = lo + (hi - lo) / 3
+                m2 = hi - (hi - lo) / 3
+                if _envelope_offset(x2, x3, t1, t4, m1)[1] < _envelope_offset(x2, x3, t1, t4, m2)[1]:
+                    lo = m1
+                else:
+                    hi = m2
+            slope = (lo + hi) / 2
+        y0 = _envelope_offset(x2, x3, t1, t4, slope)[0]
+    res = ym[best] - (y0 + slope * xm[best])
+    rms = float(np.sqrt(np.mean(res * res)))
+    return ClockFit(boot=boot, node_ref_us=x_ref, host_ref_ns=y_base + round(y0),
+                    slope_ns_per_us=slope, residual_rms_ns=rms, n_used=int(len(best)),
+                    n_window=n_window, rtt_min_ns=int(rtt[best[0]]),
+                    rtt_max_used_ns=int(rtt[best[-1]]), t_fit_ns=t_fit_ns,
+                    skew_fitted=bool(fit_slope))
+
+
+class ClockSync:
+    """Sliding-window clock fit for one node (mutable state; pure: no clocks read)."""
+
+    def __init__(self, params: ClockFitParams | None = None) -> None:
+        self.params = params or ClockFitParams()
+        self.fit: ClockFit | None = None
+        self.boot: int | None = None
+        self.resets = 0
+        self._window: deque[_Point] = deque(maxlen=self.params.max_exchanges)
+        self._last_node_us: int | None = None
+
+    @property
+    def exchanges(self) -> list[SyncExchange]:
+        """The exchanges in the current window, oldest first."""
+        return [p.ex for p in self._window]
+
+    def reset(self, boot: int) -> None:
+        """Forget the window (the node rebooted); the next exchanges start a new fit."""
+        self.boot = boot
+        self.fit = None
+        self._window.clear()
+        self._last_node_us = None
+        self.resets += 1
+
+    def add(self, ex: SyncExchange) -> ClockFit | None:
+        """Add one exchange and refit; returns the new fit (None while none is possible)."""
+        if self.boot is None:
+            self.boot = ex.boot
+        elif ex.boot != self.boot:
+            self.reset(ex.boot)
+        near = self._last_node_us if self._last_node_us is not None else ex.node_t2_us
+        t2 = unwrap_u32(ex.node_t2_us, near)
+        t3 = unwrap_u32(ex.node_t3_us, t2)
+        host_mid = (ex.host_t1_ns + ex.host_t4_ns) / 2
+        if self.fit is not None:
+            predicted = self.fit.to_host_ns(round((t2 + t3) / 2))
+            if abs(predicted - host_mid) > self.params.reboot_jump_us * 1000:
+                self.reset(ex.boot)  # the node clock jumped: an unseen reboot
+                t2 = ex.node_t2_us
+                t3 = unwrap_u32(ex.node_t3_us, t2)
+        self._last_node_us = t3
+        self._window.append(_Point(ex, t2, t3))
+        oldest = ex.host_t4_ns - self.params.window_s * 1e9
+        while self._window and self._window[0].ex.host_t4_ns < oldest:
+            self._window.popleft()
+        prior = 1000.0
+        if self.fit is not None:
+            prior = self.fit.slope_ns_per_us
+        pts = ((p.ex.host_t1_ns, p.t2_us, p.t3_us, p.ex.host_t4_ns) for p in self._window)
+        self.fit = fit_exchanges(pts, self.params, self.boot, prior, ex.host_t4_ns) or self.fit
+        return self.fit
+
+    def to_host_ns(self, t_u32: int) -> int | None:
+        """Host ns of a raw u32 node time with the current fit; None before the first fit."""
+        return None if self.fit is None else self.fit.map_u32(t_u32)
+
+    def unwrap(self, t_u32: int) -> int:
+        """Unwrapped node us of a raw u32 node time, near the newest exchange."""
+        return unwrap_u32(t_u32, self._last_node_us if self._last_node_us is not None else t_u32)
+
+
+def refit(exchanges: Iterable[SyncExchange],
+          params: ClockFitParams | None = None) -> list[ClockFit | None]:
+    """Replay logged exchanges: the fit after each one, exactly as the live driver had it."""
+    cs = ClockSync(params)
+    return [cs.add(ex) for ex in exchanges]

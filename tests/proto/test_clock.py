@@ -1,0 +1,107 @@
+"""Clock-fit accuracy under jitter, skew and wrap-around; reboots; offline refit."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from drivers.sim.node_clock import LinkParams, NodeClock, NodeClockParams, simulate_sync
+from edge.clock import ClockFitParams, ClockSync, SyncExchange, refit, unwrap_u32
+
+U32 = 1 << 32
+
+
+def test_unwrap_u32() -> None:
+    assert unwrap_u32(5, 10) == 5
+    assert unwrap_u32(U32 - 5, 10) == -5
+    assert unwrap_u32(3, U32 - 2) == U32 + 3
+    assert unwrap_u32(U32 - 1, 3 * U32 + 7) == 3 * U32 - 1
+    assert unwrap_u32(7, 5 * U32 + 7) == 5 * U32 + 7
+
+
+def test_exchange_round_trip_and_rtt() -> None:
+    ex = SyncExchange(boot=2, host_t1_ns=1_000_000, node_t2_us=U32 - 10, node_t3_us=20,
+                      host_t4_ns=1_000_000 + 1_030_000)
+    assert ex.node_turnaround_us == 30
+    assert ex.rtt_ns == 1_000_000
+    assert SyncExchange.from_dict(ex.to_dict()) == ex
+
+
+@pytest.mark.parametrize("skew", [-100.0, -37.0, 0.0, 50.0, 100.0])
+def test_fit_accuracy_with_1ms_jitter(skew: float) -> None:
+    r = simulate_sync(60.0, skew_ppm=skew, seed=int(skew) + 500)
+    err_us = r.errors_ns / 1000
+    assert np.sqrt(np.mean(err_us**2)) < 100.0
+    assert np.percentile(np.abs(err_us), 99) < 300.0
+    steady = err_us[r.probe_t_s > 15]
+    assert np.sqrt(np.mean(steady**2)) < 50.0
+    fit = r.fits[-1]
+    assert fit is not None and fit.skew_fitted
+    assert abs(fit.skew_ppm - skew) < 5.0
+    assert fit.residual_rms_ns > 0
+
+
+def test_wraps_around_inside_the_run() -> None:
+    # the node clock starts 20 s before its u32 wrap
+    r = simulate_sync(40.0, skew_ppm=80.0, offset_us=U32 - 20_000_000, seed=3)
+    assert np.max(np.abs(r.errors_ns)) < 1_000_000
+    assert np.sqrt(np.mean((r.errors_ns / 1000) ** 2)) < 100.0
+
+
+def test_exact_without_jitter() -> None:
+    link = LinkParams(base_us=300.0, jitter_us=1e-9, turnaround_us=(50.0, 50.0))
+    r = simulate_sync(30.0, skew_ppm=-60.0, link=link, node_jitter_us=0.0, seed=4)
+    assert np.max(np.abs(r.errors_ns[r.probe_t_s > 3])) < 5_000  # 1 us quantisation, 5 us bound
+
+
+def test_prefers_fast_exchanges_over_slow_ones() -> None:
+    """Heavy one-sided delays on most exchanges (a host that reads late) must not bias the fit."""
+    rng = np.random.default_rng(9)
+    clock = NodeClock(NodeClockParams(12345, 30.0), 0, rng)
+    sync = ClockSync()
+    for i in range(200):
+        t1 = int(i * 0.25e9)
+        late = 0 if i % 10 == 0 else int(rng.uniform(2e6, 8e6))  # 90 % are read 2-8 ms late
+        t2 = clock.node_u32(t1 + 200_000, jitter=False)
+        t3 = clock.node_u32(t1 + 250_000, jitter=False)
+        fit = sync.add(SyncExchange(0, t1, t2, t3, t1 + 450_000 + late))
+    assert fit is not None
+    t = int(49e9)
+    assert abs(fit.map_u32(clock.node_u32(t, jitter=False)) - t) < 20_000
+
+
+def test_reboot_by_boot_count_and_by_clock_jump() -> None:
+    r = simulate_sync(20.0, skew_ppm=20.0, seed=5)
+    sync = ClockSync()
+    for ex in r.exchanges:
+        sync.add(ex)
+    assert sync.resets == 0
+    base = r.exchanges[-1].host_t4_ns + 10**9
+    # a reboot the driver reports: boot count 1, node clock restarted near 0
+    sync.add(SyncExchange(1, base, 1000, 1010, base + 500_000))
+    assert sync.resets == 1 and sync.fit is not None and sync.fit.boot == 1
+    assert abs(sync.fit.map_u32(1005) - (base + 250_000)) < 100_000
+    # an unseen reboot: same boot count, the clock is 5 s behind where the fit expects it
+    base += 6 * 10**9
+    sync.add(SyncExchange(1, base, 50, 60, base + 500_000))
+    assert sync.resets == 2
+    assert abs(sync.fit.map_u32(55) - (base + 250_000)) < 100_000
+
+
+def test_offline_refit_reproduces_the_live_fits() -> None:
+    r = simulate_sync(20.0, skew_ppm=-45.0, seed=6)
+    assert refit(r.exchanges) == r.fits
+
+
+def test_midpoint_method_is_available_and_worse_than_envelope() -> None:
+    env = simulate_sync(40.0, skew_ppm=50.0, seed=7)
+    mid = simulate_sync(40.0, skew_ppm=50.0, seed=7, params=ClockFitParams(method="midpoint"))
+    rms = [float(np.sqrt(np.mean(x.errors_ns[x.probe_t_s > 15] ** 2))) for x in (env, mid)]
+    assert rms[0] < rms[1] < 300_000
+
+
+def test_bad_params_are_rejected() -> None:
+    with pytest.raises(ValueError, match="method"):
+        ClockFitParams(method="magic")
+    with pytest.raises(ValueError, match="best_fraction"):
+        ClockFitParams(best_fraction=0)
