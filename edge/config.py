@@ -43,7 +43,10 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from edge.fusion.gating import GateParams
 from edge.types import SEGMENTS, SubjectMeasurements
+
+_GATE = GateParams()
 
 ENV_PREFIX = "KINEFUSE_"
 ENV_SEPARATOR = "__"
@@ -113,14 +116,19 @@ class RecorderConfig:
 class FusionConfig:
     enabled: bool = _spec(True, "run the fusion live (kinefuse record turns it off)")
     tracker: str = _spec("lsst", "adaptive-appearance tracker", choices=TRACKERS)
-    # The paper (Sec. II-C) gives the three gate conditions but not their values; these defaults
-    # are ours, set from the simulated rig, and live in the config so a site can tune them.
+    # The paper (Sec. II-C) gives the three gate conditions but not their values. The defaults
+    # are the gate's own (edge.fusion.gating.GateParams, chosen on the training scenario), so
+    # there is one source of truth; the pixel conditions are fractions of the subject's projected
+    # shoulder width, because a fixed pixel threshold is only right for one camera distance.
     appearance_threshold: float = _spec(
-        0.5, "max chi-squared histogram change (paper Eq. 2) to keep a template", gt=0.0)
+        _GATE.appearance_threshold,
+        "max chi-squared histogram change (paper Eq. 2) to keep a template", gt=0.0)
     position_threshold: float = _spec(
-        12.0, "max |tracked - IMU-predicted| position change, px", gt=0.0)
+        _GATE.position_threshold,
+        "max |tracked - IMU-predicted position change|, in projected shoulder widths", gt=0.0)
     distance_threshold: float = _spec(
-        8.0, "max mean change of connected-part distances, px", gt=0.0)
+        _GATE.distance_threshold,
+        "max mean change of connected-part distances, in projected shoulder widths", gt=0.0)
 
 
 @dataclass(frozen=True, slots=True)

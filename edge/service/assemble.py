@@ -53,3 +53,28 @@ def write_dropout(rec: RecorderLike, source: str, count: int, t_first_ns: int, t
     """Service-side losses (inbox overflow) as /dropouts records of the source's topic."""
     topic = "/camera/image" if source == "camera" else imu_topic(source)
     rec.write_dropout(topic, count, t_first_ns, t_last_ns, reason, source)  # type: ignore[attr-defined]
+
+
+def make_engine(cfg: Config) -> Any:
+    """The live fusion engine for ``cfg`` (:class:`edge.service.fusion.LiveFusion`)."""
+    from edge.service.fusion import LiveFusion
+
+    return LiveFusion.from_config(cfg)
+
+
+def build_service(cfg: Config, *, fuse: bool, notifier: Any = None) -> Any:
+    """The :class:`edge.service.core.Service` for ``cfg``: real drivers (by URI), the MCAP
+    recorder and, with ``fuse``, the live fusion. Raises ServiceError/RecorderError."""
+    from edge.service.core import Service, ServiceParts, default_open_driver
+    from edge.service.sdnotify import Notifier
+
+    engine = make_engine(cfg) if fuse else None
+    publish = None
+    if engine is not None:
+        from edge.service.fusion import publish_result
+
+        publish = publish_result
+    parts = ServiceParts(recorder=make_recorder(cfg), open_driver=default_open_driver,
+                         engine=engine, publish=publish, dropout=write_dropout,
+                         notifier=notifier if notifier is not None else Notifier())
+    return Service(cfg, parts, fuse=fuse)

@@ -57,6 +57,7 @@ class ServiceError(Exception):
 class RecorderLike(Protocol):
     """What the service needs of :class:`edge.recorder.Recorder`."""
 
+    def start(self) -> Any: ...
     def write_imu(self, sample: ImuSample) -> Any: ...
     def write_frame(self, frame: Frame) -> Any: ...
     def write_event(self, event: DriverEvent) -> Any: ...
@@ -448,7 +449,9 @@ class Service:
 
     # -- lifecycle -------------------------------------------------------------------------------
     def start(self) -> None:
-        """Start readers, bus, fusion and status threads (returns at once)."""
+        """Start the recorder, then readers, bus, fusion and status threads (returns at once).
+        Raises whatever the recorder's start raises (RecorderError: no log directory...)."""
+        self.parts.recorder.start()
         self._started_ns = self._clock()
         self._open_status_socket()
         for name, fn in [("bus", self._bus_loop)] + (
@@ -473,6 +476,7 @@ class Service:
         if now - self._last_health_ns < NS:
             return None
         self._last_health_ns = now
+        self._recorder_diagnostics()
         report = self._evaluate(now)
         if report.ok and self._ready:
             self._notify(lambda n: n.watchdog())
@@ -482,6 +486,32 @@ class Service:
                 log.warning("health: %s", w)
         self._warned = set(report.warnings)
         return report
+
+    def _recorder_diagnostics(self) -> None:
+        poll = getattr(self.parts.recorder, "poll_diagnostics", None)
+        if poll is None:
+            return
+        try:
+            diags = poll()
+        except Exception as exc:  # noqa: BLE001 - diagnostics are best effort
+            log.warning("recorder diagnostics unavailable: %s", exc)
+            return
+        for d in diags:
+            level = {"error": logging.ERROR, "warning": logging.WARNING}.get(d.level, logging.INFO)
+            log.log(level, "recorder [%s] %s", d.code, d.message)
+
+    def _recorder_status(self) -> dict[str, Any]:
+        st = getattr(self.parts.recorder, "status", None)
+        if st is None:
+            return {}
+        try:
+            s = st()
+        except Exception:  # noqa: BLE001 - status is best effort
+            return {}
+        return {"running": s.running, "level": s.level,
+                "segment": str(s.segment) if s.segment else None,
+                "finished_segments": len(s.finished_segments), "queue_depth": s.queue_depth,
+                "dropped": s.dropped, "written": s.written}
 
     def _notify(self, fn: Callable[[Notifier], Any]) -> None:
         try:
@@ -500,15 +530,23 @@ class Service:
         free_mb = float("inf")
         with contextlib.suppress(OSError):
             free_mb = shutil.disk_usage(self.cfg.recorder.dir).free / 1e6
+        rec = self._recorder_status()
         with self._lock:
             self.health.observe_cpu(pct)
             self.health.observe_disk(free_mb)
+            if rec:
+                level = rec["level"]
+                self.health.observe_condition("recorder:level", level == "all",
+                                              f"recorder degraded to {level!r} (disk full)")
+                self.health.observe_condition("recorder:thread", rec["running"],
+                                              "recorder writer thread is not running",
+                                              critical=True)
             report = self.health.evaluate(now)
             self._report = report
-            self._status = self._snapshot(report)
+            self._status = self._snapshot(report, rec)
         return report
 
-    def _snapshot(self, report: HealthReport) -> dict[str, Any]:
+    def _snapshot(self, report: HealthReport, rec: dict[str, Any]) -> dict[str, Any]:
         lat = np.asarray(self.latencies_ns, dtype=np.float64)[-500:] / 1e6
         c = self.counters_unlocked()
         return {
@@ -526,6 +564,7 @@ class Service:
             "sources": [asdict(s) for s in report.sources],
             "readers": [asdict(r.stats()) for r in self.readers.values()],
             "counters": asdict(c),
+            "recorder": rec,
             "latency_ms": ({"p50": float(np.percentile(lat, 50)),
                             "p99": float(np.percentile(lat, 99))} if lat.size else {}),
         }

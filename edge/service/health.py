@@ -120,6 +120,7 @@ class HealthMonitor:
         self._loops: dict[str, int] = dict.fromkeys(loops, start_ns)
         self._cpu_pct = 0.0
         self._free_mb = float("inf")
+        self._conditions: dict[str, Check] = {}
 
     def observe(self, source: str, t_ns: int, n: int = 1) -> None:
         """``n`` samples of ``source`` reached the host at ``t_ns``."""
@@ -141,6 +142,10 @@ class HealthMonitor:
 
     def observe_disk(self, free_mb: float) -> None:
         self._free_mb = float(free_mb)
+
+    def observe_condition(self, name: str, ok: bool, message: str, critical: bool = False) -> None:
+        """Any other check the service makes (the recorder's disk level, its writer thread)."""
+        self._conditions[name] = Check(name, ok, critical, "" if ok else message)
 
     def progress(self, loop: str, t_ns: int) -> None:
         """A service loop did its work at ``t_ns`` (critical liveness)."""
@@ -188,6 +193,7 @@ class HealthMonitor:
             ok = stalled <= lim.stall_s
             checks.append(Check(f"loop:{loop}", ok, True,
                                 "" if ok else f"{loop} loop stuck for {stalled:.1f} s", stalled))
+        checks.extend(self._conditions.values())
         ok_all = all(c.ok for c in checks if c.critical)
         warnings = tuple(c.message for c in checks if not c.ok)
         return HealthReport(now_ns, ok_all, tuple(checks), tuple(sources), self._cpu_pct,

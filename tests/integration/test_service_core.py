@@ -146,7 +146,6 @@ def make_service(tmp_path: Path, fuse: bool, engine: FakeEngine | None = None,
 
 
 def run_for(svc: Service, seconds: float, during: Any = None) -> None:
-    svc.parts.recorder.start()  # type: ignore[attr-defined]
     svc.start()
     t0 = time.monotonic()
     try:
