@@ -333,7 +333,7 @@ def dlt_free_root(xyz_rel: ArrayLike, uv: ArrayLike, frame_ids: ArrayLike,
 def refine_free_root(sol: FreeRootSolution, xyz_rel: ArrayLike, uv: ArrayLike,
                      frame_ids: ArrayLike, floor_sigma_m: float | None = 0.05,
                      pixel_sigma: float = 2.0) -> FreeRootSolution:
-    """Minimise the geometric reprojection error over P and the roots (Levenberg-Marquardt-like).
+    """Minimise the geometric reprojection error over P and the roots (robust, soft-L1 loss).
 
     The algebraic DLT weights points unevenly and is sensitive to pixel noise; this refinement
     (Hartley & Zisserman Sec. 7.2, the "gold standard" after a DLT start) fixes that. With
@@ -379,7 +379,9 @@ def refine_free_root(sol: FreeRootSolution, xyz_rel: ArrayLike, uv: ArrayLike,
     if floor_sigma_m is not None:
         for f in range(1, nf):
             sp[2 * n + f, 12 + 3 * (f - 1) + 2] = 1
-    res = least_squares(fun, z0, jac_sparsity=sp, method="trf", x_scale="jac", max_nfev=200)
+    # soft-L1 loss: a tracker that slipped during calibration pulls with a bounded force
+    res = least_squares(fun, z0, jac_sparsity=sp, method="trf", x_scale="jac", max_nfev=200,
+                        loss="soft_l1", f_scale=1.5)
     p = res.x[:12].reshape(3, 4)
     roots = np.concatenate([np.zeros((1, 3)), res.x[12:].reshape(-1, 3)])
     Xw = X + roots[idx]
@@ -390,6 +392,65 @@ def refine_free_root(sol: FreeRootSolution, xyz_rel: ArrayLike, uv: ArrayLike,
     cam = CameraModel(P=p, rms_px=float(np.sqrt(np.mean(err**2))), n_points=n,
                       method=cam0.method)
     return FreeRootSolution(cam, roots, sol.frames, err)
+
+
+def roots_for_camera(P: ArrayLike, xyz_rel: F64, uv: F64, frame_ids: ArrayLike
+                     ) -> tuple[F64, NDArray[np.int64], F64]:
+    """Given a camera, each frame's root by linear least squares; returns (roots, index, errors).
+
+    ``index`` maps every point to its frame's row in ``roots``; ``errors`` are per-point pixels.
+    """
+    p = np.asarray(P, dtype=np.float64)
+    fid = np.asarray(frame_ids).reshape(-1)
+    frames, inv = np.unique(fid, return_inverse=True)
+    roots = np.zeros((frames.size, 3))
+    for k in range(frames.size):
+        sel = inv == k
+        Xh = _h(xyz_rel[sel])
+        u, v = uv[sel, 0], uv[sel, 1]
+        a = np.concatenate([u[:, None] * p[2, :3] - p[0, :3], v[:, None] * p[2, :3] - p[1, :3]])
+        b = np.concatenate([Xh @ p[0] - u * (Xh @ p[2]), Xh @ p[1] - v * (Xh @ p[2])])
+        roots[k] = np.linalg.lstsq(a, b, rcond=None)[0]
+    cam = CameraModel(P=p)
+    err = cam.reprojection_errors(xyz_rel + roots[inv], uv)
+    return roots, inv, err
+
+
+def robust_free_root(xyz_rel: ArrayLike, uv: ArrayLike, frame_ids: ArrayLike,
+                     min_spread: float = 0.05, inlier_px: float = 8.0, iterations: int = 40,
+                     sample_frames: int = 8, seed: int = 0) -> tuple[FreeRootSolution, NDArray[np.bool_]]:
+    """RANSAC over calibration frames around :func:`dlt_free_root`: returns the solution refitted
+    on the inliers of the best hypothesis and the inlier mask (per point).
+
+    A tracker that slipped during calibration gives a few wrong points; an algebraic least-squares
+    fit spreads their error over every other point, so hypotheses from a few frames at a time are
+    scored by how many points they explain within ``inlier_px`` (each frame's root re-solved for
+    the hypothesis camera). The generator is seeded: the same input gives the same camera.
+    """
+    X, x = _check_inputs(xyz_rel, uv)
+    fid = np.asarray(frame_ids).reshape(-1)
+    frames = np.unique(fid)
+    rng = np.random.default_rng(seed)
+    best_in: NDArray[np.bool_] | None = None
+    best_score = (-1, 0.0)
+    k = min(sample_frames, frames.size)
+    for it in range(iterations if frames.size > k else 1):
+        pick = frames if frames.size <= k else rng.choice(frames, size=k, replace=False)
+        sel = np.isin(fid, pick)
+        try:
+            hyp = dlt_free_root(X[sel], x[sel], fid[sel], min_spread=min_spread)
+        except CameraModelError:
+            continue
+        _, _, err = roots_for_camera(hyp.camera.P, X, x, fid)
+        inl = err < inlier_px
+        score = (int(inl.sum()), -float(np.median(err)))
+        if score > best_score:
+            best_score, best_in = score, inl
+    if best_in is None:
+        # every sample was degenerate: let the full set say why
+        return dlt_free_root(X, x, fid, min_spread=min_spread), np.ones(X.shape[0], bool)
+    sol = dlt_free_root(X[best_in], x[best_in], fid[best_in], min_spread=min_spread)
+    return sol, best_in
 
 
 def pnp(K: ArrayLike, dist: ArrayLike | None, xyz: ArrayLike, uv: ArrayLike) -> CameraModel:
@@ -468,9 +529,8 @@ class DltParams:
     ``min_frames``: frames before a solve is tried; ``max_frames``: give up after this many (the
     caller decides what to do: keep the error and retry with a sliding window);
     ``min_spread``: see :func:`spread_ratio`; ``max_rms_px``: a solve whose reprojection RMS is
-    above this is refused; ``outlier_px``: after a first solve, points whose error exceeds
-    max(outlier_px, 3 x median) are dropped and the solve repeated (a tracker that slipped during
-    calibration must not bend the camera); ``refine``: follow the linear solve by
+    above this is refused; ``outlier_px``: the inlier threshold of the RANSAC over frames (a
+    tracker that slipped during calibration must not bend the camera); ``refine``: follow the linear solve by
     :func:`refine_free_root` with the floor prior ``floor_sigma_m`` (None: no prior).
     """
 
@@ -527,7 +587,10 @@ class DltAccumulator:
         return self.n_frames >= self.params.min_frames and self.spread() >= self.params.min_spread
 
     def solve(self) -> FreeRootSolution:
-        """Solve with outlier rejection; raises CameraModelError if not (yet) well conditioned."""
+        """Solve robustly (RANSAC over frames, then refinement on the inliers).
+
+        Raises CameraModelError if not (yet) well conditioned or if the fit is poor.
+        """
         p = self.params
         if self.n_frames < p.min_frames:
             raise CameraModelError(
@@ -535,32 +598,16 @@ class DltAccumulator:
         X = np.concatenate(self._X)
         x = np.concatenate(self._x)
         f = np.concatenate(self._f)
-        keep = np.ones(X.shape[0], bool)
-        sol = None
-        for _ in range(3):
-            sol = self._solve(X[keep], x[keep], f[keep])
-            err = np.full(X.shape[0], np.inf)
-            fmap = {fr: i for i, fr in enumerate(sol.frames)}
-            have = np.array([fr in fmap for fr in f]) & keep
-            idx = np.array([fmap.get(int(fr), 0) for fr in f])
-            err[have] = sol.camera.reprojection_errors(X[have] + sol.roots[idx[have]], x[have])
-            lim = max(p.outlier_px, 3.0 * float(np.median(err[have])))
-            new_keep = keep & (err <= lim)
-            if new_keep.sum() == keep.sum():
-                break
-            keep = new_keep
-        assert sol is not None
+        if self.K is not None:
+            sol = pnp_free_root(self.K, self.dist, X, x, f, min_spread=p.min_spread)
+        else:
+            sol, inl = robust_free_root(X, x, f, min_spread=p.min_spread,
+                                        inlier_px=p.outlier_px)
+            if p.refine:
+                sol = refine_free_root(sol, X[inl], x[inl], f[inl], floor_sigma_m=p.floor_sigma_m)
         if not sol.camera.rms_px <= p.max_rms_px:
             raise CameraModelError(
                 f"calibration reprojection RMS {sol.camera.rms_px:.1f} px exceeds "
                 f"{p.max_rms_px} px: the 2D joints and the IMU pose disagree (a tracker lost its "
                 "part, or the sensor-to-segment calibration is wrong)")
-        return sol
-
-    def _solve(self, X: F64, x: F64, f: NDArray[np.int64]) -> FreeRootSolution:
-        if self.K is not None:
-            return pnp_free_root(self.K, self.dist, X, x, f, min_spread=self.params.min_spread)
-        sol = dlt_free_root(X, x, f, min_spread=self.params.min_spread)
-        if self.params.refine:
-            sol = refine_free_root(sol, X, x, f, floor_sigma_m=self.params.floor_sigma_m)
         return sol

@@ -1,0 +1,122 @@
+"""Normalised DLT, free-root DLT, PnP and their refusal of degenerate input."""
+
+import numpy as np
+import pytest
+
+from edge.camera_model import (CameraModelError, DltAccumulator, DltParams, decompose, dlt,
+                               dlt_free_root, pnp, spread_ratio)
+from edge.fusion import synthetic as syn
+from edge.skeleton import Skeleton
+
+
+def _cloud(n=40, seed=0):
+    rng = np.random.default_rng(seed)
+    return rng.uniform([-1, -1, 0], [1, 1, 2], (n, 3))
+
+
+def test_dlt_recovers_camera_exactly_and_with_noise():
+    cam = syn.ceiling_camera(0)
+    X = _cloud()
+    x = cam.project(X)
+    est = dlt(X, x)
+    assert est.rms_px < 1e-6
+    X2 = _cloud(seed=5)
+    np.testing.assert_allclose(est.project(X2), cam.project(X2), atol=1e-5)
+    k, r, c = decompose(est.P)
+    np.testing.assert_allclose(k, cam.K, rtol=1e-6, atol=1e-4)
+    np.testing.assert_allclose(r, cam.R, atol=1e-7)
+    noisy = dlt(X, x + np.random.default_rng(1).normal(0, 1.0, x.shape))
+    assert 0.5 < noisy.rms_px < 1.5
+    assert np.all(noisy.depth(X2) > 0)
+
+
+def test_dlt_refuses_coplanar_and_too_few_points():
+    cam = syn.ceiling_camera(1)
+    X = _cloud()
+    X[:, 2] = 1.0
+    with pytest.raises(CameraModelError, match="coplanar"):
+        dlt(X, cam.project(X))
+    with pytest.raises(CameraModelError, match="at least 6"):
+        dlt(X[:5], cam.project(X[:5]))
+    with pytest.raises(CameraModelError, match="NaN"):
+        Y = _cloud()
+        Y[0, 0] = np.nan
+        dlt(Y, cam.project(_cloud()))
+
+
+def test_one_frame_of_joints_is_refused_many_frames_are_solved():
+    m = syn.motion(60, 25.0, seed=4)
+    cam = syn.ceiling_camera(4)
+    sk = Skeleton(syn.SUBJECT)
+    rel = sk.relative(m.q)[:, 2:]
+    uv = cam.project(sk.forward(m.q, m.root)[:, 2:])
+    with pytest.raises(CameraModelError):
+        dlt_free_root(rel[0], uv[0], np.zeros(6, int))
+    # a subject standing still in the N-pose (walking about): every frame's joints lie in one
+    # plane, and the same plane (turning would tilt it and make it solvable)
+    from edge.skeleton import reference_pose
+
+    flat = np.stack([sk.relative(reference_pose(0.3))[2:] + [0.1 * a, 0.0, 0.0]
+                     for a in range(10)])
+    fid = np.repeat(np.arange(10), 6)
+    with pytest.raises(CameraModelError, match="too alike"):
+        dlt_free_root(flat.reshape(-1, 3), cam.project(flat).reshape(-1, 2), fid)
+    acc = DltAccumulator(DltParams(min_frames=20))
+    for f in range(60):
+        acc.add(f, rel[f], uv[f])
+    assert acc.ready()
+    sol = acc.solve()
+    assert sol.camera.rms_px < 0.5
+    np.testing.assert_allclose(sol.roots, m.root - m.root[0], atol=0.01)
+    J = sk.forward(m.q, m.root)[:, 2:] - m.root[0]
+    err = np.linalg.norm(sol.camera.project(J) - uv, axis=-1)
+    assert err.max() < 1.0
+
+
+def test_accumulator_rejects_a_slipped_tracker_and_reports_too_few_frames():
+    m = syn.motion(60, 25.0, seed=6)
+    cam = syn.ceiling_camera(6)
+    sk = Skeleton(syn.SUBJECT)
+    rel = sk.relative(m.q)[:, 2:]
+    uv = cam.project(sk.forward(m.q, m.root)[:, 2:]) + np.random.default_rng(0).normal(0, 1, (60, 6, 2))
+    uv[30:, 2] += 60.0  # the left hand's tracker slipped onto something else
+    acc = DltAccumulator()
+    with pytest.raises(CameraModelError, match="calibration frames"):
+        acc.solve()
+    for f in range(60):
+        acc.add(f, rel[f], uv[f])
+    sol = acc.solve()
+    assert sol.camera.rms_px < 2.0
+    J = sk.forward(m.q, m.root)[:, 2:] - m.root[0]
+    good = cam.project(J + m.root[0])
+    assert np.median(np.linalg.norm(sol.camera.project(J) - good, axis=-1)) < 3.0
+
+
+def test_pnp_with_known_intrinsics_and_distortion():
+    import cv2
+
+    cam = syn.ceiling_camera(2)
+    X = _cloud()
+    dist = np.array([-0.2, 0.05, 0.0, 0.0, 0.0])
+    rvec, _ = cv2.Rodrigues(cam.R)
+    x, _ = cv2.projectPoints(X, rvec, cam.t, cam.K, dist)
+    est = pnp(cam.K, dist, X, x.reshape(-1, 2))
+    assert est.rms_px < 1e-4
+    np.testing.assert_allclose(est.project(X), x.reshape(-1, 2), atol=1e-4)
+    acc = DltAccumulator(K=cam.K, dist=np.zeros(5))
+    m = syn.motion(40, 25.0, seed=2)
+    sk = Skeleton(syn.SUBJECT)
+    rel = sk.relative(m.q)[:, 2:]
+    uv = cam.project(sk.forward(m.q, m.root)[:, 2:])
+    for f in range(40):
+        acc.add(f, rel[f], uv[f])
+    sol = acc.solve()
+    assert sol.camera.rms_px < 1e-3
+    np.testing.assert_allclose(sol.roots, m.root - m.root[0], atol=1e-4)
+
+
+def test_spread_ratio():
+    X = _cloud()
+    assert spread_ratio(X) > 0.3
+    X[:, 2] = 0.0
+    assert spread_ratio(X) < 1e-12

@@ -1,0 +1,92 @@
+"""The pose UKF: Eq. 5 equivalence, quaternion-aware algebra, drift correction on synthetic data."""
+
+import numpy as np
+
+from edge import quat
+from edge.fusion import synthetic as syn
+from edge.fusion.ukf import PoseUKF, UkfParams, apply_eq5, rotvec_mean, rotvec_residual
+from edge.skeleton import Skeleton
+from edge.types import JOINTS
+
+
+def test_eq5_on_the_error_state_is_the_identity():
+    rng = np.random.default_rng(0)
+    e = rng.normal(0, 0.5, 15)
+    q0 = quat.normalize(rng.normal(size=(5, 4)))
+    q1 = quat.normalize(rng.normal(size=(5, 4)))
+    np.testing.assert_allclose(apply_eq5(e, q0, q1), e, atol=1e-10)
+
+
+def test_rotation_mean_and_residual_are_quaternion_aware():
+    # two rotations of +-170 deg about z average to 180 deg, not to 0 (a plain mean's answer)
+    a = np.array([0.0, 0.0, np.radians(170)])
+    b = np.array([0.0, 0.0, np.radians(-170)])
+    r = rotvec_residual(a[None], b[None])[0]
+    assert np.allclose(np.abs(r), [0, 0, np.radians(20)], atol=1e-9)
+    m = rotvec_mean(np.stack([a, b]), np.array([0.5, 0.5]))
+    assert abs(abs(m[2]) - np.pi) < 1e-6
+    # negative weights (Merwe sigma points) still give the right mean of a symmetric set
+    c = np.array([0.3, -0.2, 0.1])
+    d = np.array([0.05, 0.0, 0.0])
+    pts = np.stack([c, c + d, c - d])
+    m = rotvec_mean(pts, np.array([-2.0, 1.5, 1.5]))
+    assert np.allclose(m, c, atol=1e-3)
+
+
+def _run(n, drift, seed, noise_px=2.0, params=None):
+    m = syn.motion(n, 25.0, seed=seed)
+    cam = syn.ceiling_camera(seed)
+    sk = Skeleton(syn.SUBJECT)
+    rng = np.random.default_rng(seed)
+    qd = quat.from_axis_angle([0, 0, 1], drift[None, :] * m.t_s[:, None])
+    q_imu = quat.mul(qd, m.q)
+    uv = cam.project(sk.tracked(m.q, m.root))
+    f = PoseUKF(syn.SUBJECT, cam, m.root[0], q_imu[0], params=params)
+    err_f, err_i = [], []
+    for k in range(1, n):
+        f.predict(0.04, q_imu[k])
+        obs = {j: (*(uv[k, i] + rng.normal(0, noise_px, 2)), 0.9) for i, j in enumerate(JOINTS)}
+        f.update(obs)
+        err_f.append(np.linalg.norm(f.predicted_pixels() - uv[k], axis=1))
+        err_i.append(np.linalg.norm(cam.project(sk.tracked(q_imu[k], m.root[k])) - uv[k], axis=1))
+    return np.array(err_f), np.array(err_i), f, m, q_imu
+
+
+def test_ukf_removes_heading_drift_and_tracks_the_walking_root():
+    drift = np.radians([3.0, -4.0, 5.0, 4.0, -3.0])  # deg/s of heading drift per segment
+    ef, ei, f, m, q_imu = _run(200, drift, seed=1)
+    # the IMU pose, even at the TRUE root, is off by many pixels after a few seconds
+    assert ei[-50:].mean() > 15.0
+    assert ef[-50:].mean() < 3.0
+    assert np.linalg.norm(f.root - m.root[-1]) < 0.05
+    # the fused bone directions are near the truth, the IMU's are not (a bone's twist about its
+    # own axis moves no joint, so only the direction is observable)
+    def bone_err(q):
+        a = quat.rotate(q[1:], [0.0, 0.0, 1.0])
+        b = quat.rotate(m.q[-1][1:], [0.0, 0.0, 1.0])
+        return np.degrees(np.arccos(np.clip(np.sum(a * b, -1), -1, 1)))
+    assert bone_err(f.orientations()).max() < 5.0
+    assert bone_err(q_imu[-1]).max() > 10.0
+
+
+def test_without_measurements_the_filter_follows_the_imu_and_root_only_mode():
+    ef, _, f, m, q_imu = _run(3, np.zeros(5), seed=2)
+    f.predict(0.04, q_imu[-1])
+    res = f.update({})
+    assert res.used == ()
+    p = UkfParams(correct_orientation=False)
+    g = PoseUKF(syn.SUBJECT, syn.ceiling_camera(2), m.root[0], q_imu[0], params=p)
+    g.predict(0.04, q_imu[1])
+    assert np.allclose(g.orientations(), q_imu[1])
+    assert g.error_rotations().shape == (5, 3)
+
+
+def test_innovation_gate_drops_a_wild_measurement():
+    ef, _, f, m, q_imu = _run(20, np.zeros(5), seed=3)
+    f.predict(0.04, q_imu[-1])
+    pred = f.predicted_pixels()
+    obs = {j: (float(pred[i, 0]), float(pred[i, 1]), 0.9) for i, j in enumerate(JOINTS)}
+    obs["left_hand"] = (pred[2, 0] + 300.0, pred[2, 1], 0.9)
+    r = f.update(obs)
+    assert "left_hand" in r.rejected_innovation and "left_hand" not in r.used
+    assert len(r.used) == 5
