@@ -434,11 +434,12 @@ def from_clip(
     i1 = m.shape[0]
     if duration_s is not None:
         i1 = min(i1, i0 + int(round(duration_s * fps)) + 1)
-    m = m[i0:i1]
-    if m.shape[0] < 8:
+    if i1 - i0 < 8:
         raise MotionError(f"{clip.source}: slice start={start_s}s duration={duration_s}s "
-                          f"leaves {m.shape[0]} frames (clip has {clip.n_frames - first})")
+                          f"leaves {max(i1 - i0, 0)} frames (clip has {m.shape[0]})")
+    # filter the whole clip, then slice, so the slice has no filter start-up transients
     pos, rot = _fk_smoothed(clip, sel, m, fps, lowpass_hz)
+    pos, rot = pos[i0:i1], rot[i0:i1]
     pos = np.einsum("ij,fkj->fki", to_c, pos) * scale
     rot = np.einsum("ij,fkjl->fkil", to_c, rot)
     n = pos.shape[0]
