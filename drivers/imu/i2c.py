@@ -61,6 +61,8 @@ class ChipDriver(Protocol):
     """What :class:`I2cImuDriver` needs from a chip driver."""
 
     chip: str
+    #: On FIFO overflow the chip keeps the oldest data (snapshot) rather than the newest.
+    overflow_keeps_oldest: bool
 
     def probe(self) -> int: ...
 
@@ -345,8 +347,10 @@ class I2cImuDriver(ImuDriver):
             return []
         if wait_ns > 0:
             self._sleep(wait_ns / 1e9)
-        self._next_poll_ns = max(self._next_poll_ns + int(self.cfg.poll_ms * 1e6),
-                                 self._clock_ns())
+        poll_ns = int(self.cfg.poll_ms * 1e6)
+        self._next_poll_ns += poll_ns
+        if self._next_poll_ns <= self._clock_ns():  # fell behind: do not burst to catch up
+            self._next_poll_ns = self._clock_ns() + poll_ns
         t_read = self._clock_ns()
         try:
             batch = self._chip.read_fifo()
@@ -386,17 +390,18 @@ class I2cImuDriver(ImuDriver):
         if batch.overflow:
             self._emit(DriverEvent(self.cfg.node, EventKind.DROPS, t_read,
                                    f"{self.cfg.node}: FIFO overflowed (the host read too late); "
-                                   f"samples were lost and the FIFO was reset",
+                                   f"samples were lost",
                                    {"fifo_overflow": True}))
         if n == 0:
             return []
         t = (t_read - (n - 1 - np.arange(n)) * period_ns).astype(np.int64)
-        if batch.overflow and self._last_t_ns is not None:
+        keeps_oldest = getattr(self._chip, "overflow_keeps_oldest", True)
+        if batch.overflow and keeps_oldest and self._last_t_ns is not None:
             # Snapshot mode kept the oldest records and dropped the newest: these follow on
             # from the last batch, and the gap comes after them.
             t = (self._last_t_ns + (1 + np.arange(n)) * period_ns).astype(np.int64)
         elif self._last_t_ns is not None:
-            if self._after_overflow:
+            if self._after_overflow or batch.overflow:
                 lost = max(int(round((int(t[0]) - self._last_t_ns) / period_ns)) - 1, 0)
                 self._seq += lost
                 self._emit(DriverEvent(self.cfg.node, EventKind.DROPS, t_read,
@@ -405,12 +410,10 @@ class I2cImuDriver(ImuDriver):
             # Stamps must not step back when a late batch was followed by a prompt one.
             if int(t[0]) <= self._last_t_ns:
                 t = np.maximum(t, self._last_t_ns + 1 + np.arange(n))
-        self._after_overflow = batch.overflow
+        self._after_overflow = batch.overflow and keeps_oldest
         acc_si = batch.acc.astype(np.float64) * s.acc_mps2_per_lsb
         gyro_si = batch.gyro.astype(np.float64) * s.gyro_rps_per_lsb
         mag_si = batch.mag.astype(np.float64) * s.mag_ut_per_lsb
-        temps = icm.temp_c(batch.temp_raw) if self.cfg.model == "icm20948" else \
-            batch.temp_raw.astype(np.float64) / 256.0 + 25.0
         out = []
         for i in range(n):
             seq = self._seq + i
@@ -426,7 +429,7 @@ class I2cImuDriver(ImuDriver):
                 acc_mps2=acc_si[i],
                 gyro_rps=gyro_si[i],
                 mag_ut=mag_si[i],
-                temp_c=float(temps[i]),
+                temp_c=float(batch.temp_c[i]),
                 flags=int(batch.flags[i]),
             ))
         self._seq += n

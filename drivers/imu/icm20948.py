@@ -246,7 +246,7 @@ class FifoBatch:
 
     acc: NDArray[np.int16]  # (N, 3)
     gyro: NDArray[np.int16]  # (N, 3)
-    temp_raw: NDArray[np.int16]  # (N,)
+    temp_c: NDArray[np.float64]  # (N,) degC
     mag: NDArray[np.int16]  # (N, 3)
     flags: NDArray[np.uint8]  # (N,) SampleFlags
     overflow: bool
@@ -293,7 +293,7 @@ def parse_fifo(data: bytes, mag: bool) -> FifoBatch:
     else:
         magc = np.zeros((n, 3), dtype=np.int16)
         flags |= np.uint8(SampleFlags.MAG_STALE)
-    return FifoBatch(acc, gyro, temp, magc, flags, False, len(data))
+    return FifoBatch(acc, gyro, temp_c(temp), magc, flags, False, len(data))
 
 
 def temp_c(raw: NDArray[np.int16] | int) -> NDArray[np.float64]:
@@ -309,6 +309,7 @@ class Icm20948:
     """
 
     chip = "ICM-20948"
+    overflow_keeps_oldest = True  # snapshot FIFO mode
 
     def __init__(
         self,
@@ -513,7 +514,7 @@ class Icm20948:
         batch = parse_fifo(data, self.config.mag)
         if overflow and len(batch):
             batch.flags[-1] |= np.uint8(SampleFlags.FIFO_OVERFLOW)
-        return FifoBatch(batch.acc, batch.gyro, batch.temp_raw, batch.mag, batch.flags,
+        return FifoBatch(batch.acc, batch.gyro, batch.temp_c, batch.mag, batch.flags,
                          overflow, len(data))
 
     def read_registers(self) -> FifoBatch:

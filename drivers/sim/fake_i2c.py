@@ -739,3 +739,273 @@ def make_icm_rig(
     ]
     mux = FakeTca9548a({i: {chip_addr: chips[i]} for i in range(n_chips)})
     return FakeSMBus({mux_addr: mux}), mux, chips
+
+
+# --- LSM6DSO + LIS3MDL --------------------------------------------------------------------------
+class FakeLsm6dso:
+    """Register-level LSM6DSO: IF_INC auto-increment, SW_RESET, ODR/FS from CTRL1_XL/CTRL2_G,
+    data registers, the tagged FIFO (BDR from FIFO_CTRL3, bypass/FIFO/continuous modes,
+    DIFF_FIFO and overrun in FIFO_STATUS1/2, the 0x78..0x7E read window rolling back)."""
+
+    def __init__(self, source: MotionSource | None = None,
+                 now_ns: Callable[[], int] | None = None, *, clock_ppm: float = 0.0,
+                 who_am_i: int | None = None) -> None:
+        import time
+
+        from drivers.imu import lsm6dso as st
+
+        self.st = st
+        self.source: MotionSource = source or SyntheticSource()
+        self.now_ns = now_ns or time.monotonic_ns
+        self.clock_ppm = clock_ppm
+        self.who_am_i = st.LSM6DSO_WHO_AM_I if who_am_i is None else who_am_i
+        self.lock = threading.RLock()
+        self.samples = 0
+        self.reset()
+
+    def reset(self) -> None:
+        self.regs = bytearray(128)
+        for r in self.st.LSM6DSO_MAP.registers:
+            self.regs[r.addr] = r.reset
+        self.regs[0x0F] = self.who_am_i
+        self.ptr = 0
+        self.fifo: deque[bytes] = deque()
+        self._word = bytes(7)
+        self._tag_cnt = 0
+        self._ovr_latched = False
+        self._anchor_ns = self.now_ns()
+        self._k = 1
+        self._running_code = 0
+
+    @property
+    def odr_code(self) -> int:
+        return max(self.regs[0x10] >> 4, self.regs[0x11] >> 4)
+
+    def advance(self) -> None:
+        now = self.now_ns()
+        code = self.odr_code
+        if code != self._running_code:
+            self._running_code = code
+            self._anchor_ns, self._k = now, 1
+        if code not in self.st.ODR_CODES:
+            self._anchor_ns, self._k = now, 1
+            return
+        period = 1e9 / self.st.ODR_CODES[code] / (1.0 + self.clock_ppm * 1e-6)
+        due = int((now - self._anchor_ns) // period) - self._k + 1
+        if due <= 0:
+            return
+        cap = 4 * self.st.FIFO_WORDS
+        if due > cap:
+            self._k += due - cap
+            due = cap
+        ts = (self._anchor_ns + (self._k + np.arange(due)) * period).astype(np.int64)
+        v = self.source.at(ts)
+        for j in range(due):
+            self._tick(v, j)
+        self._k += due
+
+    def _tick(self, v: SiSamples, j: int) -> None:
+        st = self.st
+        fs_xl = (self.regs[0x10] >> 2) & 0x03
+        fs_g = (self.regs[0x11] >> 2) & 0x03
+        acc = _i16(v.acc_mps2[j] / st.ACCEL_RANGES.by_code(fs_xl).si_per_lsb)
+        gyro = _i16(v.gyro_rps[j] / st.GYRO_RANGES.by_code(fs_g).si_per_lsb)
+        temp = int(_i16(np.array([(v.temp_c[j] - st.TEMP_ZERO_C) * st.TEMP_LSB_PER_C]))[0])
+        g = b"".join(int(x).to_bytes(2, "little", signed=True) for x in gyro)
+        a = b"".join(int(x).to_bytes(2, "little", signed=True) for x in acc)
+        self.regs[0x20:0x22] = temp.to_bytes(2, "little", signed=True)
+        self.regs[0x22:0x28] = g
+        self.regs[0x28:0x2E] = a
+        self.regs[0x1E] |= 0x07
+        self.samples += 1
+        mode = self.regs[0x0A] & 0x07
+        bdr = self.regs[0x09]
+        if mode in (1, 6):
+            self._tag_cnt = (self._tag_cnt + 1) & 0x03
+            if bdr >> 4:
+                self._push(st.TAG_GYRO, g, mode)
+            if bdr & 0x0F:
+                self._push(st.TAG_ACCEL, a, mode)
+
+    def _push(self, tag: int, data: bytes, mode: int) -> None:
+        t = (tag << 3) | (self._tag_cnt << 1)
+        t |= bin(t).count("1") & 1  # TAG_PARITY (emulated as odd parity of the other bits)
+        if len(self.fifo) >= self.st.FIFO_WORDS:
+            self._ovr_latched = True
+            if mode == 1:
+                return  # FIFO mode: stop when full
+            self.fifo.popleft()  # continuous: the oldest word goes
+        self.fifo.append(bytes([t]) + data)
+
+    def read_reg(self, addr: int) -> int:
+        if addr == 0x3A:
+            return len(self.fifo) & 0xFF
+        if addr == 0x3B:
+            n = len(self.fifo)
+            value = ((n >> 8) & 0x03) | (0x08 if self._ovr_latched else 0) | \
+                (0x60 if self._ovr_latched and n >= self.st.FIFO_WORDS else 0)
+            self._ovr_latched = False  # FIFO_OVR_LATCHED resets on reading FIFO_STATUS2
+            return value
+        if addr == 0x78:
+            self._word = self.fifo.popleft() if self.fifo else bytes(7)
+            return self._word[0]
+        if 0x79 <= addr <= 0x7E:
+            return self._word[addr - 0x78]
+        if addr == 0x1E:
+            value = self.regs[addr]
+            self.regs[addr] = 0
+            return value
+        return self.regs[addr]
+
+    def write_reg(self, addr: int, value: int) -> None:
+        reg = self.st.LSM6DSO_MAP.at(0, addr)
+        if reg is not None and reg.access == "r":
+            return
+        if addr == 0x12 and value & 0x01:
+            self.reset()
+            return
+        if addr == 0x0A and (value & 0x07) == 0:
+            self.fifo.clear()  # bypass mode empties the FIFO
+        self.regs[addr] = value
+
+    def _next(self, addr: int) -> int:
+        if not self.regs[0x12] & 0x04:  # IF_INC off: the address stays
+            return addr
+        if addr == 0x7E:
+            return 0x78  # the FIFO output window rolls back
+        return (addr + 1) & 0x7F
+
+    def i2c_write(self, data: bytes) -> None:
+        with self.lock:
+            self.advance()
+            if not data:
+                return
+            self.ptr = data[0] & 0x7F
+            for value in data[1:]:
+                self.write_reg(self.ptr, value)
+                self.ptr = self._next(self.ptr)
+
+    def i2c_read(self, n: int) -> bytes:
+        with self.lock:
+            self.advance()
+            out = bytearray()
+            for _ in range(n):
+                out.append(self.read_reg(self.ptr))
+                self.ptr = self._next(self.ptr)
+            return bytes(out)
+
+    def aux_targets(self) -> dict[int, I2cTarget]:
+        return {}
+
+
+class FakeLis3mdl:
+    """Register-level LIS3MDL: WHO_AM_I, continuous/single/power-down, DO rate, FS, STATUS_REG
+    ZYXDA/ZYXOR, little-endian output, auto-increment only with sub-address bit 7 set."""
+
+    def __init__(self, source: MotionSource | None = None,
+                 now_ns: Callable[[], int] | None = None, *,
+                 axes: tuple[int, int, int] = (0, 1, 2)) -> None:
+        import time
+
+        from drivers.imu import lsm6dso as st
+
+        self.st = st
+        self.source: MotionSource = source or SyntheticSource()
+        self.now_ns = now_ns or time.monotonic_ns
+        self.axes = axes
+        self.lock = threading.RLock()
+        self.reset()
+
+    def reset(self) -> None:
+        self.regs = bytearray(0x40)
+        for r in self.st.LIS3MDL_MAP.registers:
+            self.regs[r.addr] = r.reset
+        self.ptr = 0
+        self.inc = False
+        self._anchor_ns = self.now_ns()
+        self._k = 1
+        self.measurements = 0
+
+    def _measure(self, t_ns: int) -> None:
+        fs = (self.regs[0x21] >> 5) & 0x03
+        m = self.source.at(np.array([t_ns], dtype=np.int64)).mag_ut[0]
+        m = m[list(self.axes)] / self.st.MAG_RANGES.by_code(fs).si_per_lsb
+        counts = _i16(m)
+        if self.regs[0x27] & 0x08:
+            self.regs[0x27] |= 0x80  # ZYXOR: the last result was overwritten unread
+        self.regs[0x27] |= 0x0F
+        self.regs[0x28:0x2E] = b"".join(int(c).to_bytes(2, "little", signed=True)
+                                        for c in counts)
+        self.measurements += 1
+
+    def advance(self) -> None:
+        now = self.now_ns()
+        if self.regs[0x22] & 0x03 != 0:  # not continuous
+            self._anchor_ns, self._k = now, 1
+            return
+        rate = self.st.LIS3MDL_DO_HZ[(self.regs[0x20] >> 2) & 0x07]
+        period = 1e9 / rate
+        due = int((now - self._anchor_ns) // period) - self._k + 1
+        if due > 0:
+            self._k += due
+            self._measure(int(self._anchor_ns + (self._k - 1) * period))
+
+    def write_reg(self, addr: int, value: int) -> None:
+        if addr == 0x21 and value & 0x04:
+            self.reset()
+            return
+        if addr == 0x22 and (value & 0x03) == 0x01:
+            self.regs[addr] = value
+            self._measure(self.now_ns())
+            self.regs[addr] = (value & ~0x03) | 0x03  # single -> idle after the conversion
+            return
+        reg = self.st.LIS3MDL_MAP.at(0, addr)
+        if reg is not None and reg.access == "r":
+            return
+        self.regs[addr] = value
+        if addr == 0x22:
+            self._anchor_ns, self._k = self.now_ns(), 1
+
+    def read_reg(self, addr: int) -> int:
+        value = self.regs[addr & 0x3F]
+        if addr == 0x2D:  # reading the last output byte ends the set: ZYXDA clears
+            self.regs[0x27] = 0
+        return value
+
+    def i2c_write(self, data: bytes) -> None:
+        with self.lock:
+            self.advance()
+            if not data:
+                return
+            self.inc = bool(data[0] & 0x80)
+            self.ptr = data[0] & 0x3F
+            for value in data[1:]:
+                self.write_reg(self.ptr, value)
+                if self.inc:
+                    self.ptr = (self.ptr + 1) & 0x3F
+
+    def i2c_read(self, n: int) -> bytes:
+        with self.lock:
+            self.advance()
+            out = bytearray()
+            for _ in range(n):
+                out.append(self.read_reg(self.ptr))
+                if self.inc:
+                    self.ptr = (self.ptr + 1) & 0x3F
+            return bytes(out)
+
+    def aux_targets(self) -> dict[int, I2cTarget]:
+        return {}
+
+
+def make_st_rig(
+    n_nodes: int = 5, *, now_ns: Callable[[], int] | None = None,
+    sources: Sequence[MotionSource] | None = None, mux_addr: int = 0x70,
+) -> tuple[FakeSMBus, FakeTca9548a, list[tuple[FakeLsm6dso, FakeLis3mdl]]]:
+    """``n_nodes`` LSM6DSO (0x6A) + LIS3MDL (0x1C) pairs on TCA9548A channels 0..n-1."""
+    nodes = []
+    for i in range(n_nodes):
+        src = sources[i] if sources else SyntheticSource(seed=i)
+        nodes.append((FakeLsm6dso(src, now_ns), FakeLis3mdl(src, now_ns)))
+    mux = FakeTca9548a({i: {0x6A: a, 0x1C: m} for i, (a, m) in enumerate(nodes)})
+    return FakeSMBus({mux_addr: mux}), mux, nodes
