@@ -51,6 +51,9 @@ class ParticleParams:
     IVT's "condenssig".
     max_basis: eigenvectors kept (16 in IVT). batch_size: samples per subspace update (5).
     forget: forgetting factor f of the incremental PCA (1 = never forget).
+    wide_fraction, wide_factor: that share of the particles takes translation steps
+    ``wide_factor`` times larger, so a sudden jump (a hand-held camera, a fast hand) is still
+    covered while the rest keep the search fine (our addition; IVT uses one Gaussian).
     prior_fraction: share of particles re-centred on a :class:`Prior` when one is given.
     mask_floor: weight factor of a particle whose box has no foreground (1 = ignore the mask).
     confidence_mse: the per-pixel mean squared residual at which confidence is 1/e.
@@ -68,6 +71,8 @@ class ParticleParams:
     max_basis: int = 16
     batch_size: int = 5
     forget: float = 0.95
+    wide_fraction: float = 0.0
+    wide_factor: float = 4.0
     prior_fraction: float = 0.5
     mask_floor: float = 0.2
     confidence_mse: float = 0.01
@@ -82,6 +87,8 @@ class ParticleParams:
             "batch_size": self.batch_size >= 1,
             "forget": 0 < self.forget <= 1,
             "prior_fraction": 0 <= self.prior_fraction <= 1,
+            "wide_fraction": 0 <= self.wide_fraction <= 1,
+            "wide_factor": self.wide_factor >= 1,
             "mask_floor": 0 < self.mask_floor <= 1,
             "confidence_mse": self.confidence_mse > 0,
         }
@@ -272,6 +279,9 @@ class AffineParticleTracker(ABC):
         idx = self._rng.choice(n, size=n, p=self._weights)
         states = self._states[idx].copy()
         noise = self._rng.standard_normal((n, 6)) * p.sigmas
+        kw = int(round(n * p.wide_fraction))
+        if kw:
+            noise[n - kw:, 0:2] *= p.wide_factor
         states[:, 0:2] += noise[:, 0:2]
         states[:, 2] *= np.exp(noise[:, 2])
         states[:, 3] += noise[:, 3]
