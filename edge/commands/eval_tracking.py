@@ -1,0 +1,244 @@
+"""``kinefuse eval tracking``: our IVT, LSST and OpenCV MIL on real video, beside published peers.
+
+Every tracker runs on every sequence folder under ``--data`` (formats: edge/vision/sequences.py),
+initialised from the first ground-truth box, with ONE parameter set for all sequences. Scores:
+mean centre error (px) over the frames with ground truth and the success rate at IoU 0.5; the
+published peers found in each folder (``peer_results/``) are scored with the same code. Particle
+trackers run ``--seeds`` times (seeds 0..N-1) and report the mean over seeds (the spread is in
+the JSON); fps is the median over runs of tracker time only (decoding excluded), one thread.
+
+JSON: ``{"sequences": {SEQ: {TRACKER: {"center_error_px", "success_iou50", "fps", ...}}},
+"trackers": {...parameters...}, "checks": {...}}``; peers have ``"fps": null`` unless their file
+states one (OTB files do).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import sys
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from edge.vision import MilTracker, Tracker, ivt, lsst, single_thread
+from edge.vision.sequences import (
+    Score,
+    Sequence,
+    SequenceError,
+    find_sequences,
+    load_sequence,
+    score,
+)
+
+ROOT = Path(__file__).resolve().parents[2]
+DEFAULT_DATA = ROOT.parent / "shared" / "data" / "tracking"
+
+#: name -> factory(seed). ``ivt600`` is IVT with the original paper's 600 particles.
+TRACKERS: dict[str, Callable[[int], Tracker]] = {
+    "ivt": lambda seed: ivt(n_particles=300, seed=seed),
+    "ivt600": lambda seed: ivt(n_particles=600, seed=seed),
+    "lsst": lambda seed: lsst(n_particles=300, seed=seed),
+    "mil": lambda seed: MilTracker(seed=seed),
+}
+
+#: Published IVT centre error on Occlusion1 (the LSST authors' group's run, README of the data).
+PUBLISHED_IVT_OCCLUSION1_PX = 9.2
+OCCLUSION_SEQUENCES = ("Occlusion1", "Couple", "Crossing", "Occlusion2", "Caviar1", "Caviar2")
+
+
+def run_tracker(tracker: Tracker, seq: Sequence, frames: list[np.ndarray]
+                ) -> tuple[dict[int, tuple[float, float, float, float]], float]:
+    """Run one tracker over the sequence from its first ground-truth frame; (boxes, fps)."""
+    f0 = seq.first_frame
+    tracker.init(frames[f0 - 1], seq.first_box)
+    boxes = {f0: seq.first_box}
+    t0 = time.perf_counter()
+    for f in range(f0 + 1, len(frames) + 1):
+        boxes[f] = tracker.update(frames[f - 1]).box
+    dt = time.perf_counter() - t0
+    return boxes, (len(frames) - f0) / dt if dt > 0 else float("nan")
+
+
+def evaluate_sequence(seq: Sequence, names: list[str], seeds: int,
+                      log: Callable[[str], None],
+                      trackers: dict[str, Callable[[int], Tracker]] | None = None
+                      ) -> dict[str, dict[str, object]]:
+    trackers = trackers if trackers is not None else TRACKERS
+    frames = []
+    for p in seq.images:
+        img = cv2.imread(str(p), cv2.IMREAD_COLOR)
+        if img is None:
+            raise SequenceError(f"{p}: cannot be decoded")
+        frames.append(img)
+    out: dict[str, dict[str, object]] = {}
+    for name in names:
+        scores: list[Score] = []
+        fps: list[float] = []
+        for seed in range(seeds):
+            boxes, rate = run_tracker(trackers[name](seed), seq, frames)
+            scores.append(score(boxes, seq.gt))
+            fps.append(rate)
+        errs = [s.center_error_px for s in scores]
+        out[name] = {
+            "center_error_px": float(np.mean(errs)),
+            "success_iou50": float(np.mean([s.success_iou50 for s in scores])),
+            "fps": float(statistics.median(fps)),
+            "center_error_px_per_seed": errs,
+            "frames_scored": scores[0].frames,
+        }
+        log(f"  {seq.name:<16} {name:<8} {np.mean(errs):7.1f} px  "
+            f"(seeds {', '.join(f'{e:.1f}' for e in errs)})  {statistics.median(fps):6.0f} fps")
+    for peer in seq.peers:
+        try:
+            s = score(peer.boxes, seq.gt)
+        except SequenceError as exc:
+            log(f"  {seq.name}: peer {peer.name} skipped: {exc}")
+            continue
+        out[peer.name] = {"center_error_px": s.center_error_px,
+                          "success_iou50": s.success_iou50, "fps": peer.fps,
+                          "frames_scored": s.frames, "published": True}
+    return out
+
+
+def _with_overrides(sets: list[str]) -> dict[str, Callable[[int], Tracker]]:
+    """TRACKERS with ``name.param=value`` overrides applied (ValueError names a bad one)."""
+    over: dict[str, dict[str, object]] = {}
+    for item in sets:
+        key, sep, val = item.partition("=")
+        name, dot, param = key.partition(".")
+        if not sep or not dot or name not in ("ivt", "ivt600", "lsst"):
+            raise ValueError(f"{item!r} is not TRACKER.PARAM=VALUE with TRACKER ivt/ivt600/lsst")
+        over.setdefault(name, {})[param] = float(val) if "." in val or "e" in val else int(val)
+    out = dict(TRACKERS)
+    for name, kw in over.items():
+        lam = kw.pop("lam", None)
+        n = int(kw.pop("n_particles", 600 if name == "ivt600" else 300))  # type: ignore[call-overload]
+        try:
+            probe = (lsst(n, 0, lam=float(lam), **kw) if name == "lsst" and lam is not None  # type: ignore[arg-type]
+                     else lsst(n, 0, **kw) if name == "lsst" else ivt(n, 0, **kw))
+        except TypeError as exc:
+            raise ValueError(str(exc)) from exc
+        del probe
+        if name == "lsst":
+            out[name] = (lambda n=n, kw=kw, lam=lam: lambda seed: lsst(  # type: ignore[misc]
+                n, seed, **({"lam": float(lam)} if lam is not None else {}), **kw))()  # type: ignore[arg-type]
+        else:
+            out[name] = (lambda n=n, kw=kw: lambda seed: ivt(n, seed, **kw))()  # type: ignore[misc]
+    return out
+
+
+def _describe(tracker: Tracker) -> dict[str, object]:
+    from dataclasses import asdict, is_dataclass
+
+    d: dict[str, object] = {"class": type(tracker).__name__}
+    for attr in ("params", "lsst"):
+        v = getattr(tracker, attr, None)
+        if v is not None and is_dataclass(v):
+            d[attr] = asdict(v)  # type: ignore[arg-type]
+    return d
+
+
+def checks(results: dict[str, dict[str, dict[str, object]]]) -> dict[str, object]:
+    """The issue's accuracy targets, where the sequences are present."""
+    out: dict[str, object] = {}
+    occ = results.get("Occlusion1", {})
+    if "ivt" in occ:
+        e = float(occ["ivt"]["center_error_px"])  # type: ignore[arg-type]
+        out["ivt_occlusion1_px"] = e
+        out["ivt_occlusion1_within_25pct_of_9.2"] = \
+            abs(e - PUBLISHED_IVT_OCCLUSION1_PX) <= 0.25 * PUBLISHED_IVT_OCCLUSION1_PX
+    if "ivt600" in occ:
+        e = float(occ["ivt600"]["center_error_px"])  # type: ignore[arg-type]
+        out["ivt600_occlusion1_within_25pct_of_9.2"] = \
+            abs(e - PUBLISHED_IVT_OCCLUSION1_PX) <= 0.25 * PUBLISHED_IVT_OCCLUSION1_PX
+    beats = {}
+    for seq, res in results.items():
+        if seq in OCCLUSION_SEQUENCES and all(k in res for k in ("lsst", "ivt", "mil")):
+            e = {k: float(res[k]["center_error_px"]) for k in ("lsst", "ivt", "mil")}  # type: ignore[arg-type]
+            beats[seq] = e["lsst"] < e["ivt"] and e["lsst"] < e["mil"]
+    if beats:
+        out["lsst_beats_ivt_and_mil"] = beats
+    return out
+
+
+def table(results: dict[str, dict[str, dict[str, object]]], ours: list[str]) -> str:
+    lines = []
+    for seq, res in results.items():
+        lines.append(f"{seq}")
+        lines.append(f"  {'tracker':<10} {'centre err px':>13} {'success@0.5':>12} {'fps':>7}")
+        for name, r in sorted(res.items(), key=lambda kv: (kv[0] not in ours,
+                                                           float(kv[1]["center_error_px"]))):  # type: ignore[arg-type]
+            fps = r.get("fps")
+            tag = "" if name in ours else "  (published)"
+            lines.append(f"  {name:<10} {float(r['center_error_px']):13.1f} "  # type: ignore[arg-type]
+                         f"{float(r['success_iou50']):12.2f} "  # type: ignore[arg-type]
+                         f"{'-' if fps is None else f'{float(fps):.0f}':>7}{tag}")  # type: ignore[arg-type]
+    return "\n".join(lines)
+
+
+def main(words: list[str], argv: list[str]) -> int:
+    p = argparse.ArgumentParser(prog="kinefuse eval tracking", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--data", type=Path, default=DEFAULT_DATA,
+                   help="folder of sequence folders (default: ../shared/data/tracking)")
+    p.add_argument("--json", type=Path, default=None, help="write the results here")
+    p.add_argument("--trackers", default=",".join(TRACKERS),
+                   help=f"comma-separated subset of {', '.join(TRACKERS)}")
+    p.add_argument("--seeds", type=int, default=3, help="runs per tracker (seeds 0..N-1)")
+    p.add_argument("--sequences", default=None, help="comma-separated subset of folder names")
+    p.add_argument("--set", action="append", default=[], metavar="TRACKER.PARAM=VALUE",
+                   help="override one parameter of ivt/ivt600/lsst for every sequence (a "
+                        "parameter study; e.g. --set lsst.forget=0.99 --set lsst.lam=0.05)")
+    args = p.parse_args(argv)
+    try:
+        trackers = _with_overrides(args.set)
+    except ValueError as exc:
+        print(f"--set: {exc}", file=sys.stderr)
+        return 2
+    names = [n.strip() for n in args.trackers.split(",") if n.strip()]
+    unknown = [n for n in names if n not in trackers]
+    if unknown:
+        print(f"unknown tracker(s) {', '.join(unknown)}; known: {', '.join(TRACKERS)}",
+              file=sys.stderr)
+        return 2
+    if args.seeds < 1:
+        print("--seeds must be >= 1", file=sys.stderr)
+        return 2
+    if not args.data.is_dir():
+        print(f"no such folder: {args.data}", file=sys.stderr)
+        return 2
+    folders = find_sequences(args.data)
+    if args.sequences:
+        want = {s.strip() for s in args.sequences.split(",")}
+        folders = [f for f in folders if f.name in want]
+    if not folders:
+        print(f"{args.data}: no sequence folders (img/ + groundtruth.txt or "
+              f"groundtruth_rect.txt)", file=sys.stderr)
+        return 2
+    single_thread()
+    results: dict[str, dict[str, dict[str, object]]] = {}
+    for folder in folders:
+        try:
+            seq = load_sequence(folder)
+        except SequenceError as exc:
+            print(f"skipping {folder.name}: {exc}", file=sys.stderr)
+            continue
+        print(f"{seq.name}: {len(seq.images)} frames, ground truth on {len(seq.gt)}, "
+              f"{len(seq.peers)} published peers", file=sys.stderr, flush=True)
+        results[seq.name] = evaluate_sequence(
+            seq, names, args.seeds, lambda s: print(s, file=sys.stderr, flush=True), trackers)
+    print(table(results, names))
+    chk = checks(results)
+    for k, v in chk.items():
+        print(f"{k}: {v}")
+    if args.json:
+        params = {n: _describe(trackers[n](0)) for n in names}
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        args.json.write_text(json.dumps({"sequences": results, "trackers": params,
+                                         "seeds": args.seeds, "checks": chk}, indent=2))
+    return 0
