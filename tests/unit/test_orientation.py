@@ -1,0 +1,223 @@
+"""Orientation filter: known answers (static, pure rotation), conventions, bias, magnetic recovery,
+calibration, joint constraints, and a BROAD slice as a regression test."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from edge import quat
+from edge.orientation import FilterParams, OrientationError, OrientationFilter
+from edge.orientation.body import BodyOrientation, Joint, constrain_pair
+from edge.orientation.calibration import fit_mag_calibration, mounting_from_pose
+from edge.orientation.metrics import broad_rmse, error_angles
+
+G = 9.81
+#: Berlin-like field in ENU, uT: north (+y) and down (-z), dip ~ 67 deg.
+M_WORLD = np.array([0.0, 19.0, -45.0])
+
+
+def _static(q_true: np.ndarray, n: int, rate: float = 200.0, bias=(0.0, 0.0, 0.0), seed: int = 1):
+    rng = np.random.default_rng(seed)
+    acc = quat.rotate_inv(q_true, np.array([0.0, 0.0, G])) + rng.normal(0, 0.02, (n, 3))
+    mag = quat.rotate_inv(q_true, M_WORLD) + rng.normal(0, 0.2, (n, 3))
+    gyr = np.asarray(bias) + rng.normal(0, 0.002, (n, 3))
+    return gyr, acc, mag, rate
+
+
+def _deg(q_est: np.ndarray, q_true: np.ndarray) -> float:
+    return float(np.degrees(quat.angle_between(q_est, q_true)))
+
+
+def test_level_and_facing_north_is_a_quarter_turn_about_up_scalar_first() -> None:
+    # Sensor x pointing north: in ENU that is +90 deg about z, [cos 45, 0, 0, sin 45] scalar first.
+    q_true = quat.from_axis_angle([0, 0, 1], math.pi / 2)
+    gyr, acc, mag, rate = _static(q_true, 400)
+    q = OrientationFilter().run(gyr, acc, mag, rate)[-1]
+    assert q[0] > 0.6 and q[3] > 0.6  # scalar first, positive yaw
+    assert _deg(q, q_true) < 0.5
+    assert abs(math.degrees(float(quat.yaw(q))) - 90.0) < 0.5
+
+
+def test_identity_when_level_with_x_east() -> None:
+    gyr, acc, mag, rate = _static(quat.IDENTITY, 200)
+    q = OrientationFilter().run(gyr, acc, mag, rate)[-1]
+    assert _deg(q, quat.IDENTITY) < 0.5
+    # v_world = q v_local q*: the sensor's z axis is world up
+    assert np.allclose(quat.rotate(q, [0, 0, 1]), [0, 0, 1], atol=0.01)
+
+
+@pytest.mark.parametrize("rv", [[0.4, -0.3, 2.0], [2.5, 0.2, -0.4], [-0.1, 1.4, 0.3]])
+def test_static_tilted_known_orientation(rv) -> None:
+    q_true = quat.from_rotvec(rv)
+    gyr, acc, mag, rate = _static(q_true, 600)
+    q = OrientationFilter().run(gyr, acc, mag, rate)[-1]
+    assert _deg(q, q_true) < 0.5
+
+
+def test_pure_rotation_follows_the_analytic_attitude() -> None:
+    rate, n = 200.0, 800
+    w = np.array([0.3, -0.5, 1.2])  # rad/s, body frame, constant
+    q0 = quat.from_rotvec([0.2, 0.1, 0.5])
+    t = np.arange(n) / rate
+    q_true = quat.mul(q0, quat.from_rotvec(w[None, :] * (t[:, None] + 1.0 / rate)))
+    q_true = np.concatenate([q0[None], q_true[:-1]])
+    acc = quat.rotate_inv(q_true, np.array([0.0, 0.0, G]))
+    mag = quat.rotate_inv(q_true, M_WORLD)
+    gyr = np.tile(w, (n, 1))
+    q = OrientationFilter().run(gyr, acc, mag, rate)
+    err = np.degrees(quat.angle_between(q, q_true))
+    assert err.max() < 0.5
+
+
+def test_gyro_bias_is_estimated_at_rest() -> None:
+    bias = np.array([0.01, -0.02, 0.015])
+    gyr, acc, mag, rate = _static(quat.from_rotvec([0.3, 0.0, 1.0]), 3000, bias=bias)
+    f = OrientationFilter()
+    f.run(gyr, acc, mag, rate)
+    assert np.allclose(f.bias, bias, atol=1e-3)
+    assert f.state.at_rest
+
+
+def test_heading_survives_and_recovers_from_a_magnetic_disturbance() -> None:
+    q_true = quat.from_axis_angle([0, 0, 1], 0.7)
+    rate = 100.0
+    gyr, acc, mag, _ = _static(q_true, 6000, rate=rate)
+    bad = slice(1500, 3000)  # 15 s next to a magnet: field doubled and turned
+    mag[bad] = mag[bad] * 1.8 + np.array([30.0, -20.0, 10.0])
+    q = OrientationFilter().run(gyr, acc, mag, rate)
+    head_err = np.degrees(np.abs(np.angle(np.exp(1j * (quat.yaw(q) - 0.7)))))
+    assert head_err[bad].max() < 2.0  # rejected: the gyro carries the heading
+    assert head_err[-500:].max() < 0.5  # and it is still right afterwards
+
+
+def test_heading_comes_back_after_a_long_disturbance_while_turning() -> None:
+    # 20 s of garbage field while the sensor turns 90 deg about up with a biased z gyro:
+    # afterwards the heading error must shrink back once the clean field returns.
+    rate, n = 100.0, 7000
+    t = np.arange(n) / rate
+    yaw = np.where(t < 20, 0.0, np.where(t < 30, (t - 20) / 10 * math.pi / 2, math.pi / 2))
+    q_true = quat.from_axis_angle(np.array([0.0, 0.0, 1.0]), yaw)
+    rate_z = np.gradient(yaw, 1 / rate)
+    gyr = np.stack([np.zeros(n), np.zeros(n), rate_z + 0.01], 1)  # 0.6 dps uncalibrated bias
+    acc = quat.rotate_inv(q_true, np.array([0.0, 0.0, G]))
+    mag = quat.rotate_inv(q_true, M_WORLD)
+    mag[1000:3000] = np.array([80.0, -30.0, 20.0])
+    q = OrientationFilter().run(gyr, acc, mag, rate)
+    err = np.degrees(np.abs(np.angle(np.exp(1j * (quat.yaw(q) - yaw)))))
+    assert err[-100:].max() < 1.0
+
+
+def test_magnetometer_never_tilts() -> None:
+    # No accelerometer information after initialisation; a field whose heading disagrees by 30 deg
+    # pulls the heading but must leave the inclination alone.
+    n, rate = 2000, 100.0
+    gyr, acc, _, _ = _static(quat.IDENTITY, n, rate=rate)
+    acc[1:] = np.nan
+    mag = np.tile(quat.rotate_inv(quat.from_axis_angle([0, 0, 1], -0.5), M_WORLD), (n, 1))
+    mag[0] = M_WORLD
+    q = OrientationFilter().run(gyr, acc, mag, rate)
+    up = quat.rotate(q[-1], [0, 0, 1])
+    assert math.degrees(math.acos(min(1.0, up[2]))) < 0.2
+    assert abs(float(quat.yaw(q[-1])) + 0.5) < 0.05  # the field says the sensor faces -0.5 rad
+
+
+def test_bad_inputs_raise() -> None:
+    f = OrientationFilter()
+    with pytest.raises(OrientationError):
+        f.update([0, 0, 0], [0, 0, 9.81], None, 0.0)
+    with pytest.raises(OrientationError):
+        f.run(np.zeros((5, 3)), np.zeros((4, 3)), None, 100.0)
+    with pytest.raises(OrientationError):
+        FilterParams(acc_noise=-1.0)
+
+
+def test_update_and_run_agree_and_6d_works() -> None:
+    gyr, acc, mag, rate = _static(quat.from_rotvec([0.1, 0.2, 0.3]), 100)
+    a = OrientationFilter().run(gyr, acc, None, rate)
+    f = OrientationFilter()
+    for i in range(100):
+        b = f.update(gyr[i], acc[i], None, 1 / rate)
+    assert np.allclose(a[-1], b)
+
+
+def test_broad_metric_splits_heading_and_inclination() -> None:
+    gt = np.tile(quat.from_rotvec([0.2, -0.1, 0.4]), (3, 1))
+    est = quat.mul(quat.from_axis_angle([0, 0, 1], math.radians(10)), gt)
+    tot, head, inc = error_angles(est, gt)
+    assert np.allclose(np.degrees(tot), 10) and np.allclose(np.degrees(head), 10)
+    assert np.allclose(inc, 0, atol=1e-7)
+    est = quat.mul(quat.from_axis_angle([1, 0, 0], math.radians(5)), gt)
+    r = broad_rmse(est, gt, np.ones(3, bool))
+    assert abs(r.inclination - 5) < 1e-6 and r.heading < 1e-6
+
+
+def test_mag_calibration_recovers_hard_and_soft_iron() -> None:
+    rng = np.random.default_rng(3)
+    dirs = rng.normal(size=(500, 3))
+    dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
+    true = 48.0 * dirs
+    soft = np.array([[1.1, 0.05, 0.0], [0.05, 0.9, 0.02], [0.0, 0.02, 1.0]])
+    off = np.array([12.0, -7.0, 3.0])
+    raw = true @ np.linalg.inv(soft).T + off + rng.normal(0, 0.1, (500, 3))
+    cal = fit_mag_calibration(raw)
+    assert np.allclose(cal.offset, off, atol=0.2)
+    norms = np.linalg.norm(cal.apply(raw), axis=1)
+    assert norms.std() / norms.mean() < 0.005
+
+
+def test_n_pose_mounting_gives_identity_segments_facing_east() -> None:
+    q_s = quat.from_rotvec([0.3, -1.2, 0.4])
+    q_m = mounting_from_pose(q_s, 0.0)
+    assert _deg(quat.mul(q_s, q_m), quat.IDENTITY) < 1e-6
+
+
+def test_elbow_constraint_removes_the_third_dof_and_keeps_flexion() -> None:
+    j = Joint("ua", "fa")
+    q_ua = quat.from_axis_angle([0, 0, 1], 0.3)
+    flex = quat.from_axis_angle([0, 1, 0], -1.0)  # elbow flexion
+    wrong = quat.from_axis_angle([1, 0, 0], math.radians(8))  # a varus/valgus error
+    q_fa = quat.mul(q_ua, quat.mul(flex, wrong))
+    p2, c2 = constrain_pair(q_ua, q_fa, j, 1.0, 1.0, 1.0)
+    d = quat.rotate(p2, [0, 1, 0]) @ quat.rotate(c2, [0, 0, 1])
+    assert abs(d) < 1e-9
+    rel = quat.mul(quat.conj(p2), c2)
+    assert abs(math.degrees(2 * math.atan2(rel[2], rel[0])) + 57.3) < 1.0
+
+
+def test_body_orientation_returns_five_segments_in_order() -> None:
+    body = BodyOrientation()
+    gyr, acc, mag, rate = _static(quat.IDENTITY, 5)
+    out = None
+    for i in range(5):
+        out = body.update({s: (gyr[i], acc[i], mag[i]) for s in body.segments}, 1 / rate)
+    assert out is not None and out.shape == (5, 4)
+    body.calibrate_n_pose(facing_rad=0.0)
+    assert _deg(body.segment_quat("left_forearm"), quat.IDENTITY) < 1e-6
+
+
+def test_broad_slice_regression(shared) -> None:
+    from edge.orientation.metrics import load_broad
+
+    t = load_broad(shared.path("broad", "07_undisturbed_fast_rotation_B.hdf5"))
+    n = int(45 * t.rate_hz)  # 26 s rest, then 19 s of fast rotation
+    q = OrientationFilter().run(t.gyr[:n], t.acc[:n], t.mag[:n], t.rate_hz)
+    r = broad_rmse(q, t.opt_quat[:n], t.movement[:n])
+    # measured 1.76 deg total (1.17 heading, 1.32 inclination) when this test was written
+    assert r.total < 2.2
+    assert r.inclination < 1.7
+
+
+def test_peer_conventions_are_enu(shared) -> None:
+    pytest.importorskip("ahrs")
+    pytest.importorskip("vqf")
+    pytest.importorskip("imufusion")
+    from edge.orientation.peers import PEERS
+
+    q_true = quat.from_axis_angle([0, 0, 1], 1.0)
+    gyr, acc, mag, rate = _static(q_true, 3000, rate=100.0)
+    for name, fn in PEERS.items():
+        q = fn(gyr, acc, mag, rate)[-1]
+        assert _deg(q, q_true) < 3.0, name
