@@ -29,33 +29,13 @@ from typing import Any
 
 import numpy as np
 
-from edge.types import SEGMENTS, Frame, ImuSample
+from edge.recorder.synthetic import cctv_frames, imu_sample
+from edge.types import SEGMENTS, Frame
 
 IMU_HZ = 225.0
 FPS = 25.0
 W, H = 720, 576
 TARGET_CPU_S_PER_MIN = 2.0
-
-
-def synthetic_frames(n: int, seed: int = 1) -> list[np.ndarray]:
-    """CCTV-like 720x576 BGR frames: a lit room gradient, a moving figure, sensor noise."""
-    import cv2
-
-    rng = np.random.default_rng(seed)
-    yy, xx = np.mgrid[0:H, 0:W]
-    base = (90 + 60 * (xx / W) + 40 * (yy / H)).astype(np.float32)
-    out = []
-    for i in range(n):
-        img = np.dstack([base * 0.9, base, base * 1.05])
-        img += rng.normal(0, 4.0, img.shape).astype(np.float32)
-        img = np.clip(img, 0, 255).astype(np.uint8)
-        cx = 200 + 40 * i
-        cv2.rectangle(img, (cx, 150), (cx + 120, 450), (60, 70, 160), -1)
-        cv2.circle(img, (cx + 60, 120), 35, (120, 150, 200), -1)
-        cv2.putText(img, f"CAM1 {i:04d}", (20, 40), cv2.FONT_HERSHEY_SIMPLEX, 1.0,
-                    (255, 255, 255), 2)
-        out.append(img)
-    return out
 
 
 def encode_jpegs(frames: list[np.ndarray], quality: int = 90) -> tuple[list[bytes], float]:
@@ -76,15 +56,6 @@ def encode_jpegs(frames: list[np.ndarray], quality: int = 90) -> tuple[list[byte
     return out, statistics.median(times[len(frames):]) * 1e3
 
 
-def _sample(node: str, seq: int, t: int, rng_vals: np.ndarray) -> ImuSample:
-    a = rng_vals[seq % len(rng_vals)]
-    return ImuSample(node=node, seq=seq, t_device_us=(seq * 4444) & 0xFFFFFFFF, t_sample_ns=t,
-                     t_recv_ns=t, acc_raw=(int(a[0] * 100), int(a[1] * 100), 2048),
-                     gyro_raw=(3, -2, 1), mag_raw=(120, -40, 300),
-                     acc_mps2=np.array((a[0], a[1], 9.81)), gyro_rps=np.array((0.01, -0.02, 0.0)),
-                     mag_ut=np.array((18.0, -6.0, 45.0)), temp_c=31.5, flags=0)
-
-
 def run_session(directory: Path, seconds: float, jpegs: list[bytes]) -> dict[str, Any]:
     from edge.recorder import Recorder, RecorderConfig, SessionMetadata
 
@@ -98,7 +69,6 @@ def run_session(directory: Path, seconds: float, jpegs: list[bytes]) -> dict[str
     enq: list[list[int]] = []
     t_start = time.monotonic_ns()
     end_ns = t_start + int(seconds * 1e9)
-    rng_vals = np.random.default_rng(2).normal(0, 0.3, (512, 2))
     img = np.zeros((H, W, 3), np.uint8)  # placeholder pixels; JPEG bytes are what is written
 
     def imu_reader(node: str) -> None:
@@ -112,7 +82,7 @@ def run_session(directory: Path, seconds: float, jpegs: list[bytes]) -> dict[str
                 break
             due = int((now - t_start) / period)
             while seq <= due:
-                s = _sample(node, seq, t_start + int(seq * period), rng_vals)
+                s = imu_sample(node, seq, t_start + int(seq * period))
                 t0 = time.perf_counter_ns()
                 rec.write_imu(s)
                 lat.append(time.perf_counter_ns() - t0)
@@ -185,9 +155,8 @@ def run_floor(directory: Path, seconds: float, jpegs: list[bytes]) -> dict[str, 
 
     n_imu = int(seconds * IMU_HZ)
     n_cam = int(seconds * FPS)
-    rng_vals = np.random.default_rng(2).normal(0, 0.3, (512, 2))
     period = 1e9 / IMU_HZ
-    samples = [[_sample(n, i, int(i * period), rng_vals) for i in range(n_imu)] for n in SEGMENTS]
+    samples = [[imu_sample(n, i, int(i * period) + 10**9) for i in range(n_imu)] for n in SEGMENTS]
     path = directory / "floor.mcap"
     t0 = time.thread_time()
     with open(path, "wb") as f:
@@ -222,7 +191,7 @@ def main(words: list[str], argv: list[str]) -> int:
     args = p.parse_args(argv)
     seconds = args.seconds or (15.0 if args.quick else 60.0)
 
-    frames = synthetic_frames(8)
+    frames = cctv_frames(8)
     jpegs, enc_ms = encode_jpegs(frames)
     with tempfile.TemporaryDirectory(dir=args.dir) as tmp:
         ours_dir = Path(tmp) / "ours"

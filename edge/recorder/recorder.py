@@ -421,7 +421,8 @@ class Recorder:
                 self._drops_pending[(topic, reason)] = [n, t_ns, t_ns, source]
             else:
                 rec[0] += n
-                rec[2] = t_ns
+                rec[1] = min(rec[1], t_ns)
+                rec[2] = max(rec[2], t_ns)
             per = self._drops_total.setdefault(topic, {})
             per[reason] = per.get(reason, 0) + n
 
@@ -442,6 +443,8 @@ class Recorder:
                 kind, payload = q.popleft()
                 n += 1
                 self._handle_safe(kind, payload, now)
+                if not n & 15:
+                    self._maybe_rotate(now)  # a burst must not overshoot the segment size
             now = self._clock()
             if self._diag_pending:
                 self._write_diagnostics(now)
@@ -694,7 +697,7 @@ class Recorder:
             seg.flush(fsync=True)  # schemas and channels on disk at once: salvage needs them
         except OSError:
             seg.abandon()
-            self._salvage_quietly(seg.path)
+            self._salvage_quietly(seg)
             raise
         with self._state_lock:
             self._seg = seg
@@ -790,7 +793,7 @@ class Recorder:
         except OSError as exc:
             seg.abandon()
             self._disk_error(exc, now)
-            self._salvage_quietly(seg.path)
+            self._salvage_quietly(seg)
             return
         try:
             size = self._fs.size(final)
@@ -799,15 +802,28 @@ class Recorder:
         with self._state_lock:
             self._finished.append((final, size))
 
-    def _salvage_quietly(self, path: Path) -> None:
+    def _salvage_quietly(self, seg: SegmentWriter) -> None:
+        """Make an abandoned segment valid and account for the messages its lost chunk held."""
+        now = self._clock()
+        sent = seg.topic_counts()
         try:
-            res = salvage(path)
+            res = salvage(seg.path)
         except (OSError, SalvageError) as exc:
-            self._diag(self._clock(), "error", "salvage_failed",
-                       f"{path.name} left as .active ({exc}); it is salvaged at next start")
+            self._diag(now, "error", "salvage_failed",
+                       f"{seg.path.name} left as .active ({exc}); it is salvaged at next start")
             return
         with self._state_lock:
             self._finished.append((res.path, res.kept_bytes))
+        lost_total = 0
+        for topic, n in sent.items():
+            lost = n - res.topic_counts.get(topic, 0)
+            if lost > 0:
+                lost_total += lost
+                self._written[topic] = self._written.get(topic, 0) - lost
+                self._count_drop(topic, "", now, "disk_full", lost)
+        self._diag(now, "error", "segment_abandoned",
+                   f"{seg.path.name} closed after a write error and salvaged: "
+                   f"{res.messages} messages kept, {lost_total} in its unfinished chunk lost")
 
     def _shutdown(self) -> None:
         now = self._clock()
@@ -837,7 +853,7 @@ class Recorder:
             self._seg = None
         if seg is not None:
             seg.abandon()
-            self._salvage_quietly(seg.path)
+            self._salvage_quietly(seg)
         self._reopen_after_ns = now + 1_000_000_000
         self._set_level(min(3, self._level + 1), now, f"write failed: {exc}")
 

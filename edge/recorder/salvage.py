@@ -100,6 +100,7 @@ class SalvageResult:
     lost_bytes: int
     already_finished: bool
     stop_reason: str
+    topic_counts: dict[str, int]
 
 
 def _parse_chunk_records(data: bytes, rep: ScanReport,
@@ -360,7 +361,9 @@ def salvage(path: str | os.PathLike[str], *, rename: bool = True) -> SalvageResu
         _fsync_dir(target.parent)
     return SalvageResult(path=target, messages=rep.message_count, chunks=len(rep.chunks),
                          kept_bytes=rep.valid_end, lost_bytes=rep.lost_bytes,
-                         already_finished=rep.finished, stop_reason=rep.stop_reason)
+                         already_finished=rep.finished, stop_reason=rep.stop_reason,
+                         topic_counts={c.topic: rep.channel_counts.get(i, 0)
+                                       for i, c in rep.channels.items()})
 
 
 def _fsync_dir(d: Path) -> None:

@@ -80,6 +80,7 @@ class SegmentWriter:
         self._schemas: dict[str, int] = {}
         self._channels: dict[str, int] = {}
         self.messages = 0
+        self.counts: dict[int, int] = {}  # channel id -> messages handed to the writer
         self.closed = False
         self._writer.start(profile=PROFILE, library=LIBRARY)
 
@@ -99,6 +100,7 @@ class SegmentWriter:
                                             schema_id=sid,
                                             metadata={"expected_rate_hz": f"{spec.rate_hz:g}"})
         self._channels[topic] = cid
+        self.counts[cid] = 0
         return cid
 
     def metadata(self, name: str, data: Mapping[str, str]) -> None:
@@ -114,10 +116,15 @@ class SegmentWriter:
         self._writer.add_message(channel_id=channel_id, log_time=log_time, data=data,
                                  publish_time=publish_time, sequence=sequence & 0xFFFFFFFF)
         self.messages += 1
+        self.counts[channel_id] += 1
 
     def write(self, topic: str, msg: Any, log_time: int, publish_time: int,
               sequence: int = 0) -> None:
         self.add(self.channel(topic), log_time, publish_time, msg.SerializeToString(), sequence)
+
+    def topic_counts(self) -> dict[str, int]:
+        """Messages handed to the writer per topic (flushed or not)."""
+        return {t: self.counts[c] for t, c in self._channels.items()}
 
     @property
     def size(self) -> int:
