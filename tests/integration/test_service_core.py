@@ -283,3 +283,51 @@ def test_ready_watchdog_and_status_socket(tmp_path: Path) -> None:
     assert status["state"] == "ready" and status["ok"] is True
     assert {r["name"] for r in status["readers"]} == {"torso", "left_upper_arm", "camera"}
     assert not (tmp_path / "status.sock").exists()  # removed at shutdown
+
+
+def full_rig_config(tmp_path: Path) -> Any:
+    lines = [f'[imu.{s}]\nuri = "imu+sim://fake#{s}"' for s in SEGMENTS]
+    lines.append('[camera]\nuri = "cam+v4l2:///dev/fake"\nfps = 25.0')
+    lines.append(f'[recorder]\ndir = "{tmp_path / "logs"}"\nkeep_free_mb = 0')
+    lines.append(f'[service]\nstatus_socket = "{tmp_path / "status.sock"}"\n'
+                 "reorder_window_ms = 50")
+    p = tmp_path / "full.toml"
+    p.write_text("\n".join(lines))
+    return load_config(p, env={})
+
+
+def test_record_and_fuse_then_replay_is_deterministic(tmp_path: Path,
+                                                      capsys: pytest.CaptureFixture[str]) -> None:
+    from edge.commands import replay as replay_cmd
+    from edge.service.assemble import make_recorder
+    from edge.service.fusion import LiveFusion, publish_result
+
+    FakeImu.plan = {}
+    cfg = full_rig_config(tmp_path)
+    engine = LiveFusion.from_config(cfg)
+    parts = ServiceParts(recorder=make_recorder(cfg), open_driver=open_fake, engine=engine,
+                         publish=publish_result, notifier=Notifier(env={}))
+    svc = Service(cfg, parts)
+    assert svc.fuse
+    run_for(svc, 2.5)
+    c = svc.counters()
+    live = audit_dir(tmp_path / "logs")
+    assert live.valid and c.fused_frames > 10
+    assert live.counts["/fusion/pose"] == c.fused_frames
+    outs = []
+    for k in range(2):
+        out = tmp_path / f"replay{k}.mcap"
+        rc = replay_cmd.main(["replay"], [str(tmp_path / "logs"), "--out", str(out)])
+        assert rc == 0
+        outs.append(out.read_bytes())
+    err = capsys.readouterr().err
+    assert "replay [" in err and "100.0%" in err  # the progress bar
+    assert outs[0] == outs[1]  # same log, same output, byte for byte
+    a = audit_dir(tmp_path, imu_seqs=False)  # the two replay files
+    assert a.valid
+    # offline nothing is skipped: every recorded frame from the end of the mounting second on
+    # (25 frames, the 25th already fused) is fused, less a frame that came before every node's
+    # first sample
+    frames = live.counts["/camera/image"]
+    per_file = a.counts["/fusion/pose"] / 2
+    assert frames - 26 <= per_file <= frames - 24

@@ -1,0 +1,184 @@
+"""The live fusion engine the service (and ``kinefuse replay``) drives: IMU samples in time order,
+camera frames when there is time for them.
+
+Stages, all from the layers below (nothing of the method is re-implemented here):
+
+* per IMU sample: that node's orientation filter
+  (:class:`edge.orientation.kalman.OrientationFilter`, sensor -> ENU);
+* sensor-to-segment mounting (:func:`edge.skeleton.calibrate_mounting`): the subject stands in the
+  N-pose (DESIGN.md reference pose) for the first ``mount_s`` seconds of camera frames; their
+  mean sensor orientations give the mounting, as every IMU suit does at start-up;
+* per camera frame: :class:`edge.pipeline.FusionPipeline` (background, IMU prediction, trackers,
+  gate, UKF). It starts, as in the paper, from first-frame boxes given by a ``bootstrap``
+  callable; on the simulated rig (``cam+sim`` URIs) they come from the rig's ground truth of that
+  frame, which is what the paper does ("for the first frame, the position and size of each
+  tracked body part is given"). Without a bootstrap the engine outputs the IMU-only pose
+  (orientations and joints about a fixed root), and says so once in the log.
+
+Deterministic for a given input order, so live and replay give the same poses on the same data.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, replace
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from edge.config import Config
+from edge.types import JOINTS, MODEL_JOINTS, SEGMENTS, Frame, ImuSample, SubjectMeasurements
+
+F64 = NDArray[np.float64]
+Box = tuple[float, float, float, float]
+#: (frame) -> first-frame boxes per joint, or None when this frame cannot start the tracking.
+Bootstrap = Callable[[Frame], "Mapping[str, Box] | None"]
+
+log = logging.getLogger("kinefuse.fusion")
+_SEG_INDEX = {s: i for i, s in enumerate(SEGMENTS)}
+
+
+@dataclass(frozen=True)
+class ImuOnlyResult:
+    """The engine's output before (or without) the vision start: segment orientations (5, 4)
+    and the model joints (8, 3) about a root at the origin."""
+
+    seq: int
+    t_ns: int
+    orientations: F64
+    joints_3d: F64
+
+
+class LiveFusion:
+    """IMU samples -> segment orientations; frames -> fused pose. Not thread-safe (one fusion
+    thread). ``imu_rate_hz`` is the nominal rate, used for the first ``dt`` and after gaps."""
+
+    def __init__(self, subject: SubjectMeasurements, *, tracker: str = "lsst",
+                 gate: Any = None, imu_rate_hz: float = 225.0, camera_fps: float = 25.0,
+                 mount_s: float = 1.0, bootstrap: Bootstrap | None = None,
+                 pipeline_params: Any = None) -> None:
+        from edge.orientation.kalman import OrientationFilter
+        from edge.pipeline import FusionPipeline, PipelineParams
+        from edge.skeleton import Skeleton
+
+        params = pipeline_params or PipelineParams()
+        params = replace(params, tracker=tracker, **({"gate": gate} if gate is not None else {}))
+        self.subject = subject
+        self.pipeline = FusionPipeline(subject, params)
+        self.skeleton = Skeleton(subject)
+        self._filters = [OrientationFilter() for _ in SEGMENTS]
+        self._last_t: list[int | None] = [None] * len(SEGMENTS)
+        self._q_sensor = np.tile(np.array([1.0, 0.0, 0.0, 0.0]), (len(SEGMENTS), 1))
+        self._nominal_dt = 1.0 / imu_rate_hz
+        self._mount_frames = max(1, int(round(mount_s * camera_fps)))
+        self._mount_buf: list[F64] = []
+        self._mounting: Any = None
+        self._bootstrap = bootstrap
+        self._started = False
+        self._warned_no_bootstrap = False
+        self.frames_seen = 0
+
+    @classmethod
+    def from_config(cls, cfg: Config, bootstrap: Bootstrap | None = None) -> LiveFusion:
+        from edge.fusion.gating import GateParams
+        from edge.topics import IMU_RATE_HZ
+
+        gate = GateParams(appearance_threshold=cfg.fusion.appearance_threshold,
+                          position_threshold=cfg.fusion.position_threshold,
+                          distance_threshold=cfg.fusion.distance_threshold)
+        fps = cfg.camera.fps if cfg.camera is not None else 25.0
+        if bootstrap is None and cfg.camera is not None:
+            bootstrap = sim_bootstrap(cfg.camera.uri, cfg.subject.measurements())
+        return cls(cfg.subject.measurements(), tracker=cfg.fusion.tracker, gate=gate,
+                   imu_rate_hz=IMU_RATE_HZ, camera_fps=fps, bootstrap=bootstrap)
+
+    # -- FusionEngine --------------------------------------------------------------------------
+    def on_imu(self, s: ImuSample) -> None:
+        i = _SEG_INDEX.get(s.node)
+        if i is None:
+            return
+        last = self._last_t[i]
+        dt = self._nominal_dt if last is None else (s.t_sample_ns - last) * 1e-9
+        if not 0.0 < dt < 0.5:
+            # a duplicate, a step back or a long gap (unplugged node): integrate one nominal
+            # period rather than a wrong or huge one; the filter's vector updates re-converge.
+            dt = self._nominal_dt
+        self._last_t[i] = s.t_sample_ns
+        self._q_sensor[i] = self._filters[i].update(s.gyro_rps, s.acc_mps2, s.mag_ut, dt)
+
+    def on_frame(self, frame: Frame) -> Any:
+        """The pipeline's FrameResult, an :class:`ImuOnlyResult`, or None while calibrating."""
+        from edge.skeleton import calibrate_mounting
+
+        self.frames_seen += 1
+        if any(t is None for t in self._last_t):
+            return None  # not every node has reported yet
+        if self._mounting is None:
+            self._mount_buf.append(self._q_sensor.copy())
+            if len(self._mount_buf) < self._mount_frames:
+                return None
+            self._mounting = calibrate_mounting(np.stack(self._mount_buf))
+            self._mount_buf = []
+        q = self._mounting.segment_orientations(self._q_sensor)
+        if not self._started:
+            boxes = self._bootstrap(frame) if self._bootstrap is not None else None
+            if boxes is None:
+                if self._bootstrap is None and not self._warned_no_bootstrap:
+                    self._warned_no_bootstrap = True
+                    log.warning("no first-frame boxes for the trackers on this camera: "
+                                "publishing the IMU-only pose")
+                return ImuOnlyResult(frame.seq, frame.t_sample_ns, q,
+                                     self.skeleton.forward(q, np.zeros(3)))
+            self._started = True
+            return self.pipeline.start(frame.image, frame.t_sample_ns, q, boxes=boxes)
+        return self.pipeline.step(frame.image, frame.t_sample_ns, q)
+
+
+def sim_bootstrap(camera_uri: str, subject: SubjectMeasurements) -> Bootstrap | None:
+    """First-frame boxes from the simulated rig's ground truth (``cam+sim`` URIs only)."""
+    from drivers.registry import scheme_of
+
+    if scheme_of(camera_uri) != "cam+sim":
+        return None
+    try:
+        from drivers.sim.sim_camera import truth_joints_2d  # type: ignore[attr-defined]
+    except (ImportError, AttributeError):
+        return None
+
+    from edge.pipeline import boxes_from_points
+
+    def boot(frame: Frame) -> Mapping[str, Box] | None:
+        uv = truth_joints_2d(camera_uri, frame)
+        return None if uv is None else boxes_from_points(np.asarray(uv, float), subject)
+
+    return boot
+
+
+def _gate_dict(g: Any) -> dict[str, Any]:
+    return {"accepted": bool(g.accepted), "appearance_ok": bool(g.appearance_ok),
+            "position_ok": bool(g.position_ok), "distances_ok": bool(g.distance_ok),
+            "appearance_change": float(g.appearance_change),
+            "position_diff_px": float(abs(g.position_change - g.imu_position_change)),
+            "distances_change_px": float(g.distance_change)}
+
+
+def publish_result(rec: Any, frame: Frame, result: Any) -> None:
+    """Write one engine result: /fusion/pose, /tf, /skeleton and (with tracking) the 2D joints."""
+    t = frame.t_sample_ns
+    if isinstance(result, ImuOnlyResult):
+        rec.write_pose(t, {s: result.orientations[i] for i, s in enumerate(SEGMENTS)},
+                       {j: result.joints_3d[i] for i, j in enumerate(MODEL_JOINTS)})
+        return
+    segments = ({s: result.orientations[i] for i, s in enumerate(SEGMENTS)}
+                if result.orientations is not None else {})
+    joints3d = ({j: result.fused_3d[i] for i, j in enumerate(MODEL_JOINTS)}
+                if result.fused_3d is not None else {})
+    gates = {g.joint: _gate_dict(g) for g in result.gates}
+    joints2d = {j: result.fused_px[i] for i, j in enumerate(JOINTS)}
+    conf = {j: float(result.confidence[i]) for i, j in enumerate(JOINTS)}
+    pred = ({j: result.predicted_px[i] for i, j in enumerate(JOINTS)}
+            if result.predicted_px is not None else None)
+    rec.write_pose(t, segments, joints3d, gates or None, joints2d, conf, pred,
+                   camera=frame.camera)
