@@ -177,6 +177,7 @@ class FusionPipeline:
         self._t_prev: int | None = None
         self._frame_index = 0
         self.calibration_info: dict[str, object] = {}
+        self.last_mask: NDArray[np.uint8] | None = None
 
     # --- helpers --------------------------------------------------------------------------------
     @property
@@ -190,11 +191,13 @@ class FusionPipeline:
     def _mask(self, image: NDArray[np.uint8]) -> NDArray[np.uint8]:
         k = self.params.mog_downscale
         if k <= 1:
-            return self._bg.apply(image)
+            self.last_mask = self._bg.apply(image)
+            return self.last_mask
         h, w = image.shape[:2]
         small = cv2.resize(image, (w // k, h // k), interpolation=cv2.INTER_AREA)
         m = self._bg.apply(small)
-        return np.asarray(cv2.resize(m, (w, h), interpolation=cv2.INTER_NEAREST))
+        self.last_mask = np.asarray(cv2.resize(m, (w, h), interpolation=cv2.INTER_NEAREST))
+        return self.last_mask
 
     def _appearance_hist(self, joint: str) -> NDArray[np.float32]:
         from edge.vision import histogram

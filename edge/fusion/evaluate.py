@@ -1,0 +1,199 @@
+"""Run the fusion and the trackers-alone baselines on one simulated scenario, frame by frame.
+
+Methods (paper Table I, plus the IMU-only projection):
+
+* ``ours``: :class:`edge.pipeline.FusionPipeline` (LSST trackers around the IMU prediction,
+  the three-condition gate, the UKF); the output is the projection of the fused pose;
+* ``lsst``, ``ivt``, ``mil``: six trackers of that kind, each alone (no prior, no gate), started
+  from the same first-frame boxes and given the same foreground mask;
+* ``imu_only``: the orientation filter's segment orientations without any vision correction,
+  placed at a root estimated from the same gated 2D parts (a root-only filter) and projected
+  through the same camera. IMUs give no position, so some root is needed; this one isolates what
+  correcting the orientations buys.
+
+The camera is found by the pipeline's own DLT (nothing of the true camera is used). Errors are
+counted over the frames after the camera is calibrated, the same frames for every method.
+3D errors: our world is anchored to the subject's root at the first calibration frame, so the
+estimated joints are aligned to the truth by one rigid motion (rotation about the vertical and a
+translation, least squares over the run) before the mm error is taken; elbow angles need no
+alignment.
+
+Sensor-to-segment calibration: the shipped scenarios contain no static calibration pose, so the
+mounting rotations a static N-pose calibration would find are taken from the rig's node
+description (``truth["mount_quat"]``); the IMU-only baseline uses the same ones.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable, Iterable, Iterator
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from edge.pipeline import FrameResult, FusionPipeline, PipelineParams, boxes_from_points, make_tracker
+from edge.skeleton import TRACKED_ROWS, Skeleton, elbow_angles
+from edge.types import JOINTS, SubjectMeasurements
+
+F64 = NDArray[np.float64]
+METHODS: tuple[str, ...] = ("ours", "lsst", "ivt", "mil", "imu_only")
+TRACKER_METHODS: tuple[str, ...] = ("lsst", "ivt", "mil")
+
+
+@dataclass
+class RunResult:
+    """Per-frame outputs of every method on one scenario (pixels, metres, radians)."""
+
+    name: str
+    n_frames: int
+    px: dict[str, F64]  # method -> (F, 6, 2) estimated pixels (NaN before calibration for some)
+    truth_px: F64  # (F, 6, 2)
+    visible: NDArray[np.bool_]  # (F, 6)
+    truth_3d: F64  # (F, 8, 3)
+    est_3d: dict[str, F64]  # "ours"/"imu_only" -> (F, 8, 3)
+    calibrated_from: int
+    calibration: dict[str, Any]
+    gate_accept: F64  # (F, 6) 1 accepted, 0 rejected, NaN before calibration
+    gates: list[list[dict[str, object]]] = field(default_factory=list)
+    wall_s: float = 0.0
+    fusion_s: float = 0.0
+    frames_seen: list[int] = field(default_factory=list)
+
+    def errors_px(self, method: str) -> F64:
+        """(F', 6) pixel errors over the evaluated frames (after calibration)."""
+        s = slice(self.calibrated_from, self.n_frames)
+        return np.asarray(np.linalg.norm(self.px[method][s] - self.truth_px[s], axis=-1))
+
+    def table(self) -> dict[str, dict[str, dict[str, float]]]:
+        out: dict[str, dict[str, dict[str, float]]] = {}
+        for m in METHODS:
+            if m not in self.px:
+                continue
+            e = self.errors_px(m)
+            out[m] = {j: {"mean_px": float(np.nanmean(e[:, i])), "sd_px": float(np.nanstd(e[:, i]))}
+                      for i, j in enumerate(JOINTS)}
+        return out
+
+    def errors_mm(self, method: str) -> F64:
+        s = slice(self.calibrated_from, self.n_frames)
+        est = self.est_3d[method][s]
+        tru = self.truth_3d[s]
+        al = align_yaw_translation(est.reshape(-1, 3), tru.reshape(-1, 3))
+        return np.asarray(1000.0 * np.linalg.norm(al.reshape(est.shape) - tru, axis=-1)[
+            :, list(TRACKED_ROWS)])
+
+    def elbow_errors_deg(self, method: str) -> F64:
+        s = slice(self.calibrated_from, self.n_frames)
+        return np.asarray(np.degrees(np.abs(elbow_angles(self.est_3d[method][s])
+                                            - elbow_angles(self.truth_3d[s]))))
+
+
+def align_yaw_translation(est: F64, truth: F64) -> F64:
+    """``est`` (N, 3) moved by the rotation about z and translation that best fit ``truth``."""
+    ok = np.all(np.isfinite(est), axis=1) & np.all(np.isfinite(truth), axis=1)
+    a, b = est[ok], truth[ok]
+    ca, cb = a.mean(axis=0), b.mean(axis=0)
+    da, db = a - ca, b - cb
+    # 2D Procrustes in the horizontal plane: angle maximising sum of cross/dot terms
+    s = np.sum(da[:, 0] * db[:, 1] - da[:, 1] * db[:, 0])
+    c = np.sum(da[:, 0] * db[:, 0] + da[:, 1] * db[:, 1])
+    th = np.arctan2(s, c)
+    r = np.array([[np.cos(th), -np.sin(th), 0.0], [np.sin(th), np.cos(th), 0.0], [0, 0, 1.0]])
+    return np.asarray((est - ca) @ r.T + cb)
+
+
+FrameSource = Iterable[tuple[int, int, NDArray[np.uint8], F64]]
+"""(index, t_ns, image, segment orientations (5, 4)) per frame, in order."""
+
+
+def run(name: str, frames: FrameSource, subject: SubjectMeasurements, truth_px: F64,
+        truth_3d: F64, visible: NDArray[np.bool_], params: PipelineParams | None = None,
+        baselines: Iterable[str] = TRACKER_METHODS,
+        progress: Callable[[int, int], None] | None = None,
+        on_result: Callable[[int, NDArray[np.uint8], FrameResult], None] | None = None,
+        ) -> RunResult:
+    """Run ours (+ IMU-only) and the tracker baselines over ``frames``; truth arrays (F, ...)."""
+    params = params or PipelineParams()
+    n = truth_px.shape[0]
+    base = list(baselines)
+    px = {m: np.full((n, len(JOINTS), 2), np.nan) for m in ("ours", "imu_only", *base)}
+    est3 = {m: np.full((n, 8, 3), np.nan) for m in ("ours", "imu_only")}
+    gate_acc = np.full((n, len(JOINTS)), np.nan)
+    pipe = FusionPipeline(subject, params)
+    trackers: dict[str, list[Any]] = {}
+    calibrated_from = n
+    gates: list[list[dict[str, object]]] = []
+    t_start = time.perf_counter()
+    fusion_s = 0.0
+    seen = []
+    for k, t_ns, image, q in frames:
+        seen.append(k)
+        if not pipe._trackers:
+            boxes = boxes_from_points(truth_px[k], subject, params.box_m)
+            t0 = time.perf_counter()
+            res = pipe.start(image, t_ns, q, boxes)
+            fusion_s += time.perf_counter() - t0
+            for m in base:
+                trackers[m] = []
+                for i, j in enumerate(JOINTS):
+                    tr = make_tracker(m, params.n_particles, params.seed + 17 * i)
+                    tr.init(image, boxes[j])  # type: ignore[attr-defined]
+                    trackers[m].append(tr)
+                px[m][k] = res.tracked_px
+        else:
+            t0 = time.perf_counter()
+            res = pipe.step(image, t_ns, q)
+            fusion_s += time.perf_counter() - t0
+            mask = pipe.last_mask
+            for m in base:
+                for i, tr in enumerate(trackers[m]):
+                    px[m][k, i] = tr.update(image, None, mask).center  # type: ignore[attr-defined]
+        px["ours"][k] = res.fused_px
+        if res.calibrated and calibrated_from == n:
+            calibrated_from = k
+        if res.imu_only_px is not None:
+            px["imu_only"][k] = res.imu_only_px
+        if res.fused_3d is not None:
+            est3["ours"][k] = res.fused_3d
+        if res.imu_only_3d is not None:
+            est3["imu_only"][k] = res.imu_only_3d
+        if res.calibrated and res.gates:
+            gate_acc[k] = [1.0 if (g.accepted and g.joint in res.used) else 0.0 for g in res.gates]
+        gates.append([g.as_dict() for g in res.gates])
+        if on_result is not None:
+            on_result(k, image, res)
+        if progress is not None:
+            progress(k, n)
+    return RunResult(name, n, px, truth_px, visible, truth_3d, est3, calibrated_from,
+                     dict(pipe.calibration_info), gate_acc, gates,
+                     time.perf_counter() - t_start, fusion_s, seen)
+
+
+def rig_frames(rig: Any, q_frames: F64, stop: int | None = None
+               ) -> Iterator[tuple[int, int, NDArray[np.uint8], F64]]:
+    """Frames of a :class:`drivers.sim.rig.Rig` with precomputed orientations (F, 5, 4)."""
+    for frame, tr in rig.frames(0, stop):
+        yield tr.index, int(frame.t_sample_ns), frame.image, q_frames[tr.index]
+
+
+def scenario_inputs(rig: Any, stop: int | None = None) -> dict[str, Any]:
+    """Truth arrays and IMU segment orientations at the frames' stamp times for a rig."""
+    from edge.fusion.imu_front import offline_orientations
+    from edge.skeleton import Mounting
+
+    tru = rig.truth
+    n = rig.n_frames if stop is None else min(stop, rig.n_frames)
+    mount = Mounting(np.asarray(tru["mount_quat"], dtype=np.float64))
+    t_stamp = np.asarray(tru["t_stamp_ns"], dtype=np.int64)[:n]
+    # the camera stamps frames late by its latency; the IMU blocks carry true times. A live
+    # system sees both on the synchronised host clock; here the frame's stamp is what we know.
+    q_seg, _ = offline_orientations(rig.imu_blocks(), rig.imu_scales, t_stamp, mount)
+    return {"q": q_seg, "truth_px": np.asarray(tru["joints_2d"])[:n],
+            "truth_3d": np.asarray(tru["joints_3d"])[:n], "visible": np.asarray(tru["visible"])[:n],
+            "n": n}
+
+
+def skeleton_for(subject: SubjectMeasurements) -> Skeleton:
+    return Skeleton(subject)
