@@ -84,7 +84,12 @@ class FilterParams:
       initial bias uncertainty of a factory-calibrated gyro; ``gyro_white``: 1e-3 rad/s/sqrt(Hz)
       for the direct bias measurement at rest.
     - The tilt is measured from the specific force low-passed in the world frame over
-      ``acc_lp_tau_s`` 0.5 s (a 0.3 Hz cut-off, below most limb-motion accelerations).
+      ``acc_lp_tau_s`` = 3 s. Why 3 s: a worn or hand-held sensor's velocity changes by at most
+      about dv = 1 m/s, so after a first-order low-pass of time constant tau the linear
+      acceleration leaves a tilt error of about dv / (g tau), while the gyro's drift adds about
+      gyro_noise * tau; the sum is smallest at tau = sqrt(dv / (g gyro_noise)) = 3.2 s. (The
+      first version used 0.5 s, a 0.3 Hz cut-off, and lost 2 deg on BROAD's fast translation
+      trial; VQF's published tauAcc default is also 3 s.)
     - Vector selection: ``acc_norm_soft`` 1 m/s^2 and ``acc_dir_soft_rad`` 10 deg (de-weighting
       scales of the low-passed vector's norm error and direction disagreement), ``acc_raw_soft``
       5 m/s^2 (raw sample's norm error), hard limits ``acc_norm_reject`` 5 m/s^2 and
@@ -109,7 +114,7 @@ class FilterParams:
     acc_norm_soft: float = 1.0
     acc_norm_reject: float = 5.0
     acc_raw_soft: float = 5.0
-    acc_lp_tau_s: float = 0.5
+    acc_lp_tau_s: float = 3.0
     acc_dir_soft_rad: float = math.radians(10.0)
     acc_dir_reject_rad: float = math.radians(25.0)
     recover_sigma_rad: float = math.radians(10.0)
