@@ -129,6 +129,12 @@ class FusionConfig:
     distance_threshold: float = _spec(
         _GATE.distance_threshold,
         "max mean change of connected-part distances, in projected shoulder widths", gt=0.0)
+    # The paper starts its trackers from given first-frame positions. This file gives them (and
+    # optionally the sensor-to-segment mounting): an .npz with ``joints_2d`` (F, 6, 2) px in
+    # JOINTS order per camera frame index and ``mount_quat`` (5, 4), the format of the simulated
+    # rig's truth file. Without it the fusion publishes the IMU-only pose.
+    init_file: Path | None = _spec(
+        None, "first-frame joints (+ mounting) .npz for the trackers' start; empty: none")
 
 
 @dataclass(frozen=True, slots=True)
@@ -298,6 +304,11 @@ def _convert(key: str, raw: Any, typ: Any, origin: str, meta: Mapping[str, Any],
     """Convert and check one value; raises ValueError with the message for ConfigError."""
     from_text = isinstance(raw, str) and origin != "file"
     where = f"({origin})"
+    if typ == (Path | None):
+        # an optional path: "" (or "none" from the environment) means not set
+        if isinstance(raw, str) and (raw == "" or (from_text and raw.lower() == "none")):
+            return None
+        typ = Path
     if typ is bool:
         if isinstance(raw, bool):
             return raw
@@ -465,6 +476,8 @@ def parse_set(items: list[str]) -> dict[str, str]:
 
 # --- output -------------------------------------------------------------------------------------
 def _toml_value(v: Any) -> str:
+    if v is None:
+        return '""'
     if isinstance(v, bool):
         return "true" if v else "false"
     if isinstance(v, (int, float)):

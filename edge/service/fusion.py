@@ -10,10 +10,11 @@ Stages, all from the layers below (nothing of the method is re-implemented here)
   mean sensor orientations give the mounting, as every IMU suit does at start-up;
 * per camera frame: :class:`edge.pipeline.FusionPipeline` (background, IMU prediction, trackers,
   gate, UKF). It starts, as in the paper, from first-frame boxes given by a ``bootstrap``
-  callable; on the simulated rig (``cam+sim`` URIs) they come from the rig's ground truth of that
-  frame, which is what the paper does ("for the first frame, the position and size of each
-  tracked body part is given"). Without a bootstrap the engine outputs the IMU-only pose
-  (orientations and joints about a fixed root), and says so once in the log.
+  callable, as in the paper ("for the first frame, the position and size of each tracked body
+  part is given"): ``fusion.init_file`` names an .npz with the first-frame joints (and the
+  mounting, which then replaces the N-pose step); the simulated rig's truth file is one. Without
+  it the engine outputs the IMU-only pose (orientations and joints about a fixed root) and says
+  so once in the log.
 
 Deterministic for a given input order, so live and replay give the same poses on the same data.
 """
@@ -23,6 +24,7 @@ from __future__ import annotations
 import logging
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, replace
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -58,7 +60,7 @@ class LiveFusion:
     def __init__(self, subject: SubjectMeasurements, *, tracker: str = "lsst",
                  gate: Any = None, imu_rate_hz: float = 225.0, camera_fps: float = 25.0,
                  mount_s: float = 1.0, bootstrap: Bootstrap | None = None,
-                 pipeline_params: Any = None) -> None:
+                 mounting: Any = None, pipeline_params: Any = None) -> None:
         from edge.orientation.kalman import OrientationFilter
         from edge.pipeline import FusionPipeline, PipelineParams
         from edge.skeleton import Skeleton
@@ -74,7 +76,7 @@ class LiveFusion:
         self._nominal_dt = 1.0 / imu_rate_hz
         self._mount_frames = max(1, int(round(mount_s * camera_fps)))
         self._mount_buf: list[F64] = []
-        self._mounting: Any = None
+        self._mounting: Any = mounting  # edge.skeleton.Mounting; None: N-pose at start-up
         self._bootstrap = bootstrap
         self._started = False
         self._warned_no_bootstrap = False
@@ -89,10 +91,12 @@ class LiveFusion:
                           position_threshold=cfg.fusion.position_threshold,
                           distance_threshold=cfg.fusion.distance_threshold)
         fps = cfg.camera.fps if cfg.camera is not None else 25.0
-        if bootstrap is None and cfg.camera is not None:
-            bootstrap = sim_bootstrap(cfg.camera.uri, cfg.subject.measurements())
+        mounting = None
+        if bootstrap is None and cfg.fusion.init_file is not None:
+            bootstrap, mounting = file_bootstrap(cfg.fusion.init_file, cfg.subject.measurements())
         return cls(cfg.subject.measurements(), tracker=cfg.fusion.tracker, gate=gate,
-                   imu_rate_hz=IMU_RATE_HZ, camera_fps=fps, bootstrap=bootstrap)
+                   imu_rate_hz=IMU_RATE_HZ, camera_fps=fps, bootstrap=bootstrap,
+                   mounting=mounting)
 
     # -- FusionEngine --------------------------------------------------------------------------
     def on_imu(self, s: ImuSample) -> None:
@@ -136,24 +140,35 @@ class LiveFusion:
         return self.pipeline.step(frame.image, frame.t_sample_ns, q)
 
 
-def sim_bootstrap(camera_uri: str, subject: SubjectMeasurements) -> Bootstrap | None:
-    """First-frame boxes from the simulated rig's ground truth (``cam+sim`` URIs only)."""
-    from drivers.registry import scheme_of
-
-    if scheme_of(camera_uri) != "cam+sim":
-        return None
-    try:
-        from drivers.sim.sim_camera import truth_joints_2d  # type: ignore[attr-defined]
-    except (ImportError, AttributeError):
-        return None
-
+def file_bootstrap(path: Path, subject: SubjectMeasurements) -> tuple[Bootstrap, Any]:
+    """(bootstrap, mounting or None) from an init file: ``joints_2d`` (F, 6, 2) px per frame
+    index (the first frame the fusion sees, seq modulo F, starts the trackers) and optionally
+    ``mount_quat`` (5, 4). The simulated rig's truth file (``Rig.save_truth``) is one.
+    Raises ValueError naming the file and the missing or malformed array."""
     from edge.pipeline import boxes_from_points
+    from edge.skeleton import Mounting
+
+    try:
+        with np.load(path) as z:
+            uv = np.asarray(z["joints_2d"], dtype=np.float64)
+            mount = np.asarray(z["mount_quat"], dtype=np.float64) if "mount_quat" in z else None
+    except (OSError, KeyError, ValueError) as exc:
+        raise ValueError(f"fusion.init_file {path}: {exc} (needs joints_2d (F, 6, 2), "
+                         "optionally mount_quat (5, 4))") from exc
+    if uv.ndim == 2:
+        uv = uv[None]
+    if uv.ndim != 3 or uv.shape[1:] != (len(JOINTS), 2):
+        raise ValueError(f"fusion.init_file {path}: joints_2d has shape {uv.shape}, "
+                         f"expected (F, {len(JOINTS)}, 2)")
+    if mount is not None and mount.shape != (len(SEGMENTS), 4):
+        raise ValueError(f"fusion.init_file {path}: mount_quat has shape {mount.shape}, "
+                         f"expected ({len(SEGMENTS)}, 4)")
 
     def boot(frame: Frame) -> Mapping[str, Box] | None:
-        uv = truth_joints_2d(camera_uri, frame)
-        return None if uv is None else boxes_from_points(np.asarray(uv, float), subject)
+        p = uv[frame.seq % uv.shape[0]]
+        return boxes_from_points(p, subject) if np.all(np.isfinite(p)) else None
 
-    return boot
+    return boot, (Mounting(mount) if mount is not None else None)
 
 
 def _gate_dict(g: Any) -> dict[str, Any]:

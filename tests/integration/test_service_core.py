@@ -197,7 +197,7 @@ def test_feeder_skips_old_frames_keeps_imu_order() -> None:
 def test_record_only_accounts_for_every_sample(tmp_path: Path) -> None:
     FakeImu.plan = {}
     svc, _ = make_service(tmp_path, fuse=False)
-    run_for(svc, 2.0)
+    run_for(svc, 1.5)
     c = svc.counters()
     a = audit_dir(tmp_path / "logs", imu_seqs=True)
     assert a.valid, a.invalid
@@ -232,12 +232,12 @@ def test_stalled_fusion_skips_frames_recording_untouched(tmp_path: Path) -> None
     svc, published = make_service(tmp_path, fuse=True, engine=engine)
 
     def during(t: float) -> None:
-        if 0.8 < t < 2.2:
+        if 0.6 < t < 1.9:
             stall.set()
         else:
             stall.clear()
 
-    run_for(svc, 3.5, during)
+    run_for(svc, 2.8, during)
     c = svc.counters()
     a = audit_dir(tmp_path / "logs")
     assert a.valid
@@ -273,7 +273,7 @@ def test_ready_watchdog_and_status_socket(tmp_path: Path) -> None:
             status.update(status_from_socket(tmp_path / "status.sock"))
 
     try:
-        run_for(svc, 2.5, during)
+        run_for(svc, 2.0, during)
     finally:
         server.close()
     msgs = b"\n".join(got).decode()
@@ -309,7 +309,7 @@ def test_record_and_fuse_then_replay_is_deterministic(tmp_path: Path,
                          publish=publish_result, notifier=Notifier(env={}))
     svc = Service(cfg, parts)
     assert svc.fuse
-    run_for(svc, 2.5)
+    run_for(svc, 2.0)
     c = svc.counters()
     live = audit_dir(tmp_path / "logs")
     assert live.valid and c.fused_frames > 10

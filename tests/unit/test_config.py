@@ -171,3 +171,14 @@ def test_config_check_command(tmp_path: Path, capsys: pytest.CaptureFixture[str]
     assert config_cmd.main(["config", "check"], [str(bad)]) == 1
     err = capsys.readouterr().err
     assert "camera2: unknown section" in err
+
+
+def test_optional_path(tmp_path: Path) -> None:
+    cfg = load_config(write(tmp_path, FULL), env={})
+    assert cfg.fusion.init_file is None
+    cfg = load_config(write(tmp_path, FULL + '\n[fusion]\ninit_file = "truth.npz"\n'), env={})
+    assert cfg.fusion.init_file == tmp_path / "truth.npz"
+    cfg = load_config(write(tmp_path, FULL + '\n[fusion]\ninit_file = "truth.npz"\n'),
+                      env={"KINEFUSE_FUSION__INIT_FILE": "none"})
+    assert cfg.fusion.init_file is None
+    assert resolve(parse_toml(to_toml(cfg)), {}) == cfg
