@@ -156,9 +156,11 @@ def evaluate(imu: F64, rate: float, q_omc: list[F64], order: list[int],
             body.mounting[names[s]] = q_m[s]
         out = [np.empty((imu.shape[0], 4)) for _ in range(n_seg)]
         for k in range(imu.shape[0]):
-            body.update({names[s]: (sens[s][0][k], sens[s][1][k],
-                                    sens[s][2][k] if sens[s][2] is not None else None)
-                         for s in range(n_seg)}, dt)
+            sample = {}
+            for s in range(n_seg):
+                g, a, m = sens[s]
+                sample[names[s]] = (g[k], a[k], m[k] if m is not None else None)
+            body.update(sample, dt)
             for s in range(n_seg):
                 out[s][k] = body.filters[names[s]].quat
         score(out, f"{kind}_constraint")

@@ -70,8 +70,9 @@ def _mean(rows: list[dict[str, dict[str, float]]]) -> dict[str, dict[str, float]
 
 
 def _fmt_row(label: str, res: dict[str, dict[str, float]], width: int) -> str:
-    cells = "  ".join(f"{res[f]['total']:6.2f} {res[f]['heading']:5.2f} {res[f]['inclination']:5.2f}"
-                      for f in FILTERS)
+    cells = "  ".join(
+        f"{res[f]['total']:6.2f} {res[f]['heading']:5.2f} {res[f]['inclination']:5.2f}"
+        for f in FILTERS)
     return f"{label:<{width}}  {cells}"
 
 
@@ -125,7 +126,7 @@ def main(words: list[str], argv: list[str]) -> int:
                       f"vqf {res['vqf']['total']:.2f} deg ({secs['ours']:.1f} s)", flush=True)
         else:
             with ProcessPoolExecutor(jobs) as ex:
-                for i, (name, res, secs) in enumerate(
+                for i, (name, res, _secs) in enumerate(
                         ex.map(_evaluate_trial, [str(f) for f in files]), 1):
                     trials[name] = res
                     print(f"[{i}/{len(files)}] {name}: ours {res['ours']['total']:.2f} deg, "

@@ -1,6 +1,60 @@
-"""Per-IMU orientation (placeholder docstring, replaced below)."""
-from edge.orientation.kalman import (FilterParams, FilterState, OrientationError, OrientationFilter,
-                                     initial_state, run, step)
+"""Per-IMU orientation and the five-segment body orientation (the paper's section II.B).
+
+Conventions: quaternions ``[w, x, y, z]`` (scalar first, Hamilton), sensor/segment -> world, world
+ENU (x east, y north, z up). Inputs in SI and in the sensor frame: gyro rad/s, accelerometer m/s^2
+(specific force, +9.81 on the up axis at rest), magnetometer uT (any unit works: only directions,
+norm ratios and the dip are used).
+
+One IMU
+    ``OrientationFilter(params: FilterParams | None = None, mag_offset=None, mag_matrix=None)``
+      ``.update(gyro_rps, acc_mps2, mag_ut | None, dt_s) -> (4,) quat``  one sample
+      ``.run(gyr (N,3), acc (N,3), mag (N,3) | None, rate_hz) -> (N,4)``   a recording
+      ``.quat``, ``.bias`` (rad/s), ``.state`` (a :class:`FilterState`), ``.reset()``
+    ``step(params, state, gx, gy, gz, ax, ay, az, mag_tuple | None, dt) -> FilterState`` is the pure
+    step function underneath (plain floats; ``initial_state()`` to begin). ``run(...)`` is a
+    module-level shortcut. Parameters are a frozen :class:`FilterParams` whose docstring justifies
+    every default; one parameter set serves every recording.
+
+    The filter (``kalman.py``): an error-state quaternion Kalman filter, 6 states (world-frame
+    attitude error, gyro bias); gyro propagation; accelerometer tilt update from the specific force
+    low-passed in the world frame, de-weighted/rejected by vector selection (norm error, direction
+    disagreement with the gyro prediction); magnetometer heading-only update (never tilts), gated by
+    the field's norm and dip against a reference learned online, with a direction gate, a minimum
+    clean time, and adoption of a new steady field after 20 s (recovery); bias measured directly at
+    rest; initialisation from the first accelerometer + magnetometer sample.
+
+Calibration (``calibration.py``)
+    ``fit_mag_calibration(mag (N,3)) -> MagCalibration(offset, matrix, field_norm, residual_rms)``
+    hard/soft iron from a recording (``m_cal = matrix @ (m_raw - offset)``; pass ``offset`` and
+    ``matrix`` to the filter). ``mounting_from_pose(q_sensor, facing_rad) -> q_m`` sensor-to-segment
+    rotation from the static N-pose (``q_segment = q_sensor * q_m``), ``facing_yaw`` the facing
+    direction from the torso sensor, ``average_quaternion``.
+
+Body (``body.py``)
+    ``BodyOrientation(params=None, segments=SEGMENTS, joints=ARM_JOINTS, constrain=True,
+    mag_calibration={segment: (offset, matrix)})``
+      ``.update({segment: (gyro, acc, mag | None)}, dt_s) -> (5,4)`` segment orientations in
+      ``edge.types.SEGMENTS`` order (any subset of segments per call: nodes are asynchronous)
+      ``.calibrate_n_pose(facing_rad=None, torso_forward_axis=(0,0,1))`` at the static N-pose
+      ``.segment_quat(name)``, ``.mounting[name]``, ``.filters[name]``
+    The elbows are 2-DOF joints (flexion about the upper arm's y, pronation about the forearm's z,
+    fixed carrying angle): ``Joint``, ``constrain_pair`` remove the third DOF softly, split by the
+    two filters' attitude variances, and feed the result back into both filters.
+
+Evaluation: ``kinefuse eval orientation`` (BROAD, against VQF, Madgwick, Mahony, imufusion, whose
+runners are in ``peers.py``, bench extras only), ``kinefuse eval chain`` (the ring chain),
+``kinefuse bench orientation`` (cost per sample against VQF). ``metrics.py`` holds the BROAD metric.
+"""
+
+from edge.orientation.kalman import (
+    FilterParams,
+    FilterState,
+    OrientationError,
+    OrientationFilter,
+    initial_state,
+    run,
+    step,
+)
 
 __all__ = ["FilterParams", "FilterState", "OrientationError", "OrientationFilter", "initial_state",
            "run", "step"]

@@ -132,7 +132,8 @@ class BodyOrientation:
     def _set_segment_quat(self, name: str, q_seg: F64) -> None:
         f = self.filters[name]
         q_s = quat.canonical(quat.normalize(quat.mul(q_seg, quat.conj(self.mounting[name]))))
-        f.state = f.state._replace(q=tuple(float(v) for v in q_s))
+        w, x, y, z = (float(v) for v in q_s)
+        f.state = f.state._replace(q=(w, x, y, z))
 
     def _var(self, name: str) -> float:
         P = self.filters[name].state.P

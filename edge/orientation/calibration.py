@@ -29,7 +29,7 @@ class CalibrationError(ValueError):
 
 @dataclass(frozen=True)
 class MagCalibration:
-    """``m_cal = matrix @ (m_raw - offset)``; ``field_norm`` is the fitted sphere radius (input units)."""
+    """``m_cal = matrix @ (m_raw - offset)``; ``field_norm``: the sphere radius (input units)."""
 
     offset: F64
     matrix: F64
@@ -78,7 +78,8 @@ def fit_mag_calibration(mag: ArrayLike, min_samples: int = 50) -> MagCalibration
     return MagCalibration(offset=offset, matrix=matrix, field_norm=radius, residual_rms=res)
 
 
-def facing_yaw(q_torso_sensor: ArrayLike, forward_axis_sensor: ArrayLike = (0.0, 0.0, 1.0)) -> float:
+def facing_yaw(q_torso_sensor: ArrayLike,
+               forward_axis_sensor: ArrayLike = (0.0, 0.0, 1.0)) -> float:
     """Heading (rad, ENU, from east counter-clockwise) the subject faces, from the torso sensor.
 
     ``forward_axis_sensor`` is the sensor axis that points out of the chest (a node strapped flat

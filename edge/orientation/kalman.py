@@ -1,4 +1,4 @@
-"""Per-IMU orientation: an error-state (multiplicative) quaternion Kalman filter with vector selection.
+"""Per-IMU orientation: an error-state quaternion Kalman filter with vector selection.
 
 The paper (section II.B) fuses gyroscope, accelerometer and magnetometer in a Kalman filter and
 uses a "vector selection scheme" so that linear acceleration and magnetic disturbance do not
@@ -229,8 +229,8 @@ def _scalar_update(P: list[float], i: int, innov: float, r: float, dx: list[floa
                    tilt_locked: bool) -> None:
     """Kalman update of the error state for a measurement of component ``i`` (H = e_i), in place.
 
-    With ``tilt_locked`` the gains on dtheta_x and dtheta_y are zeroed (the heading-only magnetometer
-    update must not tilt) and ``P`` gets the Joseph-form update for that gain,
+    With ``tilt_locked`` the gains on dtheta_x and dtheta_y are zeroed (the heading-only
+    magnetometer update must not tilt) and ``P`` gets the Joseph-form update for that gain,
     ``P - K c^T - c K^T + K S K^T`` with ``c = P e_i``; it differs from the optimal
     ``P - c c^T / S`` only in the tilt-tilt block, which then stays as it is.
     """
@@ -293,7 +293,8 @@ def step(params: FilterParams, st: FilterState,
         P0[21] = P0[28] = P0[35] = p.bias_init ** 2
         na0 = math.sqrt(ax * ax + ay * ay + az * az)
         return FilterState(q0, (0.0, 0.0, 0.0), tuple(P0), True, (gx, gy, gz), (ax, ay, az),
-                           0.0, (0.0, 0.0, na0), mn, mdip, mvalid, mn, mdip, 0.0, 0.0, False, False, False)
+                           0.0, (0.0, 0.0, na0), mn, mdip, mvalid, mn, mdip, 0.0, 0.0,
+                           False, False, False)
 
     qw, qx, qy, qz = st.q
     bx, by, bz = st.bias
@@ -508,7 +509,8 @@ def step(params: FilterParams, st: FilterState,
         n = -n
     return FilterState((qw / n, qx / n, qy / n, qz / n), (bx, by, bz), tuple(P), True,
                        (glx, gly, glz), (alx, aly, alz), rest_time, (lwx, lwy, lwz),
-                       mag_norm, mag_dip, mag_ref_valid, cand_norm, cand_dip, cand_time, mag_ok_time,
+                       mag_norm, mag_dip, mag_ref_valid, cand_norm, cand_dip, cand_time,
+                       mag_ok_time,
                        acc_used, mag_used, at_rest)
 
 
@@ -544,7 +546,7 @@ class OrientationFilter:
 
     def update(self, gyro_rps: ArrayLike, acc_mps2: ArrayLike, mag_ut: ArrayLike | None,
                dt_s: float) -> F64:
-        """One sample in (SI, sensor frame), the new orientation out (float64 (4,), scalar first)."""
+        """One sample in (SI, sensor frame); the new orientation out ((4,), scalar first)."""
         if not dt_s > 0.0:
             raise OrientationError(f"dt_s must be > 0, got {dt_s!r}")
         g = [float(v) for v in np.ravel(gyro_rps)]

@@ -48,7 +48,8 @@ def load_broad(path: Path) -> BroadTrial:
     import h5py
 
     with h5py.File(path, "r") as f:
-        missing = [k for k in ("imu_gyr", "imu_acc", "imu_mag", "opt_quat", "movement") if k not in f]
+        names = ("imu_gyr", "imu_acc", "imu_mag", "opt_quat", "movement")
+        missing = [k for k in names if k not in f]
         if missing or "sampling_rate" not in f.attrs:
             raise ValueError(f"{path}: not a BROAD trial (missing {missing or ['sampling_rate']})")
         return BroadTrial(
