@@ -3,8 +3,8 @@ camera frames when there is time for them.
 
 Stages, all from the layers below (nothing of the method is re-implemented here):
 
-* per IMU sample: that node's orientation filter
-  (:class:`edge.orientation.kalman.OrientationFilter`, sensor -> ENU);
+* per IMU sample: that node's orientation filter, through :class:`edge.fusion.imu_front.ImuFront`
+  (orientations slerped to each frame's capture time);
 * sensor-to-segment mounting (:func:`edge.skeleton.calibrate_mounting`): the subject stands in the
   N-pose (DESIGN.md reference pose) for the first ``mount_s`` seconds of camera frames; their
   mean sensor orientations give the mounting, as every IMU suit does at start-up;
@@ -39,7 +39,6 @@ Box = tuple[float, float, float, float]
 Bootstrap = Callable[[Frame], "Mapping[str, Box] | None"]
 
 log = logging.getLogger("kinefuse.fusion")
-_SEG_INDEX = {s: i for i, s in enumerate(SEGMENTS)}
 
 
 @dataclass(frozen=True)
@@ -55,13 +54,13 @@ class ImuOnlyResult:
 
 class LiveFusion:
     """IMU samples -> segment orientations; frames -> fused pose. Not thread-safe (one fusion
-    thread). ``imu_rate_hz`` is the nominal rate, used for the first ``dt`` and after gaps."""
+    thread). ``mount_s``: length of the N-pose at start-up when no ``mounting`` is given."""
 
     def __init__(self, subject: SubjectMeasurements, *, tracker: str = "lsst",
-                 gate: Any = None, imu_rate_hz: float = 225.0, camera_fps: float = 25.0,
+                 gate: Any = None, camera_fps: float = 25.0,
                  mount_s: float = 1.0, bootstrap: Bootstrap | None = None,
                  mounting: Any = None, pipeline_params: Any = None) -> None:
-        from edge.orientation.kalman import OrientationFilter
+        from edge.fusion.imu_front import ImuFront
         from edge.pipeline import FusionPipeline, PipelineParams
         from edge.skeleton import Skeleton
 
@@ -70,10 +69,7 @@ class LiveFusion:
         self.subject = subject
         self.pipeline = FusionPipeline(subject, params)
         self.skeleton = Skeleton(subject)
-        self._filters = [OrientationFilter() for _ in SEGMENTS]
-        self._last_t: list[int | None] = [None] * len(SEGMENTS)
-        self._q_sensor = np.tile(np.array([1.0, 0.0, 0.0, 0.0]), (len(SEGMENTS), 1))
-        self._nominal_dt = 1.0 / imu_rate_hz
+        self.front = ImuFront()
         self._mount_frames = max(1, int(round(mount_s * camera_fps)))
         self._mount_buf: list[F64] = []
         self._mounting: Any = mounting  # edge.skeleton.Mounting; None: N-pose at start-up
@@ -85,7 +81,6 @@ class LiveFusion:
     @classmethod
     def from_config(cls, cfg: Config, bootstrap: Bootstrap | None = None) -> LiveFusion:
         from edge.fusion.gating import GateParams
-        from edge.topics import IMU_RATE_HZ
 
         gate = GateParams(appearance_threshold=cfg.fusion.appearance_threshold,
                           position_threshold=cfg.fusion.position_threshold,
@@ -95,37 +90,29 @@ class LiveFusion:
         if bootstrap is None and cfg.fusion.init_file is not None:
             bootstrap, mounting = file_bootstrap(cfg.fusion.init_file, cfg.subject.measurements())
         return cls(cfg.subject.measurements(), tracker=cfg.fusion.tracker, gate=gate,
-                   imu_rate_hz=IMU_RATE_HZ, camera_fps=fps, bootstrap=bootstrap,
+                   camera_fps=fps, bootstrap=bootstrap,
                    mounting=mounting)
 
     # -- FusionEngine --------------------------------------------------------------------------
     def on_imu(self, s: ImuSample) -> None:
-        i = _SEG_INDEX.get(s.node)
-        if i is None:
-            return
-        last = self._last_t[i]
-        dt = self._nominal_dt if last is None else (s.t_sample_ns - last) * 1e-9
-        if not 0.0 < dt < 0.5:
-            # a duplicate, a step back or a long gap (unplugged node): integrate one nominal
-            # period rather than a wrong or huge one; the filter's vector updates re-converge.
-            dt = self._nominal_dt
-        self._last_t[i] = s.t_sample_ns
-        self._q_sensor[i] = self._filters[i].update(s.gyro_rps, s.acc_mps2, s.mag_ut, dt)
+        self.front.push(s)
 
     def on_frame(self, frame: Frame) -> Any:
         """The pipeline's FrameResult, an :class:`ImuOnlyResult`, or None while calibrating."""
         from edge.skeleton import calibrate_mounting
 
         self.frames_seen += 1
-        if any(t is None for t in self._last_t):
+        if not self.front.ready():
             return None  # not every node has reported yet
+        t = frame.t_sample_ns
         if self._mounting is None:
-            self._mount_buf.append(self._q_sensor.copy())
+            self._mount_buf.append(self.front.sensor_orientations_at(t))
             if len(self._mount_buf) < self._mount_frames:
                 return None
             self._mounting = calibrate_mounting(np.stack(self._mount_buf))
             self._mount_buf = []
-        q = self._mounting.segment_orientations(self._q_sensor)
+        self.front.mounting = self._mounting
+        q = self.front.orientations_at(t)
         if not self._started:
             boxes = self._bootstrap(frame) if self._bootstrap is not None else None
             if boxes is None:
