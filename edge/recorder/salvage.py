@@ -80,6 +80,11 @@ class ScanReport:
     message_end_time: int = 0
     chunk_crc_errors: int = 0
 
+    def channel_counts_for(self, chunk: _ChunkInfo, topic: str) -> int:
+        """Messages of ``topic`` inside one scanned chunk."""
+        ids = [i for i, c in self.channels.items() if c.topic == topic]
+        return sum(len(chunk.msg_index.get(i, ())) for i in ids)
+
     @property
     def message_count(self) -> int:
         return sum(self.channel_counts.values())
