@@ -287,10 +287,31 @@ class Service:
             self._events_in.append(ev)
             self._inbox_cond.notify()
         if ev.kind is EventKind.CLOCK_FIT:
-            residual = ev.data.get("residual_ns", ev.data.get("rms_ns"))
-            if isinstance(residual, (int, float)):
+            residual = clock_residual_ns(ev)
+            if residual is not None:
                 with self._lock:
-                    self.health.observe_clock(ev.source, float(residual))
+                    self.health.observe_clock(ev.source, residual)
+
+    def _write_event(self, ev: DriverEvent) -> None:
+        """One driver event into the log: clock fits as /clock/fit records, device losses also
+        as /dropouts records of the source's topic, everything else as /events."""
+        rec = self.parts.recorder
+        if ev.kind is EventKind.CLOCK_FIT:
+            fit = ev.data.get("fit")
+            write_fit = getattr(rec, "write_clock_fit", None)
+            if isinstance(fit, Mapping) and write_fit is not None:
+                self._safe(write_fit, ev.source, ev.t_ns, int(fit.get("offset_ns", 0)),
+                           float(fit.get("skew_ppm", 0.0)),
+                           float(fit.get("residual_rms_ns", float("nan"))),
+                           int(fit.get("n_used", 0)), bool(fit.get("skew_fitted", True)))
+                return
+        self._safe(rec.write_event, ev)
+        if ev.kind is EventKind.DROPS and ev.source in self.readers:
+            lost = ev.data.get("samples_lost", ev.data.get("count"))
+            if isinstance(lost, int) and lost > 0:
+                t1 = int(ev.data.get("t_last_ns", ev.t_ns))
+                t0 = int(ev.data.get("t_first_ns", t1))
+                self._record_dropout(ev.source, lost, t0, t1, "device: " + ev.message)
 
     # -- bus thread --------------------------------------------------------------------------------
     def _bus_loop(self) -> None:
@@ -311,7 +332,7 @@ class Service:
                 drops, self._drop_pending = self._drop_pending, {}
             now = self._clock()
             for ev in events:
-                self._safe(rec.write_event, ev)
+                self._write_event(ev)
                 self._events += 1
             for source, (count, t0, t1) in drops.items():
                 self._record_dropout(source, count, t0, t1, "service inbox full (bus behind)")
@@ -650,6 +671,16 @@ class Service:
             for sig, handler in previous.items():
                 signal.signal(sig, handler)
         return 0
+
+
+def clock_residual_ns(ev: DriverEvent) -> float | None:
+    """The clock-fit residual (ns) a CLOCK_FIT event carries (``fit.residual_rms_ns`` of the
+    serial driver, or a flat ``residual_ns``), None when it has none."""
+    fit = ev.data.get("fit")
+    value = fit.get("residual_rms_ns") if isinstance(fit, Mapping) else None
+    if value is None:
+        value = ev.data.get("residual_ns")
+    return float(value) if isinstance(value, (int, float)) else None
 
 
 def status_from_socket(path: str | os.PathLike[str], timeout_s: float = 2.0) -> Mapping[str, Any]:
