@@ -359,14 +359,16 @@ class Icm20948:
         """Probe, reset and configure (see the module docstring); returns the scales."""
         self.probe()
         cfg = self.config
+        # No transaction around the whole set-up: it sleeps (reset, wake-up, magnetometer), and
+        # holding the bus that long would starve the other nodes' FIFO reads. Every access
+        # selects the mux channel itself, so the steps may interleave with other chips'.
         try:
-            with self.dev.transaction():
-                self._reset_and_wake()
-                self._configure_sensors()
-                if cfg.mag:
-                    self._configure_mag()
-                if cfg.fifo:
-                    self._configure_fifo()
+            self._reset_and_wake()
+            self._configure_sensors()
+            if cfg.mag:
+                self._configure_mag()
+            if cfg.fifo:
+                self._configure_fifo()
         except OSError as exc:
             raise DriverError(
                 f"{self.chip} at {self.where}: bus error during set-up: {exc}") from exc

@@ -251,25 +251,24 @@ class Lsm6dsoLis3mdl:
         self.probe()
         d = self.dev
         try:
-            with d.transaction():
-                d.write("CTRL3_C", SW_RESET=1, IF_INC=1)
-                for _ in range(50):  # SW_RESET clears itself within ~50 us (datasheet 9.14)
-                    self._sleep(0.001)
-                    if not d.read_field("CTRL3_C", "SW_RESET"):
-                        break
-                else:
-                    raise DriverError(f"LSM6DSO at {self.where}: software reset never finished")
-                d.write("CTRL3_C", BDU=1, IF_INC=1)
-                xl = d.write("CTRL1_XL", ODR_XL=self.odr_code, FS_XL=self.acc_range.code)
-                g = d.write("CTRL2_G", ODR_G=self.odr_code, FS_G=self.gyro_range.code)
-                for name, want in (("CTRL1_XL", xl), ("CTRL2_G", g)):
-                    got = d.read(name)
-                    if got != want:
-                        raise DriverError(f"LSM6DSO at {self.where}: {name} read back "
-                                          f"{got:#04x} after writing {want:#04x}")
-                d.write("FIFO_CTRL3", BDR_GY=self.odr_code, BDR_XL=self.odr_code)
-                d.write("FIFO_CTRL4", FIFO_MODE=0)  # bypass: empties the FIFO
-                d.write("FIFO_CTRL4", FIFO_MODE=6)  # continuous: overwrite the oldest
+            d.write("CTRL3_C", SW_RESET=1, IF_INC=1)
+            for _ in range(50):  # SW_RESET clears itself within ~50 us (datasheet 9.14)
+                self._sleep(0.001)
+                if not d.read_field("CTRL3_C", "SW_RESET"):
+                    break
+            else:
+                raise DriverError(f"LSM6DSO at {self.where}: software reset never finished")
+            d.write("CTRL3_C", BDU=1, IF_INC=1)
+            xl = d.write("CTRL1_XL", ODR_XL=self.odr_code, FS_XL=self.acc_range.code)
+            g = d.write("CTRL2_G", ODR_G=self.odr_code, FS_G=self.gyro_range.code)
+            for name, want in (("CTRL1_XL", xl), ("CTRL2_G", g)):
+                got = d.read(name)
+                if got != want:
+                    raise DriverError(f"LSM6DSO at {self.where}: {name} read back "
+                                      f"{got:#04x} after writing {want:#04x}")
+            d.write("FIFO_CTRL3", BDR_GY=self.odr_code, BDR_XL=self.odr_code)
+            d.write("FIFO_CTRL4", FIFO_MODE=0)  # bypass: empties the FIFO
+            d.write("FIFO_CTRL4", FIFO_MODE=6)  # continuous: overwrite the oldest
             if self.mag is not None:
                 self._init_mag()
         except OSError as exc:
@@ -280,9 +279,9 @@ class Lsm6dsoLis3mdl:
     def _init_mag(self) -> None:
         m = self.mag
         assert m is not None
+        m.write("CTRL_REG2", SOFT_RST=1)
+        self._sleep(0.001)
         with m.transaction():
-            m.write("CTRL_REG2", SOFT_RST=1)
-            self._sleep(0.001)
             m.write("CTRL_REG1", OM=3, DO=self.config.mag_do)  # ultra-high-performance x/y
             m.write("CTRL_REG2", FS=self.mag_range.code)
             m.write("CTRL_REG4", OMZ=3)
