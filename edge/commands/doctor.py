@@ -16,6 +16,7 @@ check (the at-rest accelerometer norm is the quickest test that the range and th
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import re
 import sys
@@ -261,10 +262,9 @@ def run_all(cfg: Any, seconds: float) -> list[DeviceReport]:
             fps = float(getattr(cam, "fps", CAMERA_RATE_HZ) or CAMERA_RATE_HZ)
             w, h = getattr(cam, "width", None), getattr(cam, "height", None)
             size = (int(w), int(h)) if w and h else None
-            jobs.append((name, lambda n=name, u=uri, f=fps, s=size:
-                         probe_camera(n, u, seconds, f, s)))
+            jobs.append((name, functools.partial(probe_camera, name, uri, seconds, fps, size)))
         else:
-            jobs.append((name, lambda n=name, u=uri: probe_imu(n, u, seconds)))
+            jobs.append((name, functools.partial(probe_imu, name, uri, seconds)))
     results: dict[str, DeviceReport] = {}
 
     def work(name: str, job: Callable[[], DeviceReport]) -> None:
