@@ -1,4 +1,4 @@
-"""THE topic table: every topic kinefuse publishes, its schema, its expected rate, whether it is logged.
+"""THE topic table: every topic kinefuse publishes, its schema, expected rate, whether it is logged.
 
 One table drives MCAP channel registration (:mod:`edge.recorder`), the health monitor's expected
 rates (the service) and the tests (as openpilot's service list does, DESIGN.md). It is a plain tuple

@@ -23,6 +23,7 @@ from foxglove_schemas_protobuf.Log_pb2 import Log
 from foxglove_schemas_protobuf.PointsAnnotation_pb2 import PointsAnnotation
 from foxglove_schemas_protobuf.RawImage_pb2 import RawImage
 from foxglove_schemas_protobuf.SceneUpdate_pb2 import SceneUpdate
+from numpy.typing import NDArray
 
 from edge.recorder import schemas as S
 from edge.types import DriverEvent, Frame, ImuSample
@@ -130,7 +131,8 @@ def decode_frame(info_data: bytes, image_schema: str, image_data: bytes) -> Fram
         ci = CompressedImage.FromString(image_data)
         img = cv2.imdecode(np.frombuffer(ci.data, np.uint8), cv2.IMREAD_COLOR)
         if img is None:
-            raise ValueError(f"frame {info.seq} of {info.camera!r}: undecodable {ci.format!r} image")
+            raise ValueError(
+                f"frame {info.seq} of {info.camera!r}: undecodable {ci.format!r} image")
     elif image_schema == "foxglove.RawImage":
         ri = RawImage.FromString(image_data)
         if ri.encoding != "bgr8":
@@ -138,8 +140,9 @@ def decode_frame(info_data: bytes, image_schema: str, image_data: bytes) -> Fram
         img = np.frombuffer(ri.data, np.uint8).reshape(ri.height, ri.width, 3).copy()
     else:
         raise ValueError(f"not an image schema: {image_schema!r}")
+    pixels: NDArray[np.uint8] = np.asarray(img, dtype=np.uint8)
     return Frame(camera=info.camera, seq=info.seq, t_sample_ns=info.t_sample_ns,
-                 t_recv_ns=info.t_recv_ns, t_device_ns=info.t_device_ns, image=img,
+                 t_recv_ns=info.t_recv_ns, t_device_ns=info.t_device_ns, image=pixels,
                  field=info.field or "frame")
 
 
@@ -222,7 +225,7 @@ def pose_messages(t_ns: int, segments: Mapping[str, Sequence[float]],
     scene = SceneUpdate()
     ent = scene.entities.add(frame_id="world", id="skeleton")
     _ts(ent.timestamp, utc)
-    for j, p in joints3d.items():
+    for p in joints3d.values():
         sp = ent.spheres.add()
         sp.pose.position.x, sp.pose.position.y, sp.pose.position.z = (float(c) for c in p)
         sp.pose.orientation.w = 1.0

@@ -737,7 +737,8 @@ class Recorder:
         if md.rig:
             seg.metadata("kinefuse.rig", _flat_map(md.rig))
         if md.subject is not None:
-            subj = asdict(md.subject) if is_dataclass(md.subject) else dict(md.subject)
+            subj = (asdict(md.subject) if is_dataclass(md.subject)
+                    and not isinstance(md.subject, type) else dict(md.subject))
             seg.metadata("kinefuse.subject", _flat_map(subj))
         if md.calibration:
             seg.metadata("kinefuse.calibration", _flat_map(md.calibration))

@@ -22,6 +22,7 @@ import zlib
 from collections import defaultdict
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import IO
 
 import lz4.frame
 from mcap.data_stream import ReadDataStream, RecordBuilder
@@ -260,13 +261,12 @@ def _has_footer(buf: bytes | mmap.mmap) -> bool:
     return bool(op == Opcode.FOOTER and ln == 20)
 
 
-def write_summary(out: io.BufferedIOBase | io.RawIOBase | object, start: int,
-                  rep: ScanReport) -> int:
+def write_summary(out: IO[bytes], start: int, rep: ScanReport) -> int:
     """Write DataEnd, summary, footer and magic at offset ``start`` of ``out``; returns file end.
 
     ``out`` must be positioned at ``start``. Mirrors the layout of ``mcap.writer.Writer.finish``.
     """
-    w = out.write  # type: ignore[attr-defined]
+    w = out.write
     rb = RecordBuilder()
     DataEnd(0).write(rb)
     data_end = rb.end()

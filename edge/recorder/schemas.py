@@ -69,7 +69,8 @@ _V3 = "foxglove.Vector3"
 _Q = "foxglove.Quaternion"
 
 MESSAGES: tuple[Message, ...] = (
-    Message("Int16Vector3", "Raw chip counts of one 3-axis sensor (int16 range; sint32 on the wire).", (
+    Message("Int16Vector3",
+            "Raw chip counts of one 3-axis sensor (int16 range; sint32 on the wire).", (
         Field("x", "sint32", 1), Field("y", "sint32", 2), Field("z", "sint32", 3),
     )),
     Message("ImuSample", "One 9-axis sample of one IMU node (edge.types.ImuSample).", (
@@ -88,7 +89,8 @@ MESSAGES: tuple[Message, ...] = (
         Field("temp_c", "double", 13, "chip temperature, degC (NaN when unknown)"),
         Field("flags", "uint32", 14, "edge.types.SampleFlags bits"),
     )),
-    Message("FrameInfo", "What a CompressedImage cannot carry about a camera frame (edge.types.Frame).", (
+    Message("FrameInfo",
+            "What a CompressedImage cannot carry about a camera frame (edge.types.Frame).", (
         Field("timestamp", _TS, 1, "capture time, UTC"),
         Field("camera", "string", 2),
         Field("seq", "uint64", 3, "frame sequence number"),
@@ -136,7 +138,8 @@ MESSAGES: tuple[Message, ...] = (
         Field("camera", "string", 3),
         Field("joints", "kinefuse.Joint2D", 4, repeated=True),
     )),
-    Message("ClockFit", "A node clock -> host clock fit: t_host = t_device * (1 + drift) + offset.", (
+    Message("ClockFit",
+            "A node clock -> host clock fit: t_host = t_device * (1 + drift) + offset.", (
         Field("timestamp", _TS, 1, "fit time, UTC"),
         Field("source", "string", 2, "node or camera name"),
         Field("t_ns", "int64", 3, "host monotonic fit time"),
@@ -217,8 +220,8 @@ def _build_classes() -> dict[str, Any]:
         pool.FindFileByName(FILE_NAME)
     except KeyError:
         pool.Add(file_descriptor_proto())
-    return {m.name: message_factory.GetMessageClass(pool.FindMessageTypeByName(f"{PACKAGE}.{m.name}"))
-            for m in MESSAGES}
+    return {m.name: message_factory.GetMessageClass(
+        pool.FindMessageTypeByName(f"{PACKAGE}.{m.name}")) for m in MESSAGES}
 
 
 _CLASSES = _build_classes()

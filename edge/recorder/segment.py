@@ -21,8 +21,8 @@ from mcap.well_known import MessageEncoding, SchemaEncoding
 from mcap.writer import CompressionType, Writer
 
 from edge import topics as T
-from edge.recorder.schemas import schema_data
 from edge.recorder.salvage import ACTIVE_SUFFIX, finished_name
+from edge.recorder.schemas import schema_data
 
 COMPRESSION: dict[str, CompressionType] = {
     "lz4": CompressionType.LZ4, "zstd": CompressionType.ZSTD, "none": CompressionType.NONE,
