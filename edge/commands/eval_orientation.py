@@ -142,14 +142,15 @@ def main(words: list[str], argv: list[str]) -> int:
     for name, res in trials.items():
         print(_fmt_row(name, res, width))
     groups: dict[str, dict[str, dict[str, float]]] = {}
+    sizes: dict[str, int] = {}
     for g in GROUPS:
         members = [n for n in trials if g in trial_groups(n, table)]
         if members:
             groups[g] = _mean([trials[n] for n in members])
-            groups[g]["n_trials"] = len(members)  # type: ignore[assignment]
+            sizes[g] = len(members)
     print()
     for g, res in groups.items():
-        print(_fmt_row(f"{g} ({res['n_trials']})", res, width))
+        print(_fmt_row(f"{g} ({sizes[g]})", res, width))
     if authors:
         print("\nsanity check against the BROAD authors' own results (total RMSE, deg):")
         for name in trials:
@@ -162,7 +163,7 @@ def main(words: list[str], argv: list[str]) -> int:
             if cells:
                 print(f"  {name:<{width}}  " + "   ".join(cells))
     out = {"trials": trials, "mean": _mean(list(trials.values())), "groups": groups,
-           "note": "BROAD (Laidig et al. 2021, CC BY 4.0); official metric; one parameter set"}
+           "group_sizes": sizes}
     if args.json:
         args.json.parent.mkdir(parents=True, exist_ok=True)
         args.json.write_text(json.dumps(out, indent=2))

@@ -97,6 +97,10 @@ class FilterParams:
       10 deg (the usual indoor disturbance thresholds), a field must be acceptable for
       ``mag_min_ok_time_s`` 0.5 s before it is used again, and its heading innovation must lie
       within max(10 deg, 3 sigma of the heading); ``mag_new_ref_time_s`` 20 s.
+    - Recovery: a plausible field that the direction gate has rejected for
+      ``mag_gate_timeout_s`` 5 s, or an accelerometer rejected for ``acc_reject_timeout_s`` 3 s
+      (longer than low-passed linear acceleration lasts), is accepted again with the variance
+      raised to the disagreement, so a drifted estimate can never lock its references out.
     - Rest: gyro below 2 dps and acc within 0.5 m/s^2 of its low-pass for 1.5 s.
     """
 
@@ -125,6 +129,8 @@ class FilterParams:
     mag_min_ok_time_s: float = 0.5
     mag_gate_min_rad: float = math.radians(10.0)
     mag_gate_sigmas: float = 3.0
+    mag_gate_timeout_s: float = 5.0
+    acc_reject_timeout_s: float = 3.0
     rest_gyro_rps: float = math.radians(2.0)
     rest_acc_mps2: float = 0.5
     rest_time_s: float = 1.5
@@ -162,6 +168,9 @@ class FilterState(NamedTuple):
     cand_dip: float
     cand_time: float
     mag_ok_time: float
+    # how long the gates have been rejecting measurements that are otherwise plausible (s)
+    acc_reject_time: float
+    mag_gate_time: float
     # diagnostics of the last step
     acc_used: bool
     mag_used: bool
@@ -172,7 +181,7 @@ def initial_state() -> FilterState:
     """A state that initialises itself from the first accelerometer (+ magnetometer) sample."""
     z3 = (0.0, 0.0, 0.0)
     return FilterState((1.0, 0.0, 0.0, 0.0), z3, (0.0,) * 36, False, z3, z3, 0.0, z3,
-                       0.0, 0.0, False, 0.0, 0.0, 0.0, 0.0, False, False, False)
+                       0.0, 0.0, False, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, False, False, False)
 
 
 def _init_from(params: FilterParams, ax: float, ay: float, az: float,
@@ -294,7 +303,7 @@ def step(params: FilterParams, st: FilterState,
         na0 = math.sqrt(ax * ax + ay * ay + az * az)
         return FilterState(q0, (0.0, 0.0, 0.0), tuple(P0), True, (gx, gy, gz), (ax, ay, az),
                            0.0, (0.0, 0.0, na0), mn, mdip, mvalid, mn, mdip, 0.0, 0.0,
-                           False, False, False)
+                           0.0, 0.0, False, False, False)
 
     qw, qx, qy, qz = st.q
     bx, by, bz = st.bias
@@ -401,6 +410,7 @@ def step(params: FilterParams, st: FilterState,
     # --- accelerometer tilt update with vector selection ---------------------------------------
     acc_used = False
     lwx, lwy, lwz = st.accw_lp
+    acc_reject_time = st.acc_reject_time
     if acc_finite:
         # The specific force in the world frame, low-passed there: zero-mean linear acceleration and
         # vibration average out (the sensor's velocity is bounded), gravity does not. This is the
@@ -418,8 +428,17 @@ def step(params: FilterParams, st: FilterState,
             dev = abs(nl - p.gravity)
             dev_raw = abs(na - p.gravity)
             sig_tilt = math.sqrt(max(P[0], P[7]))
-            recovering = sig_tilt > p.recover_sigma_rad
-            if recovering or (dev < p.acc_norm_reject and ang < p.acc_dir_reject_rad):
+            passes = dev < p.acc_norm_reject and ang < p.acc_dir_reject_rad
+            acc_reject_time = 0.0 if passes else acc_reject_time + dt
+            # Recovery: if the gates have rejected for acc_reject_timeout_s, the estimate rather
+            # than the accelerometer is wrong (linear acceleration does not last that long once
+            # low-passed); accept again, with the tilt variance raised to the disagreement.
+            recovering = (sig_tilt > p.recover_sigma_rad
+                          or acc_reject_time > p.acc_reject_timeout_s)
+            if recovering and not passes:
+                P[0] = max(P[0], ang * ang)
+                P[7] = max(P[7], ang * ang)
+            if recovering or passes:
                 if at_rest:
                     r_a = p.acc_rest_noise ** 2
                 else:
@@ -440,6 +459,7 @@ def step(params: FilterParams, st: FilterState,
     mag_norm, mag_dip, mag_ref_valid = st.mag_norm, st.mag_dip, st.mag_ref_valid
     cand_norm, cand_dip, cand_time = st.cand_norm, st.cand_dip, st.cand_time
     mag_ok_time = st.mag_ok_time
+    mag_gate_time = st.mag_gate_time
     if mag_ok_in and mag is not None:
         mx, my, mz = mag
         nm = math.sqrt(mx * mx + my * my + mz * mz)
@@ -466,13 +486,23 @@ def step(params: FilterParams, st: FilterState,
                 # direction check against the gyro prediction: a disturbance that happens to keep
                 # norm and dip still turns the field; the gate widens as the heading gets uncertain
                 gate = max(p.mag_gate_min_rad, p.mag_gate_sigmas * math.sqrt(P[14]))
+                y_h = innov - dx[2]
+                inside = abs(y_h) < gate
+                mag_gate_time = 0.0 if inside else mag_gate_time + dt
+                # Recovery: a field with the right norm and dip that keeps disagreeing for
+                # mag_gate_timeout_s means the heading drifted (e.g. a long disturbance with a
+                # gyro bias error); accept it again, with the heading variance raised to match.
+                recover = mag_gate_time > p.mag_gate_timeout_s
+                if recover:
+                    P[14] = max(P[14], y_h * y_h)
                 if (hx > 1e-6 * nm and mag_ok_time >= p.mag_min_ok_time_s
-                        and abs(innov - dx[2]) < gate):
+                        and (inside or recover)):
                     r_m = p.mag_noise ** 2 / dt
                     _scalar_update(P, 2, innov, r_m, dx, True)
                     mag_used = True
             else:
                 mag_ok_time = 0.0
+                mag_gate_time = 0.0
                 # a disturbance, or a new homogeneous field: is the field steady at its new value?
                 steady = (abs(nm - cand_norm) < p.mag_norm_tol * cand_norm
                           and abs(dip - cand_dip) < p.mag_dip_tol_rad)
@@ -510,7 +540,7 @@ def step(params: FilterParams, st: FilterState,
     return FilterState((qw / n, qx / n, qy / n, qz / n), (bx, by, bz), tuple(P), True,
                        (glx, gly, glz), (alx, aly, alz), rest_time, (lwx, lwy, lwz),
                        mag_norm, mag_dip, mag_ref_valid, cand_norm, cand_dip, cand_time,
-                       mag_ok_time,
+                       mag_ok_time, acc_reject_time, mag_gate_time,
                        acc_used, mag_used, at_rest)
 
 

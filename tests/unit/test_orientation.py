@@ -221,3 +221,33 @@ def test_peer_conventions_are_enu(shared) -> None:
     for name, fn in PEERS.items():
         q = fn(gyr, acc, mag, rate)[-1]
         assert _deg(q, q_true) < 3.0, name
+
+
+def test_no_lockout_after_a_long_disturbance_with_a_large_gyro_bias() -> None:
+    # 60 s of rejected field while an uncorrected 1.1 dps bias turns the heading by ~70 deg: the
+    # direction gate must not lock the clean field out forever afterwards.
+    rate, n = 50.0, 6000
+    q_true = quat.from_axis_angle([0, 0, 1], 0.3)
+    gyr, acc, mag, _ = _static(q_true, n, rate=rate)
+    f = OrientationFilter(FilterParams(rest_gyro_rps=1e-4))  # no rest detection: bias stays
+    f.run(gyr[:500], acc[:500], mag[:500], rate)
+    gyr = gyr + np.array([0.0, 0.0, 0.02])
+    mag[500:3500] = np.array([60.0, 10.0, -5.0])
+    q = f.run(gyr[500:], acc[500:], mag[500:], rate)
+    err = np.degrees(np.abs(np.angle(np.exp(1j * (quat.yaw(q) - 0.3)))))
+    assert err[2999] > 30.0  # it did drift while the field was rejected
+    # back from ~70 deg to the lag that an unestimated 0.02 rad/s bias leaves behind a 6 s heading
+    # time constant (about 0.02 * 6 rad = 7 deg, shrinking as the bias estimate adapts)
+    assert err[-50:].max() < 8.0
+
+
+def test_no_lockout_of_the_accelerometer_after_a_wrong_tilt() -> None:
+    rate = 100.0
+    gyr, acc, mag, _ = _static(quat.IDENTITY, 1500, rate=rate)
+    f = OrientationFilter()
+    f.run(gyr[:100], acc[:100], mag[:100], rate)
+    bad = quat.from_axis_angle([1, 0, 0], math.radians(40))
+    f.state = f.state._replace(q=tuple(float(v) for v in bad))  # e.g. after a gyro saturation
+    q = f.run(gyr[100:], acc[100:], mag[100:], rate)
+    up = quat.rotate(q[-1], [0, 0, 1])
+    assert math.degrees(math.acos(min(1.0, up[2]))) < 1.0
