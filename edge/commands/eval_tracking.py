@@ -107,29 +107,33 @@ def evaluate_sequence(seq: Sequence, names: list[str], seeds: int,
 
 def _with_overrides(sets: list[str]) -> dict[str, Callable[[int], Tracker]]:
     """TRACKERS with ``name.param=value`` overrides applied (ValueError names a bad one)."""
-    over: dict[str, dict[str, object]] = {}
+    over: dict[str, dict[str, float]] = {}
     for item in sets:
         key, sep, val = item.partition("=")
         name, dot, param = key.partition(".")
         if not sep or not dot or name not in ("ivt", "ivt600", "lsst"):
             raise ValueError(f"{item!r} is not TRACKER.PARAM=VALUE with TRACKER ivt/ivt600/lsst")
-        over.setdefault(name, {})[param] = float(val) if "." in val or "e" in val else int(val)
+        over.setdefault(name, {})[param] = float(val)
     out = dict(TRACKERS)
     for name, kw in over.items():
-        lam = kw.pop("lam", None)
-        n = int(kw.pop("n_particles", 600 if name == "ivt600" else 300))  # type: ignore[call-overload]
+        out[name] = _factory(name, kw)
         try:
-            probe = (lsst(n, 0, lam=float(lam), **kw) if name == "lsst" and lam is not None  # type: ignore[arg-type]
-                     else lsst(n, 0, **kw) if name == "lsst" else ivt(n, 0, **kw))
+            out[name](0)
         except TypeError as exc:
-            raise ValueError(str(exc)) from exc
-        del probe
-        if name == "lsst":
-            out[name] = (lambda n=n, kw=kw, lam=lam: lambda seed: lsst(  # type: ignore[misc]
-                n, seed, **({"lam": float(lam)} if lam is not None else {}), **kw))()  # type: ignore[arg-type]
-        else:
-            out[name] = (lambda n=n, kw=kw: lambda seed: ivt(n, seed, **kw))()  # type: ignore[misc]
+            raise ValueError(f"{name}: {exc}") from exc
     return out
+
+
+def _factory(name: str, kw: dict[str, float]) -> Callable[[int], Tracker]:
+    ints = {"n_particles", "template", "max_basis", "batch_size"}
+    args: dict[str, object] = {k: int(v) if k in ints else v for k, v in kw.items()}
+    args.setdefault("n_particles", 600 if name == "ivt600" else 300)
+    make = lsst if name == "lsst" else ivt
+
+    def build(seed: int) -> Tracker:
+        return make(seed=seed, **args)  # type: ignore[arg-type]
+
+    return build
 
 
 def _describe(tracker: Tracker) -> dict[str, object]:
@@ -159,8 +163,9 @@ def checks(results: dict[str, dict[str, dict[str, object]]]) -> dict[str, object
     beats = {}
     for seq, res in results.items():
         if seq in OCCLUSION_SEQUENCES and all(k in res for k in ("lsst", "ivt", "mil")):
-            e = {k: float(res[k]["center_error_px"]) for k in ("lsst", "ivt", "mil")}  # type: ignore[arg-type]
-            beats[seq] = e["lsst"] < e["ivt"] and e["lsst"] < e["mil"]
+            errs = {k: float(res[k]["center_error_px"])  # type: ignore[arg-type]
+                    for k in ("lsst", "ivt", "mil")}
+            beats[seq] = errs["lsst"] < errs["ivt"] and errs["lsst"] < errs["mil"]
     if beats:
         out["lsst_beats_ivt_and_mil"] = beats
     return out
@@ -171,13 +176,16 @@ def table(results: dict[str, dict[str, dict[str, object]]], ours: list[str]) -> 
     for seq, res in results.items():
         lines.append(f"{seq}")
         lines.append(f"  {'tracker':<10} {'centre err px':>13} {'success@0.5':>12} {'fps':>7}")
-        for name, r in sorted(res.items(), key=lambda kv: (kv[0] not in ours,
-                                                           float(kv[1]["center_error_px"]))):  # type: ignore[arg-type]
+        def key(kv: tuple[str, dict[str, object]]) -> tuple[bool, float]:
+            return (kv[0] not in ours, float(kv[1]["center_error_px"]))  # type: ignore[arg-type]
+
+        for name, r in sorted(res.items(), key=key):
             fps = r.get("fps")
             tag = "" if name in ours else "  (published)"
-            lines.append(f"  {name:<10} {float(r['center_error_px']):13.1f} "  # type: ignore[arg-type]
-                         f"{float(r['success_iou50']):12.2f} "  # type: ignore[arg-type]
-                         f"{'-' if fps is None else f'{float(fps):.0f}':>7}{tag}")  # type: ignore[arg-type]
+            err = float(r["center_error_px"])  # type: ignore[arg-type]
+            succ = float(r["success_iou50"])  # type: ignore[arg-type]
+            fps_s = "-" if fps is None else f"{float(fps):.0f}"  # type: ignore[arg-type]
+            lines.append(f"  {name:<10} {err:13.1f} {succ:12.2f} {fps_s:>7}{tag}")
     return "\n".join(lines)
 
 

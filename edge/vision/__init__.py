@@ -8,7 +8,8 @@ Trackers (all follow :class:`~edge.vision.base.Tracker`)
     ``IvtTracker`` (:mod:`edge.vision.ivt`, Ross et al. IJCV 2008), ``LsstTracker``
     (:mod:`edge.vision.lsst`, Wang, Lu & Yang CVPR 2013), ``MilTracker`` (:mod:`edge.vision.mil`,
     OpenCV's ``TrackerMIL``, the peer). Factories ``ivt(n_particles=300, seed=0)``,
-    ``lsst(...)``, ``MilTracker(seed=0)``; parameters in :class:`~edge.vision.particles.ParticleParams`.
+    ``lsst(...)``, ``MilTracker(seed=0)``; parameters in
+    :class:`~edge.vision.particles.ParticleParams`.
 
 The interface (frames are HxWx3 BGR or HxW grey uint8; every coordinate is float pixels,
 0-based, OpenCV's image axes)::
@@ -40,8 +41,9 @@ changes on every 5th accepted ``learn``. OpenCV MIL learns inside its own search
 is a no-op and it ignores ``prior`` and ``mask`` (it is the comparison peer, not the product).
 
 Determinism: a tracker's random generator is reset from its ``seed`` by ``init``; the same seed,
-frames and calls give bit-identical results. For speed call :func:`edge.vision.threads.single_thread`
-once per process (multi-threaded BLAS is 5x slower on these small products on a loaded board).
+frames and calls give bit-identical results. For speed call
+:func:`edge.vision.threads.single_thread` once per process (multi-threaded BLAS is 5x slower
+on these small products on a loaded board).
 
 Errors: :class:`~edge.vision.base.VisionError` (bad input: ``VisionInputError``; use before
 ``init``: ``TrackerStateError``; unreadable sequences: ``SequenceError``).

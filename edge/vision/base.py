@@ -125,7 +125,7 @@ def check_box(box: Box) -> Box:
     return (x, y, w, h)
 
 
-def to_gray_float(frame: NDArray[np.generic]) -> NDArray[np.float32]:
+def to_gray_float(frame: NDArray[np.uint8]) -> NDArray[np.float32]:
     """A BGR or grey uint8 frame as float32 grey in [0, 1].
 
     Raises:

@@ -16,8 +16,10 @@ Karhunen-Loeve update as IVT). A patch more than ``max_occlusion`` occluded is n
 from __future__ import annotations
 
 from dataclasses import dataclass, replace
+from typing import cast
 
 import numpy as np
+from numpy.typing import NDArray
 
 from edge.vision.base import TrackResult, VisionInputError
 from edge.vision.particles import F32, F64, AffineParticleTracker, ParticleParams
@@ -31,14 +33,21 @@ LSST_DEFAULTS = ParticleParams(likelihood_sigma=0.125)
 @dataclass(frozen=True)
 class LsstParams:
     """lam: the soft threshold lambda, in intensity units ([0, 1] grey). iterations: alternations
-    of z and e. max_occlusion: share of occluded pixels above which a patch is not learned."""
+    of z and e (the first is plain least squares). refine_fraction, min_refined: the share
+    (at least ``min_refined``) of particles, best by the first pass, that get the remaining
+    iterations; the others keep the first pass's value, an upper bound of their LSS distance
+    (1.0: refine all, the exact algorithm; a speed trade, ours). max_occlusion: share of
+    occluded pixels above which a patch is not learned."""
 
     lam: float = 0.1
     iterations: int = 5
+    refine_fraction: float = 0.2
+    min_refined: int = 16
     max_occlusion: float = 0.5
 
     def __post_init__(self) -> None:
-        if not (self.lam > 0 and self.iterations >= 1 and 0 < self.max_occlusion <= 1):
+        if not (self.lam > 0 and self.iterations >= 1 and 0 < self.max_occlusion <= 1
+                and 0 < self.refine_fraction <= 1 and self.min_refined >= 1):
             raise VisionInputError(f"bad LSST parameters {self}")
 
 
@@ -55,33 +64,46 @@ class LsstTracker(AffineParticleTracker):
     def _distance(self, obs: F32, model: Subspace) -> tuple[F64, object]:
         lam = np.float32(self.lsst.lam)
         yc = obs - model.mean.astype(np.float32)
-        c = np.empty_like(yc)
+        n = yc.shape[0]
         if model.rank == 0:
-            r = yc
-        else:
-            u = model.basis.astype(np.float32)
-            ut = np.ascontiguousarray(u.T)
-            zy = yc @ u
-            r = np.empty_like(yc)
-            z = zy
-            for it in range(self.lsst.iterations):
-                # z = U^T (y - mu - e); r = y - mu - U z; e = S_lambda(r) = r - clip(r).
-                if it:
-                    np.subtract(r, c, out=c)  # c <- e
-                    z = zy - c @ u
-                np.matmul(z, ut, out=r)
-                np.subtract(yc, r, out=r)
-                if it + 1 < self.lsst.iterations:
-                    np.minimum(np.maximum(r, -lam, out=c), lam, out=c)
+            d0 = self._huber(yc, lam)
+            return d0, (yc, d0)
+        u = model.basis.astype(np.float32)
+        ut = np.ascontiguousarray(u.T)
+        # First pass for every particle: z0 = U^T (y - mu) (e = 0), whose Huber residual is an
+        # upper bound of the LSS distance.
+        z = yc @ u
+        r = yc - z @ ut
+        dist = self._huber(r, lam)
+        if self.lsst.iterations > 1:
+            # Refine the most promising share exactly; the rest keep their (larger) bound.
+            m = min(n, max(self.lsst.min_refined, int(np.ceil(self.lsst.refine_fraction * n))))
+            idx = np.argpartition(dist, m - 1)[:m] if m < n else np.arange(n)
+            ycs, zs = yc[idx], z[idx]
+            rs = r[idx]
+            c = np.empty_like(rs)
+            for _ in range(self.lsst.iterations - 1):
+                # e = S_lambda(r) = r - clip(r); z <- U^T (y - mu - e) = z + U^T clip(r)
+                # (U^T r = 0 at the least-squares z, and U^T U = I).
+                np.clip(rs, -lam, lam, out=c)
+                zs = zs + c @ u
+                np.matmul(zs, ut, out=rs)
+                np.subtract(ycs, rs, out=rs)
+            dist[idx] = self._huber(rs, lam)
+            r[idx] = rs
+        return dist, (r, dist)
+
+    @staticmethod
+    def _huber(r: NDArray[np.floating], lam: np.float32) -> F64:
         # min over e of 1/2 (r - e)^2 + lambda |e| is Huber's function of r, which with
         # c = clip(r, -lambda, lambda) is c (r - c/2).
-        np.minimum(np.maximum(r, -lam, out=c), lam, out=c)
-        dist = np.einsum("ij,ij->i", c, r - 0.5 * c).astype(np.float64)
-        return dist, (r, dist)
+        c = np.clip(r, -lam, lam)
+        out: F64 = np.einsum("ij,ij->i", c, r - 0.5 * c).astype(np.float64)
+        return out
 
     def _finish(self, best: int, obs: F32, aux: object,
                 model: Subspace) -> tuple[float, float, F32]:
-        r, dist = aux  # type: ignore[misc]
+        r, dist = cast(tuple[F32, F64], aux)
         rb = r[best]
         occluded = np.abs(rb) > self.lsst.lam
         # Occluded pixels take the reconstruction mu + U z = y - r.
@@ -92,9 +114,10 @@ class LsstTracker(AffineParticleTracker):
         return result.occlusion <= self.lsst.max_occlusion
 
 
-def lsst(n_particles: int = 300, seed: int = 0, lam: float = 0.1,
+def lsst(n_particles: int = 300, seed: int = 0, lam: float = 0.1, refine_fraction: float = 0.2,
          **overrides: object) -> LsstTracker:
-    """An LSST tracker with the default parameters, ``n_particles``, ``lam`` and overrides."""
+    """An LSST tracker with the default parameters, ``n_particles``, ``lam``,
+    ``refine_fraction`` and :class:`ParticleParams` overrides."""
     return LsstTracker(replace(LSST_DEFAULTS, n_particles=n_particles, seed=seed,
                                **overrides),  # type: ignore[arg-type]
-                       LsstParams(lam=lam))
+                       LsstParams(lam=lam, refine_fraction=refine_fraction))

@@ -32,10 +32,10 @@ def _patch(gray: NDArray[np.float32], box: Box) -> NDArray[np.float32]:
     x, y, w, h = box
     m = np.array([[w / TEMPLATE, 0, x + (w / TEMPLATE - 1) / 2],
                   [0, h / TEMPLATE, y + (h / TEMPLATE - 1) / 2]], np.float64)
-    out: NDArray[np.float32] = cv2.warpAffine(
+    out = cv2.warpAffine(
         gray, m, (TEMPLATE, TEMPLATE), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
         borderMode=cv2.BORDER_REPLICATE)
-    return out
+    return np.asarray(out, np.float32)
 
 
 def _ncc(a: NDArray[np.float32], b: NDArray[np.float32]) -> float:
@@ -99,8 +99,7 @@ class MilTracker:
 
 def _as_bgr(frame: NDArray[np.uint8]) -> NDArray[np.uint8]:
     if frame.ndim == 2:
-        out: NDArray[np.uint8] = cv2.cvtColor(frame, cv2.COLOR_GRAY2BGR)
-        return out
+        return np.asarray(cv2.cvtColor(frame, cv2.COLOR_GRAY2BGR), np.uint8)
     if frame.ndim == 3 and frame.shape[2] == 3:
         return frame
     raise VisionInputError(f"frame shape {frame.shape} is neither HxW nor HxWx3")

@@ -137,9 +137,8 @@ def warp_batch(gray: F32, states: F64, t: int, grid: F32 | None = None) -> F32:
     coef[:n, 0], coef[:n, 1], coef[:n, 2] = states[:, 0], m[:, 0, 0], m[:, 0, 1]
     coef[n:, 0], coef[n:, 1], coef[n:, 2] = states[:, 1], m[:, 1, 0], m[:, 1, 1]
     maps = coef @ g
-    out: F32 = cv2.remap(gray, maps[:n], maps[n:], cv2.INTER_LINEAR,
-                         borderMode=cv2.BORDER_REPLICATE)
-    return out
+    out = cv2.remap(gray, maps[:n], maps[n:], cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    return np.asarray(out, np.float32)
 
 
 def state_from_box(box: Box, t: int) -> F64:
@@ -186,7 +185,7 @@ class AffineParticleTracker(ABC):
 
     def relocate(self, box: Box) -> None:
         self._require()
-        assert self._states is not None
+        assert self._states is not None and self._weights is not None
         old = self._states[int(np.argmax(self._weights))].copy()
         new = state_from_box(box, self.params.template)
         new[3], new[5] = old[3], old[5]

@@ -9,8 +9,9 @@ Formats (../shared/data/README.md, "tracking/"):
   1-based; ``peer_results/*.json``: OTB result files, a list of
   ``{"tracker", "startFrame", "res": [[x, y, w, h], ...], "fps"}``.
 
-Every box here is returned 0-based (``x - 1, y - 1``), the convention of :data:`~edge.vision.base.Box`;
-the centre of a box is ``(x + w/2, y + h/2)`` everywhere (it matches the ``cx cy`` columns).
+Every box here is returned 0-based (``x - 1, y - 1``), the convention of
+:data:`~edge.vision.base.Box`; the centre of a box is ``(x + w/2, y + h/2)`` everywhere
+(it matches the ``cx cy`` columns).
 """
 
 from __future__ import annotations
