@@ -5,7 +5,8 @@ synthetic 9-axis recording): ours through the pure step function (what the servi
 sample), ours through ``OrientationFilter.update`` (with its numpy in/out), VQF's compiled batch
 update, and VQF called per sample from Python. It also times a numpy version of just the
 prediction step batched over five IMUs, to show whether batching the five nodes in numpy pays.
-Medians of several repeats; the machine is shared, so ratios matter more than absolute numbers.
+Medians of several repeats of process CPU time; the machine is shared, so ratios matter more
+than absolute numbers.
 """
 
 from __future__ import annotations
@@ -44,11 +45,12 @@ def _data(n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, float, str]:
 
 
 def _time(fn, repeats: int) -> float:  # type: ignore[no-untyped-def]
+    """Median CPU time (process time: the shared machine's waiting time is not ours) in s."""
     vals = []
     for _ in range(repeats):
-        t0 = time.perf_counter()
+        t0 = time.process_time()
         fn()
-        vals.append(time.perf_counter() - t0)
+        vals.append(time.process_time() - t0)
     return statistics.median(vals)
 
 
@@ -94,6 +96,14 @@ def main(words: list[str], argv: list[str]) -> int:
             a = al[i]
             st = step(params, st, g[0], g[1], g[2], a[0], a[1], a[2], ml[i], dt)
 
+    nan = float("nan")
+
+    def ours_predict_only() -> None:
+        st = step(params, initial_state(), 0.0, 0.0, 0.0, 0.0, 0.0, 9.81, None, dt)
+        for i in range(n):
+            g = gl[i]
+            st = step(params, st, g[0], g[1], g[2], nan, nan, nan, None, dt)
+
     def ours_update() -> None:
         f = OrientationFilter(params)
         for i in range(n):
@@ -102,6 +112,7 @@ def main(words: list[str], argv: list[str]) -> int:
     results: dict[str, float] = {}
     results["ours_step"] = _time(ours_step, repeats) / n * 1e6
     results["ours_update"] = _time(ours_update, max(1, repeats - 2)) / n * 1e6
+    results["ours_predict_only"] = _time(ours_predict_only, max(1, repeats - 2)) / n * 1e6
     try:
         from vqf import VQF
     except ImportError:
@@ -141,10 +152,15 @@ def main(words: list[str], argv: list[str]) -> int:
         "target_us": TARGET_US,
         "target_met": results["ours_step"] <= TARGET_US,
         "five_nodes_225hz_core_fraction": results["ours_step"] * 5 * 225 * 1e-6,
+        # batching the five nodes in numpy pays only if its prediction alone beats ours
+        "numpy_batch_pays": results["numpy_batched5_predict_only_per_imu"]
+        < results["ours_predict_only"],
     }
     print(f"orientation bench on {source}, {n} samples:")
     for k, v in results.items():
         print(f"  {k:<40} {v:8.2f} us/sample")
+    print(f"  numpy batching of five nodes pays: {out['numpy_batch_pays']} (its prediction alone "
+          f"vs our scalar prediction)")
     print(f"  ours vs target {TARGET_US:.0f} us: {'met' if out['target_met'] else 'NOT met'}; "
           f"five nodes at 225 Hz use {100 * out['five_nodes_225hz_core_fraction']:.1f} % of a core")
     args.json.parent.mkdir(parents=True, exist_ok=True)

@@ -544,6 +544,17 @@ def step(params: FilterParams, st: FilterState,
                        acc_used, mag_used, at_rest)
 
 
+def _three(v: ArrayLike, name: str) -> list[float]:
+    """Three Python floats from a length-3 sequence or array (fast path for 1-D ndarrays)."""
+    if isinstance(v, np.ndarray):
+        out = v.reshape(-1).tolist()
+    else:
+        out = [float(x) for x in v]  # type: ignore[union-attr, arg-type]
+    if len(out) != 3 or not all(isinstance(x, float | int) for x in out):
+        raise OrientationError(f"{name} must have 3 components, got {v!r}")
+    return out
+
+
 class OrientationFilter:
     """One IMU's orientation filter: a thin stateful shell around the pure :func:`step`.
 
@@ -579,15 +590,11 @@ class OrientationFilter:
         """One sample in (SI, sensor frame); the new orientation out ((4,), scalar first)."""
         if not dt_s > 0.0:
             raise OrientationError(f"dt_s must be > 0, got {dt_s!r}")
-        g = [float(v) for v in np.ravel(gyro_rps)]
-        a = [float(v) for v in np.ravel(acc_mps2)]
-        if len(g) != 3 or len(a) != 3:
-            raise OrientationError("gyro_rps and acc_mps2 must each have 3 components")
+        g = _three(gyro_rps, "gyro_rps")
+        a = _three(acc_mps2, "acc_mps2")
         m: tuple[float, float, float] | None = None
         if mag_ut is not None:
-            mm = [float(v) for v in np.ravel(mag_ut)]
-            if len(mm) != 3:
-                raise OrientationError("mag_ut must have 3 components")
+            mm = _three(mag_ut, "mag_ut")
             m = self._cal((mm[0], mm[1], mm[2]))
         self.state = step(self.params, self.state, g[0], g[1], g[2], a[0], a[1], a[2], m, dt_s)
         return np.array(self.state.q)
