@@ -27,7 +27,7 @@ from numpy.typing import ArrayLike, NDArray
 from edge import quat
 from edge.orientation.calibration import facing_yaw, mounting_from_pose
 from edge.orientation.kalman import FilterParams, OrientationError, OrientationFilter
-from edge.types import SEGMENTS
+from edge.types import SEGMENTS, ImuSample, SampleFlags
 
 F64 = NDArray[np.float64]
 
@@ -105,7 +105,8 @@ def constrain_pair(q_parent: F64, q_child: F64, joint: Joint, var_parent: float,
 class BodyOrientation:
     """The five nodes' filters, their sensor-to-segment mountings and the joint constraints.
 
-    ``update(samples, dt_s)`` takes ``{segment: (gyro_rps, acc_mps2, mag_ut or None)}`` for any
+    ``update_imu(segment, ImuSample)`` takes one node's sample (its own time step from
+    ``t_sample_ns``, clip/stale flags honoured). ``update(samples, dt_s)`` takes ``{segment: (gyro_rps, acc_mps2, mag_ut or None)}`` for any
     subset of the segments (nodes arrive asynchronously) and returns the five segment orientations
     (``edge.types.SEGMENTS`` order, (5, 4), segment -> ENU, scalar first). Before
     :meth:`calibrate_n_pose` the mounting is the identity (segment = sensor).
@@ -113,7 +114,8 @@ class BodyOrientation:
 
     def __init__(self, params: FilterParams | None = None, segments: tuple[str, ...] = SEGMENTS,
                  joints: tuple[Joint, ...] = ARM_JOINTS, constrain: bool = True,
-                 mag_calibration: Mapping[str, tuple[ArrayLike, ArrayLike]] | None = None) -> None:
+                 mag_calibration: Mapping[str, tuple[ArrayLike, ArrayLike]] | None = None,
+                 nominal_dt_s: float = 1.0 / 225.0) -> None:
         self.segments = tuple(segments)
         cal = dict(mag_calibration or {})
         self.filters = {s: OrientationFilter(params, *(cal[s] if s in cal else (None, None)))
@@ -125,6 +127,8 @@ class BodyOrientation:
                                        f"(segments: {', '.join(self.segments)})")
         self.joints = tuple(joints)
         self.constrain = constrain
+        self.nominal_dt_s = nominal_dt_s
+        self._last_t_ns: dict[str, int] = {}
 
     def segment_quat(self, name: str) -> F64:
         return quat.mul(self.filters[name].quat, self.mounting[name])
@@ -153,6 +157,29 @@ class BodyOrientation:
         for s in self.segments:
             self.mounting[s] = mounting_from_pose(self.filters[s].quat, facing_rad)
         return dict(self.mounting)
+
+    def update_imu(self, segment: str, sample: ImuSample) -> F64:
+        """Feed one node's :class:`edge.types.ImuSample`; returns that segment's orientation (4,).
+
+        The step is the time since this node's previous sample (``t_sample_ns``), or
+        ``nominal_dt_s`` for its first one or after a time step backwards or a gap over 1 s. Clipped
+        axes are not trusted: a clipped accelerometer or a stale/overflowed magnetometer sample is
+        skipped, a clipped gyro turns into uncertainty (NaN gyro, see ``kalman.step``).
+        """
+        last = self._last_t_ns.get(segment)
+        dt = self.nominal_dt_s
+        if last is not None and 0 < sample.t_sample_ns - last < 1_000_000_000:
+            dt = (sample.t_sample_ns - last) * 1e-9
+        self._last_t_ns[segment] = sample.t_sample_ns
+        nan3 = (float("nan"),) * 3
+        flags = SampleFlags(sample.flags)
+        gyro: ArrayLike = nan3 if SampleFlags.GYRO_CLIPPED in flags else sample.gyro_rps
+        acc: ArrayLike = nan3 if SampleFlags.ACC_CLIPPED in flags else sample.acc_mps2
+        mag: ArrayLike | None = sample.mag_ut
+        if flags & (SampleFlags.MAG_OVERFLOW | SampleFlags.MAG_STALE):
+            mag = None
+        out = self.update({segment: (gyro, acc, mag)}, dt)
+        return out[self.segments.index(segment)]
 
     def update(self, samples: Mapping[str, tuple[ArrayLike, ArrayLike, ArrayLike | None]],
                dt_s: float) -> F64:

@@ -251,3 +251,25 @@ def test_no_lockout_of_the_accelerometer_after_a_wrong_tilt() -> None:
     q = f.run(gyr[100:], acc[100:], mag[100:], rate)
     up = quat.rotate(q[-1], [0, 0, 1])
     assert math.degrees(math.acos(min(1.0, up[2]))) < 1.0
+
+
+def test_body_update_imu_uses_sample_times_and_flags() -> None:
+    from edge.types import ImuSample, SampleFlags
+
+    q_true = quat.from_axis_angle([0, 0, 1], 0.4)
+    gyr, acc, mag, rate = _static(q_true, 400, rate=100.0)
+    body = BodyOrientation(segments=("torso",), joints=())
+    t0 = 10_000_000_000
+    q = None
+    for i in range(400):
+        flags = int(SampleFlags.MAG_STALE) if i % 2 else 0
+        if i == 200:
+            flags |= int(SampleFlags.ACC_CLIPPED)
+            acc[i] = [0.0, 0.0, 160.0]  # a clipped reading must not tilt the estimate
+        t = t0 + i * 10_000_000
+        s = ImuSample("torso", i, 0, t, t, (0, 0, 0), (0, 0, 0), (0, 0, 0), acc[i], gyr[i],
+                      mag[i], flags=flags)
+        q = body.update_imu("torso", s)
+    assert q is not None and _deg(q, q_true) < 0.5
+    # 10 ms steps were used; the clipped sample restarted the rest timer (199 steps since)
+    assert abs(body.filters["torso"].state.rest_time - 1.99) < 1e-6
