@@ -106,9 +106,10 @@ class BodyOrientation:
     """The five nodes' filters, their sensor-to-segment mountings and the joint constraints.
 
     ``update_imu(segment, ImuSample)`` takes one node's sample (its own time step from
-    ``t_sample_ns``, clip/stale flags honoured). ``update(samples, dt_s)`` takes ``{segment: (gyro_rps, acc_mps2, mag_ut or None)}`` for any
-    subset of the segments (nodes arrive asynchronously) and returns the five segment orientations
-    (``edge.types.SEGMENTS`` order, (5, 4), segment -> ENU, scalar first). Before
+    ``t_sample_ns``, clip/stale flags honoured). ``update(samples, dt_s)`` takes
+    ``{segment: (gyro_rps, acc_mps2, mag_ut or None)}`` for any subset of the segments (nodes
+    arrive asynchronously) and returns the five segment orientations (``edge.types.SEGMENTS``
+    order, (5, 4), segment -> ENU, scalar first). Before
     :meth:`calibrate_n_pose` the mounting is the identity (segment = sensor).
     """
 
