@@ -33,6 +33,7 @@ Calibration (``calibration.py``)
 Body (``body.py``)
     ``BodyOrientation(params=None, segments=SEGMENTS, joints=ARM_JOINTS, constrain=True,
     mag_calibration={segment: (offset, matrix)})``
+      ``.update_imu(segment, ImuSample) -> (4,)`` one node's sample (dt from t_sample_ns, flags)
       ``.update({segment: (gyro, acc, mag | None)}, dt_s) -> (5,4)`` segment orientations in
       ``edge.types.SEGMENTS`` order (any subset of segments per call: nodes are asynchronous)
       ``.calibrate_n_pose(facing_rad=None, torso_forward_axis=(0,0,1))`` at the static N-pose
