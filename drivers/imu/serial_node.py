@@ -1,0 +1,578 @@
+"""IMU nodes on a serial link (USB CDC, UART, Bluetooth SPP): ``imu+serial://PORT?options``.
+
+``PORT`` is a device path (``imu+serial:///dev/ttyACM0``) or any pyserial URL written in place
+(``imu+serial://loop://``, ``imu+serial://spy:///dev/ttyACM0?file=/tmp/spy.txt``): it is handed
+to ``serial.serial_for_url``. Query options read here (the rest go back to the pyserial URL):
+
+``name`` segment / node name (default: the port's file name), ``baud`` (921600), ``node`` expected
+node id (any), ``odr`` Hz, ``acc_fs`` g, ``gyro_fs`` deg/s (0 or absent: the node's default),
+``spf`` samples per SAMPLE frame (3), ``sync`` SYNC period in s (0.25).
+
+Behaviour (see firmware_proto/PROTOCOL.md): ``open()`` opens the port, HELLO -> INFO (a node from
+another protocol version raises :class:`~drivers.errors.DeviceMismatch` telling the user to
+reflash it), a burst of SYNC exchanges, CONFIG -> ACK, then a reader thread streams. The thread
+sends SYNC_REQ every 0.1 s for the first 5 s after each (re)connect and every ``sync`` s after,
+fits the node clock (:class:`edge.clock.ClockSync`), counts sequence gaps as lost frames and
+timestamp gaps as lost samples, detects node reboots (a new INFO ``boot_count``, or the sequence
+restarting) and configures the node again, and on an unplug reports it and reconnects with
+exponential backoff; samples already received stay queued for :meth:`read`.
+
+Events (``poll_events()``): CONNECTED (data: the INFO fields), DISCONNECTED, REBOOT, DROPS (data:
+frames_lost, samples_lost), CLOCK_FIT after every exchange (data: ``exchange`` =
+:meth:`edge.clock.SyncExchange.to_dict`, ``fit`` = :meth:`edge.clock.ClockFit.to_dict`), STATUS (the
+node's 1 Hz counters), ERROR (node ERROR messages, refused configuration, version mismatch on a
+reconnect).
+
+``read(timeout)`` returns the :class:`edge.types.ImuSample` list that arrived (raw int16 counts and
+SI values scaled with the scales of the latest INFO; ``t_sample_ns`` from the clock fit); it raises
+:class:`~drivers.errors.DriverError` only when the node can never be used again (reflash needed)
+and nothing is left to return. Thread-safe: one reader thread inside, ``read`` from any one other.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections import deque
+from dataclasses import dataclass, field
+from pathlib import PurePosixPath
+from typing import Any
+from urllib.parse import parse_qsl, urlencode
+
+import numpy as np
+import serial
+
+from drivers.base import ImuDriver
+from drivers.errors import DeviceMismatch, DeviceNotFound, DriverError
+from edge.clock import ClockFit, ClockFitParams, ClockSync, SyncExchange
+from edge.types import DriverEvent, EventKind, ImuSample
+from firmware_proto.codec import Decoder, Message, encode, make
+from firmware_proto.errors import VersionMismatch
+from firmware_proto.messages import PROTOCOL_VERSION, MsgType
+
+_OWN_KEYS = {"name", "baud", "node", "odr", "acc_fs", "gyro_fs", "spf", "sync"}
+
+
+@dataclass(frozen=True, slots=True)
+class SerialNodeParams:
+    """Link and node configuration (see the module docstring for the URI form)."""
+
+    port: str
+    name: str
+    baud: int = 921600
+    node_id: int | None = None
+    odr_hz: int = 0
+    acc_fs_g: int = 0
+    gyro_fs_dps: int = 0
+    samples_per_frame: int = 3
+    sync_period_s: float = 0.25
+    sync_warmup_s: float = 5.0
+    sync_warmup_period_s: float = 0.1
+    sync_burst: int = 8
+    handshake_timeout_s: float = 3.0
+    retry_s: float = 0.5
+    reconnect_min_s: float = 0.1
+    reconnect_max_s: float = 2.0
+    max_queue: int = 200_000
+    clock: ClockFitParams = field(default_factory=ClockFitParams)
+
+    @classmethod
+    def from_uri(cls, uri: str) -> SerialNodeParams:
+        """Parse ``imu+serial://PORT?k=v``; raises DriverError naming a bad key or value."""
+        prefix = "imu+serial://"
+        if not uri.lower().startswith(prefix):
+            raise DriverError(f"not an imu+serial:// URI: {uri!r}")
+        rest = uri[len(prefix):]
+        port, _, query = rest.partition("?")
+        if not port:
+            raise DriverError(f"{uri!r} names no port (e.g. imu+serial:///dev/ttyACM0)")
+        own: dict[str, str] = {}
+        other: list[tuple[str, str]] = []
+        for k, v in parse_qsl(query, keep_blank_values=True):
+            (own.__setitem__(k, v) if k in _OWN_KEYS else other.append((k, v)))
+        if other:
+            port += "?" + urlencode(other)
+        name = own.get("name") or PurePosixPath(port.split("?")[0].rstrip("/")).name or "node"
+
+        def num(key: str, default: float, conv: type = int) -> Any:
+            if key not in own:
+                return default
+            try:
+                return conv(own[key])
+            except ValueError:
+                raise DriverError(f"{uri!r}: {key}={own[key]!r} is not a number") from None
+
+        p = cls(port=port, name=name, baud=num("baud", 921600),
+                node_id=num("node", -1) if "node" in own else None, odr_hz=num("odr", 0),
+                acc_fs_g=num("acc_fs", 0), gyro_fs_dps=num("gyro_fs", 0),
+                samples_per_frame=num("spf", 3), sync_period_s=num("sync", 0.25, float))
+        p.validate(uri)
+        return p
+
+    def validate(self, where: str = "") -> None:
+        """Raises DriverError naming the bad value and the accepted range."""
+        w = f"{where}: " if where else ""
+        if not 1 <= self.samples_per_frame <= 16:
+            raise DriverError(f"{w}spf={self.samples_per_frame}; accepted 1..16")
+        if self.baud <= 0:
+            raise DriverError(f"{w}baud={self.baud} must be positive")
+        if self.node_id is not None and not 0 <= self.node_id <= 255:
+            raise DriverError(f"{w}node={self.node_id}; accepted 0..255")
+        if not 0.01 <= self.sync_period_s <= 60:
+            raise DriverError(f"{w}sync={self.sync_period_s}; accepted 0.01..60 s")
+        for key, v in (("odr", self.odr_hz), ("acc_fs", self.acc_fs_g),
+                       ("gyro_fs", self.gyro_fs_dps)):
+            if not 0 <= v <= 65535:
+                raise DriverError(f"{w}{key}={v}; accepted 0..65535 (0 = node default)")
+
+
+@dataclass(frozen=True, slots=True)
+class NodeInfo:
+    """What the node announced in its latest INFO (scales are LSB -> SI)."""
+
+    node_id: int
+    serial: int
+    firmware: str
+    boot_count: int
+    chip: str
+    acc_fs_g: float
+    gyro_fs_dps: float
+    acc_scale: float
+    gyro_scale: float
+    mag_scale: float
+    temp_scale: float
+    temp_offset: float
+    odr_hz: float
+    samples_per_frame: int
+
+    @classmethod
+    def from_message(cls, m: Message) -> NodeInfo:
+        f = m.fields
+        return cls(node_id=m.node, serial=int(f["serial"]),
+                   firmware=f"{f['fw_major']}.{f['fw_minor']}.{f['fw_patch']}",
+                   boot_count=int(f["boot_count"]), chip=str(f["chip"]),
+                   acc_fs_g=float(f["acc_fs_g"]), gyro_fs_dps=float(f["gyro_fs_dps"]),
+                   acc_scale=float(f["acc_scale"]), gyro_scale=float(f["gyro_scale"]),
+                   mag_scale=float(f["mag_scale"]), temp_scale=float(f["temp_scale"]),
+                   temp_offset=float(f["temp_offset"]), odr_hz=float(f["odr_hz"]),
+                   samples_per_frame=int(f["samples_per_frame"]))
+
+
+@dataclass(frozen=True, slots=True)
+class SerialNodeStats:
+    """Counters since ``open()`` (``decoder_errors`` by kind, see firmware_proto.errors)."""
+
+    name: str
+    connected: bool
+    samples: int
+    frames: int
+    frames_lost: int
+    samples_lost: int
+    decoder_errors: dict[str, int]
+    reconnects: int
+    reboots: int
+    sync_exchanges: int
+    unsynced_samples: int
+    node_status: dict[str, Any]
+    info: NodeInfo | None
+    fit: ClockFit | None
+
+
+class _Link(Exception):
+    """Internal: the port went away."""
+
+
+class SerialNodeDriver(ImuDriver):
+    """One IMU node on one serial port. Construct with a URI (or ``params=``), then ``open()``.
+
+    Raises from ``open()``: DeviceNotFound (port missing, or no answer to HELLO),
+    DeviceMismatch (another protocol version: reflash; an unexpected node id; CONFIG refused).
+    """
+
+    schemes = ("imu+serial",)
+
+    def __init__(self, uri: str, params: SerialNodeParams | None = None) -> None:
+        super().__init__(uri)
+        self.params = params or SerialNodeParams.from_uri(uri)
+        self.name = self.params.name
+        self.clock = ClockSync(self.params.clock)
+        self._decoder = Decoder()
+        self._ser: Any = None
+        self._seq = 0
+        self._cond = threading.Condition()
+        self._queue: deque[ImuSample] = deque()
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._fatal: DriverError | None = None
+        self._info: NodeInfo | None = None
+        self._node_status: dict[str, Any] = {}
+        # handshake state
+        self._got_info = False
+        self._ack: tuple[int, bool, str] | None = None  # (seq, accepted, detail)
+        self._sync_out: dict[int, int] = {}
+        # sequence / drop tracking
+        self._last_seq: int | None = None
+        self._last_t_us: int | None = None
+        self._need_config = False
+        self._connected_at = 0
+        self._next_sync = 0
+        self._last_vm: VersionMismatch | None = None
+        # counters
+        self._n = {"samples": 0, "frames": 0, "frames_lost": 0, "samples_lost": 0,
+                   "reconnects": 0, "reboots": 0, "sync": 0, "unsynced": 0}
+        self._connected = False
+
+    # -- public ---------------------------------------------------------------------------------
+    @property
+    def info(self) -> str:
+        i = self._info
+        if i is None:
+            return f"{self.name}: serial node on {self.params.port} (not connected)"
+        return (f"{self.name}: {i.chip} node #{i.serial:08X} id {i.node_id} fw {i.firmware} on "
+                f"{self.params.port}, {i.odr_hz:g} Hz, protocol {PROTOCOL_VERSION:#06x}")
+
+    @property
+    def node_info(self) -> NodeInfo | None:
+        return self._info
+
+    def stats(self) -> SerialNodeStats:
+        n = self._n
+        return SerialNodeStats(
+            name=self.name, connected=self._connected, samples=n["samples"], frames=n["frames"],
+            frames_lost=n["frames_lost"], samples_lost=n["samples_lost"],
+            decoder_errors=dict(self._decoder.errors), reconnects=n["reconnects"],
+            reboots=n["reboots"], sync_exchanges=n["sync"], unsynced_samples=n["unsynced"],
+            node_status=dict(self._node_status), info=self._info, fit=self.clock.fit)
+
+    # -- Driver hooks ---------------------------------------------------------------------------
+    def _open(self) -> None:
+        self._connect()
+        self._thread = threading.Thread(target=self._run, name=f"serial-node-{self.name}",
+                                        daemon=True)
+        self._thread.start()
+
+    def _read(self, timeout: float) -> list[ImuSample]:
+        with self._cond:
+            if not self._queue and self._fatal is None:
+                self._cond.wait(timeout)
+            out = list(self._queue)
+            self._queue.clear()
+        if not out and self._fatal is not None:
+            raise self._fatal
+        return out
+
+    def _close(self) -> None:
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout=5.0)
+        ser = self._ser
+        if ser is not None:
+            try:
+                self._send_config(streaming=False)
+            except _Link:
+                pass
+        self._drop_port()
+
+    # -- link -----------------------------------------------------------------------------------
+    def _event(self, kind: EventKind, message: str, **data: Any) -> None:
+        self._emit(DriverEvent(self.name, kind, time.monotonic_ns(), message, data))
+
+    def _drop_port(self) -> None:
+        ser, self._ser = self._ser, None
+        self._connected = False
+        if ser is not None:
+            try:
+                ser.close()
+            except Exception:  # a vanished device may fail to close; nothing left to do
+                pass
+
+    def _write(self, kind: str, **fields: Any) -> int:
+        seq = self._seq
+        self._seq = (self._seq + 1) & 0xFFFF
+        # 0xFF addresses whichever node is there until its INFO names it
+        node = self._info.node_id if self._info else self.params.node_id
+        frame = encode(make(kind, node=0xFF if node is None else node, seq=seq, **fields))
+        try:
+            self._ser.write(frame)
+        except (serial.SerialException, OSError, AttributeError) as exc:
+            raise _Link(str(exc)) from exc
+        return seq
+
+    def _pump(self) -> None:
+        """Read what is there (waiting up to the port's 10 ms timeout for the first byte) and
+        handle it. (The timeout is never changed: on Linux that is a tcsetattr per call.)"""
+        ser = self._ser
+        if ser is None:
+            raise _Link("port closed")
+        try:
+            data = ser.read(1)
+            if data:
+                waiting = ser.in_waiting
+                if waiting:
+                    data += ser.read(waiting)
+        except (serial.SerialException, OSError, TypeError, AttributeError) as exc:
+            raise _Link(str(exc)) from exc
+        if not data:
+            return
+        t_recv = time.monotonic_ns()
+        for msg in self._decoder.feed(data):
+            self._on_message(msg, t_recv)
+        vm = self._decoder.last_version_mismatch
+        if vm is not None and vm is not self._last_vm:
+            self._last_vm = vm
+            if self._info is None or not self._got_info:
+                raise self._mismatch(vm)
+
+    def _mismatch(self, vm: VersionMismatch) -> DeviceMismatch:
+        return DeviceMismatch(
+            f"{self.name}: the node on {self.params.port} speaks wire protocol version "
+            f"{vm.got:#06x}, this host speaks {vm.expected:#06x}. Reflash the node with the "
+            "firmware built from this kinefuse release (firmware_proto/c, see PROTOCOL.md).")
+
+    def _until(self, cond: Any, timeout_s: float, resend: Any) -> bool:
+        """Pump until ``cond()``; call ``resend()`` every retry_s; False on timeout."""
+        deadline = time.monotonic() + timeout_s
+        next_try = 0.0
+        while not cond():
+            now = time.monotonic()
+            if now >= deadline:
+                return False
+            if now >= next_try:
+                resend()
+                next_try = now + self.params.retry_s
+            self._pump()
+        return True
+
+    def _connect(self) -> None:
+        """Open the port and run the handshake. Raises DeviceNotFound / DeviceMismatch."""
+        p = self.params
+        try:
+            self._ser = serial.serial_for_url(p.port, baudrate=p.baud, timeout=0.01)
+        except (serial.SerialException, OSError, ValueError) as exc:
+            raise DeviceNotFound(f"{self.name}: cannot open {p.port}: {exc}") from exc
+        self._decoder.reset()
+        self._last_vm = self._decoder.last_version_mismatch
+        try:
+            self._got_info = False
+            ok = self._until(lambda: self._got_info, p.handshake_timeout_s,
+                             lambda: self._write("HELLO", host_version=PROTOCOL_VERSION))
+            if not ok:
+                raise DeviceNotFound(
+                    f"{self.name}: no INFO from {p.port} within {p.handshake_timeout_s:g} s "
+                    f"after HELLO (is it a kinefuse node? baud {p.baud}?)")
+            assert self._info is not None
+            if p.node_id is not None and self._info.node_id != p.node_id:
+                raise DeviceMismatch(f"{self.name}: {p.port} is node {self._info.node_id}, "
+                                     f"expected node {p.node_id}")
+            self._configure()
+        except _Link as exc:
+            self._drop_port()
+            raise DeviceNotFound(f"{self.name}: {p.port} went away during the handshake: "
+                                 f"{exc}") from exc
+        except DriverError:
+            self._drop_port()
+            raise
+        self._connected = True
+        self._connected_at = time.monotonic_ns()
+        self._next_sync = 0
+        self._event(EventKind.CONNECTED, self.info, **_info_dict(self._info))
+
+    def _send_config(self, streaming: bool) -> int:
+        p = self.params
+        return self._write("CONFIG", odr_hz=p.odr_hz, acc_fs_g=p.acc_fs_g,
+                           gyro_fs_dps=p.gyro_fs_dps, samples_per_frame=p.samples_per_frame,
+                           streaming=int(streaming))
+
+    def _configure(self) -> None:
+        """Sync burst, then CONFIG until ACKed. Raises DeviceMismatch when refused."""
+        p = self.params
+        for _ in range(p.sync_burst):
+            self._send_sync()
+            self._pump()
+        sent: list[int] = []
+        self._ack = None
+
+        def resend() -> None:
+            sent.append(self._send_config(streaming=True))
+
+        ok = self._until(lambda: self._ack is not None and self._ack[0] in sent,
+                         p.handshake_timeout_s, resend)
+        if not ok:
+            raise DeviceNotFound(f"{self.name}: no ACK to CONFIG from {p.port} within "
+                                 f"{p.handshake_timeout_s:g} s")
+        assert self._ack is not None
+        if not self._ack[1]:
+            raise DeviceMismatch(f"{self.name}: the node refused the configuration "
+                                 f"({self._ack[2]}); check odr/acc_fs/gyro_fs/spf in {self.uri}")
+        self._need_config = False
+
+    def _send_sync(self) -> None:
+        t1 = time.monotonic_ns()
+        self._sync_out[t1] = t1
+        self._write("SYNC_REQ", host_t1_ns=t1)
+        stale = t1 - 2_000_000_000
+        for k in [k for k in self._sync_out if k < stale]:
+            del self._sync_out[k]
+
+    # -- messages -------------------------------------------------------------------------------
+    def _on_message(self, m: Message, t_recv: int) -> None:
+        self._n["frames"] += 1
+        self._track_seq(m)
+        t = m.type
+        if t == MsgType.SAMPLE:
+            self._on_samples(m, t_recv)
+        elif t == MsgType.SYNC_RESP:
+            t1 = int(m.fields["host_t1_ns"])
+            if self._sync_out.pop(t1, None) is None:
+                return  # an answer to a request from before a reconnect or reboot
+            boot = self._info.boot_count if self._info else 0
+            ex = SyncExchange(boot, t1, int(m.fields["node_t2_us"]), int(m.fields["node_t3_us"]),
+                              t_recv)
+            fit = self.clock.add(ex)
+            self._n["sync"] += 1
+            self._event(EventKind.CLOCK_FIT, "sync exchange", exchange=ex.to_dict(),
+                        fit=fit.to_dict() if fit else None)
+        elif t == MsgType.INFO:
+            info = NodeInfo.from_message(m)
+            old = self._info
+            self._info = info
+            self._got_info = True
+            if old is not None and info.boot_count != old.boot_count:
+                self._on_reboot(f"boot count {old.boot_count} -> {info.boot_count}")
+            elif old is not None and not m.fields["streaming"] and self._connected:
+                self._need_config = True  # not streaming although configured: configure again
+        elif t in (MsgType.ACK, MsgType.NACK):
+            if m.fields["ack_type"] == MsgType.CONFIG:
+                ok = t == MsgType.ACK
+                detail = "" if ok else f"reason {m.fields['reason']}: {m.fields['detail']}"
+                self._ack = (int(m.fields["ack_seq"]), ok, detail)
+                if not ok:
+                    self._event(EventKind.ERROR, f"CONFIG refused: {detail}")
+        elif t == MsgType.STATUS:
+            self._node_status = dict(m.fields)
+            self._event(EventKind.STATUS, "node status", **m.fields)
+        elif t == MsgType.ERROR:
+            self._event(EventKind.ERROR, f"node error {m.fields['code']}: {m.fields['text']}",
+                        **m.fields)
+
+    def _on_reboot(self, why: str) -> None:
+        self._n["reboots"] += 1
+        boot = self._info.boot_count if self._info else 0
+        self.clock.reset(boot)
+        self._sync_out.clear()
+        self._last_seq = None
+        self._last_t_us = None
+        self._need_config = True
+        self._connected_at = time.monotonic_ns()  # fast syncs again
+        self._event(EventKind.REBOOT, f"{self.name} rebooted ({why}); configuring it again",
+                    boot_count=boot)
+
+    def _track_seq(self, m: Message) -> None:
+        last = self._last_seq
+        self._last_seq = m.seq
+        if last is None:
+            return
+        gap = (m.seq - last - 1) & 0xFFFF
+        if gap == 0:
+            return
+        if gap < 0x8000:
+            self._n["frames_lost"] += gap
+            self._event(EventKind.DROPS, f"{gap} frame(s) lost", frames_lost=gap)
+        elif m.type != MsgType.INFO:
+            # the sequence went back: most likely a reboot whose INFO was lost; ask again
+            try:
+                self._write("HELLO", host_version=PROTOCOL_VERSION)
+            except _Link:
+                pass
+
+    def _on_samples(self, m: Message, t_recv: int) -> None:
+        info = self._info
+        if info is None:
+            return
+        fit = self.clock.fit
+        period_us = 1e6 / info.odr_hz if info.odr_hz > 0 else 0.0
+        out = []
+        for it in m.items:
+            t_us, ax, ay, az, gx, gy, gz, mx, my, mz, temp, flags = it
+            if self._last_t_us is not None and period_us > 0:
+                dt = (t_us - self._last_t_us) % (1 << 32)
+                if dt < (1 << 31) and dt > 1.5 * period_us:
+                    lost = round(dt / period_us) - 1
+                    if lost > 0:
+                        self._n["samples_lost"] += lost
+            self._last_t_us = t_us
+            if fit is not None:
+                t_ns = fit.map_u32(t_us)
+            else:
+                t_ns = t_recv
+                self._n["unsynced"] += 1
+            out.append(ImuSample(
+                node=self.name, seq=m.seq, t_device_us=t_us, t_sample_ns=t_ns, t_recv_ns=t_recv,
+                acc_raw=(ax, ay, az), gyro_raw=(gx, gy, gz), mag_raw=(mx, my, mz),
+                acc_mps2=np.array((ax, ay, az), np.float64) * info.acc_scale,
+                gyro_rps=np.array((gx, gy, gz), np.float64) * info.gyro_scale,
+                mag_ut=np.array((mx, my, mz), np.float64) * info.mag_scale,
+                temp_c=temp * info.temp_scale + info.temp_offset, flags=flags))
+        self._n["samples"] += len(out)
+        with self._cond:
+            self._queue.extend(out)
+            excess = len(self._queue) - self.params.max_queue
+            for _ in range(max(0, excess)):
+                self._queue.popleft()  # nobody reads: keep the newest, count the rest
+            if excess > 0:
+                self._n["samples_lost"] += excess
+            self._cond.notify_all()
+
+    # -- reader thread --------------------------------------------------------------------------
+    def _run(self) -> None:
+        backoff = self.params.reconnect_min_s
+        while not self._stop.is_set():
+            if self._ser is None:
+                if self._stop.wait(backoff):
+                    break
+                try:
+                    self._connect()
+                except DeviceMismatch as exc:
+                    self._event(EventKind.ERROR, str(exc))
+                    if "protocol version" in str(exc):
+                        with self._cond:
+                            self._fatal = exc
+                            self._cond.notify_all()
+                    backoff = self.params.reconnect_max_s
+                    continue
+                except DriverError:
+                    backoff = min(self.params.reconnect_max_s, backoff * 2)
+                    continue
+                self._n["reconnects"] += 1
+                with self._cond:
+                    self._fatal = None
+                backoff = self.params.reconnect_min_s
+                continue
+            try:
+                self._step()
+            except _Link as exc:
+                self._drop_port()
+                self._event(EventKind.DISCONNECTED,
+                            f"{self.name}: lost {self.params.port} ({exc}); reconnecting")
+            except DriverError as exc:
+                self._drop_port()
+                self._event(EventKind.ERROR, f"{self.name}: {exc}; reconnecting")
+
+    def _step(self) -> None:
+        p = self.params
+        now = time.monotonic_ns()
+        if self._need_config:
+            self._configure()
+        if now >= self._next_sync:
+            warm = now - self._connected_at < p.sync_warmup_s * 1e9
+            period = p.sync_warmup_period_s if warm else p.sync_period_s
+            self._next_sync = now + int(period * 1e9)
+            self._send_sync()
+        self._pump()
+
+
+def _info_dict(info: NodeInfo) -> dict[str, Any]:
+    return {k: getattr(info, k) for k in NodeInfo.__dataclass_fields__}
+
+
+__all__ = ["NodeInfo", "SerialNodeDriver", "SerialNodeParams", "SerialNodeStats"]

@@ -1,0 +1,203 @@
+"""The serial node driver end to end against the virtual node over a pty: streaming, scaling,
+clock sync, corruption, loss, unplug, reboot, version mismatch, configuration, URIs.
+
+Robust on a loaded 2-core machine: generous deadlines, assertions on counts and on ground truth,
+never on timing."""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable, Iterator
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from drivers.errors import DeviceMismatch, DeviceNotFound, DriverError
+from drivers.imu.serial_node import SerialNodeDriver, SerialNodeParams
+from drivers.registry import open_imu
+from drivers.sim.node_clock import NodeClockParams
+from drivers.sim.virtual_node import NodeFaults, VirtualNode, VirtualNodeParams
+from edge.types import EventKind, ImuSample
+from firmware_proto.messages import PROTOCOL_VERSION
+
+CLOCK = NodeClockParams(offset_us=(1 << 32) - 3_000_000, skew_ppm=-70.0, jitter_us=2.0)
+
+
+@pytest.fixture
+def make_node(tmp_path: Path) -> Iterator[Callable[..., VirtualNode]]:
+    nodes: list[VirtualNode] = []
+
+    def make(**kw: object) -> VirtualNode:
+        params = VirtualNodeParams(**{"name": "left_forearm", "node_id": 3, "clock": CLOCK,
+                                      "seed": 11, **kw})  # type: ignore[arg-type]
+        node = VirtualNode(params, link_dir=tmp_path).start()
+        nodes.append(node)
+        return node
+
+    yield make
+    for n in nodes:
+        n.stop()
+        assert n.error is None, f"virtual node crashed: {n.error!r}"
+
+
+def collect(drv: SerialNodeDriver, until: Callable[[list[ImuSample]], bool],
+            deadline_s: float = 30.0) -> list[ImuSample]:
+    got: list[ImuSample] = []
+    t_end = time.monotonic() + deadline_s
+    while not until(got):
+        assert time.monotonic() < t_end, f"only {len(got)} samples before the deadline"
+        got += drv.read(0.1)
+    return got
+
+
+def test_streams_scaled_samples_with_synced_times(make_node: Callable[..., VirtualNode]) -> None:
+    node = make_node()
+    with open_imu(node.uri) as drv:
+        assert isinstance(drv, SerialNodeDriver)
+        assert "ICM-20948" in drv.info and "left_forearm" in drv.info
+        got = collect(drv, lambda g: len(g) >= 900)  # 4 s at 225 Hz
+        st = drv.stats()
+    assert st.frames_lost == 0 and st.samples_lost == 0 and st.decoder_errors["crc"] == 0
+    info = st.info
+    assert info is not None and info.node_id == 3 and info.odr_hz == 225.0
+    s = got[-1]
+    assert s.node == "left_forearm"
+    np.testing.assert_allclose(s.acc_mps2, np.array(s.acc_raw) * info.acc_scale)
+    np.testing.assert_allclose(s.gyro_rps, np.array(s.gyro_raw) * info.gyro_scale)
+    np.testing.assert_allclose(s.mag_ut, np.array(s.mag_raw) * info.mag_scale)
+    assert 25.0 < s.temp_c < 40.0
+    # the synthetic motion has no linear acceleration: |acc| is gravity
+    norms = [float(np.linalg.norm(x.acc_mps2)) for x in got]
+    assert abs(np.median(norms) - 9.81) < 0.1
+    # device clock wrapped during the run (offset 3 s before the wrap) and times stay monotonic
+    assert min(x.t_device_us for x in got) < 1_000_000 < max(x.t_device_us for x in got)
+    t = np.array([x.t_sample_ns for x in got])
+    assert np.all(np.diff(t) > 0)
+    # against the node's true clock, after the first second of syncing
+    err_us = np.array([x.t_sample_ns - node.true_host_ns(x.t_device_us) for x in got[225:]]) / 1e3
+    assert np.sqrt(np.mean(err_us**2)) < 1000.0
+    assert all(x.t_recv_ns >= x.t_sample_ns - 2_000_000 for x in got)
+    assert st.fit is not None and st.sync_exchanges >= 20
+
+
+def test_counts_loss_and_corruption_as_drops(make_node: Callable[..., VirtualNode]) -> None:
+    node = make_node(faults=NodeFaults(loss_prob=0.03, corrupt_prob=0.03))
+    params = SerialNodeParams(port=str(node.port), name="lf")
+    with SerialNodeDriver(node.uri, params) as drv:
+        collect(drv, lambda g: len(g) >= 1200)
+        st = drv.stats()
+    c = node.counters
+    damaged = c.frames_lost_injected + c.frames_corrupted
+    assert damaged > 5
+    # every lost or damaged frame is a sequence gap (the last few may not be seen yet)
+    assert damaged - 3 <= st.frames_lost <= damaged
+    assert st.decoder_errors["crc"] + st.decoder_errors["cobs"] + st.decoder_errors["short"] \
+        + st.decoder_errors["payload"] + st.decoder_errors["too_long"] >= c.frames_corrupted - 3
+    assert st.samples_lost > 0
+
+
+def test_unplug_reports_reconnects_and_keeps_samples(make_node: Callable[..., VirtualNode]) -> None:
+    node = make_node()
+    with open_imu(node.uri) as drv:
+        first = collect(drv, lambda g: len(g) >= 300)
+        drv.poll_events()
+        before = drv.stats().samples
+        node.unplug(1.0)
+        # do not read for a while: samples already received must wait in the queue
+        t_end = time.monotonic() + 30
+        kinds: list[EventKind] = []
+        while EventKind.CONNECTED not in kinds:
+            assert time.monotonic() < t_end, "no reconnect"
+            time.sleep(0.2)
+            kinds += [e.kind for e in drv.poll_events()]
+        assert kinds.index(EventKind.DISCONNECTED) < kinds.index(EventKind.CONNECTED)
+        rest = collect(drv, lambda g: len(g) >= 300 + (before - len(first)))
+        st = drv.stats()
+    everything = first + rest
+    assert st.reconnects == 1
+    assert len(everything) >= before  # nothing received before the unplug was lost
+    t = [x.t_device_us for x in everything]
+    assert len(set(t)) == len(t)  # no duplicates
+    assert st.samples_lost >= 150  # about 1 s of samples did not exist on the link
+
+
+def test_reboot_is_detected_and_streaming_resumes(make_node: Callable[..., VirtualNode]) -> None:
+    node = make_node()
+    with open_imu(node.uri) as drv:
+        collect(drv, lambda g: len(g) >= 200)
+        node.reboot()
+        t_end = time.monotonic() + 30
+        events: list = []
+        while not any(e.kind == EventKind.REBOOT for e in events):
+            assert time.monotonic() < t_end, "reboot not detected"
+            drv.read(0.1)
+            events += drv.poll_events()
+        after = collect(drv, lambda g: len(g) >= 450)
+        st = drv.stats()
+        assert node.streaming
+    t_end = time.monotonic() + 10
+    while node.streaming:  # close() stops the stream
+        assert time.monotonic() < t_end, "close() did not stop the stream"
+        time.sleep(0.05)
+    assert st.reboots == 1 and st.info is not None and st.info.boot_count == 2
+    assert st.fit is not None and st.fit.boot == 2
+    err_us = np.array([x.t_sample_ns - node.true_host_ns(x.t_device_us, boot=2)
+                       for x in after[225:]]) / 1e3
+    assert np.sqrt(np.mean(err_us**2)) < 1000.0
+    assert st.frames_lost == 0
+
+
+def test_other_protocol_version_tells_the_user_to_reflash(
+        make_node: Callable[..., VirtualNode]) -> None:
+    node = make_node(protocol_version=PROTOCOL_VERSION ^ 0x0101)
+    drv = open_imu(node.uri)
+    with pytest.raises(DeviceMismatch, match="Reflash the node") as exc:
+        drv.open()
+    assert f"{PROTOCOL_VERSION ^ 0x0101:#06x}" in str(exc.value)
+    drv.close()
+
+
+def test_configuration_ranges_and_refusal(make_node: Callable[..., VirtualNode]) -> None:
+    node = make_node()
+    with open_imu(node.uri + "&acc_fs=16&gyro_fs=500&spf=5") as drv:
+        got = collect(drv, lambda g: len(g) >= 200)
+        info = drv.stats().info
+    assert info is not None and info.acc_fs_g == 16 and info.samples_per_frame == 5
+    assert info.acc_scale == pytest.approx(9.80665 / 2048, rel=1e-6)
+    assert abs(np.median([np.linalg.norm(x.acc_mps2) for x in got[50:]]) - 9.81) < 0.15
+    drv2 = open_imu(node.uri + "&odr=100")
+    with pytest.raises(DeviceMismatch, match="refused the configuration.*odr_hz"):
+        drv2.open()
+    drv2.close()
+
+
+def test_missing_port_and_silent_port() -> None:
+    with pytest.raises(DeviceNotFound, match="cannot open"):
+        open_imu("imu+serial:///dev/does-not-exist-kinefuse").open()
+    # loop:// works through serial_for_url: our own HELLO comes back, no node answers
+    params = SerialNodeParams(port="loop://", name="loop", handshake_timeout_s=0.6)
+    with pytest.raises(DeviceNotFound, match="no INFO"):
+        SerialNodeDriver("imu+serial://loop://", params).open()
+
+
+def test_spy_url_logs_the_traffic(make_node: Callable[..., VirtualNode],
+                                  capsys: pytest.CaptureFixture[str]) -> None:
+    node = make_node()
+    # (spy's file= option leaves its log file open on close, a pyserial quirk: log to stderr)
+    with open_imu(f"imu+serial://spy://{node.port}?color&name=spied") as drv:
+        assert drv.params.port == f"spy://{node.port}?color="
+        collect(drv, lambda g: len(g) >= 30)
+    assert len(capsys.readouterr().err) > 100
+
+
+def test_uri_options() -> None:
+    p = SerialNodeParams.from_uri("imu+serial:///dev/ttyACM1?baud=115200&node=4&spf=2&sync=0.5")
+    assert (p.port, p.name, p.baud, p.node_id, p.samples_per_frame, p.sync_period_s) == (
+        "/dev/ttyACM1", "ttyACM1", 115200, 4, 2, 0.5)
+    with pytest.raises(DriverError, match="spf=40"):
+        SerialNodeParams.from_uri("imu+serial:///dev/ttyACM1?spf=40")
+    with pytest.raises(DriverError, match="baud='fast'"):
+        SerialNodeParams.from_uri("imu+serial:///dev/ttyACM1?baud=fast")
+    with pytest.raises(DriverError, match="names no port"):
+        SerialNodeParams.from_uri("imu+serial://?name=x")
