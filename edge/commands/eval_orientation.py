@@ -43,7 +43,20 @@ def trial_groups(name: str, table: dict[str, Any]) -> list[str]:
     return groups
 
 
+def _error_series(q: np.ndarray, t: Any, step: int) -> np.ndarray:
+    from edge.orientation.metrics import error_angles
+
+    total, _, _ = error_angles(q[::step], t.opt_quat[::step])
+    return np.degrees(total)
+
+
 def _evaluate_trial(path: str) -> tuple[str, dict[str, dict[str, float]], dict[str, float]]:
+    name, res, secs, _ = _evaluate_trial_series(path)
+    return name, res, secs
+
+
+def _evaluate_trial_series(path: str) -> tuple[str, dict[str, dict[str, float]], dict[str, float],
+                                                dict[str, np.ndarray]]:
     from edge.orientation import FilterParams, OrientationFilter
     from edge.orientation.metrics import broad_rmse, load_broad
     from edge.orientation.peers import PEERS
@@ -55,12 +68,58 @@ def _evaluate_trial(path: str) -> tuple[str, dict[str, dict[str, float]], dict[s
     q = OrientationFilter(FilterParams()).run(t.gyr, t.acc, t.mag, t.rate_hz)
     secs["ours"] = time.perf_counter() - t0
     res["ours"] = broad_rmse(q, t.opt_quat, t.movement).as_dict()
+    step = max(1, int(round(t.rate_hz / 10.0)))  # 10 Hz error series for the plots
+    series = {"ours": _error_series(q, t, step),
+              "movement": t.movement[::step].astype(float), "rate": np.array([t.rate_hz / step])}
     for name, fn in PEERS.items():
         t0 = time.perf_counter()
         q = fn(t.gyr, t.acc, t.mag, t.rate_hz)
         secs[name] = time.perf_counter() - t0
         res[name] = broad_rmse(q, t.opt_quat, t.movement).as_dict()
-    return t.name, res, secs
+        series[name] = _error_series(q, t, step)
+    return t.name, res, secs, series
+
+
+_COLOURS = {"ours": (40, 40, 220), "vqf": (200, 120, 0), "madgwick": (0, 160, 0),
+            "mahony": (160, 0, 160), "imufusion": (0, 150, 200)}
+
+
+def plot_trial(name: str, series: dict[str, np.ndarray], path: Path) -> None:
+    """Total error (deg) over time of every filter, movement phase shaded, as a PNG (OpenCV)."""
+    import cv2
+
+    w, h, m = 1200, 420, 50
+    img = np.full((h, w, 3), 255, np.uint8)
+    n = len(series["ours"])
+    rate = float(series["rate"][0])
+    ymax = float(np.nanpercentile(np.concatenate([series[f] for f in FILTERS]), 99.5))
+    ymax = max(2.0, min(60.0, ymax * 1.1))
+
+    def xy(i: np.ndarray, v: np.ndarray) -> np.ndarray:
+        x = m + i * (w - 2 * m) / max(1, n - 1)
+        y = h - m - np.clip(v, 0, ymax) / ymax * (h - 2 * m)
+        return np.stack([x, y], 1)
+
+    mv = series["movement"] > 0.5
+    for i in np.nonzero(mv)[0]:
+        x = int(m + i * (w - 2 * m) / max(1, n - 1))
+        cv2.line(img, (x, m), (x, h - m), (235, 235, 235), 2)
+    cv2.rectangle(img, (m, m), (w - m, h - m), (0, 0, 0), 1)
+    for k in range(0, int(ymax) + 1, max(1, int(ymax // 5))):
+        y = int(h - m - k / ymax * (h - 2 * m))
+        cv2.putText(img, f"{k}", (10, y + 4), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (0, 0, 0), 1)
+    for f in FILTERS:
+        v = series[f]
+        idx = np.arange(n)
+        ok = np.isfinite(v)
+        pts = xy(idx[ok], v[ok]).astype(np.int32)
+        cv2.polylines(img, [pts.reshape(-1, 1, 2)], False, _COLOURS[f], 1, cv2.LINE_AA)
+    for j, f in enumerate(FILTERS):
+        cv2.putText(img, f, (m + 10 + 110 * j, m - 15), cv2.FONT_HERSHEY_SIMPLEX, 0.5,
+                    _COLOURS[f], 1, cv2.LINE_AA)
+    cv2.putText(img, f"{name}: total error (deg) vs time ({n / rate:.0f} s; grey = movement)",
+                (m, h - 15), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (0, 0, 0), 1, cv2.LINE_AA)
+    cv2.imwrite(str(path), img)
 
 
 def _mean(rows: list[dict[str, dict[str, float]]]) -> dict[str, dict[str, float]]:
@@ -84,6 +143,8 @@ def main(words: list[str], argv: list[str]) -> int:
     p.add_argument("--json", type=Path, default=None, help="write the results here")
     p.add_argument("--jobs", type=int, default=1, help="trials evaluated in parallel")
     p.add_argument("--limit", type=int, default=0, help="only the first N trials (0: all)")
+    p.add_argument("--plot-dir", type=Path, default=None,
+                   help="write one PNG per trial (error over time of every filter)")
     args = p.parse_args(argv)
     try:
         import h5py  # noqa: F401
@@ -119,16 +180,22 @@ def main(words: list[str], argv: list[str]) -> int:
     jobs = max(1, args.jobs)
     try:
         if jobs == 1:
-            results = map(_evaluate_trial, [str(f) for f in files])
-            for i, (name, res, secs) in enumerate(results, 1):
+            results = map(_evaluate_trial_series, [str(f) for f in files])
+            for i, (name, res, secs, series) in enumerate(results, 1):
                 trials[name] = res
+                if args.plot_dir is not None:
+                    args.plot_dir.mkdir(parents=True, exist_ok=True)
+                    plot_trial(name, series, args.plot_dir / f"{name}.png")
                 print(f"[{i}/{len(files)}] {name}: ours {res['ours']['total']:.2f} deg, "
                       f"vqf {res['vqf']['total']:.2f} deg ({secs['ours']:.1f} s)", flush=True)
         else:
             with ProcessPoolExecutor(jobs) as ex:
-                for i, (name, res, _secs) in enumerate(
-                        ex.map(_evaluate_trial, [str(f) for f in files]), 1):
+                for i, (name, res, _secs, series) in enumerate(
+                        ex.map(_evaluate_trial_series, [str(f) for f in files]), 1):
                     trials[name] = res
+                    if args.plot_dir is not None:
+                        args.plot_dir.mkdir(parents=True, exist_ok=True)
+                        plot_trial(name, series, args.plot_dir / f"{name}.png")
                     print(f"[{i}/{len(files)}] {name}: ours {res['ours']['total']:.2f} deg, "
                           f"vqf {res['vqf']['total']:.2f} deg", flush=True)
     except (OSError, ValueError) as exc:
