@@ -215,6 +215,9 @@ class Service:
         self._drop_pending: dict[str, list[int]] = {}  # source -> [count, t_first, t_last]
         self._bus = ReorderBuffer[tuple[str, Item]](int(cfg.service.reorder_window_ms * 1e6))
         self._feeder = FusionFeeder()
+        self._skip_frames: list[Frame] = []
+        self._skip_imu = 0
+        self._last_skip_event_ns = 0
         self._received: dict[str, int] = {}
         self._recorded: dict[str, int] = {}
         self._dropped: dict[str, int] = {}
@@ -352,7 +355,7 @@ class Service:
                 if self.fuse:
                     self._feeder.put(it)
             if self.fuse:
-                self._record_skips()
+                self._record_skips(final=stopping and not self._inbox and not len(self._bus))
             with self._lock:
                 self.health.progress("bus", now)
             if stopping and not self._inbox and not len(self._bus):
@@ -380,18 +383,27 @@ class Service:
                                                     {"count": count, "t_first_ns": t0,
                                                      "t_last_ns": t1, "reason": reason}))
 
-    def _record_skips(self) -> None:
+    def _record_skips(self, final: bool = False) -> None:
+        """Record the frames (and IMU samples) the fusion skipped as ``fusion`` DROPS events,
+        at most one per second (a long stall must not flood /events)."""
         frames, imu = self._feeder.take_skips()
-        if not frames and not imu:
-            return
+        self._skip_frames.extend(frames)
+        self._skip_imu += imu
         now = self._clock()
+        if not self._skip_frames and not self._skip_imu:
+            return
+        if not final and now - self._last_skip_event_ns < NS:
+            return
+        frames, imu = self._skip_frames, self._skip_imu
+        self._skip_frames, self._skip_imu = [], 0
+        self._last_skip_event_ns = now
         data: dict[str, Any] = {"frames": len(frames), "imu_samples": imu}
         if frames:
             data["seqs"] = [f.seq for f in frames]
             data["t_sample_ns"] = [f.t_sample_ns for f in frames]
         msg = (f"fusion behind: skipped {len(frames)} frame(s)"
-               + (f" seq {frames[0].seq}..{frames[-1].seq}" if frames else "")
-               + (f" and {imu} IMU samples" if imu else "") + " (they are recorded)")
+               + (f" between seq {frames[0].seq} and {frames[-1].seq}" if frames else "")
+               + (f" and {imu} IMU samples" if imu else "") + " (all recorded)")
         self._safe(self.parts.recorder.write_event,
                    DriverEvent("fusion", EventKind.DROPS, now, msg, data))
 

@@ -1,0 +1,308 @@
+"""The whole service against the simulated rig, with faults on a timeline.
+
+Used by the fault integration test and by ``kinefuse bench service``:
+
+* five virtual IMU nodes (:class:`drivers.sim.virtual_node.VirtualNode`) speaking the wire
+  protocol over pseudo-terminals, read by the real serial driver (``imu+serial://``), streaming a
+  scenario's synthesised ICM-20948 samples in a loop;
+* the camera: the scenario's rendered frames as JPEG files played in real time and in a loop by
+  the file camera (``cam+file://...?realtime=1&loop=1``), behind :class:`SwitchableCamera` so a
+  test can pull the plug;
+* the fusion started from the scenario's first-frame joints and mounting (``fusion.init_file``,
+  the rig's truth file), behind :class:`StallableEngine` so a test can stall it;
+* the recorder on a :class:`NearlyFullFs`, whose free space a test can make nearly exhausted.
+
+Faults are ``(t_s, name, callable)`` entries run by :func:`run_service` from its monitor loop.
+"""
+
+from __future__ import annotations
+
+import os
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from drivers.base import CameraDriver
+from drivers.errors import DeviceNotFound
+from edge.config import Config, load_config
+from edge.recorder.segment import FileSystem
+from edge.types import SEGMENTS, Frame, RawImuBlock
+
+ROOT = Path(__file__).resolve().parents[2]
+SCENARIO = ROOT / "drivers" / "sim" / "scenarios" / "short_test.toml"
+NS = 1_000_000_000
+
+
+# --- assets -------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class RigAssets:
+    """Rendered frames (JPEG files), the truth/init file and the IMU blocks of one scenario."""
+
+    frames_dir: Path
+    n_frames: int
+    fps: float
+    init_file: Path
+    blocks: dict[str, RawImuBlock]
+    scales: Any
+    period_ns: int
+    subject: Any
+
+    @property
+    def camera_uri(self) -> str:
+        # %25 is "%" URL-encoded (the driver unquotes the path)
+        return (f"cam+file://{self.frames_dir}/%2504d.jpg?realtime=1&loop=1"
+                f"&fps={self.fps:g}#camera")
+
+
+def prepare_assets(workdir: Path, scenario: Path = SCENARIO, seconds: float = 4.0) -> RigAssets:
+    """Render ``seconds`` of ``scenario`` (frames as JPEG, truth as .npz) into ``workdir``."""
+    import cv2
+
+    from drivers.sim.rig import Rig
+
+    rig = Rig.from_scenario(scenario)
+    fps = float(rig.scenario.camera.fps)
+    n = min(rig.n_frames, int(round(seconds * fps)))
+    period_ns = int(round(n / fps * NS))
+    frames_dir = workdir / "frames"
+    frames_dir.mkdir(parents=True, exist_ok=True)
+    joints = np.zeros((n, 6, 2))
+    for frame, truth in rig.frames(0, n):
+        cv2.imwrite(str(frames_dir / f"{frame.seq:04d}.jpg"), frame.image,
+                    [cv2.IMWRITE_JPEG_QUALITY, 90])
+        joints[frame.seq] = truth.joints_2d
+    init = workdir / "init.npz"
+    np.savez(init, joints_2d=joints, mount_quat=np.asarray(rig.truth["mount_quat"]))
+    blocks = {}
+    for s, b in rig.imu_blocks().items():
+        keep = b.t_true_ns < period_ns
+        blocks[s] = RawImuBlock(b.t_true_ns[keep], b.acc[keep], b.gyro[keep], b.mag[keep],
+                                b.temp_c[keep], b.flags[keep])
+    return RigAssets(frames_dir, n, fps, init, blocks, rig.imu_scales, period_ns, rig.subject)
+
+
+class LoopedSource:
+    """A virtual node's sample source repeating one block every ``period_ns`` for ever."""
+
+    def __init__(self, block: RawImuBlock, period_ns: int) -> None:
+        self.block = block
+        self.period = int(period_ns)
+
+    def __call__(self, t_from_ns: int, t_to_ns: int) -> RawImuBlock:
+        b = self.block
+        parts = []
+        for loop in range(t_from_ns // self.period, (max(t_to_ns, 1) - 1) // self.period + 1):
+            off = loop * self.period
+            sel = (b.t_true_ns >= t_from_ns - off) & (b.t_true_ns < t_to_ns - off)
+            if sel.any():
+                parts.append(RawImuBlock(b.t_true_ns[sel] + off, b.acc[sel], b.gyro[sel],
+                                         b.mag[sel], b.temp_c[sel], b.flags[sel]))
+        if not parts:
+            e = np.zeros(0, bool)
+            return RawImuBlock(b.t_true_ns[e], b.acc[e], b.gyro[e], b.mag[e], b.temp_c[e],
+                               b.flags[e])
+        return RawImuBlock(*(np.concatenate([getattr(p, f) for p in parts]) for f in
+                             ("t_true_ns", "acc", "gyro", "mag", "temp_c", "flags")))
+
+
+def start_nodes(assets: RigAssets, link_dir: Path) -> dict[str, Any]:
+    """Five started virtual nodes, one per segment, streaming the scenario in a loop."""
+    from drivers.sim.virtual_node import VirtualNode, VirtualNodeParams
+
+    nodes = {}
+    for i, seg in enumerate(SEGMENTS):
+        p = VirtualNodeParams(name=seg, node_id=i + 1, serial=0x4B460001 + i, seed=i)
+        nodes[seg] = VirtualNode(p, LoopedSource(assets.blocks[seg], assets.period_ns),
+                                 assets.scales, link_dir=link_dir).start()
+    return nodes
+
+
+def rig_config(workdir: Path, imu_uris: dict[str, str], camera_uri: str, *, fuse: bool,
+               init_file: Path | None, watchdog_s: float = 10.0) -> Config:
+    """The service configuration for the rig run (written to ``workdir/kinefuse.toml``)."""
+    lines = ['[device]\nname = "rig"']
+    lines += [f'[imu.{s}]\nuri = "{u}"' for s, u in imu_uris.items()]
+    lines.append(f'[camera]\nuri = "{camera_uri}"\nfps = 25.0')
+    lines.append(f'[recorder]\ndir = "{workdir / "logs"}"\nkeep_free_mb = 100\n'
+                 "segment_max_s = 10\njpeg_quality = 80")
+    lines.append(f"[fusion]\nenabled = {'true' if fuse else 'false'}"
+                 + (f'\ninit_file = "{init_file}"' if init_file else ""))
+    lines.append(f'[service]\nstatus_socket = "{workdir / "status.sock"}"\n'
+                 f"watchdog_s = {watchdog_s}")
+    p = workdir / "kinefuse.toml"
+    p.write_text("\n\n".join(lines) + "\n")
+    return load_config(p, env={})
+
+
+# --- fault injectors ----------------------------------------------------------------------------
+class CameraSwitch:
+    """Shared state of :class:`SwitchableCamera`: ``unplug(s)`` makes the camera vanish."""
+
+    def __init__(self) -> None:
+        self.unplugged_until = 0.0
+
+    def unplug(self, seconds: float) -> None:
+        self.unplugged_until = time.monotonic() + seconds
+
+    @property
+    def unplugged(self) -> bool:
+        return time.monotonic() < self.unplugged_until
+
+
+class SwitchableCamera(CameraDriver):
+    """A camera driver in front of another one that fails like a pulled USB dongle: ``read``
+    raises DeviceNotFound, and ``open`` too until the switch plugs it back."""
+
+    def __init__(self, inner: CameraDriver, switch: CameraSwitch) -> None:
+        super().__init__(inner.uri)
+        self.inner = inner
+        self.switch = switch
+
+    @property
+    def info(self) -> str:
+        return self.inner.info
+
+    def _open(self) -> None:
+        if self.switch.unplugged:
+            raise DeviceNotFound(f"{self.uri}: no such device (unplugged)")
+        self.inner.open()
+
+    def _read(self, timeout: float) -> Frame | None:
+        if self.switch.unplugged:
+            raise DeviceNotFound(f"{self.uri}: device disconnected")
+        for ev in self.inner.poll_events():
+            self._emit(ev)
+        return self.inner.read(timeout)
+
+    def _close(self) -> None:
+        self.inner.close()
+
+
+class StallableEngine:
+    """A fusion engine in front of another one; ``stall(s)`` blocks its next frame for that
+    long (as a stuck computation would)."""
+
+    def __init__(self, inner: Any) -> None:
+        self.inner = inner
+        self._stall_s = 0.0
+        self.step_ns: list[int] = []
+
+    def stall(self, seconds: float) -> None:
+        self._stall_s = seconds
+
+    def on_imu(self, sample: Any) -> None:
+        self.inner.on_imu(sample)
+
+    def on_frame(self, frame: Frame) -> Any:
+        if self._stall_s:
+            s, self._stall_s = self._stall_s, 0.0
+            time.sleep(s)
+        t0 = time.perf_counter_ns()
+        out = self.inner.on_frame(frame)
+        self.step_ns.append(time.perf_counter_ns() - t0)
+        return out
+
+
+class NearlyFullFs(FileSystem):
+    """The recorder's file system, whose free space can be made to look nearly exhausted."""
+
+    def __init__(self) -> None:
+        self.fake_free: int | None = None
+
+    def free_bytes(self, directory: Path) -> int:
+        if self.fake_free is not None:
+            return self.fake_free
+        return super().free_bytes(directory)
+
+
+# --- the run ------------------------------------------------------------------------------------
+def rss_bytes() -> int:
+    """Resident set size of this process (Linux /proc)."""
+    with open("/proc/self/statm") as f:
+        return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE")
+
+
+@dataclass
+class RunReport:
+    wall_s: float
+    cpu_s: float
+    ready_after_s: float | None
+    rss: list[tuple[float, int]] = field(default_factory=list)  # (t_s, bytes)
+    statuses: list[dict[str, Any]] = field(default_factory=list)  # one per second
+    faults_done: list[tuple[float, str]] = field(default_factory=list)
+    notify: list[bytes] = field(default_factory=list)
+    service: Any = None
+
+    def cpu_pct(self) -> float:
+        return 100.0 * self.cpu_s / self.wall_s if self.wall_s > 0 else float("nan")
+
+
+Fault = tuple[float, str, Callable[[], None]]
+
+
+def run_service(svc: Any, duration_s: float, faults: list[Fault] = (),  # type: ignore[assignment]
+                *, measure_from_s: float = 0.0, notify_sock: Any = None,
+                status_every_s: float = 1.0) -> RunReport:
+    """Run ``svc`` (an :class:`edge.service.core.Service`) for ``duration_s``, applying
+    ``faults`` at their times; CPU is measured from ``measure_from_s`` to the end (process
+    time, all threads), RSS sampled every second. Stops the service cleanly at the end."""
+    pending = sorted(faults, key=lambda f: f[0])
+    report = RunReport(0.0, 0.0, None, service=svc)
+    t0 = time.monotonic()
+    svc.start()
+    cpu_mark: tuple[float, float] | None = None
+    next_sample = 0.0
+    try:
+        while True:
+            now = time.monotonic() - t0
+            if now >= duration_s:
+                break
+            while pending and pending[0][0] <= now:
+                t, name, fn = pending.pop(0)
+                fn()
+                report.faults_done.append((now, name))
+            svc.poll()
+            if report.ready_after_s is None and svc.ready:
+                report.ready_after_s = now
+            if cpu_mark is None and now >= measure_from_s:
+                cpu_mark = (time.monotonic(), time.process_time())
+            if now >= next_sample:
+                next_sample += status_every_s
+                report.rss.append((now, rss_bytes()))
+                report.statuses.append(svc.status())
+            if notify_sock is not None:
+                try:
+                    while True:
+                        report.notify.append(notify_sock.recv(4096))
+                except (BlockingIOError, TimeoutError):
+                    pass
+            time.sleep(0.05)
+        if cpu_mark is not None:
+            report.wall_s = time.monotonic() - cpu_mark[0]
+            report.cpu_s = time.process_time() - cpu_mark[1]
+    finally:
+        svc.shutdown()
+    return report
+
+
+def latency_ms(svc: Any, skip_first: int = 0) -> NDArray[np.float64]:
+    lat = np.asarray(list(svc.latencies_ns)[skip_first:], dtype=np.float64) / 1e6
+    return lat
+
+
+class Ticker(threading.Thread):
+    """Runs ``fn`` every ``period_s`` in the background (for soak runs)."""
+
+    def __init__(self, fn: Callable[[], None], period_s: float) -> None:
+        super().__init__(daemon=True)
+        self.fn, self.period, self.stop = fn, period_s, threading.Event()
+
+    def run(self) -> None:
+        while not self.stop.wait(self.period):
+            self.fn()
