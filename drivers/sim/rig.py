@@ -62,8 +62,7 @@ class FrameTruth:
     occluded_by: tuple[str, ...]  # per joint: "", "self", "occluder", "furniture", "outside"
     joints_3d: F64  # (8, 3) MODEL_JOINTS order, world m
     seg_quat: F64  # (5, 4) SEGMENTS order
-    lamp_on: bool
-    gain: float
+    lamp_level: float  # 0 = lamp off, 1 = on (between: switch-on flicker)
 
 
 class Rig:
@@ -183,9 +182,18 @@ class Rig:
             self._renderer = Renderer(self)
         return self._renderer
 
+    @cached_property
+    def geometry(self) -> Any:
+        """Per-frame primitives and visibility (no pixels; cheap to build)."""
+        from drivers.sim.render import Geometry
+
+        return Geometry(self)
+
     def frame_truth(self, i: int) -> FrameTruth:
         """Ground truth of frame ``i`` without rendering it (visibility by ray casting)."""
-        return self.renderer.geometry.truth(i)
+        if not 0 <= i < self.n_frames:
+            raise IndexError(f"frame {i} outside 0..{self.n_frames - 1}")
+        return self.geometry.truth(i)  # type: ignore[no-any-return]
 
     def frame(self, i: int) -> tuple[Frame, FrameTruth]:
         """Render frame ``i`` (0 <= i < n_frames)."""
@@ -220,7 +228,7 @@ class Rig:
             "visible": np.stack([f.visible for f in fts]),
             "joints_3d": np.stack([f.joints_3d for f in fts]),
             "seg_quat": np.stack([f.seg_quat for f in fts]),
-            "lamp_on": np.array([f.lamp_on for f in fts]),
+            "lamp_level": np.array([f.lamp_level for f in fts]),
             "imu_t_ns": ref,
             "imu_joints_3d": self.trajectory.joints(ref * 1e-9),
             "seg_quat_imu": seg_q,
