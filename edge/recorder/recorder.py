@@ -225,6 +225,7 @@ class Recorder:
         self._last_overflow_diag_ns = -(1 << 62)
         self._diag_out: deque[Diagnostic] = deque(maxlen=1000)
         self._diag_pending: deque[Diagnostic] = deque(maxlen=1000)
+        self._lock_fh: Any = None
 
     # ---------------------------------------------------------------- life cycle
     def start(self) -> None:
@@ -246,6 +247,7 @@ class Recorder:
         self.utc_offset_ns = self.utc_anchor_ns - self.mono_anchor_ns
         stamp = datetime.fromtimestamp(self.utc_anchor_ns / 1e9, UTC).strftime("%Y%m%dT%H%M%SZ")
         self.session_id = f"{cfg.name}_{stamp}"
+        self._lock_directory()
         if cfg.salvage_on_start:
             self._salvage_leftovers()
         self._scan_finished()
@@ -253,10 +255,30 @@ class Recorder:
         try:
             self._open_segment(now)
         except OSError as exc:
+            self._unlock()
             raise RecorderError(f"cannot open a log segment in {cfg.directory}: {exc}") from exc
         self._accepting = True
         self._thread = threading.Thread(target=self._run, name="kinefuse-recorder", daemon=True)
         self._thread.start()
+
+    def _lock_directory(self) -> None:
+        """One recorder per directory: start-up salvage must never touch a live segment."""
+        import fcntl
+
+        path = self.config.directory / ".kinefuse-recorder.lock"
+        fh = open(path, "a")  # noqa: SIM115 (held until the writer thread ends)
+        try:
+            fcntl.flock(fh.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError as exc:
+            fh.close()
+            raise RecorderError(f"another recorder is writing to {self.config.directory} "
+                                f"(lock {path} is held)") from exc
+        self._lock_fh = fh
+
+    def _unlock(self) -> None:
+        fh, self._lock_fh = self._lock_fh, None
+        if fh is not None:
+            fh.close()  # closing releases the flock
 
     def stop(self, timeout: float = 30.0) -> RecorderStatus:
         """Stop accepting, drain the queue, finish the segment. Idempotent.
@@ -438,32 +460,43 @@ class Recorder:
         q = self._q
         while True:
             n = 0
-            now = self._clock()
-            while q and n < 2000:
-                kind, payload = q.popleft()
-                n += 1
-                self._handle_safe(kind, payload, now)
-                if not n & 15:
-                    self._maybe_rotate(now)  # a burst must not overshoot the segment size
-            now = self._clock()
-            if self._diag_pending:
-                self._write_diagnostics(now)
-            if now >= next_flush:
-                next_flush = now + flush_ns
-                self._write_drops(now)
-                self._flush(now)
-            if now >= next_ret:
-                next_ret = now + ret_ns
-                self._retention(now)
-            if now >= next_watch:
-                next_watch = now + 1_000_000_000
-                self._watch_topics(now)
-            self._maybe_rotate(now)
+            try:
+                now = self._clock()
+                while q and n < 2000:
+                    kind, payload = q.popleft()
+                    n += 1
+                    self._handle_safe(kind, payload, now)
+                    if not n & 15:
+                        self._maybe_rotate(now)  # a burst must not overshoot the segment size
+                now = self._clock()
+                if self._diag_pending:
+                    self._write_diagnostics(now)
+                if now >= next_flush:
+                    next_flush = now + flush_ns
+                    self._write_drops(now)
+                    self._flush(now)
+                if now >= next_ret:
+                    next_ret = now + ret_ns
+                    self._retention(now)
+                if now >= next_watch:
+                    next_watch = now + 1_000_000_000
+                    self._watch_topics(now)
+                self._maybe_rotate(now)
+            except Exception as exc:  # the writer thread must outlive any bug in its chores
+                self._diag(now, "error", "internal_error",
+                           f"recorder writer: {type(exc).__name__}: {exc}")
+                time.sleep(0.1)
             if n == 0:
                 if self._stopping and not q:
                     break
+                # Poll rather than signal per message: a condition variable notify per sample
+                # costs more CPU than 20 wake-ups a second, and 50 ms of queue is well inside
+                # the ~1 s a power cut may cost.
                 time.sleep(0.05)
-        self._shutdown()
+        try:
+            self._shutdown()
+        finally:
+            self._unlock()
 
     def _handle_safe(self, kind: int, payload: Any, now: int) -> None:
         try:

@@ -42,14 +42,20 @@ class FileSystem:
 
     def rename(self, src: Path, dst: Path) -> None:
         os.replace(src, dst)
+        self.sync_dir(dst.parent)  # make the rename itself durable
+
+    def sync_dir(self, directory: Path) -> None:
+        """fsync a directory so a created or renamed entry survives a power cut."""
         try:
-            fd = os.open(dst.parent, os.O_RDONLY)
-            try:
-                os.fsync(fd)  # make the rename itself durable
-            finally:
-                os.close(fd)
+            fd = os.open(directory, os.O_RDONLY)
+        except OSError:
+            return
+        try:
+            os.fsync(fd)
         except OSError:
             pass
+        finally:
+            os.close(fd)
 
     def remove(self, path: Path) -> None:
         os.remove(path)
@@ -75,6 +81,7 @@ class SegmentWriter:
         self.t_open_ns = t_open_ns
         self._fs = fs
         self._file = fs.open_write(path_active)
+        fs.sync_dir(path_active.parent)  # the new .active entry itself must survive a power cut
         self._writer = Writer(self._file, chunk_size=chunk_size,
                               compression=COMPRESSION[compression])
         self._schemas: dict[str, int] = {}

@@ -426,3 +426,14 @@ def test_raw_video_option(tmp_path: Path) -> None:
     raw = got["/camera/image_raw"][0][2]
     assert raw.encoding == "bgr8" and np.array_equal(
         np.frombuffer(raw.data, np.uint8).reshape(48, 64, 3), img)
+
+
+def test_one_recorder_per_directory(tmp_path: Path) -> None:
+    a = Recorder(_cfg(tmp_path))
+    a.start()
+    b = Recorder(_cfg(tmp_path))
+    with pytest.raises(RecorderError, match="another recorder is writing"):
+        b.start()
+    a.stop()
+    b.start()  # free again once the first one has finished
+    b.stop()
