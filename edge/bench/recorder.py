@@ -10,9 +10,9 @@ encoder; the encoder's cost is measured separately and reported as ``jpeg_encode
 (``pthread_getcpuclockid``) plus the time producers spent inside ``write_*`` calls, per recorded
 minute. ``process_cpu_s_per_min`` is the whole process (including building the simulated samples).
 
-The floor, measured in the same run: a plain ``mcap_protobuf`` Writer writing the same messages
-(same protobuf encoding, LZ4, 1 MiB chunks) from one thread as fast as it can, with no queue,
-fsync, rotation or retention.
+The floors, measured in the same run: a plain ``mcap_protobuf`` Writer writing the same messages
+(same protobuf encoding, LZ4, 1 MiB chunks) from one thread with no queue, fsync, rotation or
+retention, (a) as fast as it can and (b) in real time, waking every 50 ms like our writer.
 """
 
 from __future__ import annotations
@@ -181,15 +181,60 @@ def run_floor(directory: Path, seconds: float, jpegs: list[bytes]) -> dict[str, 
             "mb_per_min": path.stat().st_size / 1e6 / (seconds / 60.0)}
 
 
+def run_floor_paced(directory: Path, seconds: float, jpegs: list[bytes]) -> dict[str, Any]:
+    """The plain writer again, but in real time: every 50 ms (our writer's cadence) it writes
+    the messages that became due, so wake-ups and cold caches are in the floor too. Samples are
+    built beforehand; only writing is timed (this thread's CPU clock)."""
+    from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
+    from mcap.writer import CompressionType
+    from mcap_protobuf.writer import Writer
+
+    from edge.recorder import encode as E
+
+    n_imu = int(seconds * IMU_HZ)
+    period = 1e9 / IMU_HZ
+    samples = [[imu_sample(n, i, int(i * period) + 10**9) for i in range(n_imu)] for n in SEGMENTS]
+    path = directory / "floor_paced.mcap"
+    cpu = 0.0
+    with open(path, "wb") as f:
+        w = Writer(f, chunk_size=1 << 20, compression=CompressionType.LZ4)
+        t_start = time.monotonic_ns()
+        i = cam_i = 0
+        while i < n_imu:
+            time.sleep(0.05)
+            t0 = time.thread_time()
+            due = min(n_imu, int((time.monotonic_ns() - t_start) / period) + 1)
+            while i < due:
+                for k, node in enumerate(SEGMENTS):
+                    s = samples[k][i]
+                    w.write_message(f"/imu/{node}", E.imu_message(s, 0), log_time=s.t_recv_ns,
+                                    publish_time=s.t_sample_ns, sequence=s.seq)
+                while cam_i * 1e9 / FPS <= i * period:
+                    t = int(cam_i * 1e9 / FPS)
+                    msg = CompressedImage(frame_id="ceiling", data=jpegs[cam_i % len(jpegs)],
+                                          format="jpeg")
+                    msg.timestamp.FromNanoseconds(t)
+                    w.write_message("/camera/image", msg, log_time=t, publish_time=t,
+                                    sequence=cam_i)
+                    cam_i += 1
+                i += 1
+            cpu += time.thread_time() - t0
+        t0 = time.thread_time()
+        w.finish()
+        cpu += time.thread_time() - t0
+    return {"cpu_s": cpu, "cpu_s_per_min": cpu / (seconds / 60.0)}
+
+
 def main(words: list[str], argv: list[str]) -> int:
     p = argparse.ArgumentParser(prog="kinefuse bench recorder", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--json", type=Path, required=True, help="write the results here")
-    p.add_argument("--quick", action="store_true", help="a 15 s session instead of 60 s")
+    p.add_argument("--quick", action="store_true",
+                   help="a 12 s session (and 12 s real-time floor) instead of 60 s")
     p.add_argument("--seconds", type=float, default=None, help="session length override")
     p.add_argument("--dir", type=Path, default=None, help="where to record (default: a temp dir)")
     args = p.parse_args(argv)
-    seconds = args.seconds or (15.0 if args.quick else 60.0)
+    seconds = args.seconds or (12.0 if args.quick else 60.0)
 
     frames = cctv_frames(8)
     jpegs, enc_ms = encode_jpegs(frames)
@@ -200,6 +245,7 @@ def main(words: list[str], argv: list[str]) -> int:
         floor_dir.mkdir()
         ours = run_session(ours_dir, seconds, jpegs)
         floor = run_floor(floor_dir, seconds, jpegs)
+        paced = run_floor_paced(floor_dir, seconds, jpegs)
     result = {
         "benchmark": "recorder",
         "quick": args.quick,
@@ -215,6 +261,9 @@ def main(words: list[str], argv: list[str]) -> int:
         "ours": ours,
         "floor_plain_mcap_writer": floor,
         "ratio_ours_to_floor_cpu": ours["cpu_s_per_min"] / max(floor["cpu_s_per_min"], 1e-9),
+        "floor_plain_mcap_writer_real_time": paced,
+        "ratio_ours_to_real_time_floor_cpu": ours["cpu_s_per_min"] / max(paced["cpu_s_per_min"],
+                                                                         1e-9),
         "jpeg_bytes_mean": float(np.mean([len(j) for j in jpegs])),
         "jpeg_encode_ms_per_frame_median": enc_ms,
         "jpeg_encode_cpu_s_per_min": enc_ms * FPS * 60 / 1e3,
@@ -223,7 +272,9 @@ def main(words: list[str], argv: list[str]) -> int:
     args.json.write_text(json.dumps(result, indent=2, sort_keys=True))
     print(f"recorder: {ours['cpu_s_per_min']:.2f} CPU-s per recorded minute "
           f"(target <= {TARGET_CPU_S_PER_MIN}; plain mcap Writer floor "
-          f"{floor['cpu_s_per_min']:.2f}, ratio {result['ratio_ours_to_floor_cpu']:.2f}), "
+          f"{floor['cpu_s_per_min']:.2f} flat out, {paced['cpu_s_per_min']:.2f} in real time; "
+          f"ratios {result['ratio_ours_to_floor_cpu']:.2f}, "
+          f"{result['ratio_ours_to_real_time_floor_cpu']:.2f}), "
           f"{ours['mb_per_min']:.1f} MB/min, dropped {ours['dropped']}, enqueue p99 "
           f"{ours['enqueue_p99_us']:.1f} us; JPEG encode (excluded) {enc_ms:.2f} ms/frame = "
           f"{result['jpeg_encode_cpu_s_per_min']:.1f} CPU-s/min")
