@@ -9,18 +9,32 @@ URI parts
                    (see :mod:`drivers.imu.mux`)
     ``odr``        Hz (ICM-20948: nearest 1125/(1+div); LSM6DSO: 104/208/416...), default 225/208
     ``acc_fs``     g, ``gyro_fs`` dps (defaults 8 and 2000)
+    ``stamp``      ``fit`` (default) or ``read``: how records are timed (below)
     ``poll_ms``    how often the FIFO is drained (default 20 ms: ~5 records, ~115 bytes, one
                    ``i2c_rdwr`` per chip, so five chips use ~30 % of a 400 kHz bus)
     ``#fragment``  the node name carried by every sample (default ``i2c1-0x68-ch3``)
 
 Timestamps (``t_sample_ns``)
-    The chips' FIFOs carry no time, so each drained batch is stamped from the host clock:
-    ``t_read`` is ``time.monotonic_ns()`` taken just before the FIFO count is read (the count
-    is latched by that read, so every record counted was complete by then), and record ``i`` of
-    ``n`` (0 = oldest) gets ``t_read - (n - 1 - i) / ODR``. The newest record was measured
-    between one sample period and zero before ``t_read``, so the stamps are late by half a period
-    on average (2.2 ms at 225 Hz) and jitter by up to one period plus the bus latency;
-    the clock-sync layer, which sees the true sample rate over minutes, can remove both.
+    The chips' FIFOs carry no time, so records are stamped from the host clock. Around each
+    drain the driver notes ``t_read`` (``time.monotonic_ns()`` just before the FIFO count is
+    read; the count is latched by that read) and ``t_done`` (after the data came back). Record
+    ``i`` of the ``n`` counted (0 = oldest) then gets
+
+    * ``stamp=read``: ``t_read - (n - 1 - i) / ODR``, the host time of the FIFO read minus the
+      record's index from the newest over the ODR. The newest record was measured between one
+      period and zero before ``t_read``, so these stamps are late by half a period on average
+      (2.2 ms at 225 Hz) and jitter uniformly over one period (RMS P/sqrt(12) = 1.3 ms);
+    * ``stamp=fit`` (default): the same reads, combined. Every drain bounds the chip's sample
+      clock ``t(k) = a + b k`` (record k = newest was complete before ``t_done``, record k + 1
+      was not yet there at ``t_read``); :class:`FifoClock` takes ``b`` from a least-squares
+      fit of the read times over the last ~10 s, from 0.5 s on (the chip's true rate, which is
+      off nominal by up to a percent) and ``a`` from the tightest of those bounds (the
+      minimum-delay envelope, as :mod:`edge.clock` does for the serial nodes; its general fit
+      costs 2 ms, too slow for 250 drains/s, this one ~50 us).
+      Until 8 drains are in, it falls back to ``stamp=read``. Measured on the emulator with
+      0..3 ms of late wake-ups and a chip clock 0 or 4000 ppm off: RMS error 0.05-0.10 ms
+      (max 0.3 ms) against 2.4-2.5 ms for ``stamp=read`` (tests/drivers/test_icm20948.py).
+
     ``t_device_us`` is the record counter times the nominal period (a synthetic device clock,
     since the chip has none), wrapping at 2**32 like a node's u32 microsecond clock.
 
@@ -32,6 +46,7 @@ from __future__ import annotations
 
 import contextlib
 import time
+from collections import deque
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from typing import Any, Protocol
@@ -68,7 +83,8 @@ class ChipDriver(Protocol):
 
     def init(self) -> ImuScales: ...
 
-    def read_fifo(self, max_records: int | None = None) -> icm.FifoBatch: ...
+    def read_fifo(self, max_records: int | None = None,
+                  mark: Callable[[], int] | None = None) -> icm.FifoBatch: ...
 
     def close(self) -> None: ...
 
@@ -87,6 +103,77 @@ def default_bus_factory(number: int) -> Any:
 
 #: Replaced by tests and by ``kinefuse doctor --sim`` to run against the emulator.
 DEFAULT_BUS_FACTORY: Callable[[int], Any] = default_bus_factory
+
+
+class FifoClock:
+    """Host time of FIFO record ``k`` from drain times (pure: times are passed in).
+
+    Each :meth:`add` says: record ``k`` was in the FIFO by ``t_done_ns`` and record ``k + 1``
+    was not yet there at ``t_read_ns``. The model ``t(k) = a + b k`` takes ``b`` from least
+    squares over the window (nominal while the window spans < ``min_span_s``), clamped to
+    +-``max_rate_error`` of nominal, and ``a`` midway between the tightest bounds (slightly
+    contradictory bounds, from a slope still settling, still give their midpoint); bounds
+    contradictory by several periods (a clock jump) restart the window.
+    """
+
+    def __init__(self, nominal_period_ns: float, *, window: int = 512, min_points: int = 8,
+                 min_span_s: float = 0.5, max_rate_error: float = 0.03) -> None:
+        self.nominal = float(nominal_period_ns)
+        self.window = window
+        self.min_points = min_points
+        self.min_span_s = min_span_s
+        self.max_rate_error = max_rate_error
+        self.k: deque[int] = deque(maxlen=window)
+        self.t1: deque[int] = deque(maxlen=window)
+        self.t4: deque[int] = deque(maxlen=window)
+        self.a: float | None = None
+        self.b = self.nominal
+        self.k0 = 0
+        self.restarts = 0
+
+    def reset(self) -> None:
+        self.k.clear()
+        self.t1.clear()
+        self.t4.clear()
+        self.a = None
+        self.b = self.nominal
+
+    def add(self, k_newest: int, t_read_ns: int, t_done_ns: int) -> None:
+        self.k.append(k_newest)
+        self.t1.append(t_read_ns)
+        self.t4.append(t_done_ns)
+        if len(self.k) < self.min_points:
+            self.a = None
+            return
+        self.k0 = self.k[0]
+        y0 = self.t1[0]
+        k = np.asarray(self.k, dtype=np.float64) - self.k0
+        t1 = np.asarray(self.t1, dtype=np.float64) - y0
+        t4 = np.asarray(self.t4, dtype=np.float64) - y0
+        b = self.nominal
+        if (k[-1] - k[0]) * self.nominal >= self.min_span_s * 1e9:
+            mid = (t1 + t4) / 2.0
+            dk = k - k.mean()
+            b = float(np.dot(dk, mid - mid.mean()) / np.dot(dk, dk))
+            lim = self.nominal * self.max_rate_error
+            b = min(max(b, self.nominal - lim), self.nominal + lim)
+        lo = float(np.max(t1 - b * (k + 1)))  # record k + 1 came after t_read
+        hi = float(np.min(t4 - b * k))  # record k was there by t_done
+        if lo > hi + 4 * b:  # contradictory by several periods: the chip's clock jumped
+            self.restarts += 1
+            last = (self.k[-1], self.t1[-1], self.t4[-1])
+            self.reset()
+            self.add(*last)
+            return
+        self.b = b
+        self.a = y0 + (lo + hi) / 2.0
+
+    def times(self, k: np.ndarray) -> np.ndarray | None:
+        """Host ns of records ``k`` (int64), or None until enough drains were seen."""
+        if self.a is None:
+            return None
+        return np.rint(self.a + self.b * (np.asarray(k, dtype=np.float64) - self.k0)).astype(
+            np.int64)
 
 
 class SmbusPort:
@@ -155,6 +242,7 @@ class I2cUri:
     poll_ms: float = 20.0
     mag_addr: int | None = None
     node: str = ""
+    stamp: str = "fit"
 
     @staticmethod
     def parse(uri: str) -> I2cUri:
@@ -172,7 +260,7 @@ class I2cUri:
                 f"{uri!r}: the address must be like 0x68 (imu+i2c://1/0x68)") from None
         q = {k: v[-1] for k, v in parse_qs(parts.query, keep_blank_values=True).items()}
         known = {"model", "mux", "channel", "muxmode", "odr", "acc_fs", "gyro_fs", "poll_ms",
-                 "mag", "node"}
+                 "mag", "node", "stamp"}
         unknown = sorted(set(q) - known)
         if unknown:
             raise DriverError(f"{uri!r}: unknown option(s) {', '.join(unknown)}; "
@@ -205,6 +293,9 @@ class I2cUri:
             raise DriverError(f"{uri!r}: muxmode={muxmode!r}; accepted: auto, kernel, user")
         node = parts.fragment or q.get("node", "") or (
             f"i2c{bus}-{addr:#04x}" + (f"-ch{channel}" if channel is not None else ""))
+        stamp = q.get("stamp", "fit")
+        if stamp not in ("fit", "read"):
+            raise DriverError(f"{uri!r}: stamp={stamp!r}; accepted: fit, read")
         poll = num("poll_ms", float)
         if poll is not None and not 1.0 <= poll <= 1000.0:
             raise DriverError(f"{uri!r}: poll_ms={poll:g} outside 1..1000")
@@ -212,7 +303,7 @@ class I2cUri:
             bus=bus, addr=addr, model=model, mux=mux, channel=channel, muxmode=muxmode,
             odr_hz=num("odr", float), acc_fs_g=num("acc_fs", float) or 8.0,
             gyro_fs_dps=num("gyro_fs", float) or 2000.0, poll_ms=poll or 20.0,
-            mag_addr=num("mag", lambda s: int(s, 0)), node=node,
+            mag_addr=num("mag", lambda s: int(s, 0)), node=node, stamp=stamp,
         )
 
     @property
@@ -333,6 +424,7 @@ class I2cImuDriver(ImuDriver):
         now = self._clock_ns()
         self._next_poll_ns = now + int(self.cfg.poll_ms * 1e6)
         self._last_t_ns = None
+        self._fclock = FifoClock(1e9 / self.scales.odr_hz)
         self._emit(DriverEvent(self.cfg.node, EventKind.CONNECTED, now, self.info,
                                {"odr_hz": self.scales.odr_hz, "chip": self.scales.chip}))
 
@@ -353,7 +445,7 @@ class I2cImuDriver(ImuDriver):
             self._next_poll_ns = self._clock_ns() + poll_ns
         t_read = self._clock_ns()
         try:
-            batch = self._chip.read_fifo()
+            batch = self._chip.read_fifo(mark=self._clock_ns)
         except DriverError as exc:
             return self._lost(t_read, exc)
         t_recv = self._clock_ns()
@@ -398,18 +490,28 @@ class I2cImuDriver(ImuDriver):
         keeps_oldest = getattr(self._chip, "overflow_keeps_oldest", True)
         if batch.overflow and keeps_oldest and self._last_t_ns is not None:
             # Snapshot mode kept the oldest records and dropped the newest: these follow on
-            # from the last batch, and the gap comes after them.
+            # from the last batch (the fit still holds for them), the gap comes after them.
             t = (self._last_t_ns + (1 + np.arange(n)) * period_ns).astype(np.int64)
-        elif self._last_t_ns is not None:
-            if self._after_overflow or batch.overflow:
+            fitted = self._fclock.times(self._seq + np.arange(n))
+            if self.cfg.stamp == "fit" and fitted is not None:
+                t = fitted
+            self._fclock.reset()
+        else:
+            if self._last_t_ns is not None and (self._after_overflow or batch.overflow):
                 lost = max(int(round((int(t[0]) - self._last_t_ns) / period_ns)) - 1, 0)
                 self._seq += lost
+                self._fclock.reset()  # the record count is an estimate across the gap
                 self._emit(DriverEvent(self.cfg.node, EventKind.DROPS, t_read,
                                        f"{self.cfg.node}: about {lost} sample(s) lost in the "
                                        f"FIFO overflow", {"lost": lost}))
-            # Stamps must not step back when a late batch was followed by a prompt one.
-            if int(t[0]) <= self._last_t_ns:
-                t = np.maximum(t, self._last_t_ns + 1 + np.arange(n))
+            k = self._seq + np.arange(n)
+            self._fclock.add(int(k[-1]), t_read, batch.t_counted_ns or t_recv)
+            fitted = self._fclock.times(k)
+            if self.cfg.stamp == "fit" and fitted is not None:
+                t = fitted
+        if self._last_t_ns is not None and int(t[0]) <= self._last_t_ns:
+            # Stamps never step back (a fit update or a late batch followed by a prompt one).
+            t = np.maximum(t, self._last_t_ns + 1 + np.arange(n))
         self._after_overflow = batch.overflow and keeps_oldest
         acc_si = batch.acc.astype(np.float64) * s.acc_mps2_per_lsb
         gyro_si = batch.gyro.astype(np.float64) * s.gyro_rps_per_lsb

@@ -251,6 +251,8 @@ class FifoBatch:
     flags: NDArray[np.uint8]  # (N,) SampleFlags
     overflow: bool
     bytes_read: int
+    #: Host time right after the FIFO count was read (the ``mark`` callback), 0 if not asked.
+    t_counted_ns: int = 0
 
     def __len__(self) -> int:
         return int(self.acc.shape[0])
@@ -496,15 +498,18 @@ class Icm20948:
         hi, lo = self.dev.read_block("FIFO_COUNTH", 2)
         return ((hi & ICM20948_MAP["FIFO_COUNTH"].field("FIFO_CNT_H").mask) << 8) | lo
 
-    def read_fifo(self, max_records: int | None = None) -> FifoBatch:
+    def read_fifo(self, max_records: int | None = None,
+                  mark: Callable[[], int] | None = None) -> FifoBatch:
         """Every whole record in the FIFO (at most ``max_records``); on overflow the records
-        are returned, ``overflow`` is set and the FIFO is reset. Raises DriverError on bus
+        are returned, ``overflow`` is set and the FIFO is reset. ``mark()`` (a host clock) is
+        called right after the count is read, for the timestamps. Raises DriverError on bus
         errors."""
         rec = self.config.record_bytes
         try:
             with self.dev.transaction():
                 overflow = self.dev.read_field("INT_STATUS_2", "FIFO_OVERFLOW_INT") != 0
                 count = self.fifo_count()
+                t_counted = mark() if mark is not None else 0
                 n = count // rec
                 if max_records is not None:
                     n = min(n, max_records)
@@ -517,7 +522,7 @@ class Icm20948:
         if overflow and len(batch):
             batch.flags[-1] |= np.uint8(SampleFlags.FIFO_OVERFLOW)
         return FifoBatch(batch.acc, batch.gyro, batch.temp_c, batch.mag, batch.flags,
-                         overflow, len(data))
+                         overflow, len(data), t_counted)
 
     def read_registers(self) -> FifoBatch:
         """One sample from the data registers (no FIFO), for probing and for FIFO-less use."""

@@ -299,11 +299,13 @@ class Lsm6dsoLis3mdl:
             out[i] = sign * raw[src]
         return np.clip(out, -32768, 32767).astype(np.int16), fresh
 
-    def read_fifo(self, max_records: int | None = None) -> FifoBatch:
+    def read_fifo(self, max_records: int | None = None,
+                  mark: Callable[[], int] | None = None) -> FifoBatch:
         d = self.dev
         try:
             with d.transaction():
                 st = d.read_block("FIFO_STATUS1", 2)
+                t_counted = mark() if mark is not None else 0
                 status2 = LSM6DSO_MAP["FIFO_STATUS2"].unpack(st[1])
                 words = st[0] | (status2["DIFF_FIFO_H"] << 8)
                 if max_records is not None:
@@ -326,7 +328,7 @@ class Lsm6dsoLis3mdl:
         self._last_mag = mag
         temp = int.from_bytes(t_raw, "little", signed=True) / TEMP_LSB_PER_C + TEMP_ZERO_C
         return FifoBatch(acc, gyro, np.full(n, temp), np.tile(mag, (n, 1)), flags, overflow,
-                         len(data))
+                         len(data), t_counted)
 
     def close(self) -> None:
         try:

@@ -309,6 +309,8 @@ class FakeIcm20948:
         self.bank = 0
         self.ptr = 0
         self.fifo: deque[int] = deque()
+        #: True (source-clock) time of every record pushed into the FIFO, for tests.
+        self.pushed_times: list[int] = []
         self._count_latch = 0
         self._anchor_ns = self.now_ns()
         self._k = 1
@@ -380,9 +382,9 @@ class FakeIcm20948:
             self._run_slave0(t_ns)
         b0[_addr("INT_STATUS_1")] |= 0x01
         if user & 0x40:
-            self._fifo_push()
+            self._fifo_push(t_ns)
 
-    def _fifo_push(self) -> None:
+    def _fifo_push(self, t_ns: int) -> None:
         en2 = self._reg("FIFO_EN_2")
         en1 = self._reg("FIFO_EN_1")
         b0 = self.banks[0]
@@ -411,6 +413,7 @@ class FakeIcm20948:
             for _ in range(len(self.fifo) + len(rec) - self.fifo_size):
                 self.fifo.popleft()  # stream: overwrite the oldest bytes (misaligns records)
         self.fifo.extend(rec)
+        self.pushed_times.append(t_ns)
 
     def _overflow(self) -> None:
         self.banks[0][_addr("INT_STATUS_2")] |= 0x1F

@@ -251,3 +251,41 @@ def test_unplugged_chip_reconnects_with_backoff() -> None:
     for _ in range(60):
         got += d.read(0.2)
     assert got and any(e.kind is EventKind.CONNECTED for e in d.poll_events())
+
+
+@pytest.mark.parametrize("ppm", [0.0, 4000.0])
+def test_fifo_stamps_fit_the_chip_clock_better_than_read_times(ppm: float) -> None:
+    """Stamps against the emulator's true record times, with 0..3 ms of host scheduling jitter
+    and a chip clock off by ``ppm``: stamp=read is late by ~P/2 with ~P/sqrt(12) spread;
+    stamp=fit learns the rate and the phase from the drains' bounds."""
+    errors: dict[str, np.ndarray] = {}
+    for stamp in ("read", "fit"):
+        clk = ManualClock()
+        rng = np.random.default_rng(7)
+        chip = FakeIcm20948(SyntheticSource(), clk.now_ns, clock_ppm=ppm)
+        bus = FakeSMBus({0x70: FakeTca9548a({0: {0x68: chip}})})
+
+        def late_sleep(s: float, clk: ManualClock = clk,
+                       rng: np.random.Generator = rng) -> None:
+            clk.sleep(s + float(rng.uniform(0, 0.003)))  # the OS wakes the reader up late
+
+        d = I2cImuDriver(URI.format(ch=0).replace("#", f"&stamp={stamp}#"),
+                         bus_factory=lambda n, bus=bus: bus, clock_ns=clk.now_ns,
+                         sleep=late_sleep, sysfs_root="/nonexistent")
+        d.open()
+        out = []
+        while clk.now_ns() < 12e9:
+            out += d.read(0.05)
+        true = np.array(chip.pushed_times[: len(out)], dtype=np.int64)
+        got = np.array([s.t_sample_ns for s in out], dtype=np.int64)
+        keep = true > 6e9  # after the fit has seen a few seconds
+        errors[stamp] = (got - true)[keep] / 1e6  # ms
+    read, fit = errors["read"], errors["fit"]
+    rms_read = float(np.sqrt(np.mean(read**2)))
+    rms_fit = float(np.sqrt(np.mean(fit**2)))
+    print(f"ppm={ppm:g}: stamp error RMS read {rms_read:.3f} ms (mean {read.mean():.3f}), "
+          f"fit {rms_fit:.3f} ms (mean {fit.mean():.3f}, max {np.abs(fit).max():.3f})")
+    # a read time is never before the newest sample; older ones are off by the rate error only
+    assert np.all(read >= -0.2)
+    assert rms_fit < 0.25 and np.max(np.abs(fit)) < 1.0
+    assert rms_fit < rms_read / 3
