@@ -225,6 +225,51 @@ def run_floor_paced(directory: Path, seconds: float, jpegs: list[bytes]) -> dict
     return {"cpu_s": cpu, "cpu_s_per_min": cpu / (seconds / 60.0)}
 
 
+def run_kill_trials(n: int, seed: int) -> dict[str, Any]:
+    """kill -9 a recording subprocess n times at random moments; after salvage, how much data
+    (seconds before the kill) is missing and whether everything before it is intact."""
+    import os
+    import random
+    import signal
+    import subprocess
+
+    from mcap.reader import make_reader
+
+    from edge.recorder import salvage
+
+    rng = random.Random(seed)
+    trials = []
+    for _ in range(n):
+        with tempfile.TemporaryDirectory() as tmp:
+            proc = subprocess.Popen([sys.executable, "-m", "edge.recorder.synthetic", tmp],
+                                    stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
+            assert proc.stdout is not None
+            proc.stdout.readline()  # recording has started
+            time.sleep(rng.uniform(1.0, 4.0))
+            t_kill = time.monotonic_ns()
+            os.kill(proc.pid, signal.SIGKILL)
+            proc.wait()
+            proc.stdout.close()
+            res = salvage(next(Path(tmp).glob("*.mcap.active")))
+            seqs: dict[str, list[int]] = {}
+            last = 0
+            with open(res.path, "rb") as fh:
+                for _s, ch, m in make_reader(fh).iter_messages(log_time_order=False):
+                    if ch.topic.startswith("/imu/"):
+                        seqs.setdefault(ch.topic, []).append(m.sequence)
+                        last = max(last, m.log_time)
+                fh.seek(0)
+                meta = {x.name: x.metadata for x in make_reader(fh).iter_metadata()}
+            off = int(meta["kinefuse.session"]["utc_offset_ns"])
+            intact = all(sorted(v) == list(range(len(v))) for v in seqs.values())
+            trials.append({"missing_s": (t_kill - (last - off)) / 1e9 if last else None,
+                           "imu_samples_recovered": sum(len(v) for v in seqs.values()),
+                           "prefix_intact": intact})
+    missing = [t["missing_s"] for t in trials if t["missing_s"] is not None]
+    return {"trials": trials, "max_missing_s": max(missing) if missing else None,
+            "all_intact": all(t["prefix_intact"] for t in trials)}
+
+
 def main(words: list[str], argv: list[str]) -> int:
     p = argparse.ArgumentParser(prog="kinefuse bench recorder", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -233,6 +278,8 @@ def main(words: list[str], argv: list[str]) -> int:
                    help="a 12 s session (and 12 s real-time floor) instead of 60 s")
     p.add_argument("--seconds", type=float, default=None, help="session length override")
     p.add_argument("--dir", type=Path, default=None, help="where to record (default: a temp dir)")
+    p.add_argument("--kills", type=int, default=None,
+                   help="kill -9 trials of a recording subprocess (default 5; 0 with --quick)")
     args = p.parse_args(argv)
     seconds = args.seconds or (12.0 if args.quick else 60.0)
 
@@ -268,6 +315,9 @@ def main(words: list[str], argv: list[str]) -> int:
         "jpeg_encode_ms_per_frame_median": enc_ms,
         "jpeg_encode_cpu_s_per_min": enc_ms * FPS * 60 / 1e3,
     }
+    kills = args.kills if args.kills is not None else (0 if args.quick else 5)
+    if kills:
+        result["kill9"] = run_kill_trials(kills, seed=int(time.time()))
     args.json.parent.mkdir(parents=True, exist_ok=True)
     args.json.write_text(json.dumps(result, indent=2, sort_keys=True))
     print(f"recorder: {ours['cpu_s_per_min']:.2f} CPU-s per recorded minute "
@@ -278,6 +328,10 @@ def main(words: list[str], argv: list[str]) -> int:
           f"{ours['mb_per_min']:.1f} MB/min, dropped {ours['dropped']}, enqueue p99 "
           f"{ours['enqueue_p99_us']:.1f} us; JPEG encode (excluded) {enc_ms:.2f} ms/frame = "
           f"{result['jpeg_encode_cpu_s_per_min']:.1f} CPU-s/min")
+    if "kill9" in result:
+        k = result["kill9"]
+        print(f"kill -9 x{kills}: at most {k['max_missing_s']:.2f} s missing after salvage, "
+              f"everything before intact: {k['all_intact']}")
     return 0 if ours["dropped"] == 0 else 1
 
 
