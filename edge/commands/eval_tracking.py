@@ -66,8 +66,11 @@ def run_tracker(tracker: Tracker, seq: Sequence, frames: list[np.ndarray]
 
 def evaluate_sequence(seq: Sequence, names: list[str], seeds: int,
                       log: Callable[[str], None],
-                      trackers: dict[str, Callable[[int], Tracker]] | None = None
+                      trackers: dict[str, Callable[[int], Tracker]] | None = None,
+                      plot: dict[str, dict[str, dict[int, float]]] | None = None
                       ) -> dict[str, dict[str, object]]:
+    """Run and score ``names`` (``seeds`` runs each) and score the published peers; with
+    ``plot``, store the per-frame centre errors (first seed) there under the sequence name."""
     trackers = trackers if trackers is not None else TRACKERS
     frames = []
     for p in seq.images:
@@ -76,6 +79,7 @@ def evaluate_sequence(seq: Sequence, names: list[str], seeds: int,
             raise SequenceError(f"{p}: cannot be decoded")
         frames.append(img)
     out: dict[str, dict[str, object]] = {}
+    curves: dict[str, dict[int, float]] = {}
     for name in names:
         scores: list[Score] = []
         fps: list[float] = []
@@ -84,6 +88,7 @@ def evaluate_sequence(seq: Sequence, names: list[str], seeds: int,
             scores.append(score(boxes, seq.gt))
             fps.append(rate)
         errs = [s.center_error_px for s in scores]
+        curves[name] = scores[0].errors
         out[name] = {
             "center_error_px": float(np.mean(errs)),
             "success_iou50": float(np.mean([s.success_iou50 for s in scores])),
@@ -102,7 +107,51 @@ def evaluate_sequence(seq: Sequence, names: list[str], seeds: int,
         out[peer.name] = {"center_error_px": s.center_error_px,
                           "success_iou50": s.success_iou50, "fps": peer.fps,
                           "frames_scored": s.frames, "published": True}
+        curves[peer.name] = s.errors
+    if plot is not None:
+        plot[seq.name] = curves
     return out
+
+
+COLOURS = [(40, 40, 230), (40, 170, 40), (230, 120, 30), (20, 20, 20), (180, 60, 180),
+           (30, 170, 200), (120, 120, 120), (90, 60, 20), (200, 200, 40), (60, 120, 250),
+           (150, 200, 120)]
+
+
+def draw_plot(curves: dict[str, dict[str, dict[int, float]]], ours: list[str],
+              cap_px: float = 100.0) -> np.ndarray:
+    """One panel per sequence: centre error (px, clipped at ``cap_px``) against frame number,
+    our trackers thick, published peers thin. Drawn with OpenCV (no plotting library)."""
+    w, h, ml, mb, mt = 1000, 240, 60, 30, 24
+    panels = []
+    for seq, per in curves.items():
+        img = np.full((h, w, 3), 255, np.uint8)
+        last = max((max(c) for c in per.values() if c), default=1)
+        cv2.putText(img, f"{seq}: centre error (px) vs frame", (ml, 17),
+                    cv2.FONT_HERSHEY_SIMPLEX, 0.5, (0, 0, 0), 1, cv2.LINE_AA)
+        x0, x1, y0, y1 = ml, w - 170, h - mb, mt
+        cv2.rectangle(img, (x0, y1), (x1, y0), (0, 0, 0), 1)
+        for v in (0, 25, 50, 75, 100):
+            y = int(y0 - (y0 - y1) * v / cap_px)
+            cv2.line(img, (x0, y), (x1, y), (225, 225, 225), 1)
+            cv2.putText(img, str(v), (x0 - 30, y + 4), cv2.FONT_HERSHEY_SIMPLEX, 0.4,
+                        (0, 0, 0), 1, cv2.LINE_AA)
+        cv2.putText(img, f"frame 1..{last}", (x0, h - 8), cv2.FONT_HERSHEY_SIMPLEX, 0.4,
+                    (0, 0, 0), 1, cv2.LINE_AA)
+        for i, (name, c) in enumerate(per.items()):
+            if not c:
+                continue
+            col = COLOURS[i % len(COLOURS)]
+            fr = sorted(c)
+            pts = np.array([[x0 + (x1 - x0) * (f - 1) / max(last - 1, 1),
+                             y0 - (y0 - y1) * min(c[f], cap_px) / cap_px] for f in fr], np.int32)
+            cv2.polylines(img, [pts], False, col, 2 if name in ours else 1, cv2.LINE_AA)
+            mean = float(np.mean(list(c.values())))
+            cv2.putText(img, f"{name} {mean:.1f}", (x1 + 10, y1 + 14 + 15 * i),
+                        cv2.FONT_HERSHEY_SIMPLEX, 0.45, col, 2 if name in ours else 1,
+                        cv2.LINE_AA)
+        panels.append(img)
+    return np.vstack(panels) if panels else np.full((10, w, 3), 255, np.uint8)
 
 
 def _with_overrides(sets: list[str]) -> dict[str, Callable[[int], Tracker]]:
@@ -199,6 +248,8 @@ def main(words: list[str], argv: list[str]) -> int:
                    help=f"comma-separated subset of {', '.join(TRACKERS)}")
     p.add_argument("--seeds", type=int, default=3, help="runs per tracker (seeds 0..N-1)")
     p.add_argument("--sequences", default=None, help="comma-separated subset of folder names")
+    p.add_argument("--png", type=Path, default=None,
+                   help="also draw centre error against frame, one panel per sequence")
     p.add_argument("--set", action="append", default=[], metavar="TRACKER.PARAM=VALUE",
                    help="override one parameter of ivt/ivt600/lsst for every sequence (a "
                         "parameter study; e.g. --set lsst.forget=0.99 --set lsst.lam=0.05)")
@@ -230,6 +281,7 @@ def main(words: list[str], argv: list[str]) -> int:
         return 2
     single_thread()
     results: dict[str, dict[str, dict[str, object]]] = {}
+    curves: dict[str, dict[str, dict[int, float]]] = {}
     for folder in folders:
         try:
             seq = load_sequence(folder)
@@ -239,11 +291,15 @@ def main(words: list[str], argv: list[str]) -> int:
         print(f"{seq.name}: {len(seq.images)} frames, ground truth on {len(seq.gt)}, "
               f"{len(seq.peers)} published peers", file=sys.stderr, flush=True)
         results[seq.name] = evaluate_sequence(
-            seq, names, args.seeds, lambda s: print(s, file=sys.stderr, flush=True), trackers)
+            seq, names, args.seeds, lambda s: print(s, file=sys.stderr, flush=True), trackers,
+            curves)
     print(table(results, names))
     chk = checks(results)
     for k, v in chk.items():
         print(f"{k}: {v}")
+    if args.png:
+        args.png.parent.mkdir(parents=True, exist_ok=True)
+        cv2.imwrite(str(args.png), draw_plot(curves, names))
     if args.json:
         params = {n: _describe(trackers[n](0)) for n in names}
         args.json.parent.mkdir(parents=True, exist_ok=True)

@@ -18,8 +18,11 @@ from edge.vision.particles import F32, F64, AffineParticleTracker, ParticleParam
 from edge.vision.subspace import Subspace
 
 #: Defaults: 32x32 template, 16 eigenvectors, batch 5 (paper values); 300 particles (the paper
-#: used 600; see ``kinefuse eval tracking`` for both), forgetting 0.95.
-IVT_DEFAULTS = ParticleParams()
+#: used 600; ``kinefuse eval tracking`` reports both), forgetting 0.99, scale steps of 0.5 %.
+#: Chosen once over all four sequences (3 seeds each; docs in the package): a 1 % scale step
+#: let IVT's window shrink inside the face on Occlusion1 and DavidIndoorNew (16 px on
+#: Occlusion1 against 8.9 px).
+IVT_DEFAULTS = ParticleParams(sigma_log_scale=0.005)
 
 
 class IvtTracker(AffineParticleTracker):

@@ -26,7 +26,8 @@ from edge.vision.particles import F32, F64, AffineParticleTracker, ParticleParam
 from edge.vision.subspace import Subspace
 
 #: The likelihood's distance carries the 1/2 of the LSS objective, so the weight sharpness
-#: matching IVT's ``exp(-||r||^2 / 0.25)`` is ``exp(-d / 0.125)``.
+#: matching IVT's ``exp(-||r||^2 / 0.25)`` is ``exp(-d / 0.125)``. Scale steps of 1 %: LSST does
+#: not shrink like IVT, and on Crossing (a pedestrian growing 31 -> 53 px) 0.5 % lost it.
 LSST_DEFAULTS = ParticleParams(likelihood_sigma=0.125)
 
 

@@ -70,7 +70,7 @@ class ParticleParams:
     likelihood_sigma: float = 0.25
     max_basis: int = 16
     batch_size: int = 5
-    forget: float = 0.95
+    forget: float = 0.99
     wide_fraction: float = 0.0
     wide_factor: float = 4.0
     prior_fraction: float = 0.5
