@@ -253,6 +253,8 @@ class FreeRootSolution:
     roots: F64
     frames: tuple[int, ...]
     per_point_error_px: F64 = field(default_factory=lambda: np.zeros(0))
+    #: heading offsets (rad) of the four arm segments relative to the torso, when estimated
+    heading_rad: F64 | None = None
 
 
 def _free_root_system(Xr: F64, xn: F64, fidx: NDArray[np.int64], nf: int) -> F64:
@@ -330,16 +332,36 @@ def dlt_free_root(xyz_rel: ArrayLike, uv: ArrayLike, frame_ids: ArrayLike,
     return FreeRootSolution(cam, roots, tuple(int(f) for f in frames), err)
 
 
+def heading_corrected(X: F64, bones: F64 | None, bone_seg: NDArray[np.int64] | None,
+                      delta: F64) -> F64:
+    """Points (N, 3) with each arm bone turned about the world vertical by its segment's
+    ``delta`` (rad, indexed by SEGMENTS; index 0, the torso, is the reference and not used)."""
+    if bones is None or bone_seg is None:
+        return X
+    d = np.concatenate([[0.0], delta])[bone_seg]  # (N, 2)
+    c, s = np.cos(d) - 1.0, np.sin(d)
+    bx, by = bones[..., 0], bones[..., 1]
+    corr = np.stack([c * bx - s * by, s * bx + c * by, np.zeros_like(bx)], axis=-1)
+    return np.asarray(X + corr.sum(axis=1))
+
+
 def refine_free_root(sol: FreeRootSolution, xyz_rel: ArrayLike, uv: ArrayLike,
                      frame_ids: ArrayLike, floor_sigma_m: float | None = 0.05,
-                     pixel_sigma: float = 2.0) -> FreeRootSolution:
+                     pixel_sigma: float = 2.0, bones: ArrayLike | None = None,
+                     bone_seg: ArrayLike | None = None, robust_px: float = 1.5,
+                     heading_sigma_rad: float = 1.0) -> FreeRootSolution:
     """Minimise the geometric reprojection error over P and the roots (robust, soft-L1 loss).
 
     The algebraic DLT weights points unevenly and is sensitive to pixel noise; this refinement
     (Hartley & Zisserman Sec. 7.2, the "gold standard" after a DLT start) fixes that. With
     ``floor_sigma_m`` the roots' heights are softly tied to the first frame's (the subject walks on
     a flat floor), which settles the depth/scale ambiguity a distant camera leaves.
-    Only P of a plain DLT solution (no known intrinsics) is refined.
+
+    With ``bones`` (N, 2, 3) and ``bone_seg`` (N, 2) (see :meth:`Skeleton.arm_bones`), four
+    heading offsets of the arm segments relative to the torso are estimated too
+    (``FreeRootSolution.heading_rad``): a magnetometer near furniture or with uncalibrated hard
+    iron gives each IMU its own heading error of tens of degrees, which would otherwise bend the
+    camera. ``heading_sigma_rad`` is their soft prior around 0.
     """
     from scipy.optimize import least_squares
     from scipy.sparse import lil_matrix
@@ -349,25 +371,33 @@ def refine_free_root(sol: FreeRootSolution, xyz_rel: ArrayLike, uv: ArrayLike,
     fmap = {f: i for i, f in enumerate(sol.frames)}
     sel = np.array([f in fmap for f in fid])
     X, x = X[sel], x[sel]
+    B = None if bones is None else np.asarray(bones, dtype=np.float64).reshape(-1, 2, 3)[sel]
+    S = None if bone_seg is None else np.asarray(bone_seg, dtype=np.int64).reshape(-1, 2)[sel]
+    nh = 4 if B is not None else 0
     idx = np.array([fmap[f] for f in fid[sel]])
     nf = len(sol.frames)
     p0 = sol.camera.P / np.linalg.norm(sol.camera.P)
-    z0 = np.concatenate([p0.ravel(), sol.roots[1:].ravel()])
+    h0 = sol.heading_rad if (nh and sol.heading_rad is not None) else np.zeros(nh)
+    z0 = np.concatenate([p0.ravel(), sol.roots[1:].ravel(), h0])
     n = X.shape[0]
+    nr = 3 * (nf - 1)
 
     def fun(z: F64) -> F64:
         p = z[:12].reshape(3, 4)
-        roots = np.concatenate([np.zeros((1, 3)), z[12:].reshape(-1, 3)])
-        Xw = X + roots[idx]
+        roots = np.concatenate([np.zeros((1, 3)), z[12:12 + nr].reshape(-1, 3)])
+        Xc = heading_corrected(X, B, S, z[12 + nr:]) if nh else X
+        Xw = Xc + roots[idx]
         ph = Xw @ p[:, :3].T + p[:, 3]
         r = ((ph[:, :2] / ph[:, 2:3]) - x).ravel() / pixel_sigma
         extra = [np.array([np.sum(p * p) - 1.0])]  # fixes the homogeneous scale
         if floor_sigma_m is not None:
             extra.append(roots[1:, 2] / floor_sigma_m)
+        if nh:
+            extra.append(z[12 + nr:] / heading_sigma_rad)
         return np.concatenate([r] + extra)
 
-    m = 2 * n + 1 + (nf - 1 if floor_sigma_m is not None else 0)
-    sp = lil_matrix((m, 12 + 3 * (nf - 1)), dtype=int)
+    m = 2 * n + 1 + (nf - 1 if floor_sigma_m is not None else 0) + nh
+    sp = lil_matrix((m, 12 + nr + nh), dtype=int)
     rows = np.arange(n)
     sp[: 2 * n, :12] = 1
     for k in range(3):
@@ -375,23 +405,57 @@ def refine_free_root(sol: FreeRootSolution, xyz_rel: ArrayLike, uv: ArrayLike,
         cols = 12 + 3 * (idx[good] - 1) + k
         sp[2 * rows[good], cols] = 1
         sp[2 * rows[good] + 1, cols] = 1
+    if nh:
+        sp[: 2 * n, 12 + nr:] = 1
     sp[2 * n, :12] = 1
+    row = 2 * n + 1
     if floor_sigma_m is not None:
         for f in range(1, nf):
-            sp[2 * n + f, 12 + 3 * (f - 1) + 2] = 1
+            sp[row, 12 + 3 * (f - 1) + 2] = 1
+            row += 1
+    for k in range(nh):
+        sp[row + k, 12 + nr + k] = 1
     # soft-L1 loss: a tracker that slipped during calibration pulls with a bounded force
-    res = least_squares(fun, z0, jac_sparsity=sp, method="trf", x_scale="jac", max_nfev=200,
-                        loss="soft_l1", f_scale=1.5)
+    res = least_squares(fun, z0, jac_sparsity=sp, method="trf", x_scale="jac", max_nfev=300,
+                        loss="soft_l1", f_scale=robust_px)
     p = res.x[:12].reshape(3, 4)
-    roots = np.concatenate([np.zeros((1, 3)), res.x[12:].reshape(-1, 3)])
-    Xw = X + roots[idx]
+    roots = np.concatenate([np.zeros((1, 3)), res.x[12:12 + nr].reshape(-1, 3)])
+    heading = res.x[12 + nr:] if nh else None
+    Xw = (heading_corrected(X, B, S, heading) if heading is not None else X) + roots[idx]
     p = _orient(p, Xw)
     p = p / np.linalg.norm(p[2, :3])
-    cam0 = CameraModel(P=p, n_points=n, method=sol.camera.method + "+refined")
+    method = sol.camera.method if sol.camera.method.endswith("+refined") else \
+        sol.camera.method + "+refined"
+    cam0 = CameraModel(P=p, n_points=n, method=method)
     err = cam0.reprojection_errors(Xw, x)
-    cam = CameraModel(P=p, rms_px=float(np.sqrt(np.mean(err**2))), n_points=n,
-                      method=cam0.method)
-    return FreeRootSolution(cam, roots, sol.frames, err)
+    cam = CameraModel(P=p, rms_px=float(np.sqrt(np.mean(err**2))), n_points=n, method=method)
+    return FreeRootSolution(cam, roots, sol.frames, err, heading)
+
+
+def search_headings(P: ArrayLike, X: F64, x: F64, frame_ids: ArrayLike, bones: F64,
+                    bone_seg: NDArray[np.int64], start: F64 | None = None,
+                    step_deg: float = 10.0, robust_px: float = 20.0) -> F64:
+    """Coarse 1-D searches of each arm segment's heading offset for a fixed camera.
+
+    Upper arms first (they move the elbow and the hand), then forearms; each frame's root is
+    re-solved for every candidate and the robust (capped) reprojection error is compared. This
+    gives the joint refinement a start inside the right basin when the offsets are tens of
+    degrees.
+    """
+    d = np.zeros(4) if start is None else np.array(start, dtype=np.float64)
+    grid = np.radians(np.arange(-180.0, 180.0, step_deg))
+    for k in (0, 2, 1, 3):  # segments 1 (lua), 3 (rua), 2 (lfa), 4 (rfa) in SEGMENTS order
+        best, best_c = d[k], np.inf
+        for g in grid:
+            trial = d.copy()
+            trial[k] = g
+            _, _, err = roots_for_camera(P, heading_corrected(X, bones, bone_seg, trial), x,
+                                         frame_ids)
+            c = float(np.sum(np.minimum(err, robust_px) ** 2))
+            if c < best_c:
+                best, best_c = g, c
+        d[k] = best
+    return d
 
 
 def roots_for_camera(P: ArrayLike, xyz_rel: F64, uv: F64, frame_ids: ArrayLike
@@ -554,6 +618,8 @@ class DltAccumulator:
         self._X: list[F64] = []
         self._x: list[F64] = []
         self._f: list[NDArray[np.int64]] = []
+        self._b: list[F64] = []
+        self._bs: list[NDArray[np.int64]] = []
         self._frames: list[int] = []
 
     @property
@@ -565,8 +631,11 @@ class DltAccumulator:
         return tuple(self._frames)
 
     def add(self, frame_id: int, xyz_rel: ArrayLike, uv: ArrayLike,
-            valid: Sequence[bool] | NDArray[np.bool_] | None = None) -> None:
-        """Add one frame's joints: root-relative 3D (J, 3) m, pixels (J, 2), optional mask (J,)."""
+            valid: Sequence[bool] | NDArray[np.bool_] | None = None,
+            bones: ArrayLike | None = None, bone_seg: ArrayLike | None = None) -> None:
+        """Add one frame's joints: root-relative 3D (J, 3) m, pixels (J, 2), optional mask (J,),
+        optional arm bones (J, 2, 3) and their segment ids (J, 2) for the heading estimate
+        (give them for every frame or for none)."""
         X = np.asarray(xyz_rel, dtype=np.float64).reshape(-1, 3)
         x = np.asarray(uv, dtype=np.float64).reshape(-1, 2)
         ok = np.ones(X.shape[0], bool) if valid is None else np.asarray(valid, bool).copy()
@@ -576,6 +645,9 @@ class DltAccumulator:
         self._X.append(X[ok])
         self._x.append(x[ok])
         self._f.append(np.full(int(ok.sum()), frame_id, dtype=np.int64))
+        if bones is not None and bone_seg is not None:
+            self._b.append(np.asarray(bones, dtype=np.float64).reshape(-1, 2, 3)[ok])
+            self._bs.append(np.asarray(bone_seg, dtype=np.int64).reshape(-1, 2)[ok])
         self._frames.append(frame_id)
 
     def spread(self) -> float:
@@ -598,13 +670,36 @@ class DltAccumulator:
         X = np.concatenate(self._X)
         x = np.concatenate(self._x)
         f = np.concatenate(self._f)
+        B = np.concatenate(self._b) if len(self._b) == len(self._X) and self._b else None
+        S = np.concatenate(self._bs) if B is not None else None
         if self.K is not None:
             sol = pnp_free_root(self.K, self.dist, X, x, f, min_spread=p.min_spread)
         else:
+            # a rough camera from a tolerant RANSAC (headings may still be off), then the joint
+            # refinement (with headings when bones are known), then inliers at outlier_px
             sol, inl = robust_free_root(X, x, f, min_spread=p.min_spread,
-                                        inlier_px=p.outlier_px)
-            if p.refine:
+                                        inlier_px=(3.0 if B is not None else 1.0) * p.outlier_px)
+            if p.refine and B is None:
                 sol = refine_free_root(sol, X[inl], x[inl], f[inl], floor_sigma_m=p.floor_sigma_m)
+            elif p.refine and B is not None and S is not None:
+                # alternate: headings by 1-D searches for the current camera, then everything
+                # jointly; twice from the tolerant start, then once more on the inliers
+                h = np.zeros(4)
+                sel = np.ones(X.shape[0], bool)
+                for rnd, robust in enumerate((6.0, 3.0, 1.5)):
+                    if rnd < 2:
+                        h = search_headings(sol.camera.P, X, x, f, B, S, start=h)
+                        sol = FreeRootSolution(sol.camera, roots_for_camera(
+                            sol.camera.P, heading_corrected(X, B, S, h), x, f)[0],
+                            tuple(int(v) for v in np.unique(f)), heading_rad=h)
+                    sol = refine_free_root(sol, X[sel], x[sel], f[sel],
+                                           floor_sigma_m=p.floor_sigma_m, bones=B[sel],
+                                           bone_seg=S[sel], robust_px=robust)
+                    h = sol.heading_rad if sol.heading_rad is not None else h
+                    _, _, err = roots_for_camera(sol.camera.P, heading_corrected(X, B, S, h), x, f)
+                    sel = err < max(p.outlier_px, 2.0 * robust)
+                    if sel.sum() < X.shape[0] // 2:
+                        sel = err <= np.median(err)
         if not sol.camera.rms_px <= p.max_rms_px:
             raise CameraModelError(
                 f"calibration reprojection RMS {sol.camera.rms_px:.1f} px exceeds "

@@ -236,7 +236,7 @@ class FusionPipeline:
             self._start_filter(self.camera, q, root if root is not None else np.zeros(3),
                                np.zeros(3), floor_z=None)
         else:
-            self._acc.add(0, self._relative(q), centers)
+            self._acc.add(0, self._relative(q), centers, None, *self.skeleton.arm_bones(q))
         return FrameResult(0, int(t_ns), self.calibrated, centers.copy(), centers.copy(),
                            np.ones(len(JOINTS)), ())
 
@@ -244,10 +244,10 @@ class FusionPipeline:
         return self.skeleton.relative(q)[list(TRACKED_ROWS)]
 
     def _start_filter(self, camera: CameraModel, q: F64, root: F64, vel: F64,
-                      floor_z: float | None) -> None:
+                      floor_z: float | None, e0: F64 | None = None) -> None:
         self.camera = camera
         self._ukf = PoseUKF(self.subject, camera, root, q, self.params.ukf, floor_z_m=floor_z,
-                            vel0=vel)
+                            vel0=vel, e0=e0)
         if self._with_imu_only:
             self._imu_only = PoseUKF(self.subject, camera, root, q,
                                      replace(self.params.ukf, correct_orientation=False),
@@ -308,7 +308,8 @@ class FusionPipeline:
             if ok[i]:
                 self._learn(image, j, results[i])
         out = np.where(np.isfinite(centers), centers, self._prev_px)
-        self._acc.add(self._frame_index, self._relative(q), centers, valid=ok)
+        self._acc.add(self._frame_index, self._relative(q), centers, ok,
+                      *self.skeleton.arm_bones(q))
         self._prev_px = out
         if self._acc.n_frames >= self.params.dlt.min_frames and self._acc.ready():
             try:
@@ -322,12 +323,17 @@ class FusionPipeline:
                 roots = sol.roots
                 vel = (roots[-1] - roots[max(0, len(roots) - 6)]) / max(
                     1e-3, 0.04 * min(5, len(roots) - 1)) if len(roots) > 1 else np.zeros(3)
-                self._start_filter(sol.camera, q, roots[-1], vel, floor_z=0.0)
+                e0 = np.zeros((len(SEGMENTS), 3))
+                if sol.heading_rad is not None:
+                    e0[1:, 2] = sol.heading_rad  # each arm IMU's heading offset to the torso's
+                self._start_filter(sol.camera, q, roots[-1], vel, floor_z=0.0, e0=e0)
                 self.calibration_info = {
                     "status": "calibrated", "method": sol.camera.method,
                     "rms_px": sol.camera.rms_px, "frames": len(sol.frames),
                     "points": sol.camera.n_points, "spread": self._acc.spread(),
                     "at_frame": self._frame_index,
+                    "arm_heading_deg": None if sol.heading_rad is None else
+                    [float(np.degrees(h)) for h in sol.heading_rad],
                 }
         return FrameResult(self._frame_index, t_ns, False, out.copy(), centers, conf,
                            tuple(gates))

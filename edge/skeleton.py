@@ -134,6 +134,24 @@ class Skeleton:
         """The six tracked joints (..., 6, 3) in JOINTS order."""
         return self.forward(q, root)[..., TRACKED_ROWS, :]
 
+    def arm_bones(self, q: ArrayLike) -> tuple[F64, NDArray[np.int64]]:
+        """Which arm bones each tracked joint hangs from, for heading corrections.
+
+        Returns ``bones`` (..., 6, 2, 3): the world bone vectors (m) of up to two arm segments
+        between the shoulder and the joint, and ``seg`` (6, 2): their SEGMENTS indices (0 where
+        none: the shoulders hang from the torso only, which is the reference).
+        """
+        qa = quat.as_quat(q)
+        down = quat.rotate(qa[..., 1:, :], np.array([0.0, 0.0, -1.0]))
+        lengths = np.array([self.subject.upper_arm_m, self.subject.forearm_m] * 2)
+        b = down * lengths[:, None]  # (..., 4, 3) lua, lfa, rua, rfa
+        z = np.zeros_like(b[..., 0, :])
+        rows = [(z, z), (b[..., 0, :], z), (b[..., 0, :], b[..., 1, :]),
+                (z, z), (b[..., 2, :], z), (b[..., 2, :], b[..., 3, :])]
+        bones = np.stack([np.stack(r, axis=-2) for r in rows], axis=-3)
+        seg = np.array([[0, 0], [1, 0], [1, 2], [0, 0], [3, 0], [3, 4]], dtype=np.int64)
+        return bones, seg
+
     def relative(self, q: ArrayLike) -> F64:
         """Model joints relative to the root (root at the origin), (..., 8, 3)."""
         qa = quat.as_quat(q)

@@ -187,13 +187,14 @@ class UpdateResult:
 class PoseUKF:
     """The fused pose filter. ``predict(dt, q_imu)`` then ``update(observations)`` per frame.
 
-    ``q_imu`` (5, 4) are the orientation filter's segment orientations at the frame's time.
+    ``q_imu`` (5, 4) are the orientation filter's segment orientations at the frame's time;
+    ``e0`` (5, 3) optional initial error rotations (the calibration's heading offsets).
     Observations are ``{joint: (u, v, confidence)}`` for the parts the gate accepted.
     """
 
     def __init__(self, subject: SubjectMeasurements, camera: CameraModel, root0: ArrayLike,
                  q_imu0: ArrayLike, params: UkfParams | None = None, floor_z_m: float | None = None,
-                 vel0: ArrayLike | None = None) -> None:
+                 vel0: ArrayLike | None = None, e0: ArrayLike | None = None) -> None:
         self.params = p = params or UkfParams()
         self.skeleton = Skeleton(subject)
         self.camera = camera
@@ -210,6 +211,8 @@ class PoseUKF:
         x[self.nrot:self.nrot + 3] = np.asarray(root0, dtype=np.float64)
         if vel0 is not None:
             x[self.nrot + 3:] = np.asarray(vel0, dtype=np.float64)
+        if e0 is not None and self.nrot:
+            x[: self.nrot] = np.asarray(e0, dtype=np.float64).reshape(-1)
         self.ukf.x = x
         diag = np.concatenate([np.full(self.nrot, p.rot_init_rad**2),
                                np.full(3, p.root_init_m**2), np.full(3, p.vel_init_mps**2)])
