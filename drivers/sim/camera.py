@@ -95,10 +95,9 @@ class CameraModel:
         u, v = np.meshgrid(np.arange(self.width, dtype=np.float64),
                            np.arange(self.height, dtype=np.float64))
         pts = np.stack([u.ravel(), v.ravel()], axis=-1)[:, None, :]
+        crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 30, 1e-10)
         if np.any(self.dist != 0):
-            und = cv2.undistortPointsIter(pts, self.K, self.dist, None, None,
-                                          (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 20,
-                                           1e-9))
+            und = cv2.undistortPoints(pts, self.K, self.dist, criteria=crit)
         else:
             und = cv2.undistortPoints(pts, self.K, None)
         return np.asarray(und.reshape(self.height, self.width, 2), dtype=np.float32)
