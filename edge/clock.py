@@ -237,7 +237,8 @@ def fit_exchanges(points: Iterable[tuple[int, int, int, int]], params: ClockFitP
             for _ in range(80):
                 m1 = lo + (hi - lo) / 3
                 m2 = hi - (hi - lo) / 3
-                if _envelope_offset(x2, x3, t1, t4, m1)[1] < _envelope_offset(x2, x3, t1, t4, m2)[1]:
+                b1 = _envelope_offset(x2, x3, t1, t4, m1)[1]
+                if b1 < _envelope_offset(x2, x3, t1, t4, m2)[1]:
                     lo = m1
                 else:
                     hi = m2

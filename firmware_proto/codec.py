@@ -21,8 +21,9 @@ from __future__ import annotations
 import binascii
 import struct
 from collections.abc import Iterable, Mapping
-from dataclasses import dataclass, field
-from typing import Any
+from dataclasses import dataclass
+from types import MappingProxyType
+from typing import Any, NamedTuple
 
 from firmware_proto.errors import (
     DECODE_ERROR_KINDS,
@@ -53,19 +54,22 @@ _HEADER = struct.Struct(HEADER_FMT)
 _CRC = struct.Struct("<H")
 
 
-@dataclass(frozen=True, slots=True)
-class Message:
-    """One decoded (or to-be-encoded) message.
+_NO_FIELDS: Mapping[str, FieldValue] = MappingProxyType({})
+
+
+class Message(NamedTuple):
+    """One decoded (or to-be-encoded) message (immutable).
 
     ``fields`` maps field names to values (ints, floats, str for ``strN`` fields); ``items`` holds
     the repeated records (SAMPLE's samples) as tuples in the table's field order, e.g.
-    ``(t_us, ax, ay, az, gx, gy, gz, mx, my, mz, temp, flags)``.
+    ``(t_us, ax, ay, az, gx, gy, gz, mx, my, mz, temp, flags)``. (A NamedTuple rather than a
+    frozen dataclass: building one is several times cheaper, which the decoder's speed needs.)
     """
 
     type: MsgType
     node: int = 0
     seq: int = 0
-    fields: Mapping[str, FieldValue] = field(default_factory=dict)
+    fields: Mapping[str, FieldValue] = _NO_FIELDS
     items: tuple[tuple[int, ...], ...] = ()
 
     @property
@@ -121,9 +125,21 @@ def cobs_decode(enc: bytes) -> bytes:
     """Decode one COBS frame (delimiters already removed). Raises :class:`FramingError`."""
     if b"\x00" in enc:
         raise FramingError("0x00 inside a COBS frame")
+    n = len(enc)
+    if n < 255:
+        # Fast path: no 0xFF block fits, so every code byte after the first stands exactly where
+        # the decoded data has a zero: overwrite the code bytes in place and drop the first.
+        out = bytearray(enc)
+        i = enc[0] if n else 0
+        while i < n:
+            c = out[i]
+            out[i] = 0
+            i += c
+        if i > n:
+            raise FramingError(f"COBS block runs {i - n} bytes past the frame end")
+        return bytes(out[1:])
     out = bytearray()
     i = 0
-    n = len(enc)
     while i < n:
         code = enc[i]
         j = i + code
@@ -153,6 +169,7 @@ class _Layout:
 
 
 _LAYOUTS: dict[int, _Layout] = {tid: _Layout(s) for tid, s in BY_ID.items()}
+_TYPES: dict[int, MsgType] = {int(t): t for t in MsgType}
 
 
 def encode_payload(msg: Message) -> bytes:
@@ -164,7 +181,7 @@ def encode_payload(msg: Message) -> bytes:
     for name in lay.names:
         if name not in msg.fields:
             raise EncodeError(f"{lay.spec.name}: missing field {name!r}")
-        v = msg.fields[name]
+        v: Any = msg.fields[name]
         if name in lay.str_fields:
             try:
                 v = str(v).encode("ascii")
@@ -179,7 +196,8 @@ def encode_payload(msg: Message) -> bytes:
             raise EncodeError(f"{lay.spec.name} has no repeated records")
     else:
         if not 1 <= len(msg.items) <= lay.max_count:
-            raise EncodeError(f"{lay.spec.name}: {len(msg.items)} records, allowed 1..{lay.max_count}")
+            raise EncodeError(
+                f"{lay.spec.name}: {len(msg.items)} records, allowed 1..{lay.max_count}")
         values.append(len(msg.items))
     try:
         out = lay.fixed.pack(*values)
@@ -234,6 +252,8 @@ def decode_frame(enc: bytes, *, version: int = PROTOCOL_VERSION) -> Message:
             raise PayloadError(f"{lay.spec.name} with {count} records has {plen} payload bytes")
         start = HEADER_SIZE + fixed
         items = tuple(lay.record.iter_unpack(raw[start:start + count * lay.rec_size]))
+    if not lay.names:
+        return Message(_TYPES[tid], node, seq, _NO_FIELDS, items)
     fields: dict[str, FieldValue] = dict(zip(lay.names, vals, strict=True))
     for name in lay.str_fields:
         b = fields[name]
@@ -242,7 +262,7 @@ def decode_frame(enc: bytes, *, version: int = PROTOCOL_VERSION) -> Message:
             fields[name] = b.rstrip(b"\x00").decode("ascii")
         except UnicodeDecodeError as exc:
             raise PayloadError(f"{lay.spec.name}.{name} is not ASCII text") from exc
-    return Message(MsgType(tid), node, seq, fields, items)
+    return Message(_TYPES[tid], node, seq, fields, items)
 
 
 @dataclass(frozen=True, slots=True)
@@ -357,7 +377,7 @@ def message_from_json(d: Mapping[str, Any]) -> Message:
     """Inverse of :func:`message_to_json`. Raises :class:`EncodeError` on a bad document."""
     try:
         spec = BY_NAME[d["type"]]
-        items = ()
+        items: tuple[tuple[int, ...], ...] = ()
         if spec.record is not None:
             names = [f.name for f in spec.record.fields]
             items = tuple(tuple(int(r[n]) for n in names) for r in d["items"])

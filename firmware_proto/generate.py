@@ -197,7 +197,9 @@ def descriptors() -> str:
     out = [_BANNER, "#ifndef KF_MESSAGES_DESC_H", "#define KF_MESSAGES_DESC_H", "",
            "#include <stddef.h>", '#include "kf_messages.h"', "",
            "enum kf_kind { KF_U8, KF_U16, KF_U32, KF_U64, KF_I16, KF_F32, KF_STR };",
-           "typedef struct { const char *name; int kind; size_t offset; size_t size; } kf_field_desc_t;",
+           "typedef struct {",
+           "    const char *name; int kind; size_t offset; size_t size;",
+           "} kf_field_desc_t;",
            "typedef struct {",
            "    uint8_t type; const char *name;",
            "    const kf_field_desc_t *fields; size_t n_fields;",
@@ -249,16 +251,16 @@ def doc_section() -> str:
     for m in MESSAGES:
         lines.append(f"| 0x{m.type_id:02X} | {m.name} | {m.direction} | {m.doc} |")
     for m in MESSAGES:
-        lines += ["", f"### 0x{m.type_id:02X} {m.name} ({m.direction}, payload "
-                      f"{m.fixed_size if m.record is None else f'{m.fixed_size} + n x {m.record.size}'}"
-                      " bytes)", "", "| offset | field | type | meaning |",
-                  "| --- | --- | --- | --- |"]
+        size = str(m.fixed_size) if m.record is None else f"{m.fixed_size} + n x {m.record.size}"
+        lines += ["", f"### 0x{m.type_id:02X} {m.name} ({m.direction}, payload {size} bytes)",
+                  "", "| offset | field | type | meaning |", "| --- | --- | --- | --- |"]
         off = 0
         for f in m.fields:
             lines.append(f"| {off} | {f.name} | {f.kind} | {f.doc} |")
             off += f.size
         if m.record is not None:
-            lines.append(f"| {off} | n_{m.record.name} | u8 | number of records, 1..{m.record.max_count} |")
+            lines.append(f"| {off} | n_{m.record.name} | u8 | "
+                         f"number of records, 1..{m.record.max_count} |")
             off += 1
             roff = 0
             for f in m.record.fields:

@@ -40,6 +40,7 @@ from collections import deque
 from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -237,7 +238,8 @@ class VirtualNode:
         self._faults = params.faults
         self.counters = NodeCounters()
         self._own_dir = link_dir is None
-        self._dir = Path(tempfile.mkdtemp(prefix="kinefuse-node-")) if link_dir is None else link_dir
+        self._dir = link_dir if link_dir is not None else Path(
+            tempfile.mkdtemp(prefix="kinefuse-node-"))
         self.port = self._dir / params.name
         self.uri = f"imu+serial://{self.port}?name={params.name}"
         # state (touched only by the node thread once started)
@@ -361,11 +363,11 @@ class VirtualNode:
         return self._clocks[self._boot]
 
     def _send(self, msg_type: str, due_ns: int = 0, items: list[tuple[int, ...]] | None = None,
-              **fields: int | float | str) -> None:
+              **fields: Any) -> None:
         msg = make(msg_type, node=self.params.node_id, seq=0, items=items or (), **fields)
         heapq.heappush(self._pending, (due_ns, next(self._tiebreak), msg))
 
-    def _info_fields(self) -> dict[str, int | float | str]:
+    def _info_fields(self) -> dict[str, Any]:
         s = self.scales
         fw = self.params.firmware
         return dict(serial=self.params.serial, fw_major=fw[0], fw_minor=fw[1], fw_patch=fw[2],

@@ -8,7 +8,9 @@
 #include "kf_messages.h"
 
 enum kf_kind { KF_U8, KF_U16, KF_U32, KF_U64, KF_I16, KF_F32, KF_STR };
-typedef struct { const char *name; int kind; size_t offset; size_t size; } kf_field_desc_t;
+typedef struct {
+    const char *name; int kind; size_t offset; size_t size;
+} kf_field_desc_t;
 typedef struct {
     uint8_t type; const char *name;
     const kf_field_desc_t *fields; size_t n_fields;

@@ -113,7 +113,8 @@ def test_changing_the_table_changes_the_version(monkeypatch: pytest.MonkeyPatch)
 
 
 def _sample_msg(seq: int = 1, node: int = 2) -> Message:
-    return make("SAMPLE", node=node, seq=seq, items=[(seq * 1000, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 0)])
+    return make("SAMPLE", node=node, seq=seq,
+                items=[(seq * 1000, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 0)])
 
 
 def test_decoder_any_chunking() -> None:
