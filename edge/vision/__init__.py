@@ -11,8 +11,9 @@ Trackers (all follow :class:`~edge.vision.base.Tracker`)
     ``lsst(...)``, ``MilTracker(seed=0)``; parameters in
     :class:`~edge.vision.particles.ParticleParams`.
 
-The interface (frames are HxWx3 BGR or HxW grey uint8; every coordinate is float pixels,
-0-based, OpenCV's image axes)::
+The interface (frames are HxWx3 BGR or HxW grey uint8, or for IVT/LSST an HxW float32 grey
+image in [0, 1] that several trackers can share; every coordinate is float pixels, 0-based,
+OpenCV's image axes)::
 
     tracker.init(frame, box)                  # box = (x, y, w, h), top-left corner and size
     result = tracker.track(frame, prior=None, mask=None)   # search only

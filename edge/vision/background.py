@@ -22,13 +22,18 @@ class BackgroundParams:
     """learning_rate: MOG2's alpha per frame after warm-up (0.001: a pixel takes ~1000 frames,
     40 s at 25 fps, to become background). var_threshold: squared Mahalanobis distance to count
     as background (MOG2's default 16). history: MOG2 history length, frames. detect_shadows:
-    shadows (MOG2 marks them 127) are counted as background. open_px: side of the morphological
-    opening that removes speckle (0: none). warmup_frames: frames learnt at 1/(k+1)."""
+    let MOG2 find shadows and count them as background (off by default: it costs 4x, measured
+    124 against 35 ms on a loaded core at 720x576; a shadow in the mask only widens the
+    trackers' soft foreground prior). downscale: the model runs on the frame shrunk by this
+    factor (area-averaged) and the mask is scaled back (nearest), 4x cheaper at 2. open_px:
+    side of the morphological opening, at the model's resolution, that removes speckle (0:
+    none). warmup_frames: frames learnt at 1/(k+1)."""
 
     learning_rate: float = 0.001
     var_threshold: float = 16.0
     history: int = 1000
-    detect_shadows: bool = True
+    detect_shadows: bool = False
+    downscale: int = 2
     open_px: int = 3
     warmup_frames: int = 0
 
@@ -36,7 +41,7 @@ class BackgroundParams:
         if not 0 <= self.learning_rate <= 1:
             raise VisionInputError(f"learning_rate must be in [0, 1], got {self.learning_rate}")
         if self.var_threshold <= 0 or self.history < 1 or self.open_px < 0 or \
-                self.warmup_frames < 0:
+                self.warmup_frames < 0 or self.downscale < 1:
             raise VisionInputError(f"bad background parameters {self}")
 
 
@@ -65,8 +70,15 @@ class BackgroundModel:
         if self._count == 0:
             rate = 1.0  # the first frame initialises the model whatever the rate
         self._count += 1
-        raw = self._mog.apply(frame, learningRate=rate)
+        small = frame
+        if p.downscale > 1:
+            size = (max(1, frame.shape[1] // p.downscale), max(1, frame.shape[0] // p.downscale))
+            small = cv2.resize(frame, size, interpolation=cv2.INTER_AREA)
+        raw = self._mog.apply(small, learningRate=rate)
         mask = np.where(raw == 255, np.uint8(255), np.uint8(0))
         if self._kernel is not None:
             mask = cv2.morphologyEx(mask, cv2.MORPH_OPEN, self._kernel)
-        return mask
+        if p.downscale > 1:
+            mask = cv2.resize(mask, (frame.shape[1], frame.shape[0]),
+                              interpolation=cv2.INTER_NEAREST)
+        return np.asarray(mask, np.uint8)

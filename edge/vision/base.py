@@ -126,11 +126,14 @@ def check_box(box: Box) -> Box:
 
 
 def to_gray_float(frame: NDArray[np.uint8]) -> NDArray[np.float32]:
-    """A BGR or grey uint8 frame as float32 grey in [0, 1].
+    """A BGR or grey uint8 frame as float32 grey in [0, 1]; an HxW float32 frame is taken as
+    already converted (so six trackers on one frame can share one conversion).
 
     Raises:
-        VisionInputError: not an HxW or HxWx3 uint8 image.
+        VisionInputError: not an HxW or HxWx3 uint8 image, nor an HxW float32 one.
     """
+    if isinstance(frame, np.ndarray) and frame.dtype == np.float32 and frame.ndim == 2:
+        return frame
     if not isinstance(frame, np.ndarray) or frame.dtype != np.uint8:
         raise VisionInputError("frame must be a uint8 numpy image (HxW grey or HxWx3 BGR)")
     if frame.ndim == 3 and frame.shape[2] == 3:

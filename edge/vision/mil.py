@@ -98,6 +98,8 @@ class MilTracker:
 
 
 def _as_bgr(frame: NDArray[np.uint8]) -> NDArray[np.uint8]:
+    if frame.dtype != np.uint8:
+        raise VisionInputError("OpenCV MIL needs a uint8 frame (HxW grey or HxWx3 BGR)")
     if frame.ndim == 2:
         return np.asarray(cv2.cvtColor(frame, cv2.COLOR_GRAY2BGR), np.uint8)
     if frame.ndim == 3 and frame.shape[2] == 3:

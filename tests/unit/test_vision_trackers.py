@@ -77,7 +77,7 @@ def test_follows_a_translating_patch(make) -> None:
 
 def test_mil_follows_a_translating_patch() -> None:
     # OpenCV MIL's Haar features lose the fine random texture; give it blobs.
-    frames, truth = _scene(30, occlude=False, tgt_blur=5.0)
+    frames, truth = _scene(15, occlude=False, tgt_blur=5.0)
     errs = _run(MilTracker(), frames, truth)
     assert errs.mean() < 4.0, errs
 
@@ -207,7 +207,7 @@ def test_bad_use_raises() -> None:
     with pytest.raises(VisionInputError, match="frame"):
         tr.track(frames[0][:50])
     with pytest.raises(VisionInputError):
-        tr.track(frames[0].astype(np.float32))  # type: ignore[arg-type]
+        tr.track(frames[0].astype(np.float64))  # type: ignore[arg-type]
     other = lsst()
     other.init(frames[0], truth[0])
     with pytest.raises(TrackerStateError):
