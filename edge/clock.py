@@ -185,6 +185,24 @@ def _envelope_offset(x2: np.ndarray, x3: np.ndarray, t1: np.ndarray, t4: np.ndar
     return (lo + hi) / 2.0, (hi - lo) / 2.0
 
 
+def _max_margin_slope(x2: np.ndarray, x3: np.ndarray, t1: np.ndarray, t4: np.ndarray,
+                      max_skew_ppm: float) -> float:
+    """The slope (ns per node us) maximising the envelope margin, which is concave in the slope:
+    a 33-point grid over +-max_skew_ppm, zoomed 6 times around the best point (each zoom
+    narrows the interval 16-fold, to far below 0.001 ppm), vectorised over the grid."""
+    lo = 1000.0 / (1 + max_skew_ppm * 1e-6)
+    hi = 1000.0 / (1 - max_skew_ppm * 1e-6)
+    best = (lo + hi) / 2
+    for _ in range(6):
+        s = np.linspace(lo, hi, 33)
+        low = np.max(t1[None, :] - s[:, None] * x2[None, :], axis=1)
+        high = np.min(t4[None, :] - s[:, None] * x3[None, :], axis=1)
+        k = int(np.argmax(high - low))
+        best = float(s[k])
+        lo, hi = float(s[max(k - 1, 0)]), float(s[min(k + 1, 32)])
+    return best
+
+
 def fit_exchanges(points: Iterable[tuple[int, int, int, int]], params: ClockFitParams,
                   boot: int, prior_slope: float = 1000.0, t_fit_ns: int = 0) -> ClockFit | None:
     """Fit one line to exchanges given as (t1_ns, t2_us, t3_us, t4_ns), node times unwrapped.
@@ -231,18 +249,7 @@ def fit_exchanges(points: Iterable[tuple[int, int, int, int]], params: ClockFitP
         y0 = float(np.mean(yb - slope * xb))
     else:
         if fit_slope:
-            # ternary search of the concave margin beta(slope)
-            lo = 1000.0 / (1 + params.max_skew_ppm * 1e-6)
-            hi = 1000.0 / (1 - params.max_skew_ppm * 1e-6)
-            for _ in range(80):
-                m1 = lo + (hi - lo) / 3
-                m2 = hi - (hi - lo) / 3
-                b1 = _envelope_offset(x2, x3, t1, t4, m1)[1]
-                if b1 < _envelope_offset(x2, x3, t1, t4, m2)[1]:
-                    lo = m1
-                else:
-                    hi = m2
-            slope = (lo + hi) / 2
+            slope = _max_margin_slope(x2, x3, t1, t4, params.max_skew_ppm)
         y0 = _envelope_offset(x2, x3, t1, t4, slope)[0]
     res = ym[best] - (y0 + slope * xm[best])
     rms = float(np.sqrt(np.mean(res * res)))
