@@ -35,11 +35,13 @@ foreground); a particle's weight is multiplied by ``mask_floor + (1 - mask_floor
 ``fg`` the foreground share of its box.
 
 The gate (the fusion's) keeps the old appearance when it rejects an update: call ``track``,
-compare ``compare_histograms(result.histogram, histogram(tracker.appearance))`` (Eq. 2) and the
-position, then ``learn`` or not. ``track`` moves only the search state (particles and weights);
-``learn`` alone changes the appearance. IVT and LSST learn in batches of 5 samples, so the model
-changes on every 5th accepted ``learn``. OpenCV MIL learns inside its own search: its ``learn``
-is a no-op and it ignores ``prior`` and ``mask`` (it is the comparison peer, not the product).
+compare ``appearance_change(tracker, result)`` (Eq. 2, i.e.
+``compare_histograms(result.histogram, histogram(tracker.appearance))``) and the position with
+its thresholds, then call ``learn`` or not. ``track`` moves only the search state (particles and
+weights); ``learn`` alone changes the appearance. IVT and LSST learn in batches of 5 samples, so
+the model changes on every 5th accepted ``learn``; LSST itself also skips samples more than half
+occluded. OpenCV MIL learns inside its own search: its ``learn`` is a no-op, it ignores
+``prior`` and ``mask``, and ``relocate`` raises (it is the comparison peer, not the product).
 
 Determinism: a tracker's random generator is reset from its ``seed`` by ``init``; the same seed,
 frames and calls give bit-identical results. For speed call
@@ -60,6 +62,7 @@ from edge.vision.base import (
     TrackResult,
     VisionError,
     VisionInputError,
+    appearance_change,
     compare_histograms,
     histogram,
 )
@@ -72,6 +75,6 @@ from edge.vision.threads import single_thread
 __all__ = [
     "HIST_BINS", "BackgroundModel", "BackgroundParams", "Box", "IvtTracker", "LsstParams",
     "LsstTracker", "MilTracker", "ParticleParams", "Prior", "TrackResult", "Tracker",
-    "TrackerStateError", "VisionError", "VisionInputError", "compare_histograms", "histogram",
-    "ivt", "lsst", "single_thread",
+    "TrackerStateError", "VisionError", "VisionInputError", "appearance_change",
+    "compare_histograms", "histogram", "ivt", "lsst", "single_thread",
 ]

@@ -70,10 +70,10 @@ class BackgroundModel:
         if self._count == 0:
             rate = 1.0  # the first frame initialises the model whatever the rate
         self._count += 1
-        small = frame
+        small: NDArray[np.uint8] = frame
         if p.downscale > 1:
             size = (max(1, frame.shape[1] // p.downscale), max(1, frame.shape[0] // p.downscale))
-            small = cv2.resize(frame, size, interpolation=cv2.INTER_AREA)
+            small = np.asarray(cv2.resize(frame, size, interpolation=cv2.INTER_AREA), np.uint8)
         raw = self._mog.apply(small, learningRate=rate)
         mask = np.where(raw == 255, np.uint8(255), np.uint8(0))
         if self._kernel is not None:

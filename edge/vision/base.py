@@ -125,7 +125,7 @@ def check_box(box: Box) -> Box:
     return (x, y, w, h)
 
 
-def to_gray_float(frame: NDArray[np.uint8]) -> NDArray[np.float32]:
+def to_gray_float(frame: NDArray[np.uint8] | NDArray[np.float32]) -> NDArray[np.float32]:
     """A BGR or grey uint8 frame as float32 grey in [0, 1]; an HxW float32 frame is taken as
     already converted (so six trackers on one frame can share one conversion).
 
@@ -133,7 +133,7 @@ def to_gray_float(frame: NDArray[np.uint8]) -> NDArray[np.float32]:
         VisionInputError: not an HxW or HxWx3 uint8 image, nor an HxW float32 one.
     """
     if isinstance(frame, np.ndarray) and frame.dtype == np.float32 and frame.ndim == 2:
-        return frame
+        return np.asarray(frame, np.float32)
     if not isinstance(frame, np.ndarray) or frame.dtype != np.uint8:
         raise VisionInputError("frame must be a uint8 numpy image (HxW grey or HxWx3 BGR)")
     if frame.ndim == 3 and frame.shape[2] == 3:
@@ -189,3 +189,10 @@ def foreground_fraction(mask: NDArray[np.uint8], boxes: NDArray[np.float64]) -> 
     s = ii[y1, x1] - ii[y0, x1] - ii[y1, x0] + ii[y0, x0]
     out: NDArray[np.float64] = np.where(area > 0, s / np.maximum(area, 1), 0.0)
     return out
+
+
+def appearance_change(tracker: Tracker, result: TrackResult) -> float:
+    """Paper Eq. 2 between a new result's template and the tracker's current appearance model
+    (``compare_histograms(result.histogram, histogram(tracker.appearance))``): the gate's first
+    condition compares this with its appearanceThreshold."""
+    return compare_histograms(result.histogram, histogram(tracker.appearance))
