@@ -80,8 +80,9 @@ class FilterParams:
     - ``mag_noise``: 0.06 rad/sqrt(Hz) of heading noise (indoor field inhomogeneity), a 6 s heading
       time constant: the heading is trusted less than the tilt because indoor fields are not clean.
     - ``acc_rest_noise``: 0.003 rad per sample at rest (accelerometer noise and vibration).
-    - ``bias_walk``: 1e-4 rad/s/sqrt(s) bias random walk; ``bias_init``: 0.02 rad/s (~1 dps)
-      initial bias uncertainty of a factory-calibrated gyro; ``gyro_white``: 1e-3 rad/s/sqrt(Hz)
+    - ``bias_walk``: 1e-4 rad/s/sqrt(s) bias random walk; ``bias_init``: 0.05 rad/s, the standard
+      deviation of the ICM-20948's +-5 dps zero-rate offset (datasheet DS-000189, uniform:
+      5 dps / sqrt(3)); ``gyro_white``: 1e-3 rad/s/sqrt(Hz)
       for the direct bias measurement at rest.
     - The tilt is measured from the specific force low-passed in the world frame over
       ``acc_lp_tau_s`` = 3 s. Why 3 s: a worn or hand-held sensor's velocity changes by at most
@@ -101,7 +102,8 @@ class FilterParams:
       ``mag_gate_timeout_s`` 5 s, or an accelerometer rejected for ``acc_reject_timeout_s`` 3 s
       (longer than low-passed linear acceleration lasts), is accepted again with the variance
       raised to the disagreement, so a drifted estimate can never lock its references out.
-    - Rest: gyro below 2 dps and acc within 0.5 m/s^2 of its low-pass for 1.5 s.
+    - Rest: low-passed gyro minus bias below max(2 dps, 3 sigma of the bias), raw gyro within
+      4 dps of its low-pass, and acc within 0.5 m/s^2 of its low-pass, for 1.5 s.
     """
 
     gyro_noise: float = 0.01
@@ -110,7 +112,7 @@ class FilterParams:
     acc_rest_noise: float = 0.003
     mag_noise: float = 0.06
     bias_walk: float = 1e-4
-    bias_init: float = 0.02
+    bias_init: float = 0.05
     gyro_white: float = 1e-3
     tilt_init: float = 0.05
     heading_init: float = 0.2
@@ -395,8 +397,13 @@ def step(params: FilterParams, st: FilterState,
         alx += alpha * (ax - alx)
         aly += alpha * (ay - aly)
         alz += alpha * (az - alz)
+    # At rest the gyro reads its bias: the low-passed rate, less the bias estimate, must be small
+    # (allowing for the bias's own uncertainty, so that an uncalibrated offset of a few dps still
+    # lets the first rest be found) and the raw rate must stay close to its low-pass.
+    th_g = max(p.rest_gyro_rps, 3.0 * math.sqrt(max(P[21], P[28], P[35])))
     quiet = (gyro_finite and acc_finite
-             and glx * glx + gly * gly + glz * glz < p.rest_gyro_rps ** 2
+             and (glx - bx) ** 2 + (gly - by) ** 2 + (glz - bz) ** 2 < th_g * th_g
+             and (gx - glx) ** 2 + (gy - gly) ** 2 + (gz - glz) ** 2 < 4.0 * p.rest_gyro_rps ** 2
              and (ax - alx) ** 2 + (ay - aly) ** 2 + (az - alz) ** 2 < p.rest_acc_mps2 ** 2)
     rest_time = st.rest_time + dt if quiet else 0.0
     at_rest = rest_time >= p.rest_time_s
