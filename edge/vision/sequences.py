@@ -64,7 +64,8 @@ def _numbers(line: str) -> list[float]:
 
 
 def parse_center_format(text: str, source: str = "groundtruth.txt") -> dict[int, Box]:
-    """``frame cx cy x y w h ...`` lines -> {frame: 0-based Box}.
+    """``frame cx cy x y w h ...`` lines -> {frame: 0-based Box}; frames whose box has a
+    non-positive or NaN size (target absent) are left out.
 
     Raises:
         SequenceError: a line with fewer than 7 numbers or a bad number.
@@ -80,6 +81,8 @@ def parse_center_format(text: str, source: str = "groundtruth.txt") -> dict[int,
         if len(v) < 7:
             raise SequenceError(f"{source}:{i}: expected 'frame cx cy x y w h ...', got "
                                 f"{len(v)} numbers")
+        if not (v[5] > 0 and v[6] > 0):  # also NaN: no target on this frame
+            continue
         out[int(v[0])] = (v[3] - 1.0, v[4] - 1.0, v[5], v[6])
     return out
 

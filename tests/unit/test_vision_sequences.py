@@ -24,7 +24,9 @@ from edge.vision.sequences import (
 def test_center_format_is_converted_to_zero_based() -> None:
     text = ("# frame cx cy x y w h x1 y1 x2 y2 x3 y3 x4 y4\n"
             "1 177.5 147.5 120 75 115 145 120 75 120 220 235 220 235 75\n"
-            "7 180 150 122.5 77.5 115 145 0 0 0 0 0 0 0 0\n")
+            "7 180 150 122.5 77.5 115 145 0 0 0 0 0 0 0 0\n"
+            "9 0 0 0 0 0 0 0 0 0 0 0 0 0 0\n"
+            "10 NaN NaN NaN NaN NaN NaN 0 0 0 0 0 0 0 0\n")
     gt = parse_center_format(text)
     assert gt == {1: (119.0, 74.0, 115.0, 145.0), 7: (121.5, 76.5, 115.0, 145.0)}
     x, y, w, h = gt[1]
