@@ -286,6 +286,11 @@ class AffineParticleTracker(ABC):
         states[:, 3] += noise[:, 3]
         states[:, 4] *= np.exp(noise[:, 4])
         states[:, 5] += noise[:, 5]
+        # Keep the window sane: at least 4 px wide, at most the frame's larger side, aspect
+        # within 1:10 (a collapsed window would match any flat patch).
+        t = p.template
+        states[:, 2] = np.clip(states[:, 2], 4.0 / t, max(self._frame_shape) / t)
+        states[:, 4] = np.clip(states[:, 4], 0.1, 10.0)
         if prior is not None and p.prior_fraction > 0:
             k = int(round(n * p.prior_fraction))
             states[:k, 0:2] = np.asarray(prior.center_xy) + \
