@@ -17,7 +17,7 @@ URI parts
 Timestamps (``t_sample_ns``)
     The chips' FIFOs carry no time, so records are stamped from the host clock. Around each
     drain the driver notes ``t_read`` (``time.monotonic_ns()`` just before the FIFO count is
-    read; the count is latched by that read) and ``t_done`` (after the data came back). Record
+    read; the count is latched by that read) and ``t_done`` (just after the count came back). Record
     ``i`` of the ``n`` counted (0 = oldest) then gets
 
     * ``stamp=read``: ``t_read - (n - 1 - i) / ODR``, the host time of the FIFO read minus the
@@ -26,14 +26,15 @@ Timestamps (``t_sample_ns``)
       (2.2 ms at 225 Hz) and jitter uniformly over one period (RMS P/sqrt(12) = 1.3 ms);
     * ``stamp=fit`` (default): the same reads, combined. Every drain bounds the chip's sample
       clock ``t(k) = a + b k`` (record k = newest was complete before ``t_done``, record k + 1
-      was not yet there at ``t_read``); :class:`FifoClock` takes ``b`` from a least-squares
-      fit of the read times over the last ~10 s, from 0.5 s on (the chip's true rate, which is
-      off nominal by up to a percent) and ``a`` from the tightest of those bounds (the
+      was not yet there at ``t_read``); :class:`FifoClock` takes ``b`` (the chip's true rate,
+      off nominal by up to a percent) from the tightest bounds of each eighth of the last ~10 s
+      (from 0.5 s on; late reads only loosen bounds) and ``a`` from the tightest of all (the
       minimum-delay envelope, as :mod:`edge.clock` does for the serial nodes; its general fit
       costs 2 ms, too slow for 250 drains/s, this one ~50 us).
       Until 8 drains are in, it falls back to ``stamp=read``. Measured on the emulator with
-      0..3 ms of late wake-ups and a chip clock 0 or 4000 ppm off: RMS error 0.05-0.10 ms
-      (max 0.3 ms) against 2.4-2.5 ms for ``stamp=read`` (tests/drivers/test_icm20948.py).
+      0..3 ms late wake-ups plus 60 ms stalls 2 % of the time, chip clock 0 or 4000 ppm off:
+      RMS error 0.06 / 0.19 ms (max 0.18 / 0.50 ms) against 2.7 / 2.4 ms for ``stamp=read``
+      (tests/drivers/test_icm20948.py prints them).
 
     ``t_device_us`` is the record counter times the nominal period (a synthetic device clock,
     since the chip has none), wrapping at 2**32 like a node's u32 microsecond clock.
@@ -152,9 +153,7 @@ class FifoClock:
         t4 = np.asarray(self.t4, dtype=np.float64) - y0
         b = self.nominal
         if (k[-1] - k[0]) * self.nominal >= self.min_span_s * 1e9:
-            mid = (t1 + t4) / 2.0
-            dk = k - k.mean()
-            b = float(np.dot(dk, mid - mid.mean()) / np.dot(dk, dk))
+            b = self._slope(k, t1, t4)
             lim = self.nominal * self.max_rate_error
             b = min(max(b, self.nominal - lim), self.nominal + lim)
         lo = float(np.max(t1 - b * (k + 1)))  # record k + 1 came after t_read
@@ -167,6 +166,34 @@ class FifoClock:
             return
         self.b = b
         self.a = y0 + (lo + hi) / 2.0
+
+    def _slope(self, k: np.ndarray, t1: np.ndarray, t4: np.ndarray, segments: int = 8) -> float:
+        """The rate from the tightest bounds of each of ``segments`` stretches of the window:
+        late reads (a starved thread) only loosen bounds, so the tightest ones are the honest
+        ones, and a least-squares fit through them (one slope, an intercept for the upper and
+        one for the lower bounds) is not pulled by the late reads as a fit to all would be."""
+        b0 = self.nominal
+        edges = np.linspace(k[0], k[-1], segments + 1)
+        seg = np.clip(np.searchsorted(edges, k, side="right") - 1, 0, segments - 1)
+        up = t4 - b0 * k
+        low = t1 - b0 * (k + 1)
+        xs_u, ys_u, xs_l, ys_l = [], [], [], []
+        for s_ in range(segments):
+            idx = np.flatnonzero(seg == s_)
+            if idx.size == 0:
+                continue
+            j = idx[np.argmin(up[idx])]
+            xs_u.append(k[j])
+            ys_u.append(t4[j])
+            j = idx[np.argmax(low[idx])]
+            xs_l.append(k[j] + 1)
+            ys_l.append(t1[j])
+        xu, yu, xl, yl = (np.asarray(v) for v in (xs_u, ys_u, xs_l, ys_l))
+        dxu, dxl = xu - xu.mean(), xl - xl.mean()
+        den = float(np.dot(dxu, dxu) + np.dot(dxl, dxl))
+        if den <= 0:
+            return b0
+        return float((np.dot(dxu, yu - yu.mean()) + np.dot(dxl, yl - yl.mean())) / den)
 
     def times(self, k: np.ndarray) -> np.ndarray | None:
         """Host ns of records ``k`` (int64), or None until enough drains were seen."""

@@ -730,13 +730,16 @@ def make_icm_rig(
     mux_addr: int = 0x70,
     chip_addr: int = 0x68,
     clock_ppm: Sequence[float] | None = None,
+    fifo_size: int = icm.FIFO_SIZE_BYTES,
 ) -> tuple[FakeSMBus, FakeTca9548a, list[FakeIcm20948]]:
-    """The product's wiring: ``n_chips`` ICM-20948 at ``chip_addr`` on TCA9548A channels 0..n-1."""
+    """The product's wiring: ``n_chips`` ICM-20948 at ``chip_addr`` on TCA9548A channels 0..n-1.
+    ``fifo_size`` 4096 models the parts that report a 4 KB FIFO (see icm20948.FIFO_SIZE_BYTES)."""
     chips = [
         FakeIcm20948(
             sources[i] if sources else SyntheticSource(seed=i),
             now_ns,
             clock_ppm=clock_ppm[i] if clock_ppm else 0.0,
+            fifo_size=fifo_size,
         )
         for i in range(n_chips)
     ]

@@ -206,6 +206,7 @@ def probe_imu(name: str, uri: str, seconds: float,
     samples: list[ImuSample] = []
     try:
         info = drv.info
+        drv.read(0.2)  # what piled up during set-up is not what the node does when running
         events = list(drv.poll_events())
         end = time.monotonic() + seconds
         while time.monotonic() < end:

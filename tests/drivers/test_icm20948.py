@@ -256,7 +256,7 @@ def test_unplugged_chip_reconnects_with_backoff() -> None:
 @pytest.mark.parametrize("ppm", [0.0, 4000.0])
 def test_fifo_stamps_fit_the_chip_clock_better_than_read_times(ppm: float) -> None:
     """Stamps against the emulator's true record times, with 0..3 ms of host scheduling jitter
-    and a chip clock off by ``ppm``: stamp=read is late by ~P/2 with ~P/sqrt(12) spread;
+    (and 60 ms stalls 2 % of the time) and a chip clock off by ``ppm``: stamp=read is late by ~P/2 with ~P/sqrt(12) spread;
     stamp=fit learns the rate and the phase from the drains' bounds."""
     errors: dict[str, np.ndarray] = {}
     for stamp in ("read", "fit"):
@@ -267,7 +267,9 @@ def test_fifo_stamps_fit_the_chip_clock_better_than_read_times(ppm: float) -> No
 
         def late_sleep(s: float, clk: ManualClock = clk,
                        rng: np.random.Generator = rng) -> None:
-            clk.sleep(s + float(rng.uniform(0, 0.003)))  # the OS wakes the reader up late
+            # the OS wakes the reader up late, and 2 % of the time very late (a busy board)
+            stall = 0.06 if rng.uniform() < 0.02 else 0.0
+            clk.sleep(s + float(rng.uniform(0, 0.003)) + stall)
 
         d = I2cImuDriver(URI.format(ch=0).replace("#", f"&stamp={stamp}#"),
                          bus_factory=lambda n, bus=bus: bus, clock_ns=clk.now_ns,
@@ -286,6 +288,7 @@ def test_fifo_stamps_fit_the_chip_clock_better_than_read_times(ppm: float) -> No
     print(f"ppm={ppm:g}: stamp error RMS read {rms_read:.3f} ms (mean {read.mean():.3f}), "
           f"fit {rms_fit:.3f} ms (mean {fit.mean():.3f}, max {np.abs(fit).max():.3f})")
     # a read time is never before the newest sample; older ones are off by the rate error only
-    assert np.all(read >= -0.2)
+    # (up to 22 records x 4000 ppm x 4.4 ms = 0.39 ms)
+    assert np.all(read >= -0.4)
     assert rms_fit < 0.25 and np.max(np.abs(fit)) < 1.0
     assert rms_fit < rms_read / 3

@@ -39,7 +39,10 @@ def _config(tmp_path: Path, clip: Path) -> Path:
 
 def test_doctor_all_well(tmp_path: Path, clip: Path, monkeypatch: pytest.MonkeyPatch,
                          capsys: pytest.CaptureFixture[str]) -> None:
-    bus, mux, chips = make_icm_rig(5)
+    # A 4 KB FIFO (as some parts have): on this shared 2-core machine a reader thread can be
+    # starved for longer than the 512-byte FIFO lasts (98 ms), and this test is about the
+    # doctor's words, not about real-time scheduling (tests/hil checks that on the board).
+    bus, mux, chips = make_icm_rig(5, fifo_size=4096)
     monkeypatch.setattr(i2c, "DEFAULT_BUS_FACTORY", lambda n: bus)
     rc = doctor.main(["doctor"], ["--config", str(_config(tmp_path, clip)), "--seconds", "0.6"])
     out = capsys.readouterr().out
@@ -54,7 +57,7 @@ def test_doctor_names_each_problem(tmp_path: Path, clip: Path, monkeypatch: pyte
                                    capsys: pytest.CaptureFixture[str]) -> None:
     tilted = SyntheticSource(gravity_mps2=(0.0, 0.0, 12.5))  # a wrong range would read so
     bus, mux, chips = make_icm_rig(5, sources=[SyntheticSource()] + [tilted] + [
-        SyntheticSource()] * 3)
+        SyntheticSource()] * 3, fifo_size=4096)
     mux.channels[2][0x68] = FakeIcm20948(who_am_i=0x71)  # an MPU-9250 fitted by mistake
     del mux.channels[4][0x68]  # right_forearm unplugged
     monkeypatch.setattr(i2c, "DEFAULT_BUS_FACTORY", lambda n: bus)
