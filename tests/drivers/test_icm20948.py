@@ -256,8 +256,9 @@ def test_unplugged_chip_reconnects_with_backoff() -> None:
 @pytest.mark.parametrize("ppm", [0.0, 4000.0])
 def test_fifo_stamps_fit_the_chip_clock_better_than_read_times(ppm: float) -> None:
     """Stamps against the emulator's true record times, with 0..3 ms of host scheduling jitter
-    (and 60 ms stalls 2 % of the time) and a chip clock off by ``ppm``: stamp=read is late by ~P/2 with ~P/sqrt(12) spread;
-    stamp=fit learns the rate and the phase from the drains' bounds."""
+    (and 60 ms stalls 2 % of the time) and a chip clock off by ``ppm``: stamp=read is late by
+    about P/2 plus the wake-up delay and spread over a period; stamp=fit learns the rate and
+    the phase from the drains' bounds."""
     errors: dict[str, np.ndarray] = {}
     for stamp in ("read", "fit"):
         clk = ManualClock()
