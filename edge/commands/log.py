@@ -84,6 +84,8 @@ def log_summary(path: Path) -> dict[str, Any]:
     out["bytes"] = sum(s["bytes"] for s in out["segments"])
     out["dropped"] = dict(dropped)
     out["diagnostics"] = dict(diag_levels)
+    out["unfinished"] = ([x.name for x in sorted(path.glob("*.mcap.active"))] if path.is_dir()
+                         else [])
     for topic, d in per_topic.items():
         try:
             spec = T.lookup(topic)
@@ -126,6 +128,10 @@ def _print_summary(s: dict[str, Any]) -> None:
         print("dropped    nothing (no dropout records)")
     if s["diagnostics"]:
         print("diagnostics " + ", ".join(f"{v} {k}" for k, v in sorted(s["diagnostics"].items())))
+    if s["unfinished"]:
+        print(f"unfinished {len(s['unfinished'])} .active segment(s) not included (recording in "
+              f"progress, or interrupted: `kinefuse log recover` them): "
+              f"{', '.join(s['unfinished'])}")
 
 
 def _cmd_info(argv: list[str]) -> int:

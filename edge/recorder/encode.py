@@ -95,16 +95,18 @@ def decode_imu(data: bytes) -> ImuSample:
 
 
 # --- camera ---------------------------------------------------------------------------------------
-def compressed_image(frame: Frame, jpeg: bytes, utc_offset_ns: int) -> Any:
-    m = CompressedImage(frame_id=frame.camera, data=jpeg, format="jpeg")
+def compressed_image(frame: Frame, jpeg: bytes, utc_offset_ns: int,
+                     frame_id: str | None = None) -> Any:
+    """foxglove.CompressedImage; ``frame_id`` defaults to the camera name."""
+    m = CompressedImage(frame_id=frame_id or frame.camera, data=jpeg, format="jpeg")
     _ts(m.timestamp, frame.t_sample_ns + utc_offset_ns)
     return m
 
 
-def raw_image(frame: Frame, utc_offset_ns: int) -> Any:
+def raw_image(frame: Frame, utc_offset_ns: int, frame_id: str | None = None) -> Any:
     img = np.ascontiguousarray(frame.image)
     h, w = img.shape[:2]
-    m = RawImage(frame_id=frame.camera, width=w, height=h, encoding="bgr8", step=w * 3,
+    m = RawImage(frame_id=frame_id or frame.camera, width=w, height=h, encoding="bgr8", step=w * 3,
                  data=img.tobytes())
     _ts(m.timestamp, frame.t_sample_ns + utc_offset_ns)
     return m
@@ -146,7 +148,8 @@ def decode_frame(info_data: bytes, image_schema: str, image_data: bytes) -> Fram
                  field=info.field or "frame")
 
 
-def camera_calibration(cal: Mapping[str, Any], t_ns: int, utc_offset_ns: int) -> Any:
+def camera_calibration(cal: Mapping[str, Any], t_ns: int, utc_offset_ns: int,
+                       frame_id: str = "camera") -> Any:
     """foxglove.CameraCalibration from ``{"frame_id", "width", "height", "K" (9), "D", "P" (12)}``.
 
     ``P`` defaults to ``[K | 0]``, ``R`` to the identity, distortion model to ``plumb_bob``.
@@ -157,7 +160,7 @@ def camera_calibration(cal: Mapping[str, Any], t_ns: int, utc_offset_ns: int) ->
     p = cal.get("P")
     pl = ([float(x) for x in np.asarray(p, dtype=float).ravel()] if p is not None
           else [k[0], k[1], k[2], 0.0, k[3], k[4], k[5], 0.0, k[6], k[7], k[8], 0.0])
-    m = CameraCalibration(frame_id=str(cal.get("frame_id", "camera")),
+    m = CameraCalibration(frame_id=str(cal.get("frame_id", frame_id)),
                           width=int(cal["width"]), height=int(cal["height"]),
                           distortion_model=str(cal.get("distortion_model", "plumb_bob")),
                           D=[float(x) for x in cal.get("D", ())], K=k,

@@ -83,6 +83,10 @@ class RecorderConfig:
     queue_max_bytes: int = 128 << 20  # frame payloads held in the queue
     video_format: str = "jpeg"
     jpeg_quality: int = 90
+    #: frame_id of images and of the default camera calibration; /tf_static should place it
+    #: (world -> camera) so Foxglove's 3D and image panels line up. The camera's own name is
+    #: kept in /camera/frame_info.
+    camera_frame_id: str = "camera"
     salvage_on_start: bool = True
     retention_interval_s: float = 2.0
     silence_s: float = 2.0
@@ -343,9 +347,10 @@ class Recorder:
                    confidence: Mapping[str, float] | None = None,
                    predicted: Mapping[str, Sequence[float]] | None = None,
                    camera: str = "camera") -> bool:
-        """Queue a fused pose: ``segments`` segment -> wxyz (segment -> world), ``joints3d``
-        joint -> xyz m. Writes /tf, /skeleton, /fusion/pose; with ``joints2d`` (joint -> (u, v)
-        px) also /camera/annotations and /vision/joints2d. ``gates``: joint -> {accepted,
+        """Queue a fused pose at ``t_ns`` (pass the camera frame's ``t_sample_ns``: Foxglove
+        pairs annotations with the image by timestamp). ``segments``: segment -> wxyz (segment ->
+        world); ``joints3d``: joint -> xyz m. Writes /tf, /skeleton, /fusion/pose; with
+        ``joints2d`` (joint -> (u, v) px) also /camera/annotations and /vision/joints2d. ``gates``: joint -> {accepted,
         appearance_ok, position_ok, distances_ok, appearance_change, position_diff_px,
         distances_change_px}."""
         ok = self._put(_POSE, (t_ns, dict(segments), dict(joints3d), gates))
@@ -589,7 +594,8 @@ class Recorder:
         elif kind == _LATCH:
             topic, value = p
             t_ns = now
-            msg = (E.camera_calibration(value, t_ns, off) if topic == "/camera/calibration"
+            msg = (E.camera_calibration(value, t_ns, off, self.config.camera_frame_id)
+                   if topic == "/camera/calibration"
                    else E.static_transforms(value, t_ns, off))
             self._latched[topic] = msg
             self._write_simple(topic, "static", "", t_ns, lambda: msg, now)
@@ -610,7 +616,7 @@ class Recorder:
         if seg is None:
             return
         if raw:
-            img = E.raw_image(frame, off)
+            img = E.raw_image(frame, off, self.config.camera_frame_id)
         else:
             if jpeg is None:
                 import cv2
@@ -620,7 +626,7 @@ class Recorder:
                 if not ok:
                     raise ValueError(f"JPEG encoding failed for frame {frame.seq}")
                 jpeg = buf.tobytes()
-            img = E.compressed_image(frame, jpeg, off)
+            img = E.compressed_image(frame, jpeg, off, self.config.camera_frame_id)
         log_t, pub_t = frame.t_recv_ns + off, frame.t_sample_ns + off
         seg.write(topic, img, log_t, pub_t, frame.seq)
         seg.write("/camera/frame_info", E.frame_info(frame, "bgr8" if raw else "jpeg", off),
@@ -781,7 +787,7 @@ class Recorder:
         # latched topics: the metadata values, unless updated since
         if md.camera_calibration is not None and "/camera/calibration" not in self._latched:
             self._latched["/camera/calibration"] = E.camera_calibration(
-                md.camera_calibration, self.mono_anchor_ns, off)
+                md.camera_calibration, self.mono_anchor_ns, off, cfg.camera_frame_id)
         if md.static_transforms and "/tf_static" not in self._latched:
             self._latched["/tf_static"] = E.static_transforms(md.static_transforms,
                                                               self.mono_anchor_ns, off)
