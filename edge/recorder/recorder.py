@@ -350,9 +350,9 @@ class Recorder:
         """Queue a fused pose at ``t_ns`` (pass the camera frame's ``t_sample_ns``: Foxglove
         pairs annotations with the image by timestamp). ``segments``: segment -> wxyz (segment ->
         world); ``joints3d``: joint -> xyz m. Writes /tf, /skeleton, /fusion/pose; with
-        ``joints2d`` (joint -> (u, v) px) also /camera/annotations and /vision/joints2d. ``gates``: joint -> {accepted,
-        appearance_ok, position_ok, distances_ok, appearance_change, position_diff_px,
-        distances_change_px}."""
+        ``joints2d`` (joint -> (u, v) px) also /camera/annotations and /vision/joints2d.
+        ``gates``: joint -> {accepted, appearance_ok, position_ok, distances_ok,
+        appearance_change, position_diff_px, distances_change_px}."""
         ok = self._put(_POSE, (t_ns, dict(segments), dict(joints3d), gates))
         if joints2d is not None:
             ok = self.write_joints2d(t_ns, joints2d, confidence, predicted, gates, camera) and ok
