@@ -49,7 +49,7 @@ from drivers.imu.registers import (
     RegisterMap,
     RegisterPort,
 )
-from edge.types import GRAVITY_MPS2, ImuScales, SampleFlags
+from edge.types import ImuScales, SampleFlags
 
 F = Field
 R = Register
@@ -178,6 +178,8 @@ AK09916_MODE_RATE_HZ: dict[int, float] = {2: 10.0, 4: 20.0, 6: 50.0, 8: 100.0}
 MAG_BLOCK_LEN = 9
 
 # --- range tables: field code and LSB-to-SI scale side by side (datasheet tables 1 and 2) -------
+#: The "g" of datasheet sensitivities is standard gravity (not the local 9.81 of edge.types).
+STANDARD_GRAVITY_MPS2 = 9.80665
 _DPS = np.pi / 180.0
 GYRO_RANGES = RangeTable("ICM-20948 gyro", "dps", "rad/s", (
     RangeOption(250.0, 0, 131.0, _DPS / 131.0),
@@ -186,10 +188,10 @@ GYRO_RANGES = RangeTable("ICM-20948 gyro", "dps", "rad/s", (
     RangeOption(2000.0, 3, 16.4, _DPS / 16.4),
 ))
 ACCEL_RANGES = RangeTable("ICM-20948 accelerometer", "g", "m/s^2", (
-    RangeOption(2.0, 0, 16384.0, GRAVITY_MPS2 / 16384.0),
-    RangeOption(4.0, 1, 8192.0, GRAVITY_MPS2 / 8192.0),
-    RangeOption(8.0, 2, 4096.0, GRAVITY_MPS2 / 4096.0),
-    RangeOption(16.0, 3, 2048.0, GRAVITY_MPS2 / 2048.0),
+    RangeOption(2.0, 0, 16384.0, STANDARD_GRAVITY_MPS2 / 16384.0),
+    RangeOption(4.0, 1, 8192.0, STANDARD_GRAVITY_MPS2 / 8192.0),
+    RangeOption(8.0, 2, 4096.0, STANDARD_GRAVITY_MPS2 / 4096.0),
+    RangeOption(16.0, 3, 2048.0, STANDARD_GRAVITY_MPS2 / 2048.0),
 ))
 #: DLPFCFG -> 3 dB bandwidth in Hz, with FCHOICE = 1 (datasheet tables 16 and 18).
 GYRO_DLPF_3DB_HZ = {0: 196.6, 1: 151.8, 2: 119.5, 3: 51.2, 4: 23.9, 5: 11.6, 6: 5.7, 7: 361.4}

@@ -40,7 +40,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from drivers.errors import DeviceMismatch, DeviceNotFound, DriverError
-from drivers.imu.icm20948 import FifoBatch
+from drivers.imu.icm20948 import STANDARD_GRAVITY_MPS2, FifoBatch
 from drivers.imu.registers import (
     Field,
     RangeOption,
@@ -50,7 +50,7 @@ from drivers.imu.registers import (
     RegisterMap,
     RegisterPort,
 )
-from edge.types import GRAVITY_MPS2, ImuScales, SampleFlags
+from edge.types import ImuScales, SampleFlags
 
 F = Field
 R = Register
@@ -120,7 +120,7 @@ ODR_CODES: dict[int, float] = {1: 12.5, 2: 26.0, 3: 52.0, 4: 104.0, 5: 208.0, 6:
 #: LIS3MDL CTRL_REG1.DO codes -> Hz.
 LIS3MDL_DO_HZ: dict[int, float] = {0: 0.625, 1: 1.25, 2: 2.5, 3: 5.0, 4: 10.0, 5: 20.0,
                                    6: 40.0, 7: 80.0}
-_G = GRAVITY_MPS2 * 1e-3  # mg -> m/s^2
+_G = STANDARD_GRAVITY_MPS2 * 1e-3  # mg -> m/s^2
 _MDPS = np.pi / 180.0 * 1e-3
 ACCEL_RANGES = RangeTable("LSM6DSO accelerometer", "g", "m/s^2", (
     RangeOption(2.0, 0, 1 / 0.061e-3, 0.061 * _G),

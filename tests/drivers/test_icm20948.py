@@ -57,7 +57,7 @@ def test_register_fields_pack_and_refuse_bad_values() -> None:
 
 def test_scales_sit_next_to_codes() -> None:
     assert icm.ACCEL_RANGES.option(8.0).code == 2
-    assert icm.ACCEL_RANGES.option(8.0).si_per_lsb == pytest.approx(9.81 / 4096)
+    assert icm.ACCEL_RANGES.option(8.0).si_per_lsb == pytest.approx(9.80665 / 4096)
     assert icm.GYRO_RANGES.option(2000.0).si_per_lsb == pytest.approx(np.radians(1 / 16.4))
     assert icm.odr_hz(4) == 225.0 and icm.divider_for(225.0) == 4
 
@@ -157,7 +157,7 @@ def test_five_chips_on_one_bus_give_the_right_values_at_the_right_rate() -> None
         assert 0.35 < fresh.mean() < 0.55  # 100 Hz magnetometer in a 225 Hz stream
         assert np.allclose(np.hypot(mag[:, 0], mag[:, 1]), np.hypot(20.0, 5.0 * ch), atol=0.3)
         assert np.allclose(mag[:, 2], -44.0, atol=0.15)
-        assert samples[0].acc_raw == (0, 0, 4096)
+        assert samples[0].acc_raw == (0, 0, round(9.81 / 9.80665 * 4096))  # 1 LSB = g0/4096
         assert samples[0].temp_c == pytest.approx(30.0, abs=0.01)
     assert bus.stats["i2c_rdwr"] > 0  # FIFO reads above 32 bytes used a combined transfer
 
@@ -186,7 +186,7 @@ def test_fifo_overflow_is_reported_and_the_stream_recovers() -> None:
 
 def test_samples_from_raw_blocks_of_the_simulated_rig() -> None:
     clk = ManualClock()
-    scales = ImuScales("sim", 16.0, 2000.0, 9.81 / 2048, np.radians(1 / 16.4), 0.15, 225.0)
+    scales = ImuScales("sim", 16.0, 2000.0, 9.80665 / 2048, np.radians(1 / 16.4), 0.15, 225.0)
     n = 450
     t = clk.now_ns() + (np.arange(n) * 1e9 / 225).astype(np.int64)
     ramp = np.linspace(-1000, 1000, n).astype(np.int16)
@@ -201,7 +201,7 @@ def test_samples_from_raw_blocks_of_the_simulated_rig() -> None:
     while len(out) < 200:
         out += d.read(0.05)
     acc_si = np.array([s.acc_mps2 for s in out])
-    assert np.allclose(acc_si[:, 2], 9.81, atol=0.003)
+    assert np.allclose(acc_si[:, 2], 9.80665, atol=1e-9)  # 2048 block counts of g0/2048
     # +-8 g on the chip: each block count (1/2048 g) is two chip counts
     assert np.all(np.abs(np.array([s.acc_raw[0] for s in out]) % 2) == 0)
     assert np.allclose(np.array([s.mag_ut for s in out])[-1], [15.0, -7.5, -45.0], atol=0.16)
@@ -293,3 +293,46 @@ def test_fifo_stamps_fit_the_chip_clock_better_than_read_times(ppm: float) -> No
     assert np.all(read >= -0.4)
     assert rms_fit < 0.25 and np.max(np.abs(fit)) < 1.0
     assert rms_fit < rms_read / 3
+
+
+def test_five_fake_chips_replay_the_simulated_rig_exactly() -> None:
+    """The simulated rig's raw blocks (same ranges as the driver's defaults) go through the
+    emulated chips, the mux and the driver and come out as the same counts, in order."""
+    rig_mod = pytest.importorskip("drivers.sim.rig")
+    scen = Path(__file__).resolve().parents[2] / "drivers" / "sim" / "scenarios" / "short_test.toml"
+    if not scen.exists():
+        pytest.skip(f"no {scen}")
+    rig = rig_mod.Rig.from_scenario(scen, seed=3)
+    blocks = rig.imu_blocks()
+    scales = rig.imu_scales
+    assert (scales.acc_fs_g, scales.gyro_fs_dps) == (8.0, 2000.0)
+    clk = ManualClock(start_ns=10_000_000_000)
+    segs = list(blocks)
+    sources = [BlockSource([blocks[seg]], scales) for seg in segs]
+    # each chip's clock runs at its node's rate (the rig's node clocks are off by tens of ppm)
+    ppm = [(1e9 / 225 / float(np.diff(blocks[seg].t_true_ns).mean()) - 1) * 1e6 for seg in segs]
+    bus, mux, chips = make_icm_rig(5, now_ns=clk.now_ns, sources=sources, clock_ppm=ppm)
+    drivers = [_driver(bus, clk, ch=ch) for ch in range(5)]
+    for d in drivers:
+        d.open()
+    for chip, src in zip(chips, sources, strict=True):
+        # and samples half-way between two rig samples, so the hold never picks a neighbour
+        t_next = chip._anchor_ns + chip._k * chip.period_ns
+        src.t_ns = src.t_ns - src.t_ns[0] + int(t_next - chip.period_ns / 2)
+    for d in drivers:
+        d.read(0.05)
+    got: dict[int, list] = {ch: [] for ch in range(5)}
+    while clk.now_ns() < 10_000_000_000 + 3.0e9:
+        for ch, d in enumerate(drivers):
+            got[ch] += d.read(0.01)
+    for ch, seg in enumerate(segs):
+        acc = np.array([s.acc_raw for s in got[ch]])
+        gyro = np.array([s.gyro_raw for s in got[ch]])
+        ref_a = blocks[seg].acc.astype(np.int64)
+        ref_g = blocks[seg].gyro.astype(np.int64)
+        # find where the driver's stream starts in the block and compare the run
+        start = int(np.flatnonzero(np.all(ref_a == acc[0], axis=1))[0])
+        n = min(len(acc), len(ref_a) - start)
+        assert n > 400
+        np.testing.assert_array_equal(acc[:n], ref_a[start:start + n])
+        np.testing.assert_array_equal(gyro[:n], ref_g[start:start + n])
