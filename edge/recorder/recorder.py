@@ -26,6 +26,7 @@ Typical use::
 
 from __future__ import annotations
 
+import errno
 import json
 import platform
 import socket
@@ -42,9 +43,11 @@ from edge import __version__
 from edge import topics as T
 from edge.recorder import encode as E
 from edge.recorder.errors import RecorderError, SalvageError
-from edge.recorder.salvage import ACTIVE_SUFFIX, salvage
+from edge.recorder.salvage import ACTIVE_SUFFIX, SalvageResult, salvage
 from edge.recorder.segment import COMPRESSION, FileSystem, SegmentWriter
 from edge.types import DriverEvent, Frame, ImuSample
+
+RESERVE_NAME = ".kinefuse-reserve"
 
 # Queue item kinds (small ints: the hot path stores (kind, payload) tuples only).
 _IMU, _FRAME, _POSE, _J2D, _EVENT, _LOG, _CLOCK, _DROP, _LATCH = range(9)
@@ -88,6 +91,9 @@ class RecorderConfig:
     #: kept in /camera/frame_info.
     camera_frame_id: str = "camera"
     salvage_on_start: bool = True
+    #: bytes kept allocated in the directory and released on a full disk, so the segment that
+    #: hit ENOSPC can still get its summary (salvage) instead of staying .active
+    reserve_bytes: int = 1 << 20
     retention_interval_s: float = 2.0
     silence_s: float = 2.0
     resume_after_s: float = 10.0
@@ -254,6 +260,7 @@ class Recorder:
         self._lock_directory()
         if cfg.salvage_on_start:
             self._salvage_leftovers()
+        self._make_reserve()
         self._scan_finished()
         now = self._clock()
         try:
@@ -842,12 +849,45 @@ class Recorder:
         with self._state_lock:
             self._finished.append((final, size))
 
+    def _make_reserve(self) -> None:
+        n = self.config.reserve_bytes
+        if not n:
+            return
+        path = self.config.directory / RESERVE_NAME
+        try:
+            if path.exists() and self._fs.size(path) >= n:
+                return
+            self._fs.reserve(path, n)
+        except OSError as exc:
+            self._diag(self._clock(), "warning", "reserve_failed",
+                       f"cannot keep {n} bytes in reserve for finishing segments: {exc}")
+
+    def _release_reserve(self) -> bool:
+        path = self.config.directory / RESERVE_NAME
+        try:
+            self._fs.remove(path)
+        except OSError:
+            return False
+        self._diag(self._clock(), "warning", "reserve_released",
+                   f"released the {self.config.reserve_bytes} byte reserve to finish a segment "
+                   "on a full disk")
+        return True
+
+    def _salvage(self, path: Path) -> SalvageResult:
+        """salvage(), retried once after releasing the reserve when the disk is full."""
+        try:
+            return salvage(path)
+        except OSError as exc:
+            if exc.errno not in (errno.ENOSPC, errno.EDQUOT) or not self._release_reserve():
+                raise
+            return salvage(path)
+
     def _salvage_quietly(self, seg: SegmentWriter) -> None:
         """Make an abandoned segment valid and account for the messages its lost chunk held."""
         now = self._clock()
         sent = seg.topic_counts()
         try:
-            res = salvage(seg.path)
+            res = self._salvage(seg.path)
         except (OSError, SalvageError) as exc:
             self._diag(now, "error", "salvage_failed",
                        f"{seg.path.name} left as .active ({exc}); it is salvaged at next start")
@@ -886,6 +926,8 @@ class Recorder:
             self._diag(now, "info", "disk_level_all" if level == 0 else
                        f"disk_level_{LEVEL_NAMES[level]}", f"{_LEVEL_MESSAGES[0]} ({why})")
             self._silent.clear()
+            if level == 0:
+                self._make_reserve()
 
     def _disk_error(self, exc: OSError, now: int) -> None:
         seg = self._seg
@@ -913,7 +955,7 @@ class Recorder:
         now = self._clock()
         for p in sorted(self.config.directory.glob(f"*.mcap{ACTIVE_SUFFIX}")):
             try:
-                res = salvage(p)
+                res = self._salvage(p)
             except (OSError, SalvageError) as exc:
                 self._diag(now, "error", "salvage_failed", f"could not salvage {p.name}: {exc}")
                 continue

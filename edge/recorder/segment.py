@@ -57,6 +57,16 @@ class FileSystem:
         finally:
             os.close(fd)
 
+    def reserve(self, path: Path, nbytes: int) -> None:
+        """Allocate ``nbytes`` on disk at ``path`` (released later to make room)."""
+        with open(path, "wb") as f:
+            try:
+                os.posix_fallocate(f.fileno(), 0, nbytes)
+            except OSError:
+                f.write(b"\0" * nbytes)  # file systems without fallocate
+                f.flush()
+            os.fsync(f.fileno())
+
     def remove(self, path: Path) -> None:
         os.remove(path)
 
