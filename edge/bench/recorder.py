@@ -275,13 +275,13 @@ def main(words: list[str], argv: list[str]) -> int:
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--json", type=Path, required=True, help="write the results here")
     p.add_argument("--quick", action="store_true",
-                   help="a 12 s session (and 12 s real-time floor) instead of 60 s")
+                   help="a 10 s session (and 10 s real-time floor) instead of 60 s")
     p.add_argument("--seconds", type=float, default=None, help="session length override")
     p.add_argument("--dir", type=Path, default=None, help="where to record (default: a temp dir)")
     p.add_argument("--kills", type=int, default=None,
                    help="kill -9 trials of a recording subprocess (default 5; 0 with --quick)")
     args = p.parse_args(argv)
-    seconds = args.seconds or (12.0 if args.quick else 60.0)
+    seconds = args.seconds or (10.0 if args.quick else 60.0)
 
     frames = cctv_frames(8)
     jpegs, enc_ms = encode_jpegs(frames)
