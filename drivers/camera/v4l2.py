@@ -212,11 +212,12 @@ class V4l2Camera(CameraDriver):
                 sp = stable_path(self.cfg.path, self._by_id)
                 hint = f"; its stable name is {sp}" if sp else \
                     "; /dev/videoN numbers change on replug, prefer /dev/v4l/by-id/..."
-            raise DeviceNotFound(
-                f"camera {self.cfg.name}: cannot open {self.cfg.path} with V4L2 (unplugged, "
-                f"busy in another program, or no permission: is the user in the video group?)"
-                f"{hint}"
-            )
+            label = "camera" if self.cfg.name == "camera" else f"camera {self.cfg.name}"
+            why = (f"there is no {self.cfg.path} (is the camera/dongle plugged in?)"
+                   if not os.path.exists(self.cfg.path) else
+                   f"cannot open {self.cfg.path} with V4L2 (busy in another program, not a "
+                   f"capture device, or no permission: is the user in the video group?)")
+            raise DeviceNotFound(f"{label}: {why}{hint}")
         try:
             self.settings = configure(cap, self.cfg)
         except cv2.error as exc:

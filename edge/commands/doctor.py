@@ -303,8 +303,13 @@ def render(reports: Sequence[DeviceReport], source: str, seconds: float) -> str:
 
 
 def main(words: list[str], argv: list[str]) -> int:
-    ap = argparse.ArgumentParser(prog="kinefuse doctor", description=__doc__.split("\n\n")[0],
-                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = argparse.ArgumentParser(
+        prog="kinefuse doctor",
+        description="Open every device of the configuration, listen to it for a few seconds and "
+                    "say in plain words what was found and what is wrong. Lay the IMU nodes "
+                    "still on a table first.",
+        epilog="exit status: 0 all is well, 1 something needs attention, 2 the configuration "
+               "cannot be read")
     ap.add_argument("--config", required=True, help="the kinefuse TOML file")
     ap.add_argument("--seconds", type=float, default=3.0,
                     help="how long to listen to each device (default 3)")
@@ -313,6 +318,13 @@ def main(words: list[str], argv: list[str]) -> int:
     if args.seconds <= 0:
         ap.error("--seconds must be positive")
     from edge.config import ConfigError, load_config
+
+    try:  # OpenCV's own warnings would only repeat what the findings say, less clearly
+        import cv2
+
+        cv2.utils.logging.setLogLevel(cv2.utils.logging.LOG_LEVEL_ERROR)
+    except (ImportError, AttributeError):
+        pass
 
     try:
         cfg = load_config(args.config)
