@@ -11,6 +11,12 @@ residual, which is what we sum. The particle weight is ``exp(-d / likelihood_sig
 Occlusion-aware update: in the chosen patch, pixels with ``e != 0`` are replaced by the
 reconstruction ``mu + U z`` before the sample goes to the incremental PCA (the same sequential
 Karhunen-Loeve update as IVT). A patch more than ``max_occlusion`` occluded is not learned at all.
+
+Ours, not the paper's: lambda = 0.1 (grey levels in [0, 1]; 0.05 and 0.2 were worse over the
+four sequences), the ``max_occlusion`` = 0.5 skip, and for speed only the best 20 % of particles
+by the first (least-squares) pass get the remaining alternations; the rest keep the first pass's
+Huber value, an upper bound of their LSS distance (``refine_fraction=1`` is the exact algorithm;
+on Crossing and Occlusion1 both gave the same errors within the seed spread).
 """
 
 from __future__ import annotations
