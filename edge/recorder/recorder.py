@@ -926,6 +926,8 @@ class Recorder:
             self._diag(now, "info", "disk_level_all" if level == 0 else
                        f"disk_level_{LEVEL_NAMES[level]}", f"{_LEVEL_MESSAGES[0]} ({why})")
             self._silent.clear()
+            for topic in self._last_seen:  # topics we stopped ourselves are not "silent"
+                self._last_seen[topic] = now
             if level == 0:
                 self._make_reserve()
 

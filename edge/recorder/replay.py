@@ -74,6 +74,23 @@ class _Pacer:
         return (due - now) / 1e9
 
 
+def _imu_nodes(files: list[Path]) -> set[str]:
+    """Nodes with an IMU channel in any of ``files`` (from the summaries; cheap)."""
+    from mcap.reader import make_reader
+
+    nodes: set[str] = set()
+    for f in files:
+        try:
+            with open(f, "rb") as fh:
+                summary = make_reader(fh).get_summary()
+        except Exception as exc:  # any unreadable file is a missing device here
+            raise DeviceNotFound(f"{f}: cannot read MCAP summary: {exc}") from exc
+        if summary is not None:
+            nodes |= {c.topic[len(IMU_PREFIX):] for c in summary.channels.values()
+                      if c.topic.startswith(IMU_PREFIX)}
+    return nodes
+
+
 class ReplayImuDriver(ImuDriver):
     """IMU samples from a log; ``#node`` selects one node (default: every node)."""
 
@@ -100,6 +117,10 @@ class ReplayImuDriver(ImuDriver):
         except LogFormatError as exc:
             raise DeviceNotFound(f"{self.uri}: {exc}") from exc
         if self._u.select:
+            nodes = _imu_nodes(self._files)
+            if self._u.select not in nodes:
+                raise DeviceNotFound(f"{self.uri}: no node {self._u.select!r} in the log; it has "
+                                     f"{', '.join(sorted(nodes)) or 'no IMU topics'}")
             self._it = iter_messages(self._files, topics=[IMU_PREFIX + self._u.select])
         else:
             self._it = iter_messages(self._files, topic_prefix=IMU_PREFIX)

@@ -103,7 +103,10 @@ def test_realtime_replay_paces_by_receive_time(session: tuple) -> None:  # type:
     assert 0.4 < took < 2.0  # 2 s of log at 4x is 0.5 s
 
 
-def test_bad_replay_uris() -> None:
+def test_bad_replay_uris(session: tuple) -> None:  # type: ignore[type-arg]
+    d, _, _ = session
+    with pytest.raises(DeviceNotFound, match="no node 'left_foot'.*torso"):
+        open_imu(f"imu+replay://{d}#left_foot").open()
     with pytest.raises(DeviceNotFound, match="log not found"):
         open_imu("imu+replay:///nonexistent/x.mcap").open()
     with pytest.raises(DriverError, match="unknown query keys"):
