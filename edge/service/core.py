@@ -100,11 +100,12 @@ def default_open_driver(name: str, uri: str) -> Driver[Any]:
 
 # --- the fusion feeder: bounded, frames skipped rather than queued -------------------------------
 class FusionFeeder:
-    """Between the bus and the fusion thread. IMU samples queue (up to ``max_imu``; beyond that
-    the oldest are skipped too); at most ``max_frames`` frames wait, a newer one replaces the
+    """Between the bus and the fusion thread. IMU samples queue (up to ``max_imu``, about 5 s of
+    the full rig, so a stuck fusion holds a few MB at most; beyond that the oldest are skipped
+    too, and recorded as skipped); at most ``max_frames`` frames wait, a newer one replaces the
     oldest waiting one. Thread-safe."""
 
-    def __init__(self, max_frames: int = 1, max_imu: int = 20_000) -> None:
+    def __init__(self, max_frames: int = 1, max_imu: int = 6_000) -> None:
         self._items: deque[Item | None] = deque()
         self._frames = 0
         self._max_frames = max_frames
@@ -248,8 +249,9 @@ class Service:
             rates[name] = expected_rate_hz(name, fps)
         if self.fuse:
             rates["fusion"] = expected_rate_hz("fusion", fps)
-        limits = parts.limits or HealthLimits(min_free_mb=cfg.recorder.keep_free_mb,
-                                              stall_s=cfg.service.watchdog_s)
+        limits = parts.limits or HealthLimits(
+            min_free_mb=cfg.recorder.keep_free_mb, stall_s=cfg.service.watchdog_s,
+            fusion_stall_s=max(60.0, 6 * cfg.service.watchdog_s))
         loops = ("bus", "fusion") if self.fuse else ("bus",)
         self.health = HealthMonitor(rates, loops, limits, now)
         self.readers = {

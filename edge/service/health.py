@@ -6,9 +6,9 @@ to the configured fps), the fused pose against ``/fusion/pose``.
 
 Two severities, because systemd's watchdog restarts the whole service:
 
-* **critical** — the service itself is stuck: the bus, the recorder or the fusion loop made no
-  progress for longer than its limit. Restarting helps, so ``ok`` becomes False and the service
-  stops sending ``WATCHDOG=1``.
+* **critical** — the service itself is stuck: the bus or the recorder made no progress for
+  longer than its limit, or the fusion loop for much longer (``fusion_stall_s``). Restarting
+  helps, so ``ok`` becomes False and the service stops sending ``WATCHDOG=1``.
 * **warning** — the room is wrong: a node unplugged, a camera silent, a clock fit poor, the CPU
   busy, the disk nearly full. Restarting would not plug a node back in and would interrupt the
   recording of every other device, so these only show in ``STATUS=``, ``kinefuse status`` and the
@@ -31,8 +31,10 @@ NS = 1_000_000_000
 @dataclass(frozen=True, slots=True)
 class HealthLimits:
     """Thresholds. Rates: a source is low below ``min_rate_ratio`` x expected over ``window_s``;
-    a gap is no sample for ``gap_periods`` expected periods (at least ``min_gap_s``); loops are
-    stuck after ``stall_s`` seconds without progress."""
+    a gap is no sample for ``gap_periods`` expected periods (at least ``min_gap_s``); the bus
+    loop is stuck after ``stall_s`` seconds without progress, the fusion loop after
+    ``fusion_stall_s`` (recording goes on without it, so only a fusion that stays stuck is worth
+    a restart that interrupts the recording)."""
 
     window_s: float = 5.0
     warmup_s: float = 3.0
@@ -43,6 +45,7 @@ class HealthLimits:
     max_cpu_pct: float = 90.0
     min_free_mb: float = 1024.0
     stall_s: float = 10.0
+    fusion_stall_s: float = 60.0
 
 
 @dataclass(frozen=True, slots=True)
@@ -190,7 +193,7 @@ class HealthMonitor:
                             f"< {lim.min_free_mb:.0f} MB", self._free_mb))
         for loop, t in self._loops.items():
             stalled = (now_ns - t) / NS
-            ok = stalled <= lim.stall_s
+            ok = stalled <= (lim.fusion_stall_s if loop == "fusion" else lim.stall_s)
             checks.append(Check(f"loop:{loop}", ok, True,
                                 "" if ok else f"{loop} loop stuck for {stalled:.1f} s", stalled))
         checks.extend(self._conditions.values())

@@ -87,6 +87,52 @@ def prepare_assets(workdir: Path, scenario: Path = SCENARIO, seconds: float = 4.
     return RigAssets(frames_dir, n, fps, init, blocks, rig.imu_scales, period_ns, rig.subject)
 
 
+class RigCamera(CameraDriver):
+    """The scenario's rendered frames as a camera in step with the virtual nodes: frame ``k``
+    shows scene time ``k / fps`` (looping every ``n_frames``) and is delivered at host time
+    ``epoch_ns + k / fps``, the same mapping the nodes use for their samples, so the IMU and
+    the video agree. JPEG-decoded on read, like an MJPEG capture dongle (so the camera costs
+    the service what a real one would). ``t_sample_ns`` is the capture time."""
+
+    schemes = ("cam+rig",)
+
+    def __init__(self, assets: RigAssets, epoch_ns: int, name: str = "camera") -> None:
+        super().__init__(f"cam+rig://{assets.frames_dir}")
+        self.assets = assets
+        self.epoch_ns = int(epoch_ns)
+        self.name = name
+        self._jpeg: list[bytes] = []
+        self._k = 0
+
+    def _open(self) -> None:
+        files = sorted(self.assets.frames_dir.glob("*.jpg"))
+        if not files:
+            raise DeviceNotFound(f"{self.uri}: no frames")
+        self._jpeg = [f.read_bytes() for f in files]
+        period = NS / self.assets.fps
+        # start at the frame due now, as a camera that was already running would
+        self._k = max(0, int((time.monotonic_ns() - self.epoch_ns) / period) + 1)
+
+    def _read(self, timeout: float) -> Frame | None:
+        import cv2
+
+        due = self.epoch_ns + int(round(self._k * NS / self.assets.fps))
+        wait = (due - time.monotonic_ns()) / NS
+        if wait > timeout:
+            time.sleep(max(timeout, 0.0))
+            return None
+        if wait > 0:
+            time.sleep(wait)
+        data = np.frombuffer(self._jpeg[self._k % len(self._jpeg)], np.uint8)
+        image = cv2.imdecode(data, cv2.IMREAD_COLOR)
+        f = Frame(self.name, self._k, due, time.monotonic_ns(), due - self.epoch_ns, image)
+        self._k += 1
+        return f
+
+    def _close(self) -> None:
+        self._jpeg = []
+
+
 class LoopedSource:
     """A virtual node's sample source repeating one block every ``period_ns`` for ever."""
 
@@ -111,16 +157,35 @@ class LoopedSource:
                              ("t_true_ns", "acc", "gyro", "mag", "temp_c", "flags")))
 
 
-def start_nodes(assets: RigAssets, link_dir: Path) -> dict[str, Any]:
-    """Five started virtual nodes, one per segment, streaming the scenario in a loop."""
+def start_nodes(assets: RigAssets, link_dir: Path) -> tuple[dict[str, Any], int]:
+    """Five started virtual nodes, one per segment, streaming the scenario in a loop, and the
+    host time (ns) at which their scene time 0 was (for :class:`RigCamera`)."""
     from drivers.sim.virtual_node import VirtualNode, VirtualNodeParams
 
+    epoch = time.monotonic_ns()
     nodes = {}
     for i, seg in enumerate(SEGMENTS):
         p = VirtualNodeParams(name=seg, node_id=i + 1, serial=0x4B460001 + i, seed=i)
         nodes[seg] = VirtualNode(p, LoopedSource(assets.blocks[seg], assets.period_ns),
                                  assets.scales, link_dir=link_dir).start()
-    return nodes
+    return nodes, epoch
+
+
+def rig_open_driver(assets: RigAssets, epoch_ns: int, switch: CameraSwitch | None = None
+                    ) -> Callable[[str, str], Any]:
+    """``open_driver`` for :class:`edge.service.core.ServiceParts`: the IMUs by their URIs
+    (the virtual nodes' ptys), the camera as a :class:`RigCamera` in step with the nodes (the
+    configured ``cam+file`` URI names the same frames, for tools that read the config), behind
+    a :class:`SwitchableCamera` when a ``switch`` is given."""
+    from edge.service.core import default_open_driver
+
+    def open_driver(name: str, uri: str) -> Any:
+        if name != "camera":
+            return default_open_driver(name, uri)
+        cam = RigCamera(assets, epoch_ns)
+        return SwitchableCamera(cam, switch) if switch is not None else cam
+
+    return open_driver
 
 
 def rig_config(workdir: Path, imu_uris: dict[str, str], camera_uri: str, *, fuse: bool,
