@@ -417,8 +417,11 @@ class SerialNodeDriver(ImuDriver):
     # -- messages -------------------------------------------------------------------------------
     def _on_message(self, m: Message, t_recv: int) -> None:
         self._n["frames"] += 1
-        self._track_seq(m)
         t = m.type
+        if t == MsgType.INFO and self._info is not None and (
+                m.fields["boot_count"] != self._info.boot_count):
+            self._last_seq = None  # a new boot restarts the sequence: not a gap
+        self._track_seq(m)
         if t == MsgType.SAMPLE:
             self._on_samples(m, t_recv)
         elif t == MsgType.SYNC_RESP:
@@ -440,7 +443,10 @@ class SerialNodeDriver(ImuDriver):
             if old is not None and info.boot_count != old.boot_count:
                 self._on_reboot(f"boot count {old.boot_count} -> {info.boot_count}")
             elif old is not None and not m.fields["streaming"] and self._connected:
-                self._need_config = True  # not streaming although configured: configure again
+                if m.seq < 16:  # sequence restarted and not streaming: a reboot, same count
+                    self._on_reboot("sequence restarted and streaming stopped")
+                else:
+                    self._need_config = True  # not streaming although configured
         elif t in (MsgType.ACK, MsgType.NACK):
             if m.fields["ack_type"] == MsgType.CONFIG:
                 ok = t == MsgType.ACK

@@ -117,6 +117,7 @@ class NodeCounters:
     samples_lost_injected: int = 0
     samples_lost_unplugged: int = 0
     samples_lost_tx_full: int = 0
+    frames_lost_tx_full: int = 0
     host_frames: int = 0
     host_errors: int = 0
     reboots: int = 0
@@ -516,6 +517,8 @@ class VirtualNode:
             try:
                 os.write(self._master, frame)
             except BlockingIOError:
+                # TX queue full: the frame had its sequence number, so the host sees the gap
+                self.counters.frames_lost_tx_full += 1
                 self.counters.samples_lost_tx_full += n_samples
                 continue
             except OSError as exc:

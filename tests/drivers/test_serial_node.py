@@ -88,7 +88,7 @@ def test_counts_loss_and_corruption_as_drops(make_node: Callable[..., VirtualNod
         collect(drv, lambda g: len(g) >= 1200)
         st = drv.stats()
     c = node.counters
-    damaged = c.frames_lost_injected + c.frames_corrupted
+    damaged = c.frames_lost_injected + c.frames_corrupted + c.frames_lost_tx_full
     assert damaged > 5
     # every lost or damaged frame is a sequence gap (the last few may not be seen yet)
     assert damaged - 3 <= st.frames_lost <= damaged
