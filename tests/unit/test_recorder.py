@@ -117,11 +117,25 @@ def test_rotation_by_size_gives_self_contained_segments(tmp_path: Path) -> None:
         rec.write_frame(frame("ceiling", i, t0 + i * 40_000_000, img), jpeg_bytes=jp)
         for k in range(9):
             rec.write_imu(imu_sample("torso", i * 9 + k, t0 + i * 40_000_000 + k * 4_444_444))
+        if i == n_frames // 2:
+            rec.set_camera_calibration({**CAL, "K": [640.0, 0, 360, 0, 640, 288, 0, 0, 1]})
         time.sleep(0.002)
     rec.stop()
     files = sorted(tmp_path.glob("*.mcap"))
     assert len(files) >= 3, files
     total: Counter[str] = Counter()
+    offsets, indexes, last_fx = set(), [], []
+    for f in files:
+        with open(f, "rb") as fh:
+            r = make_reader(fh, decoder_factories=[DecoderFactory()])
+            sess = next(m.metadata for m in r.iter_metadata() if m.name == "kinefuse.session")
+            offsets.add(sess["utc_offset_ns"])
+            indexes.append(int(sess["segment_index"]))
+            cals = [d for _s, _c, _m, d in r.iter_decoded_messages(topics=["/camera/calibration"])]
+            last_fx.append(cals[-1].K[0])
+    assert len(offsets) == 1  # one UTC anchor for the whole session, in every segment
+    assert indexes == list(range(len(files)))
+    assert last_fx[0] == 500.0 and last_fx[-1] == 640.0  # the updated latch is repeated
     for f in files:
         assert check_log(f).ok, (f, check_log(f).problems)
         with open(f, "rb") as fh:
@@ -132,7 +146,7 @@ def test_rotation_by_size_gives_self_contained_segments(tmp_path: Path) -> None:
             assert {"/imu/torso", "/camera/image", "/tf_static", "/camera/calibration"} <= topics
             counts = {summ.channels[c].topic: n
                       for c, n in summ.statistics.channel_message_counts.items()}
-            assert counts["/tf_static"] == 1 and counts["/camera/calibration"] == 1
+            assert counts["/tf_static"] == 1 and counts["/camera/calibration"] >= 1
             assert {m.name for m in r.iter_metadata()} >= {"kinefuse.session", "kinefuse.subject"}
             assert len(list(r.iter_attachments())) == 1
             total.update(counts)
