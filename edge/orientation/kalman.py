@@ -102,6 +102,10 @@ class FilterParams:
       ``mag_gate_timeout_s`` 5 s, or an accelerometer rejected for ``acc_reject_timeout_s`` 3 s
       (longer than low-passed linear acceleration lasts), is accepted again with the variance
       raised to the disagreement, so a drifted estimate can never lock its references out.
+    - Start: ``tilt_init`` 0.05 rad when the first sample looks static, ``tilt_init_moving``
+      0.6 rad when its specific force is off g by more than ``acc_norm_soft`` or it turns faster
+      than ``init_moving_rps`` 0.2 rad/s; while the tilt sigma exceeds ``recover_sigma_rad`` the
+      world-frame low-pass is shortened to ``acc_lp_recover_tau_s`` 0.3 s.
     - Rest: low-passed gyro minus bias below max(2 dps, 3 sigma of the bias), raw gyro within
       4 dps of its low-pass, and acc within 0.5 m/s^2 of its low-pass, for 1.5 s.
     """
@@ -115,6 +119,9 @@ class FilterParams:
     bias_init: float = 0.05
     gyro_white: float = 1e-3
     tilt_init: float = 0.05
+    tilt_init_moving: float = 0.6
+    init_moving_rps: float = 0.2
+    acc_lp_recover_tau_s: float = 0.3
     heading_init: float = 0.2
     gravity: float = GRAVITY_MPS2
     acc_norm_soft: float = 1.0
@@ -299,12 +306,18 @@ def step(params: FilterParams, st: FilterState,
             return st
         q0, mn, mdip, mvalid = _init_from(p, ax, ay, az, mag if mag_ok_in else None)
         P0 = [0.0] * 36
-        P0[0] = P0[7] = p.tilt_init ** 2
-        P0[14] = p.heading_init ** 2 if mvalid else (math.pi / 2) ** 2
+        # A first sample taken in motion (specific force far from g, or turning) says little about
+        # the tilt: start uncertain so the filter converges instead of trusting a wrong start.
+        moving0 = (abs(math.sqrt(ax * ax + ay * ay + az * az) - p.gravity) > p.acc_norm_soft
+                   or gx * gx + gy * gy + gz * gz > p.init_moving_rps ** 2)
+        tilt0 = p.tilt_init_moving if moving0 else p.tilt_init
+        P0[0] = P0[7] = tilt0 ** 2
+        P0[14] = (max(p.heading_init, tilt0) ** 2) if mvalid else (math.pi / 2) ** 2
         P0[21] = P0[28] = P0[35] = p.bias_init ** 2
         na0 = math.sqrt(ax * ax + ay * ay + az * az)
         return FilterState(q0, (0.0, 0.0, 0.0), tuple(P0), True, (gx, gy, gz), (ax, ay, az),
-                           0.0, (0.0, 0.0, na0), mn, mdip, mvalid, mn, mdip, 0.0, 0.0,
+                           0.0, (0.0, 0.0, na0), mn, mdip, mvalid and not moving0, mn, mdip,
+                           0.0, 0.0,
                            0.0, 0.0, False, False, False)
 
     qw, qx, qy, qz = st.q
@@ -422,7 +435,11 @@ def step(params: FilterParams, st: FilterState,
         # The specific force in the world frame, low-passed there: zero-mean linear acceleration and
         # vibration average out (the sensor's velocity is bounded), gravity does not. This is the
         # idea of VQF's inertial-frame low-pass (Laidig & Seel 2023), as a Kalman measurement.
-        gam = dt / (p.acc_lp_tau_s + dt)
+        # while the tilt is uncertain (start in motion, recovery) a long low-pass would only hold
+        # on to the wrong world frame: shorten it until the tilt is known again
+        tau_a = (p.acc_lp_tau_s if max(P[0], P[7]) < p.recover_sigma_rad ** 2
+                 else p.acc_lp_recover_tau_s)
+        gam = dt / (tau_a + dt)
         lwx += gam * (r00 * ax + r01 * ay + r02 * az - lwx)
         lwy += gam * (r10 * ax + r11 * ay + r12 * az - lwy)
         lwz += gam * (r20 * ax + r21 * ay + r22 * az - lwz)
@@ -475,11 +492,14 @@ def step(params: FilterParams, st: FilterState,
             mwy = r10 * mx + r11 * my + r12 * mz
             mwz = r20 * mx + r21 * my + r22 * mz
             dip = math.asin(max(-1.0, min(1.0, mwz / nm)))
-            if not mag_ref_valid:
+            # the reference's dip is only learnt once the tilt is known; until then any field
+            # is used (the heading is uncertain anyway, and the update never tilts)
+            if not mag_ref_valid and max(P[0], P[7]) < p.recover_sigma_rad ** 2:
                 mag_norm, mag_dip, mag_ref_valid = nm, dip, True
                 cand_norm, cand_dip, cand_time = nm, dip, 0.0
-            ok = (abs(nm - mag_norm) < p.mag_norm_tol * mag_norm
-                  and abs(dip - mag_dip) < p.mag_dip_tol_rad)
+            ok = (not mag_ref_valid
+                  or (abs(nm - mag_norm) < p.mag_norm_tol * mag_norm
+                      and abs(dip - mag_dip) < p.mag_dip_tol_rad))
             # the dip is only meaningful when the tilt is known
             if ok and acc_used:
                 beta = dt / (p.mag_ref_tau_s + dt)
