@@ -47,6 +47,7 @@ F32 = NDArray[np.float32]
 VIS_TOL_M = 0.07
 P = {n: i for i, n in enumerate(POINTS)}
 CHUNK = 256  # field times per precomputed chunk of primitives
+JI = [MODEL_JOINTS.index(j) for j in JOINTS]
 
 # primitive kinds (texture)
 SKIN, SHIRT, TROUSERS, SHOES, HAIR_HEAD, OCCL = range(6)
@@ -259,13 +260,14 @@ class Geometry:
                        SHOES: (35, 35, 40), HAIR_HEAD: (40, 55, 75), OCCL: (90, 90, 90)}
         self.boxes = [b for f in rig.room.furniture for b in f.boxes()]
         self.times_ns = rig.frame_times_ns()
-        self._chunks: dict[int, tuple[F64, F64, F64, NDArray[np.bool_]]] = {}
+        self._chunks: dict[int, tuple[Any, ...]] = {}
         rows = self._rows(np.array([0.0]))
         self.names = [r[0] for r in rows]
         self.kind = np.array([r[4] for r in rows])
         self.color = np.array([r[5] for r in rows], dtype=np.float64)
         self.owner = np.array([r[6] for r in rows])
         self.index = {n: i for i, n in enumerate(self.names)}
+        self.n_prims = len(self.names)
         self.subject_hands = [self.index["left_hand"], self.index["right_hand"]]
         self._truth: dict[int, FrameTruth] = {}
 
@@ -278,6 +280,7 @@ class Geometry:
         pts_all = tr.points(t)
         pts = {n: pts_all[:, i] for n, i in P.items()}
         rots = [tr.seg_rotation(s, t).as_matrix() for s in range(5)]
+        self._last_points = pts_all
         rows = person_ellipsoids(pts, rots[0], {"left": rots[2], "right": rots[4]}, self.colors)
         n = t.shape[0]
         for k, o in enumerate(self.rig.scenario.occluders, start=1):
@@ -305,12 +308,20 @@ class Geometry:
             c = np.stack([r[1] for r in rows], 1)
             a = np.stack([r[2] for r in rows], 1)
             s = np.stack([r[3] for r in rows], 1)
-            ch = (c, a, s, np.all(s > 0, axis=-1))
+            ch = (c, a, s, np.all(s > 0, axis=-1), self._last_points,
+                  self.rig.trajectory.seg_quat(t))
             if len(self._chunks) > 8:
                 self._chunks.clear()
             self._chunks[ci] = ch
         j = f - ci * CHUNK
         return Prims(ch[0][j], ch[1][j], ch[2][j], ch[3][j])
+
+    def body_at(self, f: int) -> tuple[F64, F64]:
+        """(points (P,3), segment quaternions (5,4)) of the subject at field f."""
+        self.prims(f)
+        ch = self._chunks[f // CHUNK]
+        j = f - (f // CHUNK) * CHUNK
+        return ch[4][j], ch[5][j]
 
     def occluder_boxes(self, t_s: float) -> list[tuple[F64, F64, int]]:
         """(lo, hi, occluder index) of the box/panel occluders present at t_s."""
@@ -335,13 +346,14 @@ class Geometry:
         rig = self.rig
         t_ns = int(self.times_ns[i])
         t_s = t_ns * 1e-9
-        pts = rig.trajectory.points(np.array([t_s]))[0]
-        uv, z = self.cam.project(pts[[MODEL_JOINTS.index(j) for j in JOINTS]])
+        pts, q = self.body_at(2 * i)
+        uv, z = self.cam.project(pts[JI])
         vis, why = self.visibility(2 * i, pts, uv, z)
         ft = FrameTruth(index=i, t_capture_ns=t_ns,
                         t_stamp_ns=t_ns + int(round(rig.scenario.camera.latency_ms * 1e6)),
-                        joints_2d=uv, visible=vis, occluded_by=tuple(why), joints_3d=pts[:8],
-                        seg_quat=rig.trajectory.seg_quat(np.array([t_s]))[0],
+                        joints_2d=uv, visible=vis, occluded_by=tuple(why),
+                        joints_3d=pts[:8].copy(),
+                        seg_quat=q.copy(),
                         lamp_level=_lamp_level(rig.scenario.lighting, t_s))
         if len(self._truth) > 100_000:
             self._truth.clear()
@@ -354,7 +366,7 @@ class Geometry:
         cam = self.cam
         pr = self.prims(f)
         o = cam.center_m
-        jp = pts[[MODEL_JOINTS.index(j) for j in JOINTS]]
+        jp = pts[JI]
         d = jp - o
         dist = np.linalg.norm(d, axis=1)
         d = d / dist[:, None]
@@ -588,29 +600,62 @@ class Renderer:
     # --- the body, per frame ---
 
     # --- the people, per field ---
-    def _raster(self, pr: Prims, sel: NDArray[np.int64], zbuf: F32, row_parity: int | None,
+    def _bboxes(self, cc: F64, ac: F64, s: F64) -> tuple[NDArray[np.int64], ...]:
+        """Pixel bounding boxes (u0, u1, v0, v1, ok) of ellipsoids given in camera coordinates:
+        the outline's extremes are the tangent planes through the camera centre (dual quadric:
+        n^T M n = (n.c)^2 with M = A S^2 A^T), then lens distortion of the box's corners and
+        edge midpoints, plus a 2-pixel margin."""
+        m = np.einsum("kij,kj,klj->kil", ac, s * s, ac)
+        ext = []
+        for i in (0, 1):
+            qa = m[:, 2, 2] - cc[:, 2] ** 2
+            qb = m[:, i, 2] - cc[:, i] * cc[:, 2]
+            qc = m[:, i, i] - cc[:, i] ** 2
+            disc = qb * qb - qa * qc
+            with np.errstate(invalid="ignore", divide="ignore"):
+                r1 = (qb - np.sqrt(disc)) / qa
+                r2 = (qb + np.sqrt(disc)) / qa
+            ext.append((np.minimum(r1, r2), np.maximum(r1, r2), (disc > 0) & (qa < 0)))
+        (x0, x1, okx), (y0, y1, oky) = ext
+        ok = okx & oky & (cc[:, 2] > 0.05)
+        x0, x1 = np.where(ok, x0, 0.0), np.where(ok, x1, 0.0)
+        y0, y1 = np.where(ok, y0, 0.0), np.where(ok, y1, 0.0)
+        xm, ym = 0.5 * (x0 + x1), 0.5 * (y0 + y1)
+        px = np.stack([x0, x1, x0, x1, xm, xm, x0, x1], axis=1)
+        py = np.stack([y0, y0, y1, y1, y0, y1, ym, ym], axis=1)
+        cam = self.cam
+        if np.any(cam.dist != 0):
+            px, py = cam.distort(px, py)
+        k = cam.K
+        pu = k[0, 0] * px + k[0, 1] * py + k[0, 2]
+        pv = k[1, 1] * py + k[1, 2]
+        u0 = np.clip(np.floor(pu.min(1)) - 2, 0, self.W).astype(np.int64)
+        u1 = np.clip(np.ceil(pu.max(1)) + 3, 0, self.W).astype(np.int64)
+        v0 = np.clip(np.floor(pv.min(1)) - 2, 0, self.H).astype(np.int64)
+        v1 = np.clip(np.ceil(pv.max(1)) + 3, 0, self.H).astype(np.int64)
+        return u0, u1, v0, v1, ok
+
+    def _raster(self, pr: Prims, sel: NDArray[np.int64], zbuf: F32, parity: NDArray[np.int64],
                 update: bool) -> tuple[NDArray[np.int64], NDArray[np.int64], F32, F32, F32, F32]:
         """Batched ray casting of ellipsoids ``sel`` against ``zbuf`` (flat, modified when
-        ``update``). Returns the winning pixels: flat index, primitive, depth and the hit point
-        in each ellipsoid's unit-sphere coordinates (qx, qy, qz)."""
+        ``update``); ``parity[k]`` is 0/1 to cast only the even/odd rows of ellipsoid k (a field),
+        -1 for all rows. Returns the winning pixels: flat index, primitive, depth and the hit
+        point in each ellipsoid's unit-sphere coordinates (qx, qy, qz)."""
         cam = self.cam
         W = self.W
         R, tv = cam.R, cam.t
         c = pr.c[sel]
         a = pr.a[sel]
         s = pr.s[sel]
-        sgn = np.array([[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)],
-                       dtype=np.float64)
-        corners = c[:, None, :] + np.einsum("kij,kmj->kmi", a, sgn[None] * s[:, None, :])
-        uv, zc = cam.project(corners.reshape(-1, 3))
-        uv = uv.reshape(-1, 8, 2)
-        ok = np.all(zc.reshape(-1, 8) > 0.05, axis=1)
-        u0 = np.clip(np.floor(uv[:, :, 0].min(1)) - 1, 0, W).astype(np.int64)
-        u1 = np.clip(np.ceil(uv[:, :, 0].max(1)) + 2, 0, W).astype(np.int64)
-        v0 = np.clip(np.floor(uv[:, :, 1].min(1)) - 1, 0, self.H).astype(np.int64)
-        v1 = np.clip(np.ceil(uv[:, :, 1].max(1)) + 2, 0, self.H).astype(np.int64)
+        cc = c @ R.T + tv
+        ac = np.einsum("ij,kjl->kil", R, a)
+        u0, u1, v0, v1, ok = self._bboxes(cc, ac, s)
         w = np.where(ok, np.maximum(u1 - u0, 0), 0)
-        h = np.where(ok, np.maximum(v1 - v0, 0), 0)
+        par = parity[sel]
+        field = par >= 0  # only this field's rows: start on the right parity, every other row
+        v0 = np.where(field, v0 + ((v0 - par) % 2), v0)
+        step = np.where(field, 2, 1)
+        h = np.where(ok, np.maximum((v1 - v0 + step - 1) // step, 0), 0)
         nk = w * h
         total = int(nk.sum())
         empty = (np.zeros(0, np.int64), np.zeros(0, np.int64)) + (np.zeros(0, np.float32),) * 4
@@ -621,15 +666,10 @@ class Renderer:
         local = np.arange(total) - start[ids]
         wk = w[ids]
         u = u0[ids] + local % wk
-        v = v0[ids] + local // wk
-        if row_parity is not None:
-            keep = (v % 2) == row_parity
-            ids, u, v = ids[keep], u[keep], v[keep]
+        v = v0[ids] + step[ids] * (local // wk)
         pix = v * W + u
         x = self.rx_flat[pix]
         y = self.ry_flat[pix]
-        cc = c @ R.T + tv
-        ac = np.einsum("ij,kjl->kil", R, a)
         wm = (np.transpose(ac, (0, 2, 1)) / s[:, :, None])  # S^-1 A_c^T (K,3,3)
         op = np.einsum("kij,kj->ki", wm, cc)
         cst = np.sum(op * op, axis=1) - 1.0
@@ -675,8 +715,9 @@ class Renderer:
         dif = 0.25 * lt.ambient + lt.lamp * 0.75 * level
         shade = amb + dif * np.clip(n @ self.light_c, 0, 1) + 0.12 * np.clip(n @ self.day_c, 0, 1)
         shade *= 0.75 + 0.25 * np.clip(-n[:, 2], 0, 1)  # darker at grazing edges
-        col = geo.color[k].astype(np.float32)
-        kind = geo.kind[k]
+        kb = k % geo.n_prims
+        col = geo.color[kb].astype(np.float32)
+        kind = geo.kind[kb]
         m = kind == SHIRT
         if np.any(m):  # woven check: bands along the part and around it
             band = (np.floor(qz[m] * s[m, 2] / 0.035) % 2) * 0.14
@@ -685,7 +726,8 @@ class Renderer:
         m = kind == HAIR_HEAD
         if np.any(m):
             face = ~((qz[m] > 0.25) | ((qx[m] < -0.15) & (qz[m] > -0.45)))
-            sk = np.where((geo.owner[k[m]] == 0)[:, None], np.asarray(geo.colors[SKIN], np.float32),
+            own = np.asarray(geo.colors[SKIN], np.float32)
+            sk = np.where((geo.owner[kb[m]] == 0)[:, None], own,
                           np.array([110, 140, 185], np.float32))
             cm = col[m]
             cm[face] = sk[face]
@@ -699,41 +741,69 @@ class Renderer:
     def _draw(self, img: NDArray[np.uint8], f: int, level: float,
               row_parity: int | None = None) -> None:
         """Ray-cast the people (and box occluders) at field f into ``img`` (in place)."""
+        self._draw_fields(img, [(f, -1 if row_parity is None else row_parity)], level)
+
+    def _draw_fields(self, img: NDArray[np.uint8], fields: list[tuple[int, int]],
+                     level: float) -> None:
+        """Ray-cast the people of several (field index, row parity) pairs in one batch (the two
+        fields of an interlaced frame write disjoint rows, so they share one z-buffer)."""
         geo = self.geometry
-        pr = geo.prims(f)
-        t_s = geo.field_time(f)
+        K = geo.n_prims
+        prs = [geo.prims(f) for f, _ in fields]
+        pr = Prims(np.concatenate([p.c for p in prs]), np.concatenate([p.a for p in prs]),
+                   np.concatenate([p.s for p in prs]), np.concatenate([p.present for p in prs]))
+        parity = np.repeat(np.array([par for _, par in fields], dtype=np.int64), K)
         zbuf = self.zflat.copy()
         lamp_pos = np.array([0.5 * self.rig.room.size_m[0], 0.5 * self.rig.room.size_m[1],
                              self.rig.room.size_m[2]])
-        lc = self.cam.R @ (lamp_pos - pr.c[0])
+        pl = self.sc.subject
+        lc = self.cam.R @ (lamp_pos - np.array([pl.x_m, pl.y_m, 1.0]))  # one light per scene
         self.light_c = (lc / np.linalg.norm(lc)).astype(np.float32)
         dc = self.cam.R @ np.array([-0.85, 0.0, 0.5])
         self.day_c = (dc / np.linalg.norm(dc)).astype(np.float32)
         # motion of the subject's hands during the exposure: blur them when it shows
         exp_s = self.sc.camera.exposure_ms * 1e-3
-        blur: dict[int, F64] = {}
+        blur: dict[int, tuple[F64, int]] = {}
         if exp_s > 0:
             tr = self.rig.trajectory
-            tt = np.array([t_s - exp_s / 2, t_s + exp_s / 2])
-            for side, k in zip(("left", "right"), geo.subject_hands, strict=True):
-                uvh, _ = self.cam.project(tr.point(f"{side}_hand_end", tt))
-                mv = uvh[1] - uvh[0]
-                if np.hypot(*mv) >= 1.5:
-                    blur[k] = mv
+            for j, (f, par) in enumerate(fields):
+                t_s = geo.field_time(f)
+                tt = np.array([t_s - exp_s / 2, t_s + exp_s / 2])
+                for side, k in zip(("left", "right"), geo.subject_hands, strict=True):
+                    uvh, _ = self.cam.project(tr.point(f"{side}_hand_end", tt))
+                    mv = uvh[1] - uvh[0]
+                    if np.hypot(*mv) >= 1.5:
+                        blur[j * K + k] = (mv, par)
         present = np.flatnonzero(pr.present)
-        main = np.array([k for k in present if k not in blur], dtype=np.int64)
+        main = present[~np.isin(present, list(blur))] if blur else present
         flat = img.reshape(-1, 3)
-        for lo, hi, _k in geo.occluder_boxes(t_s):
-            self._draw_box(img, zbuf, lo, hi, level, row_parity)
-        pix, k, _, qx, qy, qz = self._raster(pr, main, zbuf, row_parity, update=True)
+        for f, par in fields:
+            for lo, hi, _k in geo.occluder_boxes(geo.field_time(f)):
+                self._draw_box(img, zbuf, lo, hi, level, None if par < 0 else par)
+        pix, k, _, qx, qy, qz = self._raster(pr, main, zbuf, parity, update=True)
         if pix.shape[0]:
             flat[pix] = self._shade(pr, pix, k, qx, qy, qz, level)
-        for kh, mv in blur.items():
-            # all rows (the smear crosses rows); only this field's rows are written back
-            pix, k, _, qx, qy, qz = self._raster(pr, np.array([kh]), zbuf, None, update=True)
-            if pix.shape[0]:
-                self._composite_blurred(img, pix, self._shade(pr, pix, k, qx, qy, qz, level), mv,
-                                        row_parity)
+        if not blur:
+            return
+        all_rows = np.full_like(parity, -1)  # the smear crosses rows: cast them all ...
+        for j in range(len(fields)):
+            hands = np.array([kk for kk in blur if kk // K == j], dtype=np.int64)
+            if hands.shape[0] == 0:
+                continue
+            par_j = fields[j][1]
+            zb = zbuf
+            if par_j >= 0:  # the other field's rows: as if only this field had been drawn
+                zb = zbuf.copy()
+                zb.reshape(self.H, self.W)[1 - par_j::2] = self.bg_depth[1 - par_j::2]
+            pix, k, _, qx, qy, qz = self._raster(pr, hands, zb, all_rows, update=True)
+            if not pix.shape[0]:
+                continue
+            val = self._shade(pr, pix, k, qx, qy, qz, level)
+            for kh in hands:  # ... and write back only this field's rows
+                m = k == kh
+                if np.any(m):
+                    mv, par = blur[int(kh)]
+                    self._composite_blurred(img, pix[m], val[m], mv, None if par < 0 else par)
 
     def _draw_box(self, img: NDArray[np.uint8], zbuf: F32, lo: F64, hi: F64, level: float,
                   row_parity: int | None) -> None:
@@ -836,10 +906,9 @@ class Renderer:
             img = cv2.addWeighted(self.bg_off, 1.0 - level, self.bg_on, level, 0.0)
         self._shadow(img, t_s, level)
         if cs.interlaced:
-            self._draw(img, 2 * i, level, row_parity=0)
-            self._draw(img, 2 * i + 1, level, row_parity=1)
+            self._draw_fields(img, [(2 * i, 0), (2 * i + 1, 1)], level)
         else:
-            self._draw(img, 2 * i, level)
+            self._draw_fields(img, [(2 * i, -1)], level)
         g = float(self.gains[i])
         lut = np.clip(np.arange(256) * g, 0, 255).astype(np.uint8)
         img = cv2.LUT(img, lut)
