@@ -214,6 +214,7 @@ class SerialNodeDriver(ImuDriver):
         self._last_seq: int | None = None
         self._last_t_us: int | None = None
         self._need_config = False
+        self._reboot_unconfirmed = False
         self._connected_at = 0
         self._next_sync = 0
         self._last_vm: VersionMismatch | None = None
@@ -441,12 +442,13 @@ class SerialNodeDriver(ImuDriver):
             self._info = info
             self._got_info = True
             if old is not None and info.boot_count != old.boot_count:
-                self._on_reboot(f"boot count {old.boot_count} -> {info.boot_count}")
-            elif old is not None and not m.fields["streaming"] and self._connected:
-                if m.seq < 16:  # sequence restarted and not streaming: a reboot, same count
-                    self._on_reboot("sequence restarted and streaming stopped")
+                if self._reboot_unconfirmed:  # already handled when the sequence restarted
+                    self.clock.reset(info.boot_count)
                 else:
-                    self._need_config = True  # not streaming although configured
+                    self._on_reboot(f"boot count {old.boot_count} -> {info.boot_count}")
+            elif old is not None and not m.fields["streaming"] and self._connected:
+                self._need_config = True  # not streaming although configured
+            self._reboot_unconfirmed = False
         elif t in (MsgType.ACK, MsgType.NACK):
             if m.fields["ack_type"] == MsgType.CONFIG:
                 ok = t == MsgType.ACK
@@ -484,8 +486,12 @@ class SerialNodeDriver(ImuDriver):
         if gap < 0x8000:
             self._n["frames_lost"] += gap
             self._event(EventKind.DROPS, f"{gap} frame(s) lost", frames_lost=gap)
-        elif m.type != MsgType.INFO:
-            # the sequence went back: most likely a reboot whose INFO was lost; ask again
+        elif m.seq < 64 and not self._reboot_unconfirmed:
+            # The sequence restarted: the node rebooted (its boot INFO may be lost, or it keeps
+            # no boot counter). Handle it now and ask for the INFO with the new scales.
+            self._on_reboot(f"sequence restarted at {m.seq} after {last}")
+            self._last_seq = m.seq
+            self._reboot_unconfirmed = True
             try:
                 self._write("HELLO", host_version=PROTOCOL_VERSION)
             except _Link:

@@ -103,6 +103,8 @@ class VirtualNodeParams:
     battery_mv: int = 3900
     protocol_version: int = PROTOCOL_VERSION
     boot_count: int = 1
+    #: False: a node without a boot counter (INFO always reports ``boot_count``)
+    persistent_boot_count: bool = True
     seed: int = 0
 
 
@@ -371,8 +373,9 @@ class VirtualNode:
     def _info_fields(self) -> dict[str, Any]:
         s = self.scales
         fw = self.params.firmware
+        boot = self._boot if self.params.persistent_boot_count else self.params.boot_count
         return dict(serial=self.params.serial, fw_major=fw[0], fw_minor=fw[1], fw_patch=fw[2],
-                    boot_count=self._boot & 0xFFFF, chip=s.chip[:16], acc_fs_g=s.acc_fs_g,
+                    boot_count=boot & 0xFFFF, chip=s.chip[:16], acc_fs_g=s.acc_fs_g,
                     gyro_fs_dps=s.gyro_fs_dps, acc_scale=s.acc_mps2_per_lsb,
                     gyro_scale=s.gyro_rps_per_lsb, mag_scale=s.mag_ut_per_lsb,
                     temp_scale=1.0 / TEMP_LSB_PER_C, temp_offset=TEMP_OFFSET_C,

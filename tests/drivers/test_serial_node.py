@@ -122,8 +122,10 @@ def test_unplug_reports_reconnects_and_keeps_samples(make_node: Callable[..., Vi
     assert st.samples_lost >= 150  # about 1 s of samples did not exist on the link
 
 
-def test_reboot_is_detected_and_streaming_resumes(make_node: Callable[..., VirtualNode]) -> None:
-    node = make_node()
+@pytest.mark.parametrize("counter", [True, False], ids=["boot-counter", "no-boot-counter"])
+def test_reboot_is_detected_and_streaming_resumes(make_node: Callable[..., VirtualNode],
+                                                  counter: bool) -> None:
+    node = make_node(persistent_boot_count=counter)
     with open_imu(node.uri) as drv:
         collect(drv, lambda g: len(g) >= 200)
         node.reboot()
@@ -140,8 +142,9 @@ def test_reboot_is_detected_and_streaming_resumes(make_node: Callable[..., Virtu
     while node.streaming:  # close() stops the stream
         assert time.monotonic() < t_end, "close() did not stop the stream"
         time.sleep(0.05)
-    assert st.reboots == 1 and st.info is not None and st.info.boot_count == 2
-    assert st.fit is not None and st.fit.boot == 2
+    assert st.reboots == 1 and st.info is not None
+    assert st.info.boot_count == (2 if counter else 1)
+    assert st.fit is not None and st.fit.boot == st.info.boot_count
     err_us = np.array([x.t_sample_ns - node.true_host_ns(x.t_device_us, boot=2)
                        for x in after[225:]]) / 1e3
     assert np.sqrt(np.mean(err_us**2)) < 1000.0
