@@ -85,12 +85,14 @@ class FilterParams:
       5 dps / sqrt(3)); ``gyro_white``: 1e-3 rad/s/sqrt(Hz)
       for the direct bias measurement at rest.
     - The tilt is measured from the specific force low-passed in the world frame over
-      ``acc_lp_tau_s`` = 3 s. Why 3 s: a worn or hand-held sensor's velocity changes by at most
-      about dv = 1 m/s, so after a first-order low-pass of time constant tau the linear
-      acceleration leaves a tilt error of about dv / (g tau), while the gyro's drift adds about
-      gyro_noise * tau; the sum is smallest at tau = sqrt(dv / (g gyro_noise)) = 3.2 s. (The
-      first version used 0.5 s, a 0.3 Hz cut-off, and lost 2 deg on BROAD's fast translation
-      trial; VQF's published tauAcc default is also 3 s.)
+      tau = min(``acc_lp_tau_s`` 3.2 s, sqrt(dv / (g sigma_d))), ``velocity_change_mps``
+      dv = 1 m/s, sigma_d the gyro drift (noise plus the current bias uncertainty). Why: a worn
+      or hand-held sensor's velocity changes by at most about dv, so after a first-order low-pass
+      of time constant tau the linear acceleration leaves a tilt error of about dv / (g tau),
+      while the gyro's drift adds about sigma_d * tau; the sum is smallest at
+      tau = sqrt(dv / (g sigma_d)): 3.2 s once the bias is known, about 1.4 s with the
+      uncalibrated ICM-20948 bias prior. (The first version used a fixed 0.5 s and lost 2 deg on
+      BROAD's fast translation trial; VQF's published tauAcc default is 3 s.)
     - Vector selection: ``acc_norm_soft`` 1 m/s^2 and ``acc_dir_soft_rad`` 10 deg (de-weighting
       scales of the low-passed vector's norm error and direction disagreement), ``acc_raw_soft``
       5 m/s^2 (raw sample's norm error), hard limits ``acc_norm_reject`` 5 m/s^2 and
@@ -105,7 +107,9 @@ class FilterParams:
     - Start: ``tilt_init`` 0.05 rad when the first sample looks static, ``tilt_init_moving``
       0.6 rad when its specific force is off g by more than ``acc_norm_soft`` or it turns faster
       than ``init_moving_rps`` 0.2 rad/s; while the tilt sigma exceeds ``recover_sigma_rad`` the
-      world-frame low-pass is shortened to ``acc_lp_recover_tau_s`` 0.3 s.
+      world-frame low-pass is shortened to ``acc_lp_recover_tau_s`` 0.3 s, and the field's dip
+      reference is learnt only once the low-passed gravity agrees with the estimate to
+      ``mag_ref_tilt_ok_rad`` 3 deg (the covariance alone can be optimistic in fast motion).
     - Rest: low-passed gyro minus bias below max(2 dps, 3 sigma of the bias), raw gyro within
       4 dps of its low-pass, and acc within 0.5 m/s^2 of its low-pass, for 1.5 s.
     """
@@ -127,7 +131,8 @@ class FilterParams:
     acc_norm_soft: float = 1.0
     acc_norm_reject: float = 5.0
     acc_raw_soft: float = 5.0
-    acc_lp_tau_s: float = 3.0
+    acc_lp_tau_s: float = 3.2
+    velocity_change_mps: float = 1.0
     acc_dir_soft_rad: float = math.radians(10.0)
     acc_dir_reject_rad: float = math.radians(25.0)
     recover_sigma_rad: float = math.radians(10.0)
@@ -136,6 +141,7 @@ class FilterParams:
     mag_ref_tau_s: float = 30.0
     mag_new_ref_time_s: float = 20.0
     mag_min_ok_time_s: float = 0.5
+    mag_ref_tilt_ok_rad: float = math.radians(3.0)
     mag_gate_min_rad: float = math.radians(10.0)
     mag_gate_sigmas: float = 3.0
     mag_gate_timeout_s: float = 5.0
@@ -429,6 +435,7 @@ def step(params: FilterParams, st: FilterState,
 
     # --- accelerometer tilt update with vector selection ---------------------------------------
     acc_used = False
+    acc_ang = math.pi  # disagreement of the low-passed gravity with the estimate (rad)
     lwx, lwy, lwz = st.accw_lp
     acc_reject_time = st.acc_reject_time
     if acc_finite:
@@ -437,8 +444,13 @@ def step(params: FilterParams, st: FilterState,
         # idea of VQF's inertial-frame low-pass (Laidig & Seel 2023), as a Kalman measurement.
         # while the tilt is uncertain (start in motion, recovery) a long low-pass would only hold
         # on to the wrong world frame: shorten it until the tilt is known again
-        tau_a = (p.acc_lp_tau_s if max(P[0], P[7]) < p.recover_sigma_rad ** 2
-                 else p.acc_lp_recover_tau_s)
+        # Time constant: linear acceleration leaves dv / (g tau) of tilt error, the gyro's drift
+        # (white noise plus the bias still unknown) sigma_d * tau; the sum is least at
+        # tau = sqrt(dv / (g sigma_d)): 3.2 s for a known bias, ~1.4 s with the +-5 dps prior.
+        sig_d = math.sqrt(p.gyro_noise ** 2 + (P[21] + P[28] + P[35]) / 3.0)
+        tau_a = min(p.acc_lp_tau_s, math.sqrt(p.velocity_change_mps / (p.gravity * sig_d)))
+        if max(P[0], P[7]) >= p.recover_sigma_rad ** 2:
+            tau_a = p.acc_lp_recover_tau_s
         gam = dt / (tau_a + dt)
         lwx += gam * (r00 * ax + r01 * ay + r02 * az - lwx)
         lwy += gam * (r10 * ax + r11 * ay + r12 * az - lwy)
@@ -448,6 +460,7 @@ def step(params: FilterParams, st: FilterState,
         if nl > 1e-6:
             s = math.sqrt(lwx * lwx + lwy * lwy)
             ang = math.atan2(s, lwz)  # disagreement with the gyro-propagated prediction
+            acc_ang = ang
             # vector selection: the low-passed vector's norm should be g, the raw one close to it
             dev = abs(nl - p.gravity)
             dev_raw = abs(na - p.gravity)
@@ -494,7 +507,8 @@ def step(params: FilterParams, st: FilterState,
             dip = math.asin(max(-1.0, min(1.0, mwz / nm)))
             # the reference's dip is only learnt once the tilt is known; until then any field
             # is used (the heading is uncertain anyway, and the update never tilts)
-            if not mag_ref_valid and max(P[0], P[7]) < p.recover_sigma_rad ** 2:
+            if (not mag_ref_valid and max(P[0], P[7]) < p.recover_sigma_rad ** 2
+                    and acc_ang < p.mag_ref_tilt_ok_rad):
                 mag_norm, mag_dip, mag_ref_valid = nm, dip, True
                 cand_norm, cand_dip, cand_time = nm, dip, 0.0
             ok = (not mag_ref_valid
