@@ -10,8 +10,11 @@ URI parts
     ``odr``        Hz (ICM-20948: nearest 1125/(1+div); LSM6DSO: 104/208/416...), default 225/208
     ``acc_fs``     g, ``gyro_fs`` dps (defaults 8 and 2000)
     ``stamp``      ``fit`` (default) or ``read``: how records are timed (below)
-    ``poll_ms``    how often the FIFO is drained (default 20 ms: ~5 records, ~115 bytes, one
-                   ``i2c_rdwr`` per chip, so five chips use ~30 % of a 400 kHz bus)
+    ``poll_ms``    how often the FIFO is drained (default 20 ms: ~5 records of 23 bytes, one
+                   ``i2c_rdwr`` per chip). Five chips at 225 Hz load a 400 kHz bus to 67 %
+                   (counted in SCL clocks on the emulated bus, tests/drivers/test_icm20948.py);
+                   run the bus at 400 kHz (``dtparam=i2c_arm_baudrate=400000``), 100 kHz is
+                   too slow for five.
     ``#fragment``  the node name carried by every sample (default ``i2c1-0x68-ch3``)
 
 Timestamps (``t_sample_ns``)

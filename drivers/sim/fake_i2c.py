@@ -606,7 +606,8 @@ class FakeTca9548a:
 class FakeSMBus:
     """An ``smbus2.SMBus`` stand-in over fake targets keyed by 7-bit address.
 
-    Counts transactions per kind in ``stats`` (tests check that long reads use ``i2c_rdwr``).
+    Counts transactions per kind in ``stats`` (tests check that long reads use ``i2c_rdwr``)
+    and the SCL clocks the traffic needs in ``scl_clocks`` (bus load at a given clock rate).
     """
 
     def __init__(self, devices: dict[int, Any] | None = None) -> None:
@@ -615,6 +616,8 @@ class FakeSMBus:
         self.stats: dict[str, int] = {}
         self.closed = False
         self.fd = -1
+        #: SCL clock cycles the traffic so far would take on a real bus (bus-load estimates).
+        self.scl_clocks = 0
 
     # -- routing
     def _targets(self, addr: int) -> list[Any]:
@@ -644,12 +647,21 @@ class FakeSMBus:
             raise OSError(errno.EREMOTEIO, "Remote I/O error")
         return t
 
+    def _clocks(self, payload: int) -> None:
+        # one message on the wire: START (or repeated START), address byte, payload bytes, each
+        # 8 bits + ACK = 9 SCL clocks, and ~1 clock for STOP
+        self.scl_clocks += 1 + 9 * (1 + payload) + 1
+
     def _write(self, addr: int, data: bytes) -> None:
-        for t in self._resolve(addr):
+        targets = self._resolve(addr)
+        self._clocks(len(data))
+        for t in targets:
             t.i2c_write(bytes(data))
 
     def _read(self, addr: int, n: int) -> bytes:
-        outs = [t.i2c_read(n) for t in self._resolve(addr)]
+        targets = self._resolve(addr)
+        self._clocks(n)
+        outs = [t.i2c_read(n) for t in targets]
         if len(outs) == 1:
             return outs[0]
         # several devices drive one open-drain bus: the line is low when any pulls it low

@@ -336,3 +336,23 @@ def test_five_fake_chips_replay_the_simulated_rig_exactly() -> None:
         assert n > 400
         np.testing.assert_array_equal(acc[:n], ref_a[start:start + n])
         np.testing.assert_array_equal(gyro[:n], ref_g[start:start + n])
+
+
+def test_five_chips_fit_on_one_400_khz_bus() -> None:
+    """Bus load of the product wiring (five chips, 225 Hz, mag + temperature in the FIFO,
+    user-space mux selection, 20 ms drains), counted in SCL clocks on the fake bus."""
+    clk = ManualClock()
+    bus, mux, chips = _rig(clk)
+    drivers = [_driver(bus, clk, ch=ch) for ch in range(5)]
+    for d in drivers:
+        d.open()
+    for d in drivers:
+        d.read(0.05)
+    c0, t0 = bus.scl_clocks, clk.now_ns()
+    n = 0
+    while clk.now_ns() - t0 < 2e9:
+        for d in drivers:
+            n += len(d.read(0.005))
+    load = (bus.scl_clocks - c0) / ((clk.now_ns() - t0) / 1e9) / 400e3
+    print(f"bus load at 400 kHz: {100 * load:.1f} % for {n / 2 / 5:.0f} samples/s per chip")
+    assert load < 0.8  # leaves room for retries and clock stretching
