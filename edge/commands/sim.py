@@ -104,13 +104,27 @@ def _summary(rig: Any, render_s: float, n: int, files: dict[str, str]) -> dict[s
     }
 
 
+def resolve_scenario(p: Path) -> Path:
+    """A scenario path, or the name of a shipped one (drivers/sim/scenarios/NAME.toml)."""
+    if p.exists():
+        return p
+    from drivers.sim.uri import SCENARIO_DIR
+
+    for cand in (SCENARIO_DIR / p, SCENARIO_DIR / f"{p}.toml"):
+        if cand.exists():
+            return cand
+    known = ", ".join(sorted(x.stem for x in SCENARIO_DIR.glob("*.toml")))
+    raise FileNotFoundError(f"no scenario file {str(p)!r} (shipped scenarios: {known})")
+
+
 def render_main(argv: list[str]) -> int:
     from drivers.sim.rig import Rig
     from drivers.sim.scenario import ScenarioError
 
     p = argparse.ArgumentParser(prog="kinefuse sim render", description=render_main.__doc__ or
                                 "render a simulated scenario to video + ground truth")
-    p.add_argument("scenario", type=Path, help="scenario TOML (see drivers/sim/scenarios/)")
+    p.add_argument("scenario", type=Path,
+                   help="scenario TOML, or the name of a shipped one (drivers/sim/scenarios/)")
     p.add_argument("--out", type=Path, required=True, help="output folder (created)")
     p.add_argument("--seed", type=int, default=None, help="override the scenario's seed")
     p.add_argument("--frames", type=int, default=None, help="render only the first N frames")
@@ -119,7 +133,7 @@ def render_main(argv: list[str]) -> int:
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     args = p.parse_args(argv)
     try:
-        rig = Rig.from_scenario(args.scenario, seed=args.seed)
+        rig = Rig.from_scenario(resolve_scenario(args.scenario), seed=args.seed)
     except (ScenarioError, OSError) as exc:
         print(f"kinefuse sim render: {exc}", file=sys.stderr)
         return 2
@@ -187,6 +201,7 @@ def stream_main(argv: list[str]) -> int:
     p.add_argument("--no-camera", action="store_true", help="IMU nodes only")
     args = p.parse_args(argv)
     try:
+        args.scenario = resolve_scenario(args.scenario)
         rig = Rig.from_scenario(args.scenario, seed=args.seed)
     except (ScenarioError, OSError) as exc:
         print(f"kinefuse sim stream: {exc}", file=sys.stderr)
@@ -196,16 +211,22 @@ def stream_main(argv: list[str]) -> int:
     except ImportError as exc:
         print(f"kinefuse sim stream: virtual serial nodes unavailable ({exc})", file=sys.stderr)
         return 2
+    import shutil
+    import tempfile
+
     blocks = rig.imu_blocks()
     nodes = []
+    link_dir = Path(tempfile.mkdtemp(prefix="kinefuse-sim-"))
     try:
         for i, seg in enumerate(SEGMENTS):
             params = VirtualNodeParams(name=seg, node_id=i + 1, serial=0x4B460100 + i,
                                        seed=rig.seed * 10 + i)
-            nodes.append(VirtualNode(params, blocks[seg], rig.imu_scales).start())
-        print(f"scenario {rig.scenario.name} ({rig.duration_s:.1f} s, seed {rig.seed})")
+            nodes.append(VirtualNode(params, blocks[seg], rig.imu_scales,
+                                     link_dir=link_dir).start())
+        print(f"scenario {rig.scenario.name} ({rig.duration_s:.1f} s, seed {rig.seed}); "
+              "the nodes stream once a host configures them:")
         for seg, nd in zip(SEGMENTS, nodes, strict=True):
-            print(f"  {seg:<16} {nd.port}   ({nd.uri})")
+            print(f"  {seg:<16} {nd.port}   {nd.uri}")
         cam_uri = f"cam+sim://{Path(args.scenario).resolve()}"
         if not args.no_camera:
             where = f", frames -> {args.frames_dir}/" if args.frames_dir else ""
@@ -235,7 +256,8 @@ def stream_main(argv: list[str]) -> int:
             if time.monotonic() - last >= 1.0:
                 last = time.monotonic()
                 sent = sum(nd.counters.samples_sent for nd in nodes)
-                print(f"t={el:6.1f} s  samples sent {sent}  frames {i} (late {late})", flush=True)
+                print(f"t={el:6.1f} s  samples sent to hosts {sent}  frames {i} (late {late})",
+                      flush=True)
             nxt = min((i / fps) if not args.no_camera else stop_at, stop_at)
             time.sleep(max(0.0, min(0.05, nxt - (time.monotonic() - t0))))
         print(f"done: {sum(nd.counters.samples_sent for nd in nodes)} samples, {i} frames")
@@ -244,6 +266,7 @@ def stream_main(argv: list[str]) -> int:
     finally:
         for nd in nodes:
             nd.stop()
+        shutil.rmtree(link_dir, ignore_errors=True)
     return 0
 
 
