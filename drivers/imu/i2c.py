@@ -105,7 +105,7 @@ def default_bus_factory(number: int) -> Any:
         raise DeviceNotFound(f"cannot open /dev/i2c-{number}: {exc}{hint}") from exc
 
 
-#: Replaced by tests and by ``kinefuse doctor --sim`` to run against the emulator.
+#: What opens a bus when no factory is passed; tests replace it to run against the emulator.
 DEFAULT_BUS_FACTORY: Callable[[int], Any] = default_bus_factory
 
 
