@@ -144,9 +144,10 @@ MESSAGES: tuple[MessageSpec, ...] = (
         F("node_t3_us", "u32", "node clock when this response was sent, us"),
     ), "Time-sync response (NTP-style four timestamps with the host's receive time)."),
     MessageSpec(0x30, "CONFIG", "host->node", (
-        F("odr_hz", "u16", "requested output data rate, Hz (the node picks the nearest it has)"),
-        F("acc_fs_g", "u8", "accelerometer full scale, g (2, 4, 8, 16 on the ICM-20948)"),
-        F("gyro_fs_dps", "u16", "gyroscope full scale, deg/s (250, 500, 1000, 2000)"),
+        F("odr_hz", "u16", "output data rate, Hz; 0 keeps the current one; a rate the node "
+                           "cannot run is refused (NACK)"),
+        F("acc_fs_g", "u8", "accelerometer full scale, g (2, 4, 8, 16 on the ICM-20948); 0 keeps"),
+        F("gyro_fs_dps", "u16", "gyroscope full scale, deg/s (250, 500, 1000, 2000); 0 keeps"),
         F("samples_per_frame", "u8", "1..16"),
         F("streaming", "u8", "1 start streaming, 0 stop"),
     ), "Configure and start/stop. Answered by ACK then INFO, or by NACK."),

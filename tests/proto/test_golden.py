@@ -54,7 +54,8 @@ def harness(tmp_path_factory: pytest.TempPathFactory) -> Path:
     if cc is None:
         pytest.skip("no C compiler (cc/gcc) on this machine to build firmware_proto/c")
     out = tmp_path_factory.mktemp("c") / "test_harness"
-    cmd = [cc, "-std=c99", "-Wall", "-Wextra", "-pedantic", "-Werror", "-O2", "-o", str(out),
+    cmd = [cc, "-std=c99", "-Wall", "-Wextra", "-pedantic", "-Wconversion", "-Wsign-conversion",
+           "-Wshadow", "-Werror", "-O2", "-o", str(out),
            str(C_DIR / "test_harness.c"), str(C_DIR / "kf_proto.c"), str(C_DIR / "kf_messages.c")]
     res = subprocess.run(cmd, capture_output=True, text=True)
     assert res.returncode == 0, f"C build failed:\n{res.stderr}"
