@@ -12,8 +12,10 @@ Why this pair and not the ICM-42688-P with an external magnetometer
       (ICM-20948, and ICM-42688-P packets after a partial read) has to be reset and restarted;
     * the LIS3MDL sits at 0x1C/0x1E, so it does not collide with anything else behind one mux
       channel, needs no bypass or auxiliary-master set-up, and keeps its own ODR (80 Hz here);
-    * both are on ST's 10-year longevity programme; ranges (+-2..16 g, +-250..2000 dps) and
-      ODRs (104/208/416 Hz) match what the ICM-20948 nodes used.
+    * a second source inside ST: the industrial ISM330 parts share the LSM6DSO's register map
+      and FIFO, and ST's longevity commitment covers its industrial range (check the current
+      list when ordering); ranges (+-2..16 g, +-250..2000 dps) and ODRs (104/208/416 Hz) match
+      what the ICM-20948 nodes used, so calibration and fusion settings carry over.
 
     The ICM-42688-P has the lower gyro noise (2.8 vs 3.8 mdps/sqrt(Hz)) and would have been the
     pick if noise were the limit; at 25 fps camera correction it is not.
