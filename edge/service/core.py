@@ -235,7 +235,7 @@ class Service:
         self._last_watchdog_ns = 0
         self._ready = False
         self._started_ns = 0
-        self._warned: set[str] = set()  # health warnings already logged
+        self._warned: set[str] = set()  # names of the failing checks already logged
         self._warned_writes: set[str] = set()
 
         now = self._clock()
@@ -516,10 +516,15 @@ class Service:
         if report.ok and self._ready:
             self._notify(lambda n: n.watchdog())
         self._notify(lambda n: n.status(report.summary()))
-        for w in report.warnings:
-            if w not in self._warned:
-                log.warning("health: %s", w)
-        self._warned = set(report.warnings)
+        # Log a check when it turns bad and when it recovers, not every second while it stays
+        # bad (its message carries changing numbers; STATUS= and kinefuse status show those).
+        failing = {c.name: c.message for c in report.checks if not c.ok}
+        for name, msg in failing.items():
+            if name not in self._warned:
+                log.warning("health: %s", msg)
+        for name in self._warned - failing.keys():
+            log.info("health: %s is fine again", name)
+        self._warned = set(failing)
         return report
 
     def _recorder_diagnostics(self) -> None:

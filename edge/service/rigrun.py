@@ -60,8 +60,10 @@ class RigAssets:
                 f"&fps={self.fps:g}#camera")
 
 
-def prepare_assets(workdir: Path, scenario: Path = SCENARIO, seconds: float = 4.0) -> RigAssets:
-    """Render ``seconds`` of ``scenario`` (frames as JPEG, truth as .npz) into ``workdir``."""
+def prepare_assets(workdir: Path, scenario: Path = SCENARIO, seconds: float = 4.0,
+                   frames: bool = True) -> RigAssets:
+    """Render ``seconds`` of ``scenario`` (frames as JPEG, truth as .npz) into ``workdir``
+    (``frames=False``: only the IMU blocks, for a process that runs the nodes)."""
     import cv2
 
     from drivers.sim.rig import Rig
@@ -71,14 +73,16 @@ def prepare_assets(workdir: Path, scenario: Path = SCENARIO, seconds: float = 4.
     n = min(rig.n_frames, int(round(seconds * fps)))
     period_ns = int(round(n / fps * NS))
     frames_dir = workdir / "frames"
-    frames_dir.mkdir(parents=True, exist_ok=True)
-    joints = np.zeros((n, 6, 2))
-    for frame, truth in rig.frames(0, n):
-        cv2.imwrite(str(frames_dir / f"{frame.seq:04d}.jpg"), frame.image,
-                    [cv2.IMWRITE_JPEG_QUALITY, 90])
-        joints[frame.seq] = truth.joints_2d
     init = workdir / "init.npz"
-    np.savez(init, joints_2d=joints, mount_quat=np.asarray(rig.truth["mount_quat"]))
+    if frames:
+        frames_dir.mkdir(parents=True, exist_ok=True)
+        joints = np.zeros((n, 6, 2))
+        for frame, truth in rig.frames(0, n):
+            cv2.imwrite(str(frames_dir / f"{frame.seq:04d}.jpg"), frame.image,
+                        [cv2.IMWRITE_JPEG_QUALITY, 90])
+            joints[frame.seq] = truth.joints_2d
+        mount = np.array([rig.nodes[s].mount_quat for s in SEGMENTS])
+        np.savez(init, joints_2d=joints, mount_quat=mount)
     blocks = {}
     for s, b in rig.imu_blocks().items():
         keep = b.t_true_ns < period_ns
@@ -125,7 +129,10 @@ class RigCamera(CameraDriver):
             time.sleep(wait)
         data = np.frombuffer(self._jpeg[self._k % len(self._jpeg)], np.uint8)
         image = cv2.imdecode(data, cv2.IMREAD_COLOR)
-        f = Frame(self.name, self._k, due, time.monotonic_ns(), due - self.epoch_ns, image)
+        if image is None:
+            raise DeviceNotFound(f"{self.uri}: frame {self._k} does not decode")
+        f = Frame(self.name, self._k, due, time.monotonic_ns(), due - self.epoch_ns,
+                  np.asarray(image, dtype=np.uint8))
         self._k += 1
         return f
 
@@ -200,6 +207,7 @@ def rig_config(workdir: Path, imu_uris: dict[str, str], camera_uri: str, *, fuse
                  + (f'\ninit_file = "{init_file}"' if init_file else ""))
     lines.append(f'[service]\nstatus_socket = "{workdir / "status.sock"}"\n'
                  f"watchdog_s = {watchdog_s}")
+    workdir.mkdir(parents=True, exist_ok=True)
     p = workdir / "kinefuse.toml"
     p.write_text("\n\n".join(lines) + "\n")
     return load_config(p, env={})

@@ -1,0 +1,226 @@
+"""``kinefuse bench service``: the service's CPU, latency and memory at the full rig rate.
+
+The rig: five virtual IMU nodes (225 Hz each, the wire protocol over pseudo-terminals) in a
+CHILD process, so their own cost is not counted, read by the real serial driver in this process;
+the camera: the simulated scenario's rendered 720x576 frames at 25 fps as JPEG, decoded on
+read like an MJPEG capture dongle's (:class:`edge.service.rigrun.RigCamera`), in step with the
+nodes. Measured in this process (all threads: drivers, bus, recorder, fusion):
+
+* ``cpu_record_pct``: ``kinefuse record`` (no fusion), share of one core;
+* ``cpu_record_fuse_pct``: ``kinefuse run`` (record and fuse);
+* ``latency_p50_ms`` / ``latency_p99_ms``: camera frame reaching the host -> its fused pose
+  handed to the recorder, over the frames the fusion took (it skips frames it has no time for;
+  ``fused_fps`` says how many it took);
+* ``rss_mb``: resident memory at the end of the record-and-fuse run.
+
+Start-up (the N-pose / mounting, the first frames and the camera's DLT calibration) is excluded:
+measurement starts once the pipeline is calibrated (or after a timeout, then it is included and
+``calibrated_before_measure`` says false).
+
+Peers in the same run: ``cpu_pump_pct``, the recorder's own one-thread-per-device pump
+(:func:`edge.recorder.pump.pump`) recording the same devices with no bus, health or supervision
+(the floor for recording), and ``fusion_step_*_ms``, the pipeline's own time per frame (so the
+latency's queueing share shows). ``machine_load`` is the 1-minute load average at the end (the
+machine is shared).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import multiprocessing as mp
+import os
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+TARGETS = {"cpu_record_pct": 5.0, "cpu_record_fuse_pct": 60.0, "latency_p99_ms": 40.0,
+           "rss_mb": 300.0}
+
+
+def _node_process(work: str, ready: Any, stop: Any) -> None:
+    """Child: render nothing, just run the five virtual nodes until told to stop."""
+    from edge.service import rigrun as R
+
+    assets = R.prepare_assets(Path(work), frames=False)
+    nodes, epoch = R.start_nodes(assets, Path(work))
+    ready.put(({s: n.uri for s, n in nodes.items()}, epoch))
+    stop.wait()
+    for n in nodes.values():
+        n.stop()
+
+
+def _cpu_window(fn_ready: Any, seconds: float, tick: Any = None) -> tuple[float, float]:
+    t0, c0 = time.monotonic(), time.process_time()
+    while time.monotonic() - t0 < seconds:
+        if tick is not None:
+            tick()
+        time.sleep(0.05)
+    return time.monotonic() - t0, time.process_time() - c0
+
+
+def _service(cfg: Any, assets: Any, epoch: int, fuse: bool) -> tuple[Any, Any]:
+    from edge.service import rigrun as R
+    from edge.service.assemble import make_recorder, write_dropout
+    from edge.service.core import Service, ServiceParts
+    from edge.service.fusion import LiveFusion, publish_result
+    from edge.service.sdnotify import Notifier
+
+    engine = R.StallableEngine(LiveFusion.from_config(cfg)) if fuse else None
+    parts = ServiceParts(recorder=make_recorder(cfg), open_driver=R.rig_open_driver(assets, epoch),
+                         engine=engine, publish=publish_result if fuse else None,
+                         dropout=write_dropout, notifier=Notifier(env={}))
+    return Service(cfg, parts, fuse=fuse), engine
+
+
+def run_record(cfg: Any, assets: Any, epoch: int, warm_s: float, measure_s: float
+               ) -> dict[str, Any]:
+    svc, _ = _service(cfg, assets, epoch, fuse=False)
+    svc.start()
+    try:
+        _cpu_window(None, warm_s, svc.poll)
+        wall, cpu = _cpu_window(None, measure_s, svc.poll)
+    finally:
+        svc.shutdown()
+    c = svc.counters()
+    return {"cpu_pct": 100 * cpu / wall, "received": sum(c.received.values()),
+            "inbox_dropped": sum(c.inbox_dropped.values())}
+
+
+def run_pump(cfg: Any, assets: Any, epoch: int, warm_s: float, measure_s: float
+             ) -> dict[str, Any]:
+    from edge.recorder.pump import pump
+    from edge.service import rigrun as R
+    from edge.service.assemble import make_recorder
+
+    rec = make_recorder(cfg)
+    rec.start()
+    open_driver = R.rig_open_driver(assets, epoch)
+    drivers = [open_driver(n, u) for n, u in cfg.device_uris().items()]
+    stop = threading.Event()
+    threads = [threading.Thread(target=pump, args=(d, rec, stop), daemon=True) for d in drivers]
+    for t in threads:
+        t.start()
+    try:
+        _cpu_window(None, warm_s)
+        wall, cpu = _cpu_window(None, measure_s)
+    finally:
+        stop.set()
+        for t in threads:
+            t.join(5)
+        for d in drivers:
+            d.close()
+        rec.stop()
+    return {"cpu_pct": 100 * cpu / wall}
+
+
+def run_fuse(cfg: Any, assets: Any, epoch: int, warm_max_s: float, measure_s: float
+             ) -> dict[str, Any]:
+    from edge.service.rigrun import rss_bytes
+
+    svc, engine = _service(cfg, assets, epoch, fuse=True)
+    svc.start()
+    t0 = time.monotonic()
+    try:
+        while time.monotonic() - t0 < warm_max_s:
+            svc.poll()
+            if engine.inner.pipeline.calibrated and time.monotonic() - t0 > 3.0:
+                break
+            time.sleep(0.05)
+        calibrated = bool(engine.inner.pipeline.calibrated)
+        n_lat0 = len(svc.latencies_ns)
+        n_step0 = len(engine.step_ns)
+        fused0 = svc.counters().fused_frames
+        wall, cpu = _cpu_window(None, measure_s, svc.poll)
+        rss = rss_bytes()
+        lat = np.asarray(list(svc.latencies_ns)[n_lat0:], dtype=np.float64) / 1e6
+        steps = np.asarray(engine.step_ns[n_step0:], dtype=np.float64) / 1e6
+        fused = svc.counters().fused_frames - fused0
+    finally:
+        svc.shutdown()
+    with open("/proc/self/status") as f:
+        hwm = next((int(ln.split()[1]) * 1024 for ln in f if ln.startswith("VmHWM")), 0)
+    c = svc.counters()
+
+    def pct(a: Any, q: float) -> float:
+        return float(np.percentile(a, q)) if len(a) else float("nan")
+
+    return {"cpu_pct": 100 * cpu / wall, "latency_p50_ms": pct(lat, 50),
+            "latency_p99_ms": pct(lat, 99), "fusion_step_p50_ms": pct(steps, 50),
+            "fusion_step_p99_ms": pct(steps, 99), "fused_fps": fused / wall,
+            "skipped_frames": c.skipped_frames, "rss_mb": rss / 1e6, "peak_rss_mb": hwm / 1e6,
+            "calibrated_before_measure": calibrated, "warm_s": time.monotonic() - t0 - wall}
+
+
+def main(words: list[str], argv: list[str]) -> int:
+    p = argparse.ArgumentParser(prog="kinefuse bench service", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--json", type=Path, required=True, help="write the results here")
+    p.add_argument("--quick", action="store_true", help="short runs (under 60 s in all)")
+    args = p.parse_args(argv)
+    import logging
+
+    logging.basicConfig(level=logging.ERROR, stream=sys.stderr)
+    from edge.service import rigrun as R
+
+    q = args.quick
+    t_all = time.monotonic()
+    work = Path(tempfile.mkdtemp(prefix="kinefuse-bench-service-"))
+    print("rendering the scenario's frames ...", file=sys.stderr, flush=True)
+    assets = R.prepare_assets(work)
+    ctx = mp.get_context("spawn")
+    ready, stop = ctx.Queue(), ctx.Event()
+    child = ctx.Process(target=_node_process, args=(str(work), ready, stop), daemon=True)
+    child.start()
+    out: dict[str, Any] = {"quick": q}
+    try:
+        uris, epoch = ready.get(timeout=60)
+        cfg_rec = R.rig_config(work / "rec", uris, assets.camera_uri, fuse=False, init_file=None)
+        cfg_fuse = R.rig_config(work / "fuse", uris, assets.camera_uri, fuse=True,
+                                init_file=assets.init_file)
+        m = 10.0 if q else 30.0
+        print(f"record only, {m:.0f} s ...", file=sys.stderr, flush=True)
+        rec = run_record(cfg_rec, assets, epoch, 3.0, m)
+        print(f"peer: recorder pump, {m:.0f} s ...", file=sys.stderr, flush=True)
+        pump_r = run_pump(cfg_rec, assets, epoch, 2.0, m * 0.6 if q else m)
+        mf = 15.0 if q else 60.0
+        print(f"record and fuse, {mf:.0f} s after start-up ...", file=sys.stderr, flush=True)
+        fuse = run_fuse(cfg_fuse, assets, epoch, 12.0 if q else 60.0, mf)
+    finally:
+        stop.set()
+        child.join(10)
+    out.update({
+        "cpu_record_pct": rec["cpu_pct"],
+        "cpu_record_fuse_pct": fuse["cpu_pct"],
+        "latency_p50_ms": fuse["latency_p50_ms"],
+        "latency_p99_ms": fuse["latency_p99_ms"],
+        "rss_mb": fuse["rss_mb"],
+        "peak_rss_mb": fuse["peak_rss_mb"],
+        "fused_fps": fuse["fused_fps"],
+        "fusion_step_p50_ms": fuse["fusion_step_p50_ms"],
+        "fusion_step_p99_ms": fuse["fusion_step_p99_ms"],
+        "calibrated_before_measure": fuse["calibrated_before_measure"],
+        "cpu_pump_pct": pump_r["cpu_pct"],
+        "ratio_record_vs_pump": rec["cpu_pct"] / pump_r["cpu_pct"] if pump_r["cpu_pct"] else None,
+        "inbox_dropped": rec["inbox_dropped"],
+        "machine_load": os.getloadavg()[0],
+        "cpu_count": os.cpu_count(),
+        "rig": "5 x 225 Hz IMU nodes over ptys + 720x576 25 fps MJPEG-like camera",
+        "targets": TARGETS,
+        "wall_s": time.monotonic() - t_all,
+    })
+    out["targets_met"] = {k: bool(out[k] < v) for k, v in TARGETS.items()}
+    args.json.parent.mkdir(parents=True, exist_ok=True)
+    args.json.write_text(json.dumps(out, indent=2, sort_keys=True))
+    for k in ("cpu_record_pct", "cpu_pump_pct", "cpu_record_fuse_pct", "latency_p50_ms",
+              "latency_p99_ms", "fusion_step_p50_ms", "fused_fps", "rss_mb", "machine_load"):
+        v = out[k]
+        tgt = f"  (target < {TARGETS[k]:g}: {'met' if out['targets_met'][k] else 'NOT met'})" \
+            if k in TARGETS else ""
+        print(f"{k:24s} {v:8.2f}{tgt}")
+    return 0
