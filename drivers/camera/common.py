@@ -89,27 +89,36 @@ def bob_fields(frame: NDArray[np.uint8], field_order: str = "tff") -> list[
     sensor (the bottom field is shifted down by half a field line)."""
     if field_order not in FIELD_ORDERS:
         raise DriverError(f"field order {field_order!r}; accepted: {', '.join(FIELD_ORDERS)}")
-    h, w = frame.shape[:2]
-    top = frame[0::2]
-    bottom = frame[1::2]
-    out = []
-    for name, f, shift in (("top", top, 0.0), ("bottom", bottom, 1.0)):
-        # output row y samples field row (y - shift) / 2
-        ys = (np.arange(h, dtype=np.float32) - shift) / 2.0
-        ys = np.clip(ys, 0, f.shape[0] - 1)
-        map_y = np.repeat(ys[:, None], w, axis=1)
-        map_x = np.repeat(np.arange(w, dtype=np.float32)[None, :], h, axis=0)
-        img = cv2.remap(f, map_x, map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
-        out.append((name, np.ascontiguousarray(img, dtype=np.uint8)))
+    out = [("top", _line_double(frame[0::2], frame.shape[0], 0)),
+           ("bottom", _line_double(frame[1::2], frame.shape[0], 1))]
     return out if field_order == "tff" else out[::-1]
 
 
+def _line_double(field: NDArray[np.uint8], h: int, shift: int) -> NDArray[np.uint8]:
+    """Full-height image whose row y samples field row (y - shift) / 2 by linear interpolation:
+    the field's own lines are copied, the lines between are the mean of their neighbours
+    (cv2.addWeighted; a general cv2.remap costs several times more)."""
+    out = np.empty((h,) + field.shape[1:], dtype=np.uint8)
+    n = field.shape[0]
+    out[shift::2] = field[: len(range(shift, h, 2))]
+    mids = range(1 - shift, h, 2)  # rows between two field lines (or beyond the last one)
+    if shift == 0:
+        m = min(len(mids), n - 1)  # row 2k+1 = mean(field k, field k+1)
+        cv2.addWeighted(field[:m], 0.5, field[1:m + 1], 0.5, 0.0, dst=out[1:2 * m:2])
+        out[2 * m + 1::2] = field[n - 1]
+    else:
+        out[0] = field[0]  # above the first bottom-field line: replicate
+        m = min(len(mids) - 1, n - 1)  # row 2k = mean(field k-1, field k), k >= 1
+        cv2.addWeighted(field[:m], 0.5, field[1:m + 1], 0.5, 0.0, dst=out[2:2 * m + 1:2])
+        out[2 * m + 2::2] = field[n - 1]
+    return out
+
+
 def blend(frame: NDArray[np.uint8]) -> NDArray[np.uint8]:
-    """Each line the mean of itself and the line below (the last line is kept)."""
-    f = frame.astype(np.uint16)
-    out = f.copy()
-    out[:-1] = (f[:-1] + f[1:] + 1) >> 1
-    return out.astype(np.uint8)
+    """Each line the mean of itself and the line below (rounded; the last line is kept)."""
+    out = frame.copy()
+    cv2.addWeighted(frame[:-1], 0.5, frame[1:], 0.5, 0.0, dst=out[:-1])
+    return out
 
 
 @dataclass(frozen=True, slots=True)

@@ -220,3 +220,19 @@ def test_open_failure_names_the_path_and_the_stable_name(tmp_path: Path) -> None
     name = "usb-MACROSILICON_AV_TO_USB2.0-video-index0"
     assert str(dev) in str(e.value) and name in str(e.value)
     assert stable_path(str(dev), str(by_id)) == str(by_id / name)
+
+
+@pytest.mark.parametrize("h", [576, 575, 7, 2])
+def test_bob_fields_equal_linear_resampling_of_each_field(h: int) -> None:
+    """Row y of a field image samples field row (y - shift) / 2 (shift 0 top, 1 bottom),
+    linearly, replicated at the edges: the same as cv2.remap with those coordinates."""
+    frame = np.random.default_rng(h).integers(0, 256, (h, 40, 3), dtype=np.uint8)
+    fields = dict(bob_fields(frame))
+    for name, shift in (("top", 0), ("bottom", 1)):
+        fld = frame[shift::2]
+        ys = np.clip((np.arange(h, dtype=np.float32) - shift) / 2, 0, fld.shape[0] - 1)
+        my = np.repeat(ys[:, None], 40, 1)
+        mx = np.repeat(np.arange(40, dtype=np.float32)[None, :], h, 0)
+        ref = cv2.remap(fld, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+        assert fields[name].shape == frame.shape
+        assert np.abs(fields[name].astype(int) - ref.astype(int)).max() <= 1
