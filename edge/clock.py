@@ -158,10 +158,16 @@ class ClockFit:
         return self.to_host_ns(unwrap_u32(t_u32, self.node_ref_us))
 
     def to_dict(self) -> dict[str, Any]:
+        """JSON-ready fields, plus the derived ``skew_ppm`` and ``offset_ns`` for readers."""
         d = asdict(self)
         d["skew_ppm"] = self.skew_ppm
         d["offset_ns"] = self.offset_ns
         return d
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> ClockFit:
+        """Inverse of :meth:`to_dict` (derived keys ignored)."""
+        return cls(**{k: d[k] for k in cls.__dataclass_fields__})
 
 
 @dataclass(frozen=True, slots=True)

@@ -24,7 +24,9 @@ node's 1 Hz counters), ERROR (node ERROR messages, refused configuration, versio
 reconnect).
 
 ``read(timeout)`` returns the :class:`edge.types.ImuSample` list that arrived (raw int16 counts and
-SI values scaled with the scales of the latest INFO; ``t_sample_ns`` from the clock fit); it raises
+SI values scaled with the scales of the latest INFO, :attr:`SerialNodeDriver.scales`;
+``t_sample_ns`` from the clock fit; ``seq`` the sample's index since ``open()``, with the samples
+known to be lost counted, so a jump in ``seq`` is a gap); it raises
 :class:`~drivers.errors.DriverError` only when the node can never be used again (reflash needed)
 and nothing is left to return. Thread-safe: one reader thread inside, ``read`` from any one other.
 """
@@ -45,7 +47,7 @@ import serial
 from drivers.base import ImuDriver
 from drivers.errors import DeviceMismatch, DeviceNotFound, DriverError
 from edge.clock import ClockFit, ClockFitParams, ClockSync, SyncExchange
-from edge.types import DriverEvent, EventKind, ImuSample
+from edge.types import DriverEvent, EventKind, ImuSample, ImuScales
 from firmware_proto.codec import Decoder, Message, encode, make
 from firmware_proto.errors import VersionMismatch
 from firmware_proto.messages import PROTOCOL_VERSION, MsgType
@@ -215,6 +217,7 @@ class SerialNodeDriver(ImuDriver):
         self._last_t_us: int | None = None
         self._need_config = False
         self._reboot_unconfirmed = False
+        self._sample_seq = -1  # per-sample index since open(), lost samples included
         self._connected_at = 0
         self._next_sync = 0
         self._last_vm: VersionMismatch | None = None
@@ -235,6 +238,16 @@ class SerialNodeDriver(ImuDriver):
     @property
     def node_info(self) -> NodeInfo | None:
         return self._info
+
+    @property
+    def scales(self) -> ImuScales | None:
+        """The ranges, LSB-to-SI scales and rate of the latest INFO (None before the first)."""
+        i = self._info
+        if i is None:
+            return None
+        return ImuScales(chip=i.chip, acc_fs_g=i.acc_fs_g, gyro_fs_dps=i.gyro_fs_dps,
+                         acc_mps2_per_lsb=i.acc_scale, gyro_rps_per_lsb=i.gyro_scale,
+                         mag_ut_per_lsb=i.mag_scale, odr_hz=i.odr_hz)
 
     def stats(self) -> SerialNodeStats:
         n = self._n
@@ -347,10 +360,15 @@ class SerialNodeDriver(ImuDriver):
     def _connect(self) -> None:
         """Open the port and run the handshake. Raises DeviceNotFound / DeviceMismatch."""
         p = self.params
+        # A device path is locked (flock) so that a second reader (another service instance, a
+        # serial console) fails clearly instead of both getting half of the bytes.
+        extra = {} if "://" in p.port else {"exclusive": True}
         try:
-            self._ser = serial.serial_for_url(p.port, baudrate=p.baud, timeout=0.01)
+            self._ser = serial.serial_for_url(p.port, baudrate=p.baud, timeout=0.01, **extra)
         except (serial.SerialException, OSError, ValueError) as exc:
-            raise DeviceNotFound(f"{self.name}: cannot open {p.port}: {exc}") from exc
+            hint = (" (is another program using it? e.g. a second kinefuse or a serial console)"
+                    if "lock" in str(exc).lower() else "")
+            raise DeviceNotFound(f"{self.name}: cannot open {p.port}: {exc}{hint}") from exc
         self._decoder.reset()
         self._last_vm = self._decoder.last_version_mismatch
         try:
@@ -512,14 +530,17 @@ class SerialNodeDriver(ImuDriver):
                     lost = round(dt / period_us) - 1
                     if lost > 0:
                         self._n["samples_lost"] += lost
+                        self._sample_seq += lost
             self._last_t_us = t_us
             if fit is not None:
                 t_ns = fit.map_u32(t_us)
             else:
                 t_ns = t_recv
                 self._n["unsynced"] += 1
+            self._sample_seq += 1
             out.append(ImuSample(
-                node=self.name, seq=m.seq, t_device_us=t_us, t_sample_ns=t_ns, t_recv_ns=t_recv,
+                node=self.name, seq=self._sample_seq, t_device_us=t_us, t_sample_ns=t_ns,
+                t_recv_ns=t_recv,
                 acc_raw=(ax, ay, az), gyro_raw=(gx, gy, gz), mag_raw=(mx, my, mz),
                 acc_mps2=np.array((ax, ay, az), np.float64) * info.acc_scale,
                 gyro_rps=np.array((gx, gy, gz), np.float64) * info.gyro_scale,

@@ -74,6 +74,8 @@ def test_streams_scaled_samples_with_synced_times(make_node: Callable[..., Virtu
     assert min(x.t_device_us for x in got) < 1_000_000 < max(x.t_device_us for x in got)
     t = np.array([x.t_sample_ns for x in got])
     assert np.all(np.diff(t) > 0)
+    assert [x.seq for x in got] == list(range(len(got)))  # nothing lost: consecutive
+    assert drv.scales is not None and drv.scales.odr_hz == 225.0
     # against the node's true clock, after the first second of syncing
     err_us = np.array([x.t_sample_ns - node.true_host_ns(x.t_device_us) for x in got[225:]]) / 1e3
     assert np.sqrt(np.mean(err_us**2)) < 1000.0
@@ -115,6 +117,8 @@ def test_unplug_reports_reconnects_and_keeps_samples(make_node: Callable[..., Vi
         rest = collect(drv, lambda g: len(g) >= 300 + (before - len(first)))
         st = drv.stats()
     everything = first + rest
+    seq = np.array([x.seq for x in everything])
+    assert np.all(np.diff(seq) > 0) and np.max(np.diff(seq)) > 150  # the gap shows in seq
     assert st.reconnects == 1
     assert len(everything) >= before  # nothing received before the unplug was lost
     t = [x.t_device_us for x in everything]
@@ -173,6 +177,13 @@ def test_configuration_ranges_and_refusal(make_node: Callable[..., VirtualNode])
     with pytest.raises(DeviceMismatch, match="refused the configuration.*odr_hz"):
         drv2.open()
     drv2.close()
+
+
+def test_a_second_reader_is_refused_clearly(make_node: Callable[..., VirtualNode]) -> None:
+    node = make_node()
+    with open_imu(node.uri):
+        with pytest.raises(DeviceNotFound, match="another program"):
+            open_imu(node.uri).open()
 
 
 def test_missing_port_and_silent_port() -> None:

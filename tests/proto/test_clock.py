@@ -2,11 +2,13 @@
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pytest
 
 from drivers.sim.node_clock import LinkParams, NodeClock, NodeClockParams, simulate_sync
-from edge.clock import ClockFitParams, ClockSync, SyncExchange, refit, unwrap_u32
+from edge.clock import ClockFit, ClockFitParams, ClockSync, SyncExchange, refit, unwrap_u32
 
 U32 = 1 << 32
 
@@ -90,7 +92,11 @@ def test_reboot_by_boot_count_and_by_clock_jump() -> None:
 
 def test_offline_refit_reproduces_the_live_fits() -> None:
     r = simulate_sync(20.0, skew_ppm=-45.0, seed=6)
-    assert refit(r.exchanges) == r.fits
+    logged = [json.loads(json.dumps(ex.to_dict())) for ex in r.exchanges]  # as a log has them
+    assert refit([SyncExchange.from_dict(d) for d in logged]) == r.fits
+    last = r.fits[-1]
+    assert last is not None
+    assert ClockFit.from_dict(json.loads(json.dumps(last.to_dict()))) == last
 
 
 def test_midpoint_method_is_available_and_worse_than_envelope() -> None:
