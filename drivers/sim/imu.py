@@ -134,7 +134,7 @@ def draw_node(rng: np.random.Generator, segment: str, p: ImuParams,
         segment=segment, offset_m=offset_m, mount_quat=tuple(float(x) for x in mount),  # type: ignore[arg-type]
         acc_offset_mps2=_t3(a), gyro_offset_rps=_t3(g), acc_scale=_t3(sa),
         gyro_scale=_t3(sg), hard_iron_ut=_t3(hi),
-        soft_iron=tuple(tuple(float(v) for v in r) for r in si),
+        soft_iron=tuple(_t3(r) for r in si),
         clock_ppm=float(rng.uniform(-1, 1) * p.clock_ppm),
         clock_phase_s=float(rng.uniform(0, 1) / p.odr_hz),
         slip_freq_hz=float(rng.uniform(0.01, 0.04)), slip_phase=float(rng.uniform(0, 2 * np.pi)),

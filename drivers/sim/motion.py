@@ -281,7 +281,7 @@ def _min_rot(a: F64, b: F64) -> F64:
 
 def _segment_calibration(pos: F64, rot: F64, ref_pos: F64, ref_rot: F64, col: dict[str, int],
                          side: str, part: str, j: int, child: int, clip: bvh.BvhClip,
-                         want: dict[str, int]) -> tuple[F64, str]:
+                         want: dict[str, int], scale: float) -> tuple[F64, str]:
     """Constant rotation C (bone-local -> segment axes) for one arm segment, and how it was found.
 
     z_seg = -(bone direction), exact at every frame. The twist (x_seg) is anatomical where the data
@@ -316,10 +316,8 @@ def _segment_calibration(pos: F64, rot: F64, ref_pos: F64, ref_rot: F64, col: di
             tj = clip.joints[want[key]]
             tp = pos[:, col[key]]
             if np.linalg.norm(tp - pos[:, child], axis=-1).mean() < 0.01 and tj.end_site:
-                tp = tp + np.einsum("fij,j->fi", rot[:, col[key]], np.asarray(tj.end_site)) * (
-                    np.linalg.norm(pos[0, child] - pos[0, j])
-                    / max(np.linalg.norm(clip.joints[clip.index(clip.joints[child].name)].offset),
-                          1e-9))
+                tp = tp + scale * np.einsum("fij,j->fi", rot[:, col[key]],
+                                            np.asarray(tj.end_site))
             v = np.einsum("fji,fj->fi", rot[:, j], tp - pos[:, child])
             v = v - np.outer(v @ u_local, u_local)
             nv = np.linalg.norm(v, axis=-1, keepdims=True)
@@ -483,7 +481,7 @@ def from_clip(
         j = col[f"{side}_{part}"]
         child = col[f"{side}_forearm"] if part == "upper_arm" else col[f"{side}_hand"]
         c_s, how = _segment_calibration(pos, rot, ref_pos, ref_rot, col, side, part, j, child,
-                                        clip, want)
+                                        clip, want, scale)
         twist_source[seg] = how
         seg_rot[:, si] = rot[:, j] @ c_s
 
@@ -532,11 +530,11 @@ def from_clip(
             hip = root + (0.09 if side == "left" else -0.09) * left_t - 0.08 * up_t
             hip[:, 2] = np.maximum(hip[:, 2], 0.5)
             frac = {"hip": 1.0, "knee": 0.52, "ankle": 0.08, "toe": 0.03}[name.split("_")[1]]
-            p = hip.copy()
-            p[:, 2] = hip[:, 2] * frac
+            pt = hip.copy()
+            pt[:, 2] = hip[:, 2] * frac
             if name.endswith("toe"):
-                p[:, :2] += 0.14 * fwd_t[:, :2]
-            out[:, k] = p
+                pt[:, :2] += 0.14 * fwd_t[:, :2]
+            out[:, k] = pt
 
     ua_l = np.linalg.norm(P("left_forearm") - P("left_upper_arm"), axis=-1)
     ua_r = np.linalg.norm(P("right_forearm") - P("right_upper_arm"), axis=-1)

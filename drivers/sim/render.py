@@ -769,11 +769,11 @@ class Renderer:
             for j, (f, par) in enumerate(fields):
                 t_s = geo.field_time(f)
                 tt = np.array([t_s - exp_s / 2, t_s + exp_s / 2])
-                for side, k in zip(("left", "right"), geo.subject_hands, strict=True):
+                for side, kh in zip(("left", "right"), geo.subject_hands, strict=True):
                     uvh, _ = self.cam.project(tr.point(f"{side}_hand_end", tt))
                     mv = uvh[1] - uvh[0]
                     if np.hypot(*mv) >= 1.5:
-                        blur[j * K + k] = (mv, par)
+                        blur[j * K + kh] = (mv, par)
         present = np.flatnonzero(pr.present)
         main = present[~np.isin(present, list(blur))] if blur else present
         flat = img.reshape(-1, 3)

@@ -219,7 +219,8 @@ class Rig:
         fts = [self.frame_truth(i) for i in range(self.n_frames)]
         imu = self.imu_truth()
         ref = imu[SEGMENTS[0]].t_ns
-        seg_q = np.stack([self.trajectory.seg_quat(ref * 1e-9)], 0)[0]
+        ref_s = ref.astype(np.float64) * 1e-9
+        seg_q = self.trajectory.seg_quat(ref_s)
         cam = self.camera
         return {
             "t_ns": tf,
@@ -230,7 +231,7 @@ class Rig:
             "seg_quat": np.stack([f.seg_quat for f in fts]),
             "lamp_level": np.array([f.lamp_level for f in fts]),
             "imu_t_ns": ref,
-            "imu_joints_3d": self.trajectory.joints(ref * 1e-9),
+            "imu_joints_3d": self.trajectory.joints(ref_s),
             "seg_quat_imu": seg_q,
             "sensor_quat": np.stack(
                 [true_motion(self.trajectory, self.room, self.nodes[s], self.imu_params,
@@ -244,4 +245,4 @@ class Rig:
         }
 
     def save_truth(self, path: str | Path) -> None:
-        np.savez_compressed(path, **self.truth)
+        np.savez_compressed(path, **self.truth)  # type: ignore[arg-type]

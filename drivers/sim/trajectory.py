@@ -34,10 +34,18 @@ class Waypoint:
 
 @dataclass(frozen=True)
 class Placement:
-    """Subject placement: the clip's first frame is put at (x, y) facing ``heading_deg``
-    (0 = east/+x, counter-clockwise). ``path`` (optional, times from the scenario start) moves
-    and turns the whole clip smoothly between waypoints (zero velocity at the ends), with a
-    vertical gait bounce proportional to the walking speed (``bounce_m`` at 1 m/s)."""
+    """Subject placement. The clip is turned so that its first frame faces ``heading_deg``
+    (0 = east/+x, counter-clockwise) and shifted according to ``root_motion``:
+
+    * ``"centered"`` (default): the middle of the clip's own horizontal root path is at (x, y),
+      so clips that walk or dance across the floor stay in the room and in view;
+    * ``"clip"``: the first frame's root is at (x, y) and the clip travels from there;
+    * ``"in_place"``: the clip's horizontal root travel is removed (the root stays over (x, y);
+      turning, bending and bouncing are kept; the feet slide where the subject walked).
+
+    ``path`` (optional, times from the scenario start) then moves and turns the whole clip
+    smoothly between waypoints (zero velocity at the ends), with a vertical gait bounce
+    proportional to the walking speed (``bounce_m`` at 1 m/s)."""
 
     x_m: float = 0.0
     y_m: float = 0.0
@@ -45,6 +53,7 @@ class Placement:
     path: tuple[Waypoint, ...] = ()
     step_hz: float = 1.8
     bounce_m: float = 0.02
+    root_motion: str = "centered"
 
 
 def _path_offsets(pl: Placement, t: F64) -> tuple[F64, F64, F64]:
@@ -74,10 +83,20 @@ class BodyTrajectory:
         self.body = body
         self.placement = placement
         t = body.t_s
+        if placement.root_motion not in ("centered", "clip", "in_place"):
+            raise ValueError(f"subject.root_motion {placement.root_motion!r}; accepted: "
+                             "centered, clip, in_place")
+        pts0 = body.points.copy()
+        root_xy = pts0[:, 0, :2]
+        if placement.root_motion == "centered":
+            lo, hi = root_xy.min(axis=0), root_xy.max(axis=0)
+            pts0[..., :2] -= 0.5 * (lo + hi)
+        elif placement.root_motion == "in_place":
+            pts0[..., :2] -= root_xy[:, None, :]
         dx, dy, dh = _path_offsets(placement, t)
         yaw = np.radians(placement.heading_deg) + dh
         rz = Rotation.from_euler("z", yaw[:, None]).as_matrix()  # (F,3,3)
-        pts = np.einsum("fij,fkj->fki", rz, body.points)
+        pts = np.einsum("fij,fkj->fki", rz, pts0)
         pts[..., 0] += (placement.x_m + dx)[:, None]
         pts[..., 1] += (placement.y_m + dy)[:, None]
         if len(placement.path) >= 2 and placement.bounce_m > 0:

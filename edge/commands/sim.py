@@ -70,7 +70,8 @@ def contact_sheet(tiles: list[tuple[np.ndarray, str]], cols: int = 4,
 
 def _open_writer(out: Path, fps: float, size: tuple[int, int]) -> tuple[Any, Path]:
     for name, fourcc in (("video.mp4", "mp4v"), ("video.avi", "MJPG")):
-        w = cv2.VideoWriter(str(out / name), cv2.VideoWriter_fourcc(*fourcc), fps, size)
+        code = cv2.VideoWriter_fourcc(*fourcc)  # type: ignore[attr-defined]
+        w = cv2.VideoWriter(str(out / name), code, fps, size)
         if w.isOpened():
             return w, out / name
         w.release()
@@ -167,7 +168,7 @@ def render_main(argv: list[str]) -> int:
         writer.release()
     tru = {k: (v[:n] if k in ("t_ns", "t_stamp_ns", "joints_2d", "visible", "joints_3d",
                               "seg_quat", "lamp_level") else v) for k, v in rig.truth.items()}
-    np.savez_compressed(args.out / "truth.npz", **tru)
+    np.savez_compressed(args.out / "truth.npz", **tru)  # type: ignore[arg-type]
     files["truth"] = "truth.npz"
     blocks = rig.imu_blocks()
     np.savez_compressed(args.out / "imu.npz", **{f"{s}_{f}": getattr(b, f) for s, b in
