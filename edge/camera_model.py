@@ -140,10 +140,22 @@ class CameraModel:
         k, _, _ = self.decompose()
         return float(0.5 * (abs(k[0, 0]) + abs(k[1, 1])))
 
+    @functools.cached_property
+    def centre(self) -> F64:
+        """Camera centre in the world (m): the right null vector of P."""
+        return np.asarray(-np.linalg.solve(self.P[:, :3], self.P[:, 3]))
+
     def jacobian_scale(self, xyz: ArrayLike) -> F64:
-        """Approximate pixels per metre at world points (..., 3) (focal length over depth)."""
-        f = self.focal_px
-        return np.asarray(f / np.maximum(np.abs(self.depth(xyz)), 1e-6), dtype=np.float64)
+        """Pixels per metre at world points (..., 3), for a displacement across the viewing ray
+        (measured through the projection itself, so it holds for any 3x4 camera)."""
+        X = np.asarray(xyz, dtype=np.float64)
+        ray = X - self.centre
+        u = np.cross(ray, [0.0, 0.0, 1.0])
+        n = np.linalg.norm(u, axis=-1, keepdims=True)
+        u = np.where(n > 1e-9, u / np.maximum(n, 1e-12), [1.0, 0.0, 0.0])
+        step = 0.05
+        d = self.project(X + step * u) - self.project(X)
+        return np.asarray(np.linalg.norm(d, axis=-1) / step, dtype=np.float64)
 
 
 def distort_normalised(xn: F64, dist: ArrayLike) -> F64:
@@ -458,6 +470,129 @@ def search_headings(P: ArrayLike, X: F64, x: F64, frame_ids: ArrayLike, bones: F
     return d
 
 
+def _k(f: float, aspect: float, cx: float, cy: float) -> F64:
+    return np.array([[f, 0.0, cx], [0.0, f * aspect, cy], [0.0, 0.0, 1.0]])
+
+
+def pinhole_free_root(xyz_rel: ArrayLike, uv: ArrayLike, frame_ids: ArrayLike,
+                      image_size: tuple[int, int], bones: ArrayLike | None = None,
+                      bone_seg: ArrayLike | None = None, floor_sigma_m: float | None = 0.05,
+                      min_spread: float = 0.05, outlier_px: float = 8.0) -> FreeRootSolution:
+    """A physically plausible camera (zero skew, near-square pixels, principal point near the
+    image centre) with per-frame free roots and, given ``bones``, the arm IMUs' heading offsets.
+
+    A general 3x4 DLT fitted to a small, nearly static body explains the calibration frames
+    perfectly and extrapolates badly (its K comes out with a large skew). Here the focal length is
+    searched over a range of fields of view with :func:`pnp_free_root`, the best start is refined
+    (:func:`refine_pinhole`, with headings searched first when bones are given), and the
+    inliers at ``outlier_px`` are refitted. Raises CameraModelError when nothing fits.
+    """
+    X, x = _check_inputs(xyz_rel, uv)
+    fid = np.asarray(frame_ids).reshape(-1)
+    B = None if bones is None else np.asarray(bones, dtype=np.float64).reshape(-1, 2, 3)
+    S = None if bone_seg is None else np.asarray(bone_seg, dtype=np.int64).reshape(-1, 2)
+    w, h = image_size
+    best: FreeRootSolution | None = None
+    last_err: CameraModelError | None = None
+    for hfov in np.radians(np.arange(30.0, 121.0, 7.5)):
+        f = 0.5 * w / np.tan(0.5 * hfov)
+        try:
+            sol = pnp_free_root(_k(f, 1.0, w / 2.0, h / 2.0), None, X, x, fid,
+                                min_spread=min_spread)
+        except CameraModelError as exc:
+            last_err = exc
+            continue
+        if best is None or np.median(sol.per_point_error_px) < np.median(best.per_point_error_px):
+            best = sol
+    if best is None:
+        raise last_err or CameraModelError("no camera fits the calibration points")
+    sol = best
+    sel = np.ones(X.shape[0], bool)
+    for rnd, robust in enumerate((6.0, 3.0, 1.5)):
+        if B is not None and S is not None and rnd < 2:
+            h0 = sol.heading_rad if sol.heading_rad is not None else np.zeros(4)
+            hh = search_headings(sol.camera.P, X, x, fid, B, S, start=h0)
+            sol = FreeRootSolution(sol.camera, roots_for_camera(
+                sol.camera.P, heading_corrected(X, B, S, hh), x, fid)[0],
+                tuple(int(v) for v in np.unique(fid)), heading_rad=hh)
+        sol = refine_pinhole(sol, X[sel], x[sel], fid[sel], image_size,
+                             None if B is None else B[sel], None if S is None else S[sel],
+                             floor_sigma_m=floor_sigma_m, robust_px=robust)
+        Xc = heading_corrected(X, B, S, sol.heading_rad) if sol.heading_rad is not None else X
+        _, _, err = roots_for_camera(sol.camera.P, Xc, x, fid)
+        sel = err < max(outlier_px, 2.0 * robust)
+        if sel.sum() < X.shape[0] // 2:
+            sel = err <= np.median(err)
+    return sol
+
+
+def refine_pinhole(sol: FreeRootSolution, X: F64, x: F64, fid: NDArray[np.int64],
+                   image_size: tuple[int, int], bones: F64 | None, bone_seg: NDArray[np.int64] | None,
+                   floor_sigma_m: float | None = 0.05, robust_px: float = 1.5,
+                   pixel_sigma: float = 2.0, heading_sigma_rad: float = 1.0) -> FreeRootSolution:
+    """Robust refinement of K (f, aspect, principal point; zero skew), R, t, the roots and the
+    heading offsets, with soft priors: aspect 1 +- 10 %, principal point at the centre +- 10 % of
+    the image, roots on the first frame's floor height."""
+    import cv2
+    from scipy.optimize import least_squares
+
+    w, h = image_size
+    k0, r0, c0 = decompose(sol.camera.P)
+    t0 = -r0 @ c0
+    rv0, _ = cv2.Rodrigues(r0)
+    frames = sorted(set(int(v) for v in fid))
+    fmap = {f: i for i, f in enumerate(frames)}
+    idx = np.array([fmap[int(f)] for f in fid])
+    nf = len(frames)
+    roots_init = np.zeros((nf, 3))
+    for f, i in fmap.items():
+        if f in sol.frames:
+            roots_init[i] = sol.roots[sol.frames.index(f)]
+    roots_init -= roots_init[0]
+    nh = 4 if bones is not None else 0
+    h0 = sol.heading_rad if (nh and sol.heading_rad is not None) else np.zeros(nh)
+    z0 = np.concatenate([[np.log(k0[0, 0]), np.log(k0[1, 1] / k0[0, 0]), k0[0, 2], k0[1, 2]],
+                         rv0.ravel(), t0, roots_init[1:].ravel(), h0])
+    nr = 3 * (nf - 1)
+
+    def unpack(z: F64) -> tuple[F64, F64, F64, F64, F64]:
+        k = _k(float(np.exp(z[0])), float(np.exp(z[1])), z[2], z[3])
+        r = _rodrigues(z[4:7])
+        roots = np.concatenate([np.zeros((1, 3)), z[10:10 + nr].reshape(-1, 3)])
+        return k, r, z[7:10], roots, z[10 + nr:]
+
+    def fun(z: F64) -> F64:
+        k, r, t, roots, hd = unpack(z)
+        Xc = heading_corrected(X, bones, bone_seg, hd) if nh else X
+        xc = (Xc + roots[idx]) @ r.T + t
+        uvp = xc[:, :2] / xc[:, 2:3] * [k[0, 0], k[1, 1]] + k[:2, 2]
+        res = [((uvp - x) / pixel_sigma).ravel(),
+               [z[1] / 0.1, (z[2] - w / 2) / (0.1 * w), (z[3] - h / 2) / (0.1 * h)]]
+        if floor_sigma_m is not None:
+            res.append(roots[1:, 2] / floor_sigma_m)
+        if nh:
+            res.append(hd / heading_sigma_rad)
+        return np.concatenate(res)
+
+    out = least_squares(fun, z0, method="trf", x_scale="jac", max_nfev=100, loss="soft_l1",
+                        f_scale=robust_px)
+    k, r, t, roots, hd = unpack(out.x)
+    Xc = heading_corrected(X, bones, bone_seg, hd) if nh else X
+    Xw = Xc + roots[idx]
+    cam = _pose_camera(k, np.zeros(5), r, t, Xw, x, "pinhole_free_root")
+    return FreeRootSolution(cam, roots, tuple(frames), cam.reprojection_errors(Xw, x),
+                            hd if nh else None)
+
+
+def _rodrigues(rv: F64) -> F64:
+    th = float(np.linalg.norm(rv))
+    if th < 1e-12:
+        return np.eye(3)
+    k = rv / th
+    kx = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
+    return np.asarray(np.eye(3) + np.sin(th) * kx + (1 - np.cos(th)) * kx @ kx)
+
+
 def roots_for_camera(P: ArrayLike, xyz_rel: F64, uv: F64, frame_ids: ArrayLike
                      ) -> tuple[F64, NDArray[np.int64], F64]:
     """Given a camera, each frame's root by linear least squares; returns (roots, index, errors).
@@ -598,7 +733,7 @@ class DltParams:
     :func:`refine_free_root` with the floor prior ``floor_sigma_m`` (None: no prior).
     """
 
-    min_frames: int = 20
+    min_frames: int = 30
     max_frames: int = 100
     min_spread: float = 0.12
     max_rms_px: float = 12.0
@@ -611,8 +746,10 @@ class DltAccumulator:
     """Collects (root-relative 3D joints, 2D joints) per frame and solves the free-root DLT."""
 
     def __init__(self, params: DltParams | None = None,
-                 K: ArrayLike | None = None, dist: ArrayLike | None = None) -> None:
+                 K: ArrayLike | None = None, dist: ArrayLike | None = None,
+                 image_size: tuple[int, int] | None = None) -> None:
         self.params = params or DltParams()
+        self.image_size = image_size
         self.K = None if K is None else np.asarray(K, dtype=np.float64)
         self.dist = None if dist is None else np.asarray(dist, dtype=np.float64)
         self._X: list[F64] = []
@@ -674,6 +811,9 @@ class DltAccumulator:
         S = np.concatenate(self._bs) if B is not None else None
         if self.K is not None:
             sol = pnp_free_root(self.K, self.dist, X, x, f, min_spread=p.min_spread)
+        elif self.image_size is not None:
+            sol = pinhole_free_root(X, x, f, self.image_size, B, S, floor_sigma_m=p.floor_sigma_m,
+                                    min_spread=p.min_spread, outlier_px=p.outlier_px)
         else:
             # a rough camera from a tolerant RANSAC (headings may still be off), then the joint
             # refinement (with headings when bones are known), then inliers at outlier_px

@@ -101,6 +101,37 @@ class FrameResult:
 TrackerFactory = Callable[[str, int], object]
 
 
+def single_thread_blas() -> None:
+    """One BLAS thread for numpy's and scipy's bundled OpenBLAS (and OpenCV).
+
+    The loop's matrices are small; a multi-threaded BLAS only spins on them, and on a loaded
+    2-core machine one 263x71 SVD in the calibration took 0.3 s instead of 3 ms (measured here).
+    """
+    import ctypes
+    import glob
+    import os
+
+    from edge.vision import single_thread
+
+    single_thread()
+    try:
+        import scipy
+    except ImportError:  # pragma: no cover - scipy is a runtime dependency
+        return
+    libs = os.path.join(os.path.dirname(os.path.dirname(scipy.__file__)), "scipy.libs")
+    for path in glob.glob(os.path.join(libs, "*openblas*.so*")):
+        try:
+            lib = ctypes.CDLL(path)
+        except OSError:
+            continue
+        for sym in ("scipy_openblas_set_num_threads64_", "scipy_openblas_set_num_threads",
+                    "openblas_set_num_threads64_", "openblas_set_num_threads"):
+            fn = getattr(lib, sym, None)
+            if fn is not None:
+                fn(ctypes.c_int(1))
+                break
+
+
 def make_tracker(kind: str, n_particles: int = 200, seed: int = 0) -> object:
     """A tracker of the vision layer by name ("lsst", "ivt", "mil")."""
     from edge import vision
@@ -151,6 +182,8 @@ class FusionPipeline:
     ``q`` (5, 4) are the segment orientations (after sensor-to-segment calibration) at the frame's
     capture time. ``camera``: a known camera (skips the DLT); ``K``/``dist``: known intrinsics
     (the DLT becomes a PnP). ``tracker_factory(joint, seed)`` overrides the tracker choice.
+    Constructing one limits the process's BLAS and OpenCV to one thread
+    (:func:`single_thread_blas`).
     """
 
     def __init__(self, subject: SubjectMeasurements, params: PipelineParams | None = None,
@@ -159,6 +192,7 @@ class FusionPipeline:
                  with_imu_only: bool = True) -> None:
         from edge.vision import BackgroundModel
 
+        single_thread_blas()
         self.subject = subject
         self.params = params or PipelineParams()
         self.skeleton = Skeleton(subject)
@@ -173,6 +207,7 @@ class FusionPipeline:
         self._imu_only: PoseUKF | None = None
         self._with_imu_only = with_imu_only
         self._prev_px: F64 | None = None  # previous position estimates (the output)
+        self._prev_track: F64 | None = None  # the trackers' previous positions (gate input)
         self._prev_proj: F64 | None = None  # previous projected pose
         self._t_prev: int | None = None
         self._frame_index = 0
@@ -223,6 +258,8 @@ class FusionPipeline:
         if missing:
             raise PipelineError(f"first-frame boxes missing for {missing}")
         self._mask(image)
+        if self._acc.image_size is None:
+            self._acc.image_size = (int(image.shape[1]), int(image.shape[0]))
         for i, j in enumerate(JOINTS):
             tr = self._factory(j, self.params.seed + 17 * i)
             tr.init(image, tuple(float(v) for v in boxes[j]))  # type: ignore[attr-defined]
@@ -230,6 +267,7 @@ class FusionPipeline:
             self._hist[j] = self._appearance_hist(j)
         centers = np.array([[b[0] + b[2] / 2, b[1] + b[3] / 2] for b in (boxes[j] for j in JOINTS)])
         self._prev_px = centers
+        self._prev_track = centers.copy()
         self._t_prev = int(t_ns)
         self._frame_index = 0
         if self.camera is not None:
@@ -308,6 +346,7 @@ class FusionPipeline:
             if ok[i]:
                 self._learn(image, j, results[i])
         out = np.where(np.isfinite(centers), centers, self._prev_px)
+        self._prev_track = out.copy()
         self._acc.add(self._frame_index, self._relative(q), centers, ok,
                       *self.skeleton.arm_bones(q))
         self._prev_px = out
@@ -325,7 +364,7 @@ class FusionPipeline:
                     1e-3, 0.04 * min(5, len(roots) - 1)) if len(roots) > 1 else np.zeros(3)
                 e0 = np.zeros((len(SEGMENTS), 3))
                 if sol.heading_rad is not None:
-                    e0[1:, 2] = sol.heading_rad  # each arm IMU's heading offset to the torso's
+                    e0[1:, 2] = np.angle(np.exp(1j * sol.heading_rad))  # each arm IMU's heading offset to the torso's
                 self._start_filter(sol.camera, q, roots[-1], vel, floor_z=0.0, e0=e0)
                 self.calibration_info = {
                     "status": "calibrated", "method": sol.camera.method,
@@ -352,7 +391,7 @@ class FusionPipeline:
         results, centers, conf, app = self._track_all(image, mask, pred, sigma)
         neck = joints[1]
         scale = float(self.camera.jacobian_scale(neck)) * self.subject.shoulder_width_m
-        gates = gating.evaluate(p.gate, centers, self._prev_px, self._prev_proj, pred, app,
+        gates = gating.evaluate(p.gate, centers, self._prev_track, self._prev_proj, pred, app,
                                 body_scale_px=scale)
         obs: dict[str, tuple[float, float, float]] = {}
         for i, j in enumerate(JOINTS):
@@ -376,6 +415,10 @@ class FusionPipeline:
             io_px = self.camera.project(io_3d[list(TRACKED_ROWS)])
         self._prev_px = fused.copy()
         self._prev_proj = fused.copy()
+        # the trackers' own previous estimates: where each tracker now stands (rejected ones
+        # were moved to the fused position)
+        self._prev_track = np.where(np.array([j in upd.used for j in JOINTS])[:, None], centers,
+                                    fused)
         return FrameResult(self._frame_index, t_ns, True, fused, centers, conf, tuple(gates),
                            fused_3d=fused3, predicted_px=pred, imu_only_px=io_px,
                            imu_only_3d=io_3d, orientations=ukf.orientations(),

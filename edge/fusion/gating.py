@@ -9,7 +9,10 @@ measurement) only when all three hold:
 2. ``abs(positionChange - 3dPositionChange) < position_threshold``: ``positionChange`` is the
    Euclidean distance between the previous position estimate of the part and the tracker's new
    position, ``3dPositionChange`` the distance between the previous and the new projected position
-   from the inertial pose (both scalars, as in the paper);
+   from the inertial pose (both scalars, as in the paper). The pipeline passes the tracker's own
+   previous estimate (where its search stood), not the fused output: with the fused output a
+   fused pose that is off makes every correct tracker look like it jumped, and the gate would then
+   lock itself out for good;
 3. ``mean(nonzeros(abs(distanceChange))) < distance_threshold``: ``distanceChange`` is the change,
    from the previous estimate to the new tracked positions, of the separation of each pair of
    connected parts (:data:`edge.types.JOINT_LINKS`). The paper writes one matrix; we evaluate it
@@ -45,9 +48,11 @@ LINK_INDEX: tuple[tuple[int, int], ...] = tuple((_J[a], _J[b]) for a, b in JOINT
 class GateParams:
     """Gate thresholds (paper Sec. II.C). Chi-squared units for appearance; see module doc."""
 
-    appearance_threshold: float = 0.5
-    position_threshold: float = 0.35
-    distance_threshold: float = 0.25
+    # chosen on the training scenario short_test (see eval_fusion.TRAINING_SCENARIO) from a few
+    # candidates: chi-squared changes of correctly tracked 32x32 templates there reach 1-2
+    appearance_threshold: float = 2.0
+    position_threshold: float = 0.5
+    distance_threshold: float = 0.5
     relative_to_body: bool = True
 
     def __post_init__(self) -> None:

@@ -49,11 +49,13 @@ class UkfParams:
     rot_walk_rps: float = 0.03  # error-rotation random walk, rad/sqrt(s) (IMU drift rate)
     rot_init_rad: float = 0.05  # initial error-rotation sd (camera and IMU share one world)
     accel_mps2: float = 1.5  # root acceleration sd (constant-velocity model), m/s^2
+    vel_tau_s: float = 1.0  # velocity decays with this time constant without evidence
+    arm_heading_init_rad: float = 0.5  # initial sd of the arm IMUs' heading errors
     root_init_m: float = 0.10
     vel_init_mps: float = 0.3
     floor_sigma_m: float | None = 0.05  # root height pseudo-measurement sd (None: off)
-    sigma_px_min: float = 3.0  # measurement sd of a fully confident part
-    sigma_px_max: float = 25.0  # ... of a part with confidence 0
+    sigma_px_min: float = 6.0  # measurement sd of a fully confident part
+    sigma_px_max: float = 30.0  # ... of a part with confidence 0
     max_innovation_sigma: float | None = 4.0  # drop a part whose innovation exceeds this many sd
     alpha: float = 0.3
     beta: float = 2.0
@@ -214,8 +216,12 @@ class PoseUKF:
         if e0 is not None and self.nrot:
             x[: self.nrot] = np.asarray(e0, dtype=np.float64).reshape(-1)
         self.ukf.x = x
-        diag = np.concatenate([np.full(self.nrot, p.rot_init_rad**2),
-                               np.full(3, p.root_init_m**2), np.full(3, p.vel_init_mps**2)])
+        rot = np.full(self.nrot, p.rot_init_rad**2)
+        if self.nrot:
+            # the arm IMUs' headings are weakly seen while calibrating (a hanging arm turns about
+            # the vertical without moving a joint), so they start uncertain
+            rot.reshape(NSEG, 3)[1:, 2] = p.arm_heading_init_rad**2
+        diag = np.concatenate([rot, np.full(3, p.root_init_m**2), np.full(3, p.vel_init_mps**2)])
         self.ukf.P = np.diag(diag)
         self.q_imu = quat.normalize(np.asarray(q_imu0, dtype=np.float64))
         self.floor_z = floor_z_m if floor_z_m is not None else float(np.asarray(root0)[2])
@@ -255,6 +261,9 @@ class PoseUKF:
         # Eq. 5 on the error state is the identity (module doc); the root moves at constant velocity
         out = np.array(x, dtype=np.float64, copy=True)
         out[..., self.nrot:self.nrot + 3] += dt * out[..., self.nrot + 3:]
+        # a walking person does not coast for ever: without measurements the velocity decays
+        # (first-order Gauss-Markov), so a frame run without accepted parts cannot fling the root
+        out[..., self.nrot + 3:] *= np.exp(-dt / self.params.vel_tau_s)
         return out
 
     def orientations(self, x: F64 | None = None) -> F64:

@@ -41,6 +41,8 @@ def _run(n, drift, seed, noise_px=2.0, params=None):
     qd = quat.from_axis_angle([0, 0, 1], drift[None, :] * m.t_s[:, None])
     q_imu = quat.mul(qd, m.q)
     uv = cam.project(sk.tracked(m.q, m.root))
+    # measurement sd matched to the 2 px noise of these synthetic observations
+    params = params or UkfParams(sigma_px_min=2.5, sigma_px_max=20.0)
     f = PoseUKF(syn.SUBJECT, cam, m.root[0], q_imu[0], params=params)
     err_f, err_i = [], []
     for k in range(1, n):
