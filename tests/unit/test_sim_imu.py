@@ -58,14 +58,22 @@ def test_accelerometer_at_rest_reads_gravity() -> None:
             assert np.all((0.7 * expect < sd) & (sd < 1.3 * expect)), (sd, expect)
 
 
-def test_integrated_gyro_follows_true_orientation() -> None:
+@pytest.mark.parametrize("slip_deg", [0.0, 8.0])
+def test_integrated_gyro_follows_true_orientation(slip_deg: float) -> None:
     rig = Rig.from_scenario(SCEN)
+    p = dataclasses.replace(QUIET, slip_deg=slip_deg, misalignment_deg=20.0)
     for seg in ("torso", "right_forearm"):
-        node = rig.nodes[seg]
-        t = imu.sample_times_ns(node, QUIET, rig.duration_s)
-        tr = imu.true_motion(rig.trajectory, rig.room, node, QUIET, t)
-        blk = imu.measure(tr, node, QUIET, np.random.default_rng(0))
-        for gyro in (tr.gyro_rps, blk.gyro * QUIET.scales().gyro_rps_per_lsb):
+        node = imu.draw_node(np.random.default_rng(4), seg, p, rig.nodes[seg].offset_m)
+        node = dataclasses.replace(node, slip_freq_hz=0.5)  # fast slip: its rate must show
+        t = imu.sample_times_ns(node, p, rig.duration_s)
+        tr = imu.true_motion(rig.trajectory, rig.room, node, p, t)
+        blk = imu.measure(tr, node, p, np.random.default_rng(0))
+        # the sensor orientation is the segment's, slipped and misaligned
+        mis = quat.angle_between(tr.sensor_quat, tr.seg_quat)
+        assert np.degrees(mis.max()) < 20.0 + slip_deg * 2 + 1e-6
+        if slip_deg:
+            assert np.ptp(np.degrees(mis)) > 1.0
+        for gyro in (tr.gyro_rps, blk.gyro * p.scales().gyro_rps_per_lsb):
             q = tr.sensor_quat[0]
             dt = np.diff(t) * 1e-9
             worst = 0.0
@@ -84,10 +92,9 @@ def test_magnetometer_norm_is_the_field_norm_away_from_disturbances() -> None:
     t = imu.sample_times_ns(node, QUIET, 2.0)
     tr = imu.true_motion(rig.trajectory, far, node, QUIET, t)
     assert np.allclose(np.linalg.norm(tr.mag_ut, axis=1), 49.0, atol=1e-3)
-    # the sensor-frame field is the world field rotated: its angle to gravity is the dip
-    g = tr.acc_mps2 / np.linalg.norm(tr.acc_mps2, axis=1, keepdims=True)
-    assert np.abs(np.linalg.norm(tr.mag_ut, axis=1) - 49.0).max() < 1e-3
-    assert g.shape == tr.mag_ut.shape
+    # the sensor-frame field is the earth field rotated into the sensor frame
+    world = quat.rotate(tr.sensor_quat, tr.mag_ut)
+    assert np.allclose(world, far.earth_ut, atol=1e-3)
     quiet = dataclasses.replace(node, hard_iron_ut=(0.0, 0.0, 0.0),
                                 soft_iron=((1.0, 0, 0), (0, 1.0, 0), (0, 0, 1.0)))
     blk = imu.measure(tr, quiet, QUIET, np.random.default_rng(0))
