@@ -116,6 +116,9 @@ class RecorderConfig:
 class FusionConfig:
     enabled: bool = _spec(True, "run the fusion live (kinefuse record turns it off)")
     tracker: str = _spec("lsst", "adaptive-appearance tracker", choices=TRACKERS)
+    cpu_budget_pct: float = _spec(
+        40.0, "max share of one core the per-frame fusion may take (duty cycle); 0: no cap; "
+        "frames beyond it are recorded but not fused", min=0.0, max=100.0)
     # The paper (Sec. II-C) gives the three gate conditions but not their values. The defaults
     # are the gate's own (edge.fusion.gating.GateParams, chosen on the training scenario), so
     # there is one source of truth; the pixel conditions are fractions of the subject's projected

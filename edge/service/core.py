@@ -10,9 +10,12 @@ Threads::
 
 The fusion may fall behind: the feeder keeps at most one frame waiting and replaces it by the
 newer one, so a slow or stalled fusion skips frames (each skip is recorded as a ``fusion`` DROPS
-event) while recording goes on untouched. A failing reader is restarted with backoff by its
-supervisor without stopping the others. :meth:`Service.request_stop` (SIGTERM/SIGINT) drains
-what is buffered into the recorder and finishes the active segment.
+event) while recording goes on untouched. ``fusion.cpu_budget_pct`` caps the fusion's duty
+cycle (after a frame that took d seconds it takes no frame for d (100/budget - 1) s), so a
+pipeline slower than the camera cannot take the whole board; IMU samples are always fused.
+A failing reader is restarted with backoff by its supervisor without stopping the others.
+:meth:`Service.request_stop` (SIGTERM/SIGINT) drains what is buffered into the recorder and
+finishes the active segment.
 
 The recorder and the fusion engine are injected (:class:`ServiceParts`), so the same loop runs
 against the real MCAP recorder and pipeline, against the simulated rig, and against fakes in tests.
@@ -163,6 +166,12 @@ class FusionFeeder:
                 if left <= 0:
                     return None
                 self._cond.wait(left)
+
+    def skip(self, frame: Frame) -> None:
+        """The fusion thread declined ``frame`` (CPU budget): count and record it as skipped."""
+        with self._cond:
+            self.skipped_frames += 1
+            self._pending_skips.append(frame)
 
     def take_skips(self) -> tuple[list[Frame], int]:
         """Frames and IMU samples skipped since the last call (to record them)."""
@@ -415,6 +424,8 @@ class Service:
         assert engine is not None
         publish = self.parts.publish
         last_err = 0
+        budget = self.cfg.fusion.cpu_budget_pct / 100.0
+        next_frame_s = 0.0
         while True:
             item = self._feeder.get(0.1)
             now = self._clock()
@@ -426,11 +437,19 @@ class Service:
                 continue
             try:
                 if isinstance(item, Frame):
+                    if budget and time.monotonic() < next_frame_s:
+                        self._feeder.skip(item)  # over the CPU budget: recorded, not fused
+                        continue
+                    t0 = time.monotonic()
                     result = engine.on_frame(item)
+                    if result is not None and publish is not None:
+                        publish(self.parts.recorder, item, result)
                     done = self._clock()
+                    if budget:
+                        # duty cycle <= budget: after a step of d s, rest d (1/budget - 1) s
+                        next_frame_s = time.monotonic() + (time.monotonic() - t0) * (
+                            1.0 / budget - 1.0)
                     if result is not None:
-                        if publish is not None:
-                            publish(self.parts.recorder, item, result)
                         with self._lock:
                             self._fused += 1
                             self.latencies_ns.append(done - item.t_recv_ns)
