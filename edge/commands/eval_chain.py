@@ -175,11 +175,102 @@ def fit_alignment_fixed_m(q_sensor: list[F64], q_ref: list[F64],
     return average_quaternion(np.concatenate(cand)), q_m
 
 
+def _elbow_flexion(q_ua: F64, q_fa: F64) -> F64:
+    """Elbow angle (rad): between the upper arm's and the forearm's bone directions (-z)."""
+    a = quat.rotate(q_ua, np.array([0.0, 0.0, -1.0]))
+    b = quat.rotate(q_fa, np.array([0.0, 0.0, -1.0]))
+    return np.arccos(np.clip(np.sum(a * b, axis=-1), -1.0, 1.0))
+
+
+def evaluate_sim(scenario: str, params: FilterParams, lead_in_s: float = 3.0) -> dict[str, Any]:
+    """The simulated rig: the five nodes through :class:`BodyOrientation` (true mountings), with
+    and without the elbow constraint; segment and elbow-angle RMSE against the rig's truth."""
+    from drivers.sim.rig import Rig
+    from edge.types import SEGMENTS, ImuSample
+
+    rig = Rig.from_scenario(scenario)
+    truth = rig.imu_truth()
+    rng = np.random.default_rng(7)
+    per_node: dict[str, list[Any]] = {}
+    n_lead: dict[str, int] = {}
+    for seg in SEGMENTS:
+        samples = rig.imu_samples(seg)
+        node, tr = rig.nodes[seg], truth[seg]
+        # The clips start in motion; a session starts with the subject standing still. Emulate
+        # that with lead_in_s of static samples in the first pose through the node's own errors
+        # (offsets, scales, hard/soft iron), so both variants start like a real session.
+        dt_ns = int(np.median(np.diff(tr.t_ns)))
+        k_lead = int(lead_in_s * 1e9 / dt_ns)
+        acc0 = quat.rotate_inv(tr.sensor_quat[0], np.array([0.0, 0.0, 9.81]))
+        lead = []
+        for k in range(k_lead):
+            t = int(tr.t_ns[0]) - (k_lead - k) * dt_ns
+            acc = acc0 * np.asarray(node.acc_scale) + np.asarray(node.acc_offset_mps2)
+            gyr = np.asarray(node.gyro_offset_rps)
+            mag = tr.mag_ut[0] @ np.asarray(node.soft_iron).T + np.asarray(node.hard_iron_ut)
+            lead.append(ImuSample(seg, -1, 0, t, t, (0, 0, 0), (0, 0, 0), (0, 0, 0),
+                                  acc + rng.normal(0, 0.02, 3), gyr + rng.normal(0, 0.002, 3),
+                                  mag + rng.normal(0, 0.3, 3)))
+        per_node[seg] = lead + samples
+        n_lead[seg] = k_lead
+    merged = sorted(((smp.t_sample_ns, seg, k) for seg, lst in per_node.items()
+                     for k, smp in enumerate(lst)))
+    mount = {seg: quat.canonical(quat.mul(quat.conj(truth[seg].sensor_quat[0]),
+                                          truth[seg].seg_quat[0])) for seg in SEGMENTS}
+    # Each node is assumed magnetometer-calibrated at installation (fit_mag_calibration on a
+    # figure-of-eight recording); the rig's hidden hard/soft iron stands in for that result.
+    mag_cal = {seg: (np.asarray(rig.nodes[seg].hard_iron_ut),
+                     np.linalg.inv(np.asarray(rig.nodes[seg].soft_iron))) for seg in SEGMENTS}
+    out: dict[str, Any] = {"scenario": scenario, "duration_s": rig.duration_s,
+                           "static_lead_in_s": lead_in_s}
+    for constrain in (False, True):
+        body = BodyOrientation(params, constrain=constrain, mag_calibration=mag_cal)
+        body.mounting.update(mount)
+        est_all = {seg: np.empty((len(per_node[seg]), 4)) for seg in SEGMENTS}
+        ua_all = {side: np.empty((len(per_node[f"{side}_forearm"]), 4))
+                  for side in ("left", "right")}
+        for _, seg, k in merged:
+            body.update_imu(seg, per_node[seg][k])
+            est_all[seg][k] = body.segment_quat(seg)
+            if seg.endswith("_forearm"):
+                side = seg.split("_")[0]
+                ua_all[side][k] = body.segment_quat(f"{side}_upper_arm")
+        est = {seg: est_all[seg][n_lead[seg]:] for seg in SEGMENTS}
+        ua_at_fa = {side: ua_all[side][n_lead[f"{side}_forearm"]:] for side in ("left", "right")}
+        # one common earth offset (the sim's north vs the field's), fitted like on the ring data
+        cand = [quat.mul(truth[seg].seg_quat, quat.conj(est[seg])) for seg in SEGMENTS]
+        q_e = average_quaternion(np.concatenate(cand))
+        seg_err = {seg: _rmse_deg(quat.angle_between(quat.mul(q_e, est[seg]),
+                                                     truth[seg].seg_quat)) for seg in SEGMENTS}
+        elbow = {}
+        for side in ("left", "right"):
+            fa, ua = f"{side}_forearm", f"{side}_upper_arm"
+            t_fa = truth[fa].t_ns
+            ua_true = _interp_quat(truth[ua].t_ns, truth[ua].seg_quat, t_fa)
+            e = _elbow_flexion(ua_at_fa[side], est[fa]) - _elbow_flexion(ua_true,
+                                                                         truth[fa].seg_quat)
+            elbow[f"{side}_elbow"] = _rmse_deg(e)
+        out["elbow_constraint" if constrain else "no_constraint"] = {
+            "segment_rmse_deg": seg_err,
+            "mean_segment_rmse_deg": float(np.mean(list(seg_err.values()))),
+            "elbow_angle_rmse_deg": elbow,
+            "mean_elbow_angle_rmse_deg": float(np.mean(list(elbow.values())))}
+    return out
+
+
+def _interp_quat(t_src: F64, q: F64, t_dst: F64) -> F64:
+    idx = np.clip(np.searchsorted(t_src, t_dst) - 1, 0, len(t_src) - 2)
+    a = np.clip((t_dst - t_src[idx]) / np.maximum(t_src[idx + 1] - t_src[idx], 1), 0.0, 1.0)
+    return np.asarray(quat.slerp(q[idx], q[idx + 1], a))
+
+
 def main(words: list[str], argv: list[str]) -> int:
     p = argparse.ArgumentParser(prog="kinefuse eval chain", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--data", type=Path, default=Path("../shared/data/ring"))
     p.add_argument("--json", type=Path, default=None)
+    p.add_argument("--sim", default=None, metavar="SCENARIO",
+                   help="also measure the elbow constraint on a simulated-rig scenario (TOML)")
     p.add_argument("--mag", action="store_true",
                    help="use the magnetometers (off by default: in this recording the five "
                         "magnetometers disagree on north by up to ~150 deg)")
@@ -230,6 +321,20 @@ def main(words: list[str], argv: list[str]) -> int:
             angs = " ".join(f"{k} {x:5.2f}" for k, x in v["joint_angle_rmse_deg"].items())
             print(f"  {label:<18} seg mean {v['mean_segment_rmse_deg']:5.2f} [{segs}]  "
                   f"joint mean {v['mean_joint_angle_rmse_deg']:5.2f} ({angs})")
+    if args.sim:
+        try:
+            results["sim"] = evaluate_sim(args.sim, FilterParams())
+        except (OSError, ValueError) as exc:
+            print(f"kinefuse eval chain: --sim {args.sim}: {exc}", file=sys.stderr)
+            return 1
+        sim = results["sim"]
+        print(f"\nsimulated rig {args.sim} ({sim['duration_s']:.0f} s): RMSE deg")
+        for label in ("no_constraint", "elbow_constraint"):
+            v = sim[label]
+            segs = " ".join(f"{x:5.2f}" for x in v["segment_rmse_deg"].values())
+            el = " ".join(f"{k} {x:5.2f}" for k, x in v["elbow_angle_rmse_deg"].items())
+            print(f"  {label:<18} seg mean {v['mean_segment_rmse_deg']:5.2f} [{segs}]  "
+                  f"elbow angle {el}")
     if args.json:
         args.json.parent.mkdir(parents=True, exist_ok=True)
         args.json.write_text(json.dumps(results, indent=2))
