@@ -149,3 +149,20 @@ def test_bad_scenario_key_is_named() -> None:
     with pytest.raises(scenario.ScenarioError, match="hfov"):
         scenario.from_dict({"name": "x", "motion": {"file": "a.bvh"},
                             "camera": {"hfov": 80}})
+
+
+def test_specific_force_is_the_mount_point_acceleration_minus_gravity() -> None:
+    rig = Rig.from_scenario(SCEN)
+    for seg in ("left_forearm", "torso"):
+        node = rig.nodes[seg]
+        t = imu.sample_times_ns(node, QUIET, rig.duration_s)
+        tr = imu.true_motion(rig.trajectory, rig.room, node, QUIET, t)
+        dt = np.diff(t) * 1e-9
+        p = tr.sensor_pos_m
+        a_fd = 2 * ((p[2:] - p[1:-1]) / dt[1:, None] - (p[1:-1] - p[:-2]) / dt[:-1, None]) / (
+            dt[1:, None] + dt[:-1, None])
+        f = quat.rotate_inv(tr.sensor_quat[1:-1], a_fd + np.array([0.0, 0.0, GRAVITY_MPS2]))
+        err = np.abs(f - tr.acc_mps2[1:-1])
+        assert np.percentile(err, 99) < 0.05 and err.max() < 0.5, (seg, err.max())
+        # and the mounting point really is off the joint: the lever arm matters
+        assert np.linalg.norm(node.offset_m) > 0.03
