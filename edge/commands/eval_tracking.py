@@ -8,8 +8,9 @@ trackers run ``--seeds`` times (seeds 0..N-1) and report the mean over seeds (th
 the JSON); fps is the median over runs of tracker time only (decoding excluded), one thread.
 
 JSON: ``{"sequences": {SEQ: {TRACKER: {"center_error_px", "success_iou50", "fps", ...}}},
-"trackers": {...parameters...}, "checks": {...}}``; peers have ``"fps": null`` unless their file
-states one (OTB files do).
+"trackers": {...parameters...}, "checks": {...}}``; peers carry ``"published": true`` and
+``"fps": null`` unless their file states one (OTB files do); a peer whose name is one of ours
+(Occlusion1's ``mil``, the authors' MILTrack run) is listed as ``NAME_published``.
 """
 
 from __future__ import annotations
@@ -104,10 +105,13 @@ def evaluate_sequence(seq: Sequence, names: list[str], seeds: int,
         except SequenceError as exc:
             log(f"  {seq.name}: peer {peer.name} skipped: {exc}")
             continue
-        out[peer.name] = {"center_error_px": s.center_error_px,
-                          "success_iou50": s.success_iou50, "fps": peer.fps,
-                          "frames_scored": s.frames, "published": True}
-        curves[peer.name] = s.errors
+        # A published file may carry one of our names (Occlusion1's MILTrack is "mil").
+        key = peer.name if peer.name not in names and peer.name not in out \
+            else f"{peer.name}_published"
+        out[key] = {"center_error_px": s.center_error_px,
+                    "success_iou50": s.success_iou50, "fps": peer.fps,
+                    "frames_scored": s.frames, "published": True}
+        curves[key] = s.errors
     if plot is not None:
         plot[seq.name] = curves
     return out

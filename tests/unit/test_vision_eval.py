@@ -34,7 +34,7 @@ def _write_sequence(root: Path, name: str, n: int, center_format: bool) -> None:
         (d / "groundtruth.txt").write_text("\n".join(lines) + "\n")
         peer = [f"{k} {x + w / 2 + 3} {y + h / 2} {x + 3} {y} {w} {h} 0 0 0 0 0 0 0 0"
                 for k, (x, y, w, h) in enumerate(rects, 1)]
-        (d / "peer_results" / "shifted.txt").write_text("# header\n" + "\n".join(peer) + "\n")
+        (d / "peer_results" / "ivt.txt").write_text("# header\n" + "\n".join(peer) + "\n")
     else:
         (d / "groundtruth_rect.txt").write_text(
             "\n".join(f"{x},{y},{w},{h}" for x, y, w, h in rects) + "\n")
@@ -60,8 +60,10 @@ def test_eval_tracking_end_to_end(tmp_path: Path, capsys: pytest.CaptureFixture[
             assert r["center_error_px"] < 3.0 and r["success_iou50"] == 1.0
             assert r["fps"] > 0 and len(r["center_error_px_per_seed"]) == 2
     # Peers are scored with the same metric: a constant 3 px / 4 px offset.
-    assert res["CenterSeq"]["shifted"]["center_error_px"] == pytest.approx(3.0)
-    assert res["CenterSeq"]["shifted"]["fps"] is None
+    # The published file named like one of our trackers is kept apart from our result.
+    assert res["CenterSeq"]["ivt_published"]["center_error_px"] == pytest.approx(3.0)
+    assert res["CenterSeq"]["ivt_published"]["fps"] is None
+    assert res["CenterSeq"]["ivt_published"]["published"] is True
     assert res["CenterSeq"]["ivt"]["frames_scored"] == 6
     assert res["RectSeq"]["PEER"]["center_error_px"] == pytest.approx(4.0)
     assert res["RectSeq"]["PEER"]["fps"] == 7.5
