@@ -162,7 +162,8 @@ class NodeInfo:
 
 @dataclass(frozen=True, slots=True)
 class SerialNodeStats:
-    """Counters since ``open()`` (``decoder_errors`` by kind, see firmware_proto.errors)."""
+    """Counters since ``open()`` (``decoder_errors`` by kind, see firmware_proto.errors;
+    ``unsynced_samples``: dropped because no clock fit came for them, also in samples_lost)."""
 
     name: str
     connected: bool
@@ -218,6 +219,8 @@ class SerialNodeDriver(ImuDriver):
         self._need_config = False
         self._reboot_unconfirmed = False
         self._sample_seq = -1  # per-sample index since open(), lost samples included
+        self._held: deque[tuple[Message, int]] = deque()  # SAMPLE frames waiting for a fit
+        self._held_max = 4000
         self._connected_at = 0
         self._next_sync = 0
         self._last_vm: VersionMismatch | None = None
@@ -454,6 +457,10 @@ class SerialNodeDriver(ImuDriver):
             self._n["sync"] += 1
             self._event(EventKind.CLOCK_FIT, "sync exchange", exchange=ex.to_dict(),
                         fit=fit.to_dict() if fit else None)
+            if self._held and fit is not None and self._info is not None:
+                held, self._held = self._held, deque()
+                for hm, ht in held:
+                    self._on_samples(hm, ht)
         elif t == MsgType.INFO:
             info = NodeInfo.from_message(m)
             old = self._info
@@ -484,6 +491,10 @@ class SerialNodeDriver(ImuDriver):
     def _on_reboot(self, why: str) -> None:
         self._n["reboots"] += 1
         boot = self._info.boot_count if self._info else 0
+        for hm, _ in self._held:  # held for a clock fit of the old boot that never came
+            self._n["unsynced"] += len(hm.items)
+            self._n["samples_lost"] += len(hm.items)
+        self._held.clear()
         self.clock.reset(boot)
         self._sync_out.clear()
         self._last_seq = None
@@ -517,9 +528,21 @@ class SerialNodeDriver(ImuDriver):
 
     def _on_samples(self, m: Message, t_recv: int) -> None:
         info = self._info
-        if info is None:
-            return
         fit = self.clock.fit
+        if info is None or fit is None:
+            # No scales or no clock fit yet (a node that streams before the handshake ends, or
+            # lost SYNC responses): hold the frames until both exist, within a bound.
+            self._held.append((m, t_recv))
+            if len(self._held) > self._held_max:
+                old, _ = self._held.popleft()
+                self._n["unsynced"] += len(old.items)
+                self._n["samples_lost"] += len(old.items)
+            return
+        if self._held:
+            held, self._held = self._held, deque()
+            for hm, ht in held:
+                self._on_samples(hm, ht)
+        assert info is not None
         period_us = 1e6 / info.odr_hz if info.odr_hz > 0 else 0.0
         out = []
         for it in m.items:
@@ -532,11 +555,7 @@ class SerialNodeDriver(ImuDriver):
                         self._n["samples_lost"] += lost
                         self._sample_seq += lost
             self._last_t_us = t_us
-            if fit is not None:
-                t_ns = fit.map_u32(t_us)
-            else:
-                t_ns = t_recv
-                self._n["unsynced"] += 1
+            t_ns = fit.map_u32(t_us)
             self._sample_seq += 1
             out.append(ImuSample(
                 node=self.name, seq=self._sample_seq, t_device_us=t_us, t_sample_ns=t_ns,

@@ -179,6 +179,49 @@ def test_configuration_ranges_and_refusal(make_node: Callable[..., VirtualNode])
     drv2.close()
 
 
+def test_a_node_that_already_streams_gets_clock_synced_times(
+        make_node: Callable[..., VirtualNode]) -> None:
+    """A host restart: the node streams before the handshake; those samples wait for a fit."""
+    import serial
+
+    from firmware_proto.codec import encode, make
+
+    node = make_node()
+    port = serial.serial_for_url(str(node.port), baudrate=921600, timeout=0.1)
+    port.write(encode(make("CONFIG", node=0xFF, seq=0, odr_hz=0, acc_fs_g=0, gyro_fs_dps=0,
+                           samples_per_frame=3, streaming=1)))
+    t_end = time.monotonic() + 30
+    while not node.streaming:
+        assert time.monotonic() < t_end
+        port.read(1000)
+    port.close()
+    with open_imu(node.uri) as drv:
+        got = collect(drv, lambda g: len(g) >= 100)
+        st = drv.stats()
+    assert st.unsynced_samples == 0
+    err_us = np.array([x.t_sample_ns - node.true_host_ns(x.t_device_us) for x in got]) / 1e3
+    assert np.max(np.abs(err_us)) < 5000.0  # from the very first sample on
+
+
+def test_samples_wait_for_the_first_clock_fit(make_node: Callable[..., VirtualNode]) -> None:
+    """Slow SYNC responses: the first samples arrive before any fit and are held, not
+    stamped with their receive time, and none is lost."""
+    held = [0]
+
+    class Probe(SerialNodeDriver):
+        def _on_samples(self, m: object, t_recv: int) -> None:
+            held[0] = max(held[0], len(self._held))
+            super()._on_samples(m, t_recv)  # type: ignore[arg-type]
+
+    node = make_node(faults=NodeFaults(sync_jitter_us=150_000.0))
+    with Probe(node.uri) as drv:
+        got = collect(drv, lambda g: len(g) >= 200)
+        st = drv.stats()
+    assert held[0] > 0
+    assert st.unsynced_samples == 0
+    assert [x.seq for x in got] == list(range(len(got)))
+
+
 def test_a_second_reader_is_refused_clearly(make_node: Callable[..., VirtualNode]) -> None:
     node = make_node()
     with open_imu(node.uri):
