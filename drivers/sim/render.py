@@ -698,29 +698,33 @@ class Renderer:
         qx = lam * dx - g[:, 9]
         qy = lam * dy - g[:, 10]
         qz = lam * dz - g[:, 11]
+        # surface normal (camera frame, unnormalised) = grad |W (p - c)|^2 / 2 = W^T q
+        nx = g[:, 0] * qx + g[:, 3] * qy + g[:, 6] * qz
+        ny = g[:, 1] * qx + g[:, 4] * qy + g[:, 7] * qz
+        nz = g[:, 2] * qx + g[:, 5] * qy + g[:, 8] * qz
+        self._normals = (nx, ny, nz)
         return pix, sel[ids], lam, qx, qy, qz
 
     def _shade(self, pr: Prims, pix: NDArray[np.int64], k: NDArray[np.int64], qx: F32, qy: F32,
                qz: F32, level: float) -> NDArray[np.uint8]:
         """Colours (M,3) of the given hits: Lambert from the lamp and the window, cloth/hair."""
         geo = self.geometry
-        cam = self.cam
-        s = pr.s[k].astype(np.float32)
-        ac = np.einsum("ij,kjl->kil", cam.R, pr.a).astype(np.float32)[k]
-        nl = np.stack([qx / s[:, 0], qy / s[:, 1], qz / s[:, 2]], axis=1)
-        n = np.einsum("mij,mj->mi", ac, nl)
-        n /= np.sqrt(np.sum(n * n, axis=1, keepdims=True)) + 1e-12
+        nx, ny, nz = self._normals  # from the _raster call that produced these hits
+        inv = 1.0 / (np.sqrt(nx * nx + ny * ny + nz * nz) + 1e-12)
+        nx, ny, nz = nx * inv, ny * inv, nz * inv
+        lc, dc = self.light_c, self.day_c
         lt = self.sc.lighting
         amb = lt.ambient * 0.8 + lt.lamp * 0.35 * level
         dif = 0.25 * lt.ambient + lt.lamp * 0.75 * level
-        shade = amb + dif * np.clip(n @ self.light_c, 0, 1) + 0.12 * np.clip(n @ self.day_c, 0, 1)
-        shade *= 0.75 + 0.25 * np.clip(-n[:, 2], 0, 1)  # darker at grazing edges
+        shade = amb + dif * np.clip(nx * lc[0] + ny * lc[1] + nz * lc[2], 0, 1) + 0.12 * np.clip(
+            nx * dc[0] + ny * dc[1] + nz * dc[2], 0, 1)
+        shade *= 0.75 + 0.25 * np.clip(-nz, 0, 1)  # darker at grazing edges
         kb = k % geo.n_prims
         col = geo.color[kb].astype(np.float32)
         kind = geo.kind[kb]
         m = kind == SHIRT
         if np.any(m):  # woven check: bands along the part and around it
-            band = (np.floor(qz[m] * s[m, 2] / 0.035) % 2) * 0.14
+            band = (np.floor(qz[m] * pr.s[k[m], 2] / 0.035) % 2) * 0.14
             band2 = (np.floor((np.arctan2(qy[m], qx[m]) + np.pi) / (np.pi / 6)) % 2) * 0.07
             col[m] *= (0.9 + band + band2)[:, None]
         m = kind == HAIR_HEAD
@@ -734,7 +738,7 @@ class Renderer:
             col[m] = cm
         m = kind == TROUSERS
         if np.any(m):
-            col[m] *= (0.95 + 0.05 * np.sign(np.sin(qz[m] * s[m, 2] * 300.0)))[:, None]
+            col[m] *= (0.95 + 0.05 * np.sign(np.sin(qz[m] * pr.s[k[m], 2] * 300.0)))[:, None]
         val = col * (shade * self.vig_flat[pix])[:, None]
         return np.clip(val, 0, 255).astype(np.uint8)
 
