@@ -41,6 +41,13 @@ def make_node(tmp_path: Path) -> Iterator[Callable[..., VirtualNode]]:
         assert n.error is None, f"virtual node crashed: {n.error!r}"
 
 
+def serial_driver(uri: str) -> SerialNodeDriver:
+    """The registry's backend for ``uri`` (typed for the tests)."""
+    drv = open_imu(uri)
+    assert isinstance(drv, SerialNodeDriver)
+    return drv
+
+
 def collect(drv: SerialNodeDriver, until: Callable[[list[ImuSample]], bool],
             deadline_s: float = 30.0) -> list[ImuSample]:
     got: list[ImuSample] = []
@@ -53,7 +60,7 @@ def collect(drv: SerialNodeDriver, until: Callable[[list[ImuSample]], bool],
 
 def test_streams_scaled_samples_with_synced_times(make_node: Callable[..., VirtualNode]) -> None:
     node = make_node()
-    with open_imu(node.uri) as drv:
+    with (drv := serial_driver(node.uri)):
         assert isinstance(drv, SerialNodeDriver)
         assert "ICM-20948" in drv.info and "left_forearm" in drv.info
         got = collect(drv, lambda g: len(g) >= 900)  # 4 s at 225 Hz
@@ -86,7 +93,7 @@ def test_streams_scaled_samples_with_synced_times(make_node: Callable[..., Virtu
 def test_counts_loss_and_corruption_as_drops(make_node: Callable[..., VirtualNode]) -> None:
     node = make_node(faults=NodeFaults(loss_prob=0.03, corrupt_prob=0.03))
     params = SerialNodeParams(port=str(node.port), name="lf")
-    with SerialNodeDriver(node.uri, params) as drv:
+    with (drv := SerialNodeDriver(node.uri, params)):
         collect(drv, lambda g: len(g) >= 1200)
         st = drv.stats()
     c = node.counters
@@ -101,7 +108,7 @@ def test_counts_loss_and_corruption_as_drops(make_node: Callable[..., VirtualNod
 
 def test_unplug_reports_reconnects_and_keeps_samples(make_node: Callable[..., VirtualNode]) -> None:
     node = make_node()
-    with open_imu(node.uri) as drv:
+    with (drv := serial_driver(node.uri)):
         first = collect(drv, lambda g: len(g) >= 300)
         drv.poll_events()
         before = drv.stats().samples
@@ -130,7 +137,7 @@ def test_unplug_reports_reconnects_and_keeps_samples(make_node: Callable[..., Vi
 def test_reboot_is_detected_and_streaming_resumes(make_node: Callable[..., VirtualNode],
                                                   counter: bool) -> None:
     node = make_node(persistent_boot_count=counter)
-    with open_imu(node.uri) as drv:
+    with (drv := serial_driver(node.uri)):
         collect(drv, lambda g: len(g) >= 200)
         node.reboot()
         t_end = time.monotonic() + 30
@@ -167,7 +174,7 @@ def test_other_protocol_version_tells_the_user_to_reflash(
 
 def test_configuration_ranges_and_refusal(make_node: Callable[..., VirtualNode]) -> None:
     node = make_node()
-    with open_imu(node.uri + "&acc_fs=16&gyro_fs=500&spf=5") as drv:
+    with (drv := serial_driver(node.uri + "&acc_fs=16&gyro_fs=500&spf=5")):
         got = collect(drv, lambda g: len(g) >= 200)
         info = drv.stats().info
     assert info is not None and info.acc_fs_g == 16 and info.samples_per_frame == 5
@@ -195,7 +202,7 @@ def test_a_node_that_already_streams_gets_clock_synced_times(
         assert time.monotonic() < t_end
         port.read(1000)
     port.close()
-    with open_imu(node.uri) as drv:
+    with (drv := serial_driver(node.uri)):
         got = collect(drv, lambda g: len(g) >= 100)
         st = drv.stats()
     assert st.unsynced_samples == 0
@@ -214,7 +221,7 @@ def test_samples_wait_for_the_first_clock_fit(make_node: Callable[..., VirtualNo
             super()._on_samples(m, t_recv)  # type: ignore[arg-type]
 
     node = make_node(faults=NodeFaults(sync_jitter_us=150_000.0))
-    with Probe(node.uri) as drv:
+    with (drv := Probe(node.uri)):
         got = collect(drv, lambda g: len(g) >= 200)
         st = drv.stats()
     assert held[0] > 0
@@ -242,7 +249,7 @@ def test_spy_url_logs_the_traffic(make_node: Callable[..., VirtualNode],
                                   capsys: pytest.CaptureFixture[str]) -> None:
     node = make_node()
     # (spy's file= option leaves its log file open on close, a pyserial quirk: log to stderr)
-    with open_imu(f"imu+serial://spy://{node.port}?color&name=spied") as drv:
+    with (drv := serial_driver(f"imu+serial://spy://{node.port}?color&name=spied")):
         assert drv.params.port == f"spy://{node.port}?color="
         collect(drv, lambda g: len(g) >= 30)
     assert len(capsys.readouterr().err) > 100
