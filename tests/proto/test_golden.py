@@ -11,6 +11,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 
 from firmware_proto import generate, golden
 from firmware_proto.codec import Decoder, encode, message_from_json, message_to_json
@@ -174,3 +176,20 @@ def test_c_and_python_stream_decoders_agree_on_a_damaged_stream(harness: Path,
     assert c_counts == d.errors
     assert int(c_out[-1].split()[1]) == d.frames
     assert d.errors["crc"] > 50 and d.errors["version"] > 10 and d.errors["too_long"] > 3
+
+
+@settings(max_examples=40, deadline=None,
+          suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(st.lists(st.one_of(st.binary(max_size=700), st.sampled_from([v[1] for v in VECTORS])),
+                max_size=12))
+def test_c_and_python_agree_on_arbitrary_bytes(harness: Path, tmp_path: Path,
+                                               pieces: list[bytes]) -> None:
+    stream = b"".join(pieces)
+    path = tmp_path / "fuzz.bin"
+    path.write_bytes(stream)
+    c_out = _run(harness, "stream", str(path)).splitlines()
+    d = Decoder()
+    frames = d.feed(stream)
+    assert [f"frame {m.type.name} {m.node} {m.seq}" for m in frames] == c_out[:-2]
+    errors = c_out[-2].split()[1:]
+    assert {errors[i]: int(errors[i + 1]) for i in range(0, len(errors), 2)} == d.errors
