@@ -20,8 +20,11 @@ measurement starts once the pipeline is calibrated (or after a timeout, then it 
 Peers in the same run: ``cpu_pump_pct``, the recorder's own one-thread-per-device pump
 (:func:`edge.recorder.pump.pump`) recording the same devices with no bus, health or supervision
 (the floor for recording), and ``fusion_step_*_ms``, the pipeline's own time per frame (so the
-latency's queueing share shows). ``machine_load`` is the 1-minute load average at the end (the
-machine is shared).
+latency's queueing share shows). ``cpu_*_by_thread_pct`` split the CPU by thread role (the
+serial driver's threads, the service's readers, bus, fusion, recorder writer), so the owner of
+each share is visible. ``machine_load`` is the 1-minute load average at the end (the machine is
+shared). The fusion runs under its CPU budget (``fusion.cpu_budget_pct``, reported), so
+``cpu_record_fuse_pct`` is bounded by design; ``fused_fps`` says what that budget buys here.
 """
 
 from __future__ import annotations
@@ -55,13 +58,42 @@ def _node_process(work: str, ready: Any, stop: Any) -> None:
         n.stop()
 
 
+def thread_cpu_s() -> dict[str, float]:
+    """CPU seconds (user + system) of this process's live threads, summed by role: the serial
+    driver's own threads, the service's reader threads, bus, fusion, recorder writer, main."""
+    tick = os.sysconf("SC_CLK_TCK")
+    out: dict[str, float] = {}
+    for t in threading.enumerate():
+        try:
+            with open(f"/proc/self/task/{t.native_id}/stat") as f:
+                fields = f.read().rsplit(")", 1)[1].split()
+        except (OSError, TypeError):
+            continue
+        name = t.name
+        role = ("serial driver" if name.startswith("serial-node") else
+                "service readers" if name.startswith("reader-") else
+                "recorder writer" if name == "kinefuse-recorder" else
+                "monitor (main)" if name == "MainThread" else name)
+        out[role] = out.get(role, 0.0) + (int(fields[11]) + int(fields[12])) / tick
+    return out
+
+
+_LAST_BREAKDOWN: dict[str, float] = {}
+
+
 def _cpu_window(fn_ready: Any, seconds: float, tick: Any = None) -> tuple[float, float]:
-    t0, c0 = time.monotonic(), time.process_time()
+    """(wall s, process CPU s) over ``seconds``; the per-thread split lands in
+    ``_LAST_BREAKDOWN`` (percent of one core per role; threads alive at both ends)."""
+    t0, c0, th0 = time.monotonic(), time.process_time(), thread_cpu_s()
     while time.monotonic() - t0 < seconds:
         if tick is not None:
             tick()
         time.sleep(0.05)
-    return time.monotonic() - t0, time.process_time() - c0
+    wall, cpu, th1 = time.monotonic() - t0, time.process_time() - c0, thread_cpu_s()
+    _LAST_BREAKDOWN.clear()
+    _LAST_BREAKDOWN.update({k: round(100 * (v - th0.get(k, 0.0)) / wall, 2)
+                            for k, v in th1.items() if k in th0})
+    return wall, cpu
 
 
 def _service(cfg: Any, assets: Any, epoch: int, fuse: bool) -> tuple[Any, Any]:
@@ -89,7 +121,7 @@ def run_record(cfg: Any, assets: Any, epoch: int, warm_s: float, measure_s: floa
         svc.shutdown()
     c = svc.counters()
     return {"cpu_pct": 100 * cpu / wall, "received": sum(c.received.values()),
-            "inbox_dropped": sum(c.inbox_dropped.values())}
+            "inbox_dropped": sum(c.inbox_dropped.values()), "threads": dict(_LAST_BREAKDOWN)}
 
 
 def run_pump(cfg: Any, assets: Any, epoch: int, warm_s: float, measure_s: float
@@ -137,6 +169,7 @@ def run_fuse(cfg: Any, assets: Any, epoch: int, warm_max_s: float, measure_s: fl
         n_step0 = len(engine.step_ns)
         fused0 = svc.counters().fused_frames
         wall, cpu = _cpu_window(None, measure_s, svc.poll)
+        threads = dict(_LAST_BREAKDOWN)
         rss = rss_bytes()
         lat = np.asarray(list(svc.latencies_ns)[n_lat0:], dtype=np.float64) / 1e6
         steps = np.asarray(engine.step_ns[n_step0:], dtype=np.float64) / 1e6
@@ -154,7 +187,8 @@ def run_fuse(cfg: Any, assets: Any, epoch: int, warm_max_s: float, measure_s: fl
             "latency_p99_ms": pct(lat, 99), "fusion_step_p50_ms": pct(steps, 50),
             "fusion_step_p99_ms": pct(steps, 99), "fused_fps": fused / wall,
             "skipped_frames": c.skipped_frames, "rss_mb": rss / 1e6, "peak_rss_mb": hwm / 1e6,
-            "calibrated_before_measure": calibrated, "warm_s": time.monotonic() - t0 - wall}
+            "calibrated_before_measure": calibrated, "warm_s": time.monotonic() - t0 - wall,
+            "threads": threads}
 
 
 def main(words: list[str], argv: list[str]) -> int:
@@ -208,6 +242,9 @@ def main(words: list[str], argv: list[str]) -> int:
         "cpu_pump_pct": pump_r["cpu_pct"],
         "ratio_record_vs_pump": rec["cpu_pct"] / pump_r["cpu_pct"] if pump_r["cpu_pct"] else None,
         "inbox_dropped": rec["inbox_dropped"],
+        "cpu_record_by_thread_pct": rec["threads"],
+        "cpu_record_fuse_by_thread_pct": fuse["threads"],
+        "fusion_cpu_budget_pct": cfg_fuse.fusion.cpu_budget_pct,
         "machine_load": os.getloadavg()[0],
         "cpu_count": os.cpu_count(),
         "rig": "5 x 225 Hz IMU nodes over ptys + 720x576 25 fps MJPEG-like camera",
@@ -223,4 +260,7 @@ def main(words: list[str], argv: list[str]) -> int:
         tgt = f"  (target < {TARGETS[k]:g}: {'met' if out['targets_met'][k] else 'NOT met'})" \
             if k in TARGETS else ""
         print(f"{k:24s} {v:8.2f}{tgt}")
+    split = ", ".join(f"{k} {v:.1f}" for k, v in sorted(out["cpu_record_by_thread_pct"].items(),
+                                                         key=lambda kv: -kv[1]))
+    print(f"record-only CPU by thread (% of a core): {split}")
     return 0

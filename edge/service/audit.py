@@ -6,7 +6,6 @@ sample that reached the host is either in the log or accounted for by a dropout 
 from __future__ import annotations
 
 import os
-from collections.abc import Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -77,6 +76,3 @@ def _read_file(path: Path, out: SessionAudit, want_seqs: bool) -> None:
                 m.ParseFromString(message.data)
                 out.imu_seqs.setdefault(m.node, []).append(int(m.seq))
 
-
-def total(counts: Iterable[int]) -> int:
-    return sum(counts)

@@ -46,7 +46,7 @@ from edge.config import Config
 from edge.service.bus import ReorderBuffer
 from edge.service.health import HealthLimits, HealthMonitor, HealthReport, expected_rate_hz
 from edge.service.readers import Backoff, DeviceReader, Item
-from edge.service.sdnotify import Notifier
+from edge.service.sdnotify import Notifier, watchdog_period_s
 from edge.types import DriverEvent, EventKind, Frame, ImuSample
 
 NS = 1_000_000_000
@@ -515,7 +515,12 @@ class Service:
             self._threads.append(t)
         for r in self.readers.values():
             r.start()
-        self.parts.notifier.status(f"starting: opening {len(self.readers)} devices")
+        self._notify(lambda n: n.status(f"starting: opening {len(self.readers)} devices"))
+        period = watchdog_period_s()
+        if period is not None and abs(period - self.cfg.service.watchdog_s) > 1e-3:
+            log.warning("systemd's WatchdogSec is %.1f s but service.watchdog_s is %.1f s; "
+                        "keep them equal (the bus is judged stuck after service.watchdog_s)",
+                        period, self.cfg.service.watchdog_s)
 
     def poll(self) -> HealthReport | None:
         """One monitor step: supervise readers; once a second judge health, notify systemd and

@@ -18,7 +18,6 @@ Faults are ``(t_s, name, callable)`` entries run by :func:`run_service` from its
 from __future__ import annotations
 
 import os
-import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -367,15 +366,3 @@ def run_service(svc: Any, duration_s: float, faults: list[Fault] = (),  # type: 
 def latency_ms(svc: Any, skip_first: int = 0) -> NDArray[np.float64]:
     lat = np.asarray(list(svc.latencies_ns)[skip_first:], dtype=np.float64) / 1e6
     return lat
-
-
-class Ticker(threading.Thread):
-    """Runs ``fn`` every ``period_s`` in the background (for soak runs)."""
-
-    def __init__(self, fn: Callable[[], None], period_s: float) -> None:
-        super().__init__(daemon=True)
-        self.fn, self.period, self.stop = fn, period_s, threading.Event()
-
-    def run(self) -> None:
-        while not self.stop.wait(self.period):
-            self.fn()
