@@ -8,8 +8,9 @@ and streams SAMPLE frames in real time from whatever raw samples it is given:
 - a :class:`~edge.types.RawImuBlock` (e.g. one node's block from the simulated rig), an iterable
   of blocks, or a callable ``source(t_from_ns, t_to_ns) -> RawImuBlock`` returning the samples
   with ``t_from_ns <= t_true_ns < t_to_ns`` (:class:`SyntheticMotion` is one).
-- ``t_true_ns`` is the source's ideal clock; the node maps it to real time (the first sample is
-  due when the node starts) and stamps each sample with its own imperfect clock
+- ``t_true_ns`` is the source's ideal clock; the node maps it to real time (``t_true_ns = 0`` is
+  the moment :meth:`VirtualNode.start` runs, so a sample is sent once its time has come) and
+  stamps each sample with its own imperfect clock
   (:class:`~drivers.sim.node_clock.NodeClock`: offset, skew, timestamp jitter).
 
 Faults, injectable at construction (:class:`NodeFaults`) or at any time from another thread:
@@ -18,6 +19,11 @@ sync path (link jitter), :meth:`VirtualNode.reboot` (sequence, clock and configu
 unsolicited INFO, no streaming until configured again) and :meth:`VirtualNode.unplug` (the pty
 disappears; a new one appears behind the same symlink after the given time; samples produced
 meanwhile are lost). A node can pretend to be from another protocol version.
+
+Ground truth for tests and demos: :meth:`VirtualNode.true_host_ns` (the host time at which the
+node clock of a given boot read a value), :attr:`VirtualNode.counters` (frames sent, lost,
+corrupted, samples lost while unplugged, ...). ``icm20948_scales(acc_fs_g, gyro_fs_dps, odr_hz)``
+gives the ImuScales an ICM-20948 node announces.
 
 Not simulated: baud-rate limits (a pty moves bytes as fast as the host reads them), a full node
 TX buffer beyond the pty's own (writes that would block are dropped and counted), the chip's
