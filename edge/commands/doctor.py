@@ -18,12 +18,14 @@ from __future__ import annotations
 import argparse
 import functools
 import json
+import os
 import re
 import sys
 import threading
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field
+from pathlib import Path
 from typing import Any
 from urllib.parse import urlsplit
 
@@ -254,8 +256,74 @@ def probe_camera(name: str, uri: str, seconds: float, expected_fps: float,
     return DeviceReport(name, uri, "camera", info, tuple(findings), stats)
 
 
-def run_all(cfg: Any, seconds: float) -> list[DeviceReport]:
-    """Probe every device of a loaded :class:`edge.config.Config` at once."""
+#: SCL clocks one ICM-20948 record costs on the bus with the default drains (23 bytes x 9 clocks
+#: plus the per-drain mux selection, status and count reads): five chips at 225 Hz measured at
+#: 67 % of 400 kHz on the emulated bus (tests/drivers/test_icm20948.py).
+SCL_CLOCKS_PER_SAMPLE = 0.67 * 400e3 / (5 * IMU_RATE_HZ)
+
+
+def serial_latency_finding(uri: str, sysfs: str = "/sys") -> Finding | None:
+    """For a node on an FTDI USB-serial adapter: is its latency timer 1 ms (udev rules)?"""
+    parts = urlsplit(uri)
+    if parts.scheme != "imu+serial" or not parts.path:
+        return None
+    name = Path(os.path.realpath(parts.path)).name
+    lt = Path(sysfs) / "class" / "tty" / name / "device" / "latency_timer"
+    try:
+        ms = int(lt.read_text().strip())
+    except (OSError, ValueError):
+        return None  # not an FTDI adapter (CDC-ACM nodes have no latency timer)
+    if ms <= 1:
+        return Finding(OK, f"FTDI latency timer of {name} is {ms} ms")
+    return Finding(WARN, f"the FTDI adapter {name} holds data back up to {ms} ms (latency timer; "
+                         f"kinefuse wants 1 ms): install systemd/99-kinefuse.rules and replug")
+
+
+def i2c_clock_hz(bus: int, sysfs: str = "/sys") -> int | None:
+    """The bus clock from the device tree (Raspberry Pi: dtparam=i2c_arm_baudrate), if known."""
+    node = Path(sysfs) / "class" / "i2c-adapter" / f"i2c-{bus}" / "of_node" / "clock-frequency"
+    try:
+        raw = node.read_bytes()
+    except OSError:
+        return None
+    return int.from_bytes(raw[:4], "big") if len(raw) >= 4 else None
+
+
+def i2c_bus_findings(uris: Sequence[str], sysfs: str = "/sys") -> dict[int, Finding]:
+    """Per I2C bus: can its clock carry the configured IMUs (ICM-20948 figures)?"""
+    per_bus: dict[int, float] = {}
+    for uri in uris:
+        parts = urlsplit(uri)
+        if parts.scheme != "imu+i2c" or not parts.netloc.isdigit():
+            continue
+        per_bus[int(parts.netloc)] = per_bus.get(int(parts.netloc), 0.0) + IMU_RATE_HZ
+    out: dict[int, Finding] = {}
+    for bus, rate in per_bus.items():
+        hz = i2c_clock_hz(bus, sysfs)
+        if hz is None:
+            continue
+        need = rate * SCL_CLOCKS_PER_SAMPLE
+        n = round(rate / IMU_RATE_HZ)
+        text = (f"I2C bus {bus} runs at {hz / 1e3:g} kHz; its {n} IMU(s) need about "
+                f"{need / 1e3:.0f} kHz of it ({100 * need / hz:.0f} %)")
+        if need > 0.8 * hz:
+            out[bus] = Finding(WARN, f"{text}: too slow, samples will be lost; set "
+                                     f"dtparam=i2c_arm_baudrate=400000 in /boot/config.txt")
+        else:
+            out[bus] = Finding(OK, text)
+    return out
+
+
+def _with(report: DeviceReport, extra: Sequence[Finding]) -> DeviceReport:
+    if not extra:
+        return report
+    return DeviceReport(report.name, report.uri, report.kind, report.info,
+                        report.findings + tuple(extra), report.stats)
+
+
+def run_all(cfg: Any, seconds: float, sysfs: str = "/sys") -> list[DeviceReport]:
+    """Probe every device of a loaded :class:`edge.config.Config` at once, then add the checks
+    of the board around them (FTDI latency timers, I2C bus clocks) read from ``sysfs``."""
     jobs: list[tuple[str, Callable[[], DeviceReport]]] = []
     for name, uri in cfg.device_uris().items():
         if name == "camera":
@@ -276,8 +344,21 @@ def run_all(cfg: Any, seconds: float) -> list[DeviceReport]:
         th.start()
     for th in threads:
         th.join(timeout=seconds + 30.0)
-    return [results.get(name) or DeviceReport(name, "", "?", "", (Finding(
+    reports = [results.get(name) or DeviceReport(name, "", "?", "", (Finding(
         FAIL, "the check did not finish (the device hangs the driver)"),)) for name, _ in jobs]
+    uris = cfg.device_uris()
+    buses = i2c_bus_findings(list(uris.values()), sysfs)
+    out = []
+    for r in reports:
+        extra = []
+        lat = serial_latency_finding(uris.get(r.name, ""), sysfs)
+        if lat is not None:
+            extra.append(lat)
+        parts = urlsplit(uris.get(r.name, ""))
+        if parts.scheme == "imu+i2c" and parts.netloc.isdigit() and int(parts.netloc) in buses:
+            extra.append(buses[int(parts.netloc)])
+        out.append(_with(r, extra))
+    return out
 
 
 # --- the command ---------------------------------------------------------------------------------
@@ -314,6 +395,7 @@ def main(words: list[str], argv: list[str]) -> int:
     ap.add_argument("--seconds", type=float, default=3.0,
                     help="how long to listen to each device (default 3)")
     ap.add_argument("--json", action="store_true", help="machine-readable output on stdout")
+    ap.add_argument("--sysfs", default="/sys", help=argparse.SUPPRESS)  # tests point it elsewhere
     args = ap.parse_args(argv)
     if args.seconds <= 0:
         ap.error("--seconds must be positive")
@@ -331,7 +413,7 @@ def main(words: list[str], argv: list[str]) -> int:
     except ConfigError as exc:
         print(f"kinefuse doctor: the configuration cannot be used:\n{exc}", file=sys.stderr)
         return 2
-    reports = run_all(cfg, args.seconds)
+    reports = run_all(cfg, args.seconds, args.sysfs)
     if args.json:
         print(json.dumps({
             "config": str(args.config),

@@ -44,7 +44,8 @@ def test_doctor_all_well(tmp_path: Path, clip: Path, monkeypatch: pytest.MonkeyP
     # doctor's words, not about real-time scheduling (tests/hil checks that on the board).
     bus, mux, chips = make_icm_rig(5, fifo_size=4096)
     monkeypatch.setattr(i2c, "DEFAULT_BUS_FACTORY", lambda n: bus)
-    rc = doctor.main(["doctor"], ["--config", str(_config(tmp_path, clip)), "--seconds", "0.6"])
+    rc = doctor.main(["doctor"], ["--config", str(_config(tmp_path, clip)), "--seconds", "0.6",
+                                  "--sysfs", str(tmp_path)])
     out = capsys.readouterr().out
     assert rc == 0, out
     assert "All devices are fine." in out
@@ -62,7 +63,7 @@ def test_doctor_names_each_problem(tmp_path: Path, clip: Path, monkeypatch: pyte
     del mux.channels[4][0x68]  # right_forearm unplugged
     monkeypatch.setattr(i2c, "DEFAULT_BUS_FACTORY", lambda n: bus)
     rc = doctor.main(["doctor"], ["--config", str(_config(tmp_path, clip)), "--seconds", "0.5",
-                                  "--json"])
+                                  "--json", "--sysfs", str(tmp_path)])
     report = json.loads(capsys.readouterr().out)
     assert rc == 1 and report["ok"] is False
     by = {d["name"]: d for d in report["devices"]}
@@ -95,3 +96,25 @@ def test_camera_assessment_words() -> None:
     assert none[0].level == "fail" and "no picture in 2 s" in none[0].text
     imu, _ = doctor.assess_imu([], 1.0, 225.0)
     assert imu[0].level == "fail" and "sends nothing" in imu[0].text
+
+
+def test_board_checks_ftdi_latency_and_i2c_clock(tmp_path: Path) -> None:
+    sysfs = tmp_path / "sys"
+    (sysfs / "class" / "tty" / "ttyUSB0" / "device").mkdir(parents=True)
+    (sysfs / "class" / "tty" / "ttyUSB0" / "device" / "latency_timer").write_text("16\n")
+    dev = tmp_path / "ttyUSB0"
+    dev.write_text("")
+    f = doctor.serial_latency_finding(f"imu+serial://{dev}?baud=921600", str(sysfs))
+    assert f is not None and f.level == "warn" and "16 ms" in f.text and "99-kinefuse" in f.text
+    assert doctor.serial_latency_finding("imu+serial:///dev/ttyACM0", str(sysfs)) is None
+    of = sysfs / "class" / "i2c-adapter" / "i2c-1" / "of_node"
+    of.mkdir(parents=True)
+    (of / "clock-frequency").write_bytes((100_000).to_bytes(4, "big"))
+    uris = [f"imu+i2c://1/0x68?mux=0x70&channel={c}" for c in range(5)]
+    slow = doctor.i2c_bus_findings(uris, str(sysfs))[1]
+    assert slow.level == "warn" and "100 kHz" in slow.text
+    assert "i2c_arm_baudrate=400000" in slow.text
+    (of / "clock-frequency").write_bytes((400_000).to_bytes(4, "big"))
+    fast = doctor.i2c_bus_findings(uris, str(sysfs))[1]
+    assert fast.level == "ok" and "(67 %)" in fast.text
+    assert doctor.i2c_bus_findings(uris, str(tmp_path / "none")) == {}
