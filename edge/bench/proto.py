@@ -229,7 +229,8 @@ def bench_pty_sync(seconds: float) -> dict[str, Any]:
 
 
 def main(words: list[str], argv: list[str]) -> int:
-    p = argparse.ArgumentParser(prog="kinefuse bench proto", description=__doc__,
+    p = argparse.ArgumentParser(prog="kinefuse bench proto",
+                                description=(__doc__ or "").replace("``", ""),
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--json", type=Path, required=True, help="where to write the results")
     p.add_argument("--quick", action="store_true", help="a run under 30 s")

@@ -176,7 +176,8 @@ def render_table(summary: dict[str, Any]) -> str:
 
 
 def main(words: list[str], argv: list[str]) -> int:
-    p = argparse.ArgumentParser(prog="kinefuse " + " ".join(words), description=__doc__,
+    p = argparse.ArgumentParser(prog="kinefuse " + " ".join(words),
+                                description=(__doc__ or "").replace("``", ""),
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--seconds", type=float, default=8.0, help="how long to stream (default 8)")
     p.add_argument("--out", type=Path, default=None, help="folder for nodes_summary.json")
