@@ -13,10 +13,10 @@ How it stays fast on one core:
   JPEG is OpenCV's codec.
 
 Camera effects: automatic gain control that re-adapts after the lamp switches (with a short
-flicker when it comes on), slow gain drift, vignetting, sensor noise, motion blur of fast hands
-(the hand layer is smeared along its image motion during the exposure and composited with its
-smeared coverage), optional 576i interlacing (the bottom field is rendered half a frame later),
-JPEG artefacts, a soft contact shadow.
+flicker when it comes on), slow gain drift, vignetting, sensor noise (amplified with the gain),
+motion blur of fast hands (the hand layer is smeared along its image motion during the exposure
+and composited with its smeared coverage), optional 576i interlacing (the bottom field is
+rendered half a frame later), JPEG artefacts, a soft contact shadow.
 
 Ground truth (:class:`Geometry`) uses the same primitives: a joint is visible when the first
 surface its pixel ray meets belongs to a body part around that joint or lies within
@@ -454,8 +454,12 @@ class Renderer:
         noise = rng.normal(0.0, sig, (self.H + pad, self.W + pad, 3)).astype(np.float32)
         # a luminance-correlated part, so the noise is not pure chroma
         noise += rng.normal(0.0, 0.6 * sig, (self.H + pad, self.W + pad, 1)).astype(np.float32)
-        self.noise_pos = np.clip(noise, 0, 255).astype(np.uint8)
-        self.noise_neg = np.clip(-noise, 0, 255).astype(np.uint8)
+        # the sensor's noise is amplified with the gain: banks for three gain levels
+        self.noise_levels = (1.0, 1.6, 2.5)
+        self.noise_banks = [(np.clip(g * noise, 0, 255).astype(np.uint8),
+                             np.clip(-g * noise, 0, 255).astype(np.uint8))
+                            for g in self.noise_levels]
+        self.noise_pos, self.noise_neg = self.noise_banks[0]
         self.pad = pad
         self.vig_flat = self.vig.ravel()
         self.rx_flat = self.rx.ravel()
@@ -919,8 +923,10 @@ class Renderer:
         if cs.noise_sigma > 0:
             rng = np.random.default_rng([self.rig.seed, 8, i])
             oy, ox, oy2, ox2 = (int(v) for v in rng.integers(0, self.pad, 4))
-            img = cv2.add(img, self.noise_pos[oy:oy + self.H, ox:ox + self.W])
-            img = cv2.subtract(img, self.noise_neg[oy2:oy2 + self.H, ox2:ox2 + self.W])
+            b = int(np.argmin([abs(np.log(g / lv)) for lv in self.noise_levels]))
+            npos, nneg = self.noise_banks[b]
+            img = cv2.add(img, npos[oy:oy + self.H, ox:ox + self.W])
+            img = cv2.subtract(img, nneg[oy2:oy2 + self.H, ox2:ox2 + self.W])
         if cs.jpeg_quality > 0:
             ok, buf = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, int(cs.jpeg_quality)])
             if ok:
