@@ -16,9 +16,11 @@ At the end of the log ``read()`` returns ``[]`` / ``None``, :attr:`eof` becomes 
 
 from __future__ import annotations
 
+import threading
 import time
 from collections.abc import Iterator
 from pathlib import Path
+from typing import Any
 from urllib.parse import parse_qs, urlsplit
 
 from drivers.base import CameraDriver, ImuDriver
@@ -57,20 +59,53 @@ class _ReplayUri:
 
 
 class _Pacer:
-    """Maps recorded receive times to wall time for ?realtime=1 (monotonic clock)."""
+    """Maps recorded receive times to wall time for ?realtime=1 (monotonic clock).
+
+    All open replay drivers of one log share one origin (the first message any of them paced and
+    the wall time it was delivered), so an IMU replay and a camera replay of the same session stay
+    aligned as they were recorded; a driver whose stream starts earlier catches up at once. The
+    origin lives as long as one of those drivers is open.
+    """
+
+    _shared: dict[tuple[str, float], list[Any]] = {}  # key -> [origin or None, users]
+    _lock = threading.Lock()
 
     def __init__(self, speed: float) -> None:
         self.speed = speed
-        self.t0_log: int | None = None
-        self.t0_wall = 0
+        self.origin: tuple[int, int] | None = None  # (log time, wall time)
+        self.key: tuple[str, float] | None = None
+
+    def bind(self, path: Path) -> None:
+        """Share the origin with the other open drivers replaying ``path`` at the same speed."""
+        self.key = (str(path.resolve()), self.speed)
+        with _Pacer._lock:
+            _Pacer._shared.setdefault(self.key, [None, 0])[1] += 1
+
+    def release(self) -> None:
+        if self.key is None:
+            return
+        with _Pacer._lock:
+            entry = _Pacer._shared.get(self.key)
+            if entry is not None:
+                entry[1] -= 1
+                if entry[1] <= 0:
+                    del _Pacer._shared[self.key]
+        self.key = None
 
     def wait_s(self, log_time: int) -> float:
         """Seconds until ``log_time`` is due (<= 0: due now)."""
         now = time.monotonic_ns()
-        if self.t0_log is None:
-            self.t0_log, self.t0_wall = log_time, now
-            return 0.0
-        due = self.t0_wall + (log_time - self.t0_log) / self.speed
+        if self.origin is None:
+            if self.key is None:
+                self.origin = (log_time, now)
+            else:
+                with _Pacer._lock:
+                    entry = _Pacer._shared.setdefault(self.key, [None, 1])
+                    if entry[0] is None:
+                        entry[0] = (log_time, now)
+                    self.origin = entry[0]
+        assert self.origin is not None
+        due = self.origin[1] + (log_time - self.origin[0]) / self.speed
         return (due - now) / 1e9
 
 
@@ -124,6 +159,8 @@ class ReplayImuDriver(ImuDriver):
             self._it = iter_messages(self._files, topics=[IMU_PREFIX + self._u.select])
         else:
             self._it = iter_messages(self._files, topic_prefix=IMU_PREFIX)
+        if self._u.realtime:
+            self._pacer.bind(self._u.path)
         self._emit(DriverEvent(self._u.select or "replay", EventKind.CONNECTED, time.monotonic_ns(),
                                f"replaying {len(self._files)} segment(s) from {self._u.path}"))
 
@@ -175,6 +212,7 @@ class ReplayImuDriver(ImuDriver):
 
     def _close(self) -> None:
         self._it = None
+        self._pacer.release()
 
 
 class ReplayCamera(CameraDriver):
@@ -204,6 +242,8 @@ class ReplayCamera(CameraDriver):
             raise DeviceNotFound(f"{self.uri}: {exc}") from exc
         self._it = iter_messages(files, topics=["/camera/image", "/camera/image_raw",
                                                 "/camera/frame_info"])
+        if self._u.realtime:
+            self._pacer.bind(self._u.path)
         self._emit(DriverEvent(self._u.select or "replay", EventKind.CONNECTED, time.monotonic_ns(),
                                f"replaying video from {self._u.path}"))
 
@@ -260,3 +300,4 @@ class ReplayCamera(CameraDriver):
 
     def _close(self) -> None:
         self._it = None
+        self._pacer.release()

@@ -103,6 +103,25 @@ def test_realtime_replay_paces_by_receive_time(session: tuple) -> None:  # type:
     assert 0.4 < took < 2.0  # 2 s of log at 4x is 0.5 s
 
 
+def test_realtime_imu_and_camera_replays_stay_aligned(session: tuple) -> None:  # type: ignore[type-arg]
+    """Opened one after the other, an IMU and a camera replay deliver by one shared clock."""
+    d, _, _ = session
+    cam = open_camera(f"cam+replay://{d}?realtime=1&speed=4")
+    imu = open_imu(f"imu+replay://{d}?realtime=1&speed=4#torso")
+    lags = []
+    with cam, imu:
+        f = cam.read(1.0)  # the camera starts pacing first
+        assert f is not None
+        t_cam_wall, t_cam_log = time.monotonic_ns(), f.t_recv_ns
+        time.sleep(0.1)
+        while not imu.eof:
+            for s in imu.read(0.05):
+                # wall time elapsed since that frame vs log time elapsed, at 4x
+                lags.append((time.monotonic_ns() - t_cam_wall) - (s.t_recv_ns - t_cam_log) / 4)
+    late = np.array(lags[len(lags) // 2:]) / 1e6
+    assert np.median(np.abs(late)) < 50, np.median(late)  # ms
+
+
 def test_bad_replay_uris(session: tuple) -> None:  # type: ignore[type-arg]
     d, _, _ = session
     with pytest.raises(DeviceNotFound, match="no node 'left_foot'.*torso"):
