@@ -4,7 +4,9 @@ One thread (``edge.vision.single_thread``), 32x32 templates, 300 particles for I
 IVT with the paper's 600 as an extra row). Frames are the real Occlusion1 video when
 ../shared/data is beside the checkout, else a synthetic 352x288 textured scene. Trackers are
 interleaved round by round so the shared machine's load hits them alike; the JSON gives the
-median of the rounds and the ratios to MIL. Also times the MOG2 background model on 720x576
+median of the rounds and the ratios to MIL, both per wall-clock second and per second of the
+tracking thread's CPU time (on a shared, overloaded machine the second is the fairer "one
+core" figure; both are reported). Also times the MOG2 background model on 720x576
 (the camera's PAL frame).
 """
 
@@ -12,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import statistics
 import sys
 import time
@@ -61,12 +64,14 @@ def _frames(n: int) -> tuple[list[np.ndarray], tuple[float, float, float, float]
 
 
 def _rate(tracker: Tracker, frames: list[np.ndarray], box: tuple[float, float, float, float]
-          ) -> float:
+          ) -> tuple[float, float]:
+    """(updates per wall-clock second, updates per second of this thread's CPU time)."""
     tracker.init(frames[0], box)
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.thread_time()
     for f in frames[1:]:
         tracker.update(f)
-    return (len(frames) - 1) / (time.perf_counter() - t0)
+    n = len(frames) - 1
+    return n / (time.perf_counter() - t0), n / max(time.thread_time() - c0, 1e-9)
 
 
 def main(words: list[str], argv: list[str]) -> int:
@@ -85,13 +90,17 @@ def main(words: list[str], argv: list[str]) -> int:
         "ivt600": lambda: ivt(n_particles=600),
     }
     rates: dict[str, list[float]] = {k: [] for k in makers}
+    cpu_rates: dict[str, list[float]] = {k: [] for k in makers}
     for r in range(rounds):
         order = list(makers) if r % 2 == 0 else list(reversed(makers))
         for name in order:
-            rates[name].append(_rate(makers[name](), frames, box))
+            wall, cpu = _rate(makers[name](), frames, box)
+            rates[name].append(wall)
+            cpu_rates[name].append(cpu)
         print(f"round {r + 1}/{rounds}: " + ", ".join(f"{k} {v[-1]:.0f}/s"
                                                       for k, v in rates.items()), file=sys.stderr)
     med = {k: statistics.median(v) for k, v in rates.items()}
+    med_cpu = {k: statistics.median(v) for k, v in cpu_rates.items()}
     bg = BackgroundModel()
     pal = [np.asarray(cv2.resize(f, (720, 576)), np.uint8) for f in frames[:30]]
     bg.apply(pal[0])
@@ -102,7 +111,11 @@ def main(words: list[str], argv: list[str]) -> int:
     out = {
         "updates_per_s": med,
         "ratio_to_mil": {k: med[k] / med["mil"] for k in med if k != "mil"},
+        "updates_per_cpu_s": med_cpu,
+        "ratio_to_mil_cpu": {k: med_cpu[k] / med_cpu["mil"] for k in med_cpu if k != "mil"},
         "rounds": rates,
+        "rounds_cpu": cpu_rates,
+        "load_average_1min": os.getloadavg()[0],
         "frames": source,
         "updates_per_round": n_frames - 1,
         "template_px": 32,
@@ -110,15 +123,21 @@ def main(words: list[str], argv: list[str]) -> int:
         "threads": 1,
         "target_updates_per_s": TARGET_UPDATES_PER_S,
         "meets_target": {k: med[k] >= TARGET_UPDATES_PER_S for k in ("ivt", "lsst")},
+        "meets_target_cpu": {k: med_cpu[k] >= TARGET_UPDATES_PER_S for k in ("ivt", "lsst")},
         "background_fps_720x576": bg_fps,
         "quick": args.quick,
     }
     args.json.parent.mkdir(parents=True, exist_ok=True)
     args.json.write_text(json.dumps(out, indent=2))
+    print(f"updates per second, median of {rounds} rounds (wall clock | per CPU second of the "
+          f"one thread; load average {out['load_average_1min']:.1f} on {os.cpu_count()} cores)")
     for k in makers:
         ratio = f"  ({med[k] / med['mil']:.1f}x MIL)" if k != "mil" else ""
-        print(f"{k:<7} {med[k]:7.0f} updates/s (median of {rounds}){ratio}")
+        print(f"{k:<7} {med[k]:7.0f} | {med_cpu[k]:7.0f}{ratio}")
     print(f"MOG2 background 720x576: {bg_fps:.0f} fps")
-    print(f"target >= {TARGET_UPDATES_PER_S:.0f}/s: " +
-          ", ".join(f"{k} {'met' if v else 'NOT met'}" for k, v in out["meets_target"].items()))
+    for label, key in (("wall clock", "meets_target"), ("CPU time", "meets_target_cpu")):
+        flags = out[key]
+        assert isinstance(flags, dict)
+        print(f"target >= {TARGET_UPDATES_PER_S:.0f}/s ({label}): " +
+              ", ".join(f"{k} {'met' if v else 'NOT met'}" for k, v in flags.items()))
     return 0
