@@ -302,6 +302,10 @@ class Recorder:
             self._thread.join(timeout)
             if self._thread.is_alive():
                 raise RecorderError(f"recorder writer did not finish within {timeout} s")
+            # a producer that passed the _accepting check just as we stopped: count, don't lose
+            while self._q:
+                kind, payload = self._q.popleft()
+                self._drop_now(kind, payload, "recorder_stopped")
         return self.status()
 
     def __enter__(self) -> Recorder:
