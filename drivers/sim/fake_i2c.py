@@ -794,6 +794,8 @@ class FakeLsm6dso:
         self._anchor_ns = self.now_ns()
         self._k = 1
         self._running_code = 0
+        #: True time of every sample slot batched into the FIFO, for tests.
+        self.pushed_times: list[int] = []
 
     @property
     def odr_code(self) -> int:
@@ -819,10 +821,10 @@ class FakeLsm6dso:
         ts = (self._anchor_ns + (self._k + np.arange(due)) * period).astype(np.int64)
         v = self.source.at(ts)
         for j in range(due):
-            self._tick(v, j)
+            self._tick(v, j, int(ts[j]))
         self._k += due
 
-    def _tick(self, v: SiSamples, j: int) -> None:
+    def _tick(self, v: SiSamples, j: int, t_ns: int = 0) -> None:
         st = self.st
         fs_xl = (self.regs[0x10] >> 2) & 0x03
         fs_g = (self.regs[0x11] >> 2) & 0x03
@@ -844,6 +846,7 @@ class FakeLsm6dso:
                 self._push(st.TAG_GYRO, g, mode)
             if bdr & 0x0F:
                 self._push(st.TAG_ACCEL, a, mode)
+            self.pushed_times.append(t_ns)
 
     def _push(self, tag: int, data: bytes, mode: int) -> None:
         t = (tag << 3) | (self._tag_cnt << 1)

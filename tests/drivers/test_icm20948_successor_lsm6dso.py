@@ -116,3 +116,26 @@ def test_lis3mdl_increments_only_with_the_subaddress_flag() -> None:
     inc = bytes(bus.read_i2c_block_data(0x1C, 0x28 | 0x80, 6))
     xyz = np.frombuffer(inc, "<i2").astype(np.float64) * 100 / 6842
     np.testing.assert_allclose(xyz, [30.0, -20.0, 10.0], atol=0.02)
+
+
+def test_record_times_fit_the_chip_clock() -> None:
+    """The FIFO clock fit works for the LSM6DSO too (208 Hz, a chip clock 2000 ppm slow, late
+    wake-ups): stamps against the emulator's true sample times."""
+    clk = ManualClock()
+    rng = np.random.default_rng(3)
+    imu = FakeLsm6dso(SyntheticSource(), clk.now_ns, clock_ppm=-2000.0)
+    bus = FakeSMBus({0x70: FakeTca9548a({0: {0x6A: imu, 0x1C: FakeLis3mdl(now_ns=clk.now_ns)}})})
+
+    def late_sleep(s: float) -> None:
+        clk.sleep(s + float(rng.uniform(0, 0.003)))
+
+    d = I2cImuDriver(URI.format(ch=0), bus_factory=lambda n: bus, clock_ns=clk.now_ns,
+                     sleep=late_sleep, sysfs_root="/nonexistent")
+    d.open()
+    out = []
+    while clk.now_ns() < 10e9:
+        out += d.read(0.05)
+    true = np.array(imu.pushed_times[: len(out)], dtype=np.int64)
+    got = np.array([s.t_sample_ns for s in out], dtype=np.int64)
+    err = ((got - true) / 1e6)[true > 5e9]
+    assert float(np.sqrt(np.mean(err**2))) < 0.25 and np.abs(err).max() < 1.0
