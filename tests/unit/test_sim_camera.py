@@ -9,10 +9,10 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from drivers.sim import scenario
+from drivers.sim import motion, scenario
 from drivers.sim.camera import CameraModel
 from drivers.sim.rig import Rig
-from edge.types import JOINTS, MODEL_JOINTS
+from edge.types import JOINTS, MODEL_JOINTS, SubjectMeasurements
 
 SCEN = Path(__file__).resolve().parents[2] / "drivers" / "sim" / "scenarios" / "short_test.toml"
 JI = [MODEL_JOINTS.index(j) for j in JOINTS]
@@ -114,3 +114,45 @@ def test_occluder_person_hides_joints_when_passing() -> None:
     assert not rig_truth["visible"].all()
     tr = rig.frame_truth(0)
     assert tr.occluded_by.count("occluder") == 0  # the walker starts far to the side
+
+
+def _n_pose_body(n: int = 500) -> motion.MocapBody:
+
+    sub = SubjectMeasurements(0.36, 0.28, 0.25, 0.48)
+    root = np.array([0.0, 0.0, 1.0])
+    q = np.tile(np.array([1.0, 0, 0, 0]), (5, 1))
+    joints = motion.model_fk(root, q, sub)
+    pts = np.zeros((len(motion.POINTS), 3))
+    pts[:8] = joints
+    ix = motion.POINTS.index
+    pts[ix("head")] = joints[1] + [0.0, 0.0, 0.25]
+    pts[ix("neck_joint")] = joints[1] + [0.0, 0.0, 0.1]
+    for side, y in (("left", 0.09), ("right", -0.09)):
+        pts[ix(f"{side}_hand_end")] = pts[ix(f"{side}_hand")] + [0.0, 0.0, -0.17]
+        pts[ix(f"{side}_hip")] = [0.0, y, 0.92]
+        pts[ix(f"{side}_knee")] = [0.0, y, 0.5]
+        pts[ix(f"{side}_ankle")] = [0.0, y, 0.08]
+        pts[ix(f"{side}_toe")] = [0.14, y, 0.03]
+    return motion.MocapBody("n-pose", np.arange(n) / 100.0, np.tile(pts, (n, 1, 1)),
+                            np.tile(np.eye(3), (n, 5, 1, 1)), sub)
+
+
+def test_self_occlusion_of_the_far_arm_seen_from_the_side() -> None:
+    from drivers.sim.trajectory import BodyTrajectory, Placement
+
+    sc = _clean()
+    # the subject at (3, 2.5) facing +x; the camera on its left side, at shoulder height-ish
+    cam = dataclasses.replace(sc.camera, position_m=(3.0, 4.8, 1.9), look_at_m=(3.0, 2.5, 1.2),
+                              dist=(0.0, 0.0, 0.0, 0.0, 0.0))
+    rig = Rig.from_scenario(sc.replace(camera=cam, occluders=()))
+    rig.trajectory = BodyTrajectory(_n_pose_body(), Placement(3.0, 2.5, 0.0, root_motion="clip"))
+    tr = rig.frame_truth(0)
+    by = dict(zip(JOINTS, tr.occluded_by, strict=True))
+    assert by["left_shoulder"] == by["left_elbow"] == by["left_hand"] == ""
+    assert by["right_shoulder"] == by["right_elbow"] == "self"
+    assert not tr.visible[JOINTS.index("right_elbow")]
+    # and from the front everything is visible
+    cam2 = dataclasses.replace(cam, position_m=(5.5, 2.5, 1.9))
+    rig2 = Rig.from_scenario(sc.replace(camera=cam2, occluders=()))
+    rig2.trajectory = BodyTrajectory(_n_pose_body(), Placement(3.0, 2.5, 0.0, root_motion="clip"))
+    assert rig2.frame_truth(0).visible.all()
