@@ -80,7 +80,8 @@ class LsstTracker(AffineParticleTracker):
         # First pass for every particle: z0 = U^T (y - mu) (e = 0), whose Huber residual is an
         # upper bound of the LSS distance.
         z = yc @ u
-        r = yc - z @ ut
+        r = np.matmul(z, ut)
+        np.subtract(yc, r, out=r)
         dist = self._huber(r, lam)
         if self.lsst.iterations > 1:
             # Refine the most promising share exactly; the rest keep their (larger) bound.
@@ -105,7 +106,8 @@ class LsstTracker(AffineParticleTracker):
         # min over e of 1/2 (r - e)^2 + lambda |e| is Huber's function of r, which with
         # c = clip(r, -lambda, lambda) is c (r - c/2).
         c = np.clip(r, -lam, lam)
-        out: F64 = np.einsum("ij,ij->i", c, r - 0.5 * c).astype(np.float64)
+        out: F64 = (np.einsum("ij,ij->i", c, r).astype(np.float64)
+                    - 0.5 * np.einsum("ij,ij->i", c, c).astype(np.float64))
         return out
 
     def _finish(self, best: int, obs: F32, aux: object,
