@@ -77,6 +77,18 @@ def check_log(path: str | Path, decode_samples: bool = True) -> CheckReport:
     except SalvageError as exc:
         rep.problems.append(str(exc))
         return rep
+    if sc.finished:
+        op, ln = struct.unpack_from("<BQ", buf, sc.valid_end)
+        stored = struct.unpack_from("<I", buf, sc.valid_end + 9)[0] if op == 0x0F else 0
+        if stored:
+            calc = zlib.crc32(buf[: sc.valid_end])
+            if calc != stored:
+                rep.problems.append(f"data section CRC mismatch (stored {stored:#010x}, "
+                                    f"computed {calc:#010x})")
+            else:
+                rep.passed.append(f"data section CRC {stored:#010x} ok")
+        else:
+            rep.warnings.append("no data section CRC (salvaged file, or another writer)")
     if sc.chunk_crc_errors:
         rep.problems.append(f"{sc.chunk_crc_errors} chunk(s) fail their CRC")
     if not sc.finished:

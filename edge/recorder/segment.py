@@ -92,8 +92,9 @@ class SegmentWriter:
         self._fs = fs
         self._file = fs.open_write(path_active)
         fs.sync_dir(path_active.parent)  # the new .active entry itself must survive a power cut
+        # data-section CRC on: `log info --check` can then verify every byte before DataEnd
         self._writer = Writer(self._file, chunk_size=chunk_size,
-                              compression=COMPRESSION[compression])
+                              compression=COMPRESSION[compression], enable_data_crcs=True)
         self._schemas: dict[str, int] = {}
         self._channels: dict[str, int] = {}
         self.messages = 0

@@ -72,7 +72,17 @@ def test_round_trip_times_metadata_and_attachment(tmp_path: Path) -> None:
     assert st.dropped_total == 0
     files = list(tmp_path.glob("*.mcap"))
     assert len(files) == 1 and not list(tmp_path.glob("*.active"))
-    assert check_log(files[0]).ok, check_log(files[0]).problems
+    rep = check_log(files[0])
+    assert rep.ok, rep.problems
+    assert any("data section CRC" in p for p in rep.passed)
+    with open(files[0], "rb") as fh:  # the mcap package's own CRC validation agrees
+        n_valid = sum(1 for _ in make_reader(fh, validate_crcs=True).iter_messages())
+    with open(files[0], "rb") as fh:
+        from mcap.stream_reader import StreamReader
+
+        n_stream = sum(1 for r in StreamReader(fh, validate_crcs=True).records
+                       if type(r).__name__ == "Message")
+    assert n_valid == n_stream == sum(rec.status().written.values())
     got = _read_dir(tmp_path)
     for node in SEGMENTS:
         msgs = got[f"/imu/{node}"]

@@ -108,3 +108,15 @@ def test_check_finds_a_damaged_summary(finished: Path, tmp_path: Path) -> None:
     bad.write_bytes(bytes(data))
     r = check_log(bad)
     assert not r.ok
+
+
+def test_check_finds_a_flipped_byte_outside_chunks(finished: Path, tmp_path: Path) -> None:
+    """Metadata records are not in chunks: the data-section CRC catches damage there."""
+    rep = scan(finished)
+    md = rep.metadata_indexes[0]
+    data = bytearray(finished.read_bytes())
+    data[md.offset + md.length - 3] ^= 0x20  # a letter of a metadata value
+    bad = tmp_path / "md.mcap"
+    bad.write_bytes(bytes(data))
+    r = check_log(bad)
+    assert not r.ok and any("data section CRC mismatch" in p for p in r.problems), r.problems
