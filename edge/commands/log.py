@@ -137,7 +137,7 @@ def _print_summary(s: dict[str, Any]) -> None:
 def _cmd_info(argv: list[str]) -> int:
     p = argparse.ArgumentParser(prog="kinefuse log info",
                                 description="Summarise an MCAP log (one file or a directory).")
-    p.add_argument("log", type=Path)
+    p.add_argument("log", type=Path, help="an .mcap file or a directory of segments")
     p.add_argument("--check", action="store_true",
                    help="also verify structure, chunk CRCs, summary, channels and schemas")
     p.add_argument("--json", action="store_true", help="machine-readable output")
@@ -181,7 +181,7 @@ def _cmd_recover(argv: list[str]) -> int:
         prog="kinefuse log recover",
         description="Salvage interrupted segments in place: every complete chunk is kept, the "
                     "file gets a summary and X.mcap.active is renamed to X.mcap.")
-    p.add_argument("files", type=Path, nargs="+")
+    p.add_argument("files", type=Path, nargs="+", help="interrupted .mcap.active files")
     p.add_argument("--keep-name", action="store_true", help="do not rename .active files")
     a = p.parse_args(argv)
     rc = 0
@@ -273,7 +273,7 @@ def export_csv(path: Path, out: Path) -> dict[str, int]:
 def _cmd_export(argv: list[str]) -> int:
     p = argparse.ArgumentParser(prog="kinefuse log export",
                                 description="Export IMU samples, orientations and joints as CSV.")
-    p.add_argument("log", type=Path)
+    p.add_argument("log", type=Path, help="an .mcap file or a directory of segments")
     p.add_argument("--csv", type=Path, required=True, metavar="DIR", help="output directory")
     a = p.parse_args(argv)
     try:

@@ -461,3 +461,36 @@ def test_one_recorder_per_directory(tmp_path: Path) -> None:
     a.stop()
     b.start()  # free again once the first one has finished
     b.stop()
+
+
+def test_concurrent_producers_every_sample_accounted(tmp_path: Path) -> None:
+    """Many threads writing at once, queue small enough to overflow: per topic, what is in the
+    log plus what is counted as dropped is exactly what was sent, and the log has no duplicates."""
+    rec = Recorder(_cfg(tmp_path, queue_max_items=300))
+    rec.start()
+    n = 3000
+
+    def produce(node: str) -> None:
+        t0 = time.monotonic_ns()
+        for i in range(n):
+            rec.write_imu(imu_sample(node, i, t0 + i))
+            if i % 500 == 0:
+                time.sleep(0.01)
+
+    threads = [threading.Thread(target=produce, args=(node,)) for node in SEGMENTS]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    st = rec.stop()
+    got = _read_dir(tmp_path)
+    assert st.dropped_total > 0  # the queue did overflow
+    for node in SEGMENTS:
+        seqs = [d.seq for _, _, d in got[f"/imu/{node}"]]
+        assert len(seqs) == len(set(seqs)) == st.written[f"/imu/{node}"]
+        assert len(seqs) + st.dropped.get(f"/imu/{node}", {}).get("queue_full", 0) == n
+    logged_drops = Counter()
+    for _, _, d in got["/dropouts"]:
+        logged_drops[d.topic] += d.count
+    assert all(logged_drops[f"/imu/{n_}"] == st.dropped.get(f"/imu/{n_}", {}).get("queue_full", 0)
+               for n_ in SEGMENTS)
