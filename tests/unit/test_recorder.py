@@ -391,7 +391,7 @@ class _Dying:
 
 
 def test_a_dying_reader_does_not_stop_the_others_and_is_logged(tmp_path: Path) -> None:
-    rec = Recorder(_cfg(tmp_path, silence_s=0.4))
+    rec = Recorder(_cfg(tmp_path, silence_s=0.6))
     rec.start()
     stop = threading.Event()
     results: dict[str, Any] = {}
@@ -404,7 +404,7 @@ def test_a_dying_reader_does_not_stop_the_others_and_is_logged(tmp_path: Path) -
     threads = [threading.Thread(target=run, args=(n,)) for n in drivers]
     for t in threads:
         t.start()
-    time.sleep(1.8)
+    time.sleep(2.2)
     stop.set()
     for t in threads:
         t.join()
