@@ -359,12 +359,16 @@ def from_clip(
     drop_first: bool | None = None,
     start_s: float = 0.0,
     duration_s: float | None = None,
+    repeat: str = "none",
 ) -> MocapBody:
     """Map ``clip`` onto the model; see the module docstring. Raises MotionError.
 
     ``unit``: "auto", a key of :data:`UNIT_CANDIDATES`, or metres per file unit.
     ``drop_first``: None = detect a prepended pose in frame 0; True/False forces it.
     ``start_s``/``duration_s`` select a slice of the clip (after the dropped frame).
+    ``repeat="pingpong"``: when ``duration_s`` asks for more than the clip has, the clip is
+    played forwards, backwards, forwards... (joined before the low-pass, so the turns are smooth
+    and physically plausible decelerations); "none" shortens the duration to the clip.
     """
     jm = map_joints(clip)
     fps = 1.0 / clip.frame_time_s
@@ -429,6 +433,19 @@ def from_clip(
     # --- the motion slice, smoothed, through FK ---
     m = clip.motion[first:]
     i0 = int(round(start_s * fps))
+    if repeat not in ("none", "pingpong"):
+        raise MotionError(f"repeat {repeat!r}; accepted: none, pingpong")
+    if repeat == "pingpong" and duration_s is not None and 0 <= i0 < m.shape[0] - 8:
+        need = int(round(duration_s * fps)) + 1
+        seq = m[i0:]
+        parts = [seq]
+        total = seq.shape[0]
+        while total < need:
+            nxt = seq[-2::-1] if len(parts) % 2 == 1 else seq[1:]
+            parts.append(nxt)
+            total += nxt.shape[0]
+        m = np.concatenate(parts)
+        i0 = 0
     i1 = m.shape[0]
     if duration_s is not None:
         i1 = min(i1, i0 + int(round(duration_s * fps)) + 1)

@@ -81,7 +81,7 @@ class Rig:
         try:
             body = motion.from_clip(clip, lowpass_hz=sc.motion.lowpass_hz, unit=sc.motion.unit,
                                     drop_first=sc.motion.drop_first, start_s=sc.motion.start_s,
-                                    duration_s=sc.duration_s)
+                                    duration_s=sc.duration_s, repeat=sc.motion.repeat)
         except motion.MotionError as exc:
             raise scn.ScenarioError(f"{sc.source}: {exc}") from exc
         self.body = body

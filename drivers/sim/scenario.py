@@ -30,6 +30,7 @@ class MotionSpec:
     lowpass_hz: float = 6.0
     unit: str = "auto"
     drop_first: bool | None = None
+    repeat: str = "none"  # "pingpong": forwards/backwards to fill a longer duration_s
 
 
 @dataclass(frozen=True)

@@ -121,3 +121,15 @@ def test_parse_errors_name_the_line() -> None:
         bvh.parse("HIERARCHY\nROOT Hips\nOFFSET 0 0\n")
     with pytest.raises(bvh.BvhError, match="no MOTION"):
         bvh.parse("HIERARCHY\nROOT Hips\n{\nOFFSET 0 0 0\n}\n")
+
+
+def test_pingpong_fills_a_long_duration_smoothly() -> None:
+    clip = bvh.load(SHIPPED)
+    b = motion.from_clip(clip, start_s=15.0, duration_s=20.0, repeat="pingpong")
+    assert b.t_s[-1] == pytest.approx(20.0, abs=0.02)
+    _check_body(b)
+    # no jumps at the turns: the largest frame-to-frame step stays a human one (< 8 cm at 60 Hz)
+    steps = np.linalg.norm(np.diff(b.points[:, :8], axis=0), axis=-1)
+    assert steps.max() < 0.08
+    short = motion.from_clip(clip, start_s=15.0, duration_s=20.0)
+    assert short.t_s[-1] < 8.0  # without repeat the clip ends
