@@ -190,8 +190,16 @@ def main(words: list[str], argv: list[str]) -> int:
     p.add_argument("--scenario", default=DEFAULT_SCENARIO,
                    help="a shipped scenario name or a TOML path (default short_test)")
     p.add_argument("--seconds", type=float, default=8.0, help="at most this much of it")
+    p.add_argument("--baselines", default="lsst,ivt,mil",
+                   help="trackers-alone baselines for Table I (comma list; default all three)")
     p.add_argument("--quiet", action="store_true")
     args = p.parse_args(argv)
+    baselines = [b for b in args.baselines.split(",") if b]
+    bad = [b for b in baselines if b not in ("lsst", "ivt", "mil")]
+    if bad:
+        p.error(f"unknown baseline(s) {bad}; choose from lsst, ivt, mil")
+    if not 1.5 <= args.seconds <= 600:
+        p.error(f"--seconds must be within 1.5..600, got {args.seconds:g}")
     t0 = time.monotonic()
     from drivers.sim.rig import Rig
     from edge.commands import eval_fusion as ef
@@ -242,7 +250,8 @@ def main(words: list[str], argv: list[str]) -> int:
 
         run = ev.run(sc.stem, _fusion_frames(cap, mounting), rig.subject,
                      np.asarray(tru["joints_2d"])[:n], np.asarray(tru["joints_3d"])[:n],
-                     np.asarray(tru["visible"])[:n], progress=progress, on_result=on_result)
+                     np.asarray(tru["visible"])[:n], baselines=baselines, progress=progress,
+                     on_result=on_result)
     finally:
         status = rec.stop()
     table = ef.format_table(run.name, run.table()) + "\n\n" + ef.format_3d(run)
