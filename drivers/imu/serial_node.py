@@ -338,7 +338,7 @@ class SerialNodeDriver(ImuDriver):
         if vm is not None and vm is not self._last_vm:
             self._last_vm = vm
             if self._info is None or not self._got_info:
-                raise self._mismatch(vm)
+                raise self._mismatch(vm) from vm
 
     def _mismatch(self, vm: VersionMismatch) -> DeviceMismatch:
         return DeviceMismatch(
