@@ -17,11 +17,15 @@ One IMU
 
     The filter (``kalman.py``): an error-state quaternion Kalman filter, 6 states (world-frame
     attitude error, gyro bias); gyro propagation; accelerometer tilt update from the specific force
-    low-passed in the world frame, de-weighted/rejected by vector selection (norm error, direction
+    low-passed in the world frame (time constant from bounded velocity vs gyro drift, shorter while
+    the bias is unknown), de-weighted/rejected by vector selection (norm error, direction
     disagreement with the gyro prediction); magnetometer heading-only update (never tilts), gated by
     the field's norm and dip against a reference learned online, with a direction gate, a minimum
-    clean time, and adoption of a new steady field after 20 s (recovery); bias measured directly at
-    rest; initialisation from the first accelerometer + magnetometer sample.
+    clean time, adoption of a new steady field after 20 s, and recovery timeouts so that no gate can
+    lock a reference out for good; bias measured directly at rest (rest found on the
+    bias-corrected rate, so an uncalibrated +-5 dps offset does not hide it); initialisation from
+    the first accelerometer + magnetometer sample (uncertain, and without a dip reference, when
+    that sample was taken in motion).
 
 Calibration (``calibration.py``)
     ``fit_mag_calibration(mag (N,3)) -> MagCalibration(offset, matrix, field_norm, residual_rms)``
@@ -43,8 +47,9 @@ Body (``body.py``)
     two filters' attitude variances, and feed the result back into both filters.
 
 Evaluation: ``kinefuse eval orientation`` (BROAD, against VQF, Madgwick, Mahony, imufusion, whose
-runners are in ``peers.py``, bench extras only), ``kinefuse eval chain`` (the ring chain),
-``kinefuse bench orientation`` (cost per sample against VQF). ``metrics.py`` holds the BROAD metric.
+runners are in ``peers.py``, bench extras only), ``kinefuse eval chain`` (the ring chain;
+``--sim SCENARIO`` the simulated rig), ``kinefuse bench orientation`` (cost per sample against
+VQF). ``metrics.py`` holds the BROAD metric.
 """
 
 from edge.orientation.kalman import (
