@@ -677,19 +677,28 @@ class Renderer:
         wm = (np.transpose(ac, (0, 2, 1)) / s[:, :, None])  # S^-1 A_c^T (K,3,3)
         op = np.einsum("kij,kj->ki", wm, cc)
         cst = np.sum(op * op, axis=1) - 1.0
-        tab = np.concatenate([wm.reshape(-1, 9), op, cst[:, None]], axis=1).astype(np.float32)
+        # hit test first, with the outline's conic: the discriminant of the ray/ellipsoid
+        # quadratic, b^2 - a c, is the quadratic form d^T Q d of the ray d = (x, y, 1) with
+        # Q = (W^T o')(W^T o')^T - (|o'|^2 - 1) W^T W: six numbers per ellipsoid
+        wo = np.einsum("kji,kj->ki", wm, op)
+        qm = wo[:, :, None] * wo[:, None, :] - cst[:, None, None] * np.einsum("kji,kjl->kil",
+                                                                               wm, wm)
+        conic = np.stack([qm[:, 0, 0], 2 * qm[:, 0, 1], qm[:, 1, 1], 2 * qm[:, 0, 2],
+                          2 * qm[:, 1, 2], qm[:, 2, 2]], axis=1).astype(np.float32)
+        q6 = conic[ids]
+        disc = (q6[:, 0] * x + q6[:, 1] * y + q6[:, 3]) * x + (q6[:, 2] * y + q6[:, 4]) * y \
+            + q6[:, 5]
+        hit = disc > 0
+        if not np.any(hit):
+            return empty  # type: ignore[return-value]
+        ids, pix, x, y, disc = ids[hit], pix[hit], x[hit], y[hit], disc[hit]
+        tab = np.concatenate([wm.reshape(-1, 9), op], axis=1).astype(np.float32)
         g = tab[ids]
         dx = g[:, 0] * x + g[:, 1] * y + g[:, 2]
         dy = g[:, 3] * x + g[:, 4] * y + g[:, 5]
         dz = g[:, 6] * x + g[:, 7] * y + g[:, 8]
         aa = dx * dx + dy * dy + dz * dz
         b = dx * g[:, 9] + dy * g[:, 10] + dz * g[:, 11]
-        disc = b * b - aa * g[:, 12]
-        hit = disc > 0
-        if not np.any(hit):
-            return empty  # type: ignore[return-value]
-        ids, pix, aa, b, disc = ids[hit], pix[hit], aa[hit], b[hit], disc[hit]
-        dx, dy, dz, g = dx[hit], dy[hit], dz[hit], g[hit]
         lam = (b - np.sqrt(disc)) / aa
         front = lam < zbuf[pix]
         ids, pix, lam = ids[front], pix[front], lam[front]
