@@ -18,10 +18,11 @@ restarting) and configures the node again, and on an unplug reports it and recon
 exponential backoff; samples already received stay queued for :meth:`read`.
 
 Events (``poll_events()``): CONNECTED (data: the INFO fields), DISCONNECTED, REBOOT, DROPS (data:
-frames_lost, samples_lost), CLOCK_FIT after every exchange (data: ``exchange`` =
-:meth:`edge.clock.SyncExchange.to_dict`, ``fit`` = :meth:`edge.clock.ClockFit.to_dict`), STATUS (the
-node's 1 Hz counters), ERROR (node ERROR messages, refused configuration, version mismatch on a
-reconnect).
+``samples_lost``, ``t_first_ns`` / ``t_last_ns`` the host times of the first and last lost
+sample, ``frames_lost`` the sequence gaps since the previous DROPS), CLOCK_FIT after every
+exchange (data: ``exchange`` = :meth:`edge.clock.SyncExchange.to_dict`, ``fit`` =
+:meth:`edge.clock.ClockFit.to_dict`), STATUS (the node's 1 Hz counters), ERROR (node ERROR
+messages, refused configuration, version mismatch on a reconnect).
 
 ``read(timeout)`` returns the :class:`edge.types.ImuSample` list that arrived (raw int16 counts and
 SI values scaled with the scales of the latest INFO, :attr:`SerialNodeDriver.scales`;
@@ -219,6 +220,7 @@ class SerialNodeDriver(ImuDriver):
         self._need_config = False
         self._reboot_unconfirmed = False
         self._sample_seq = -1  # per-sample index since open(), lost samples included
+        self._frames_lost_pending = 0
         self._held: deque[tuple[Message, int]] = deque()  # SAMPLE frames waiting for a fit
         self._held_max = 4000
         self._connected_at = 0
@@ -514,7 +516,7 @@ class SerialNodeDriver(ImuDriver):
             return
         if gap < 0x8000:
             self._n["frames_lost"] += gap
-            self._event(EventKind.DROPS, f"{gap} frame(s) lost", frames_lost=gap)
+            self._frames_lost_pending += gap  # reported with the sample gap they cause
         elif m.seq < 64 and not self._reboot_unconfirmed:
             # The sequence restarted: the node rebooted (its boot INFO may be lost, or it keeps
             # no boot counter). Handle it now and ask for the INFO with the new scales.
@@ -534,9 +536,12 @@ class SerialNodeDriver(ImuDriver):
             # lost SYNC responses): hold the frames until both exist, within a bound.
             self._held.append((m, t_recv))
             if len(self._held) > self._held_max:
-                old, _ = self._held.popleft()
+                old, old_recv = self._held.popleft()
                 self._n["unsynced"] += len(old.items)
                 self._n["samples_lost"] += len(old.items)
+                self._event(EventKind.DROPS, f"{self.name}: {len(old.items)} sample(s) dropped: "
+                            "no clock fit for them", samples_lost=len(old.items),
+                            t_first_ns=old_recv, t_last_ns=old_recv)
             return
         if self._held:
             held, self._held = self._held, deque()
@@ -554,6 +559,13 @@ class SerialNodeDriver(ImuDriver):
                     if lost > 0:
                         self._n["samples_lost"] += lost
                         self._sample_seq += lost
+                        last = self._last_t_us
+                        self._event(
+                            EventKind.DROPS, f"{self.name}: {lost} sample(s) lost on the link",
+                            samples_lost=lost, frames_lost=self._frames_lost_pending,
+                            t_first_ns=fit.map_u32(round(last + period_us) % (1 << 32)),
+                            t_last_ns=fit.map_u32(round(t_us - period_us) % (1 << 32)))
+                        self._frames_lost_pending = 0
             self._last_t_us = t_us
             t_ns = fit.map_u32(t_us)
             self._sample_seq += 1
@@ -569,11 +581,13 @@ class SerialNodeDriver(ImuDriver):
         with self._cond:
             self._queue.extend(out)
             excess = len(self._queue) - self.params.max_queue
-            for _ in range(max(0, excess)):
-                self._queue.popleft()  # nobody reads: keep the newest, count the rest
-            if excess > 0:
-                self._n["samples_lost"] += excess
+            dropped = [self._queue.popleft() for _ in range(max(0, excess))]
             self._cond.notify_all()
+        if dropped:  # nobody reads: keep the newest, report the rest
+            self._n["samples_lost"] += len(dropped)
+            self._event(EventKind.DROPS, f"{self.name}: {len(dropped)} sample(s) dropped: "
+                        "the host does not read fast enough", samples_lost=len(dropped),
+                        t_first_ns=dropped[0].t_sample_ns, t_last_ns=dropped[-1].t_sample_ns)
 
     # -- reader thread --------------------------------------------------------------------------
     def _run(self) -> None:

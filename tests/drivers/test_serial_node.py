@@ -94,8 +94,9 @@ def test_counts_loss_and_corruption_as_drops(make_node: Callable[..., VirtualNod
     node = make_node(faults=NodeFaults(loss_prob=0.03, corrupt_prob=0.03))
     params = SerialNodeParams(port=str(node.port), name="lf")
     with (drv := SerialNodeDriver(node.uri, params)):
-        collect(drv, lambda g: len(g) >= 1200)
+        got = collect(drv, lambda g: len(g) >= 1000)
         st = drv.stats()
+        drops = [e for e in drv.poll_events() if e.kind == EventKind.DROPS]
     c = node.counters
     damaged = c.frames_lost_injected + c.frames_corrupted + c.frames_lost_tx_full
     assert damaged > 5
@@ -104,6 +105,10 @@ def test_counts_loss_and_corruption_as_drops(make_node: Callable[..., VirtualNod
     assert st.decoder_errors["crc"] + st.decoder_errors["cobs"] + st.decoder_errors["short"] \
         + st.decoder_errors["payload"] + st.decoder_errors["too_long"] >= c.frames_corrupted - 3
     assert st.samples_lost > 0
+    # every sample gap is reported with its size and host time span, as the service records it
+    assert sum(e.data["samples_lost"] for e in drops) == st.samples_lost
+    for e in drops:
+        assert got[0].t_sample_ns < e.data["t_first_ns"] <= e.data["t_last_ns"] < e.t_ns
 
 
 def test_unplug_reports_reconnects_and_keeps_samples(make_node: Callable[..., VirtualNode]) -> None:
