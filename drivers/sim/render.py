@@ -16,7 +16,8 @@ Camera effects: automatic gain control that re-adapts after the lamp switches (w
 flicker when it comes on), slow gain drift, vignetting, sensor noise (amplified with the gain),
 motion blur of fast hands (the hand layer is smeared along its image motion during the exposure
 and composited with its smeared coverage), optional 576i interlacing (the bottom field is
-rendered half a frame later), JPEG artefacts, a soft contact shadow.
+rendered half a frame later), JPEG artefacts, a soft contact shadow, an optional burnt-in
+date/time overlay (``camera.osd``).
 
 Ground truth (:class:`Geometry`) uses the same primitives: a joint is visible when the first
 surface its pixel ray meets belongs to a body part around that joint or lies within
@@ -929,6 +930,13 @@ class Renderer:
         g = float(self.gains[i])
         lut = np.clip(np.arange(256) * g, 0, 255).astype(np.uint8)
         img = cv2.LUT(img, lut)
+        if cs.osd:  # the recorder's clock overlay, burnt in after the gain like a real DVR's
+            sec = int(t_s)
+            text = (f"14-12-2026 {9 + sec // 3600:02d}:{(sec // 60) % 60:02d}:{sec % 60:02d}"
+                    f"  {cs.osd}")
+            for col, th in (((0, 0, 0), 3), ((235, 235, 235), 1)):
+                cv2.putText(img, text, (12, 26), cv2.FONT_HERSHEY_SIMPLEX, 0.55, col, th,
+                            cv2.LINE_AA)
         if cs.noise_sigma > 0:
             rng = np.random.default_rng([self.rig.seed, 8, i])
             oy, ox, oy2, ox2 = (int(v) for v in rng.integers(0, self.pad, 4))

@@ -51,6 +51,7 @@ class CameraSpec:
     jpeg_quality: int = 75  # 0 = no compression artefacts
     noise_sigma: float = 3.0  # sensor noise, grey levels at unit gain
     vignetting: float = 0.35
+    osd: str = ""  # burnt-in on-screen display, e.g. "CAM 01": date/time + this text, top left
 
 
 @dataclass(frozen=True)
