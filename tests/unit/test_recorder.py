@@ -486,8 +486,8 @@ def test_concurrent_producers_every_sample_accounted(tmp_path: Path) -> None:
     got = _read_dir(tmp_path)
     assert st.dropped_total > 0  # the queue did overflow
     for node in SEGMENTS:
-        seqs = [d.seq for _, _, d in got[f"/imu/{node}"]]
-        assert len(seqs) == len(set(seqs)) == st.written[f"/imu/{node}"]
+        seqs = [d.seq for _, _, d in got.get(f"/imu/{node}", [])]  # a thread may lose all
+        assert len(seqs) == len(set(seqs)) == st.written.get(f"/imu/{node}", 0)
         assert len(seqs) + st.dropped.get(f"/imu/{node}", {}).get("queue_full", 0) == n
     logged_drops = Counter()
     for _, _, d in got["/dropouts"]:
