@@ -93,6 +93,9 @@ class FilterParams:
       tau = sqrt(dv / (g sigma_d)): 3.2 s once the bias is known, about 1.4 s with the
       uncalibrated ICM-20948 bias prior. (The first version used a fixed 0.5 s and lost 2 deg on
       BROAD's fast translation trial; VQF's published tauAcc default is 3 s.)
+    - ``acc_lp_stages``: 1 (one first-order stage); 2 cascades two stages of tau/2 (same lag,
+      steeper roll-off). Measured once on BROAD: 2 stages were no better (2.32 vs 2.29 deg mean,
+      worse on fast translation), so one stage stays.
     - Vector selection: ``acc_norm_soft`` 1 m/s^2 and ``acc_dir_soft_rad`` 10 deg (de-weighting
       scales of the low-passed vector's norm error and direction disagreement), ``acc_raw_soft``
       5 m/s^2 (raw sample's norm error), hard limits ``acc_norm_reject`` 5 m/s^2 and
@@ -133,6 +136,7 @@ class FilterParams:
     acc_raw_soft: float = 5.0
     acc_lp_tau_s: float = 3.2
     velocity_change_mps: float = 1.0
+    acc_lp_stages: int = 1
     acc_dir_soft_rad: float = math.radians(10.0)
     acc_dir_reject_rad: float = math.radians(25.0)
     recover_sigma_rad: float = math.radians(10.0)
@@ -174,7 +178,7 @@ class FilterState(NamedTuple):
     acc_lp: tuple[float, float, float]
     rest_time: float
     # specific force low-passed in the world frame (m/s^2), the tilt measurement
-    accw_lp: tuple[float, float, float]
+    accw_lp: tuple[float, float, float, float, float, float]  # two cascaded stages
     # magnetic reference (norm uT, dip rad) and the candidate for a new one
     mag_norm: float
     mag_dip: float
@@ -195,7 +199,7 @@ class FilterState(NamedTuple):
 def initial_state() -> FilterState:
     """A state that initialises itself from the first accelerometer (+ magnetometer) sample."""
     z3 = (0.0, 0.0, 0.0)
-    return FilterState((1.0, 0.0, 0.0, 0.0), z3, (0.0,) * 36, False, z3, z3, 0.0, z3,
+    return FilterState((1.0, 0.0, 0.0, 0.0), z3, (0.0,) * 36, False, z3, z3, 0.0, z3 + z3,
                        0.0, 0.0, False, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, False, False, False)
 
 
@@ -322,7 +326,7 @@ def step(params: FilterParams, st: FilterState,
         P0[21] = P0[28] = P0[35] = p.bias_init ** 2
         na0 = math.sqrt(ax * ax + ay * ay + az * az)
         return FilterState(q0, (0.0, 0.0, 0.0), tuple(P0), True, (gx, gy, gz), (ax, ay, az),
-                           0.0, (0.0, 0.0, na0), mn, mdip, mvalid and not moving0, mn, mdip,
+                           0.0, (0.0, 0.0, na0, 0.0, 0.0, na0), mn, mdip, mvalid and not moving0, mn, mdip,
                            0.0, 0.0,
                            0.0, 0.0, False, False, False)
 
@@ -436,7 +440,7 @@ def step(params: FilterParams, st: FilterState,
     # --- accelerometer tilt update with vector selection ---------------------------------------
     acc_used = False
     acc_ang = math.pi  # disagreement of the low-passed gravity with the estimate (rad)
-    lwx, lwy, lwz = st.accw_lp
+    l1x, l1y, l1z, lwx, lwy, lwz = st.accw_lp
     acc_reject_time = st.acc_reject_time
     if acc_finite:
         # The specific force in the world frame, low-passed there: zero-mean linear acceleration and
@@ -451,10 +455,26 @@ def step(params: FilterParams, st: FilterState,
         tau_a = min(p.acc_lp_tau_s, math.sqrt(p.velocity_change_mps / (p.gravity * sig_d)))
         if max(P[0], P[7]) >= p.recover_sigma_rad ** 2:
             tau_a = p.acc_lp_recover_tau_s
-        gam = dt / (tau_a + dt)
-        lwx += gam * (r00 * ax + r01 * ay + r02 * az - lwx)
-        lwy += gam * (r10 * ax + r11 * ay + r12 * az - lwy)
-        lwz += gam * (r20 * ax + r21 * ay + r22 * az - lwz)
+        wax = r00 * ax + r01 * ay + r02 * az
+        way = r10 * ax + r11 * ay + r12 * az
+        waz = r20 * ax + r21 * ay + r22 * az
+        if p.acc_lp_stages == 2:
+            # Two first-order stages of tau/2 each: the same lag at low frequencies as one stage of
+            # tau (so the drift term of the derivation is unchanged) but -40 dB/decade above the
+            # corner, where the linear acceleration of limb motion lives (0.5 to a few Hz).
+            gam = dt / (0.5 * tau_a + dt)
+            l1x += gam * (wax - l1x)
+            l1y += gam * (way - l1y)
+            l1z += gam * (waz - l1z)
+            lwx += gam * (l1x - lwx)
+            lwy += gam * (l1y - lwy)
+            lwz += gam * (l1z - lwz)
+        else:
+            gam = dt / (tau_a + dt)
+            lwx += gam * (wax - lwx)
+            lwy += gam * (way - lwy)
+            lwz += gam * (waz - lwz)
+            l1x, l1y, l1z = lwx, lwy, lwz
         na = math.sqrt(ax * ax + ay * ay + az * az)
         nl = math.sqrt(lwx * lwx + lwy * lwy + lwz * lwz)
         if nl > 1e-6:
@@ -572,6 +592,8 @@ def step(params: FilterParams, st: FilterState,
         # the low-passed world vector is re-expressed in the corrected world estimate
         lwx, lwy, lwz = (lwx + ty * lwz - tz * lwy, lwy + tz * lwx - tx * lwz,
                          lwz + tx * lwy - ty * lwx)
+        l1x, l1y, l1z = (l1x + ty * l1z - tz * l1y, l1y + tz * l1x - tx * l1z,
+                         l1z + tx * l1y - ty * l1x)
     bx += dx[3]
     by += dx[4]
     bz += dx[5]
@@ -579,7 +601,8 @@ def step(params: FilterParams, st: FilterState,
     if qw < 0.0:
         n = -n
     return FilterState((qw / n, qx / n, qy / n, qz / n), (bx, by, bz), tuple(P), True,
-                       (glx, gly, glz), (alx, aly, alz), rest_time, (lwx, lwy, lwz),
+                       (glx, gly, glz), (alx, aly, alz), rest_time,
+                       (l1x, l1y, l1z, lwx, lwy, lwz),
                        mag_norm, mag_dip, mag_ref_valid, cand_norm, cand_dip, cand_time,
                        mag_ok_time, acc_reject_time, mag_gate_time,
                        acc_used, mag_used, at_rest)
