@@ -326,9 +326,9 @@ def step(params: FilterParams, st: FilterState,
         P0[21] = P0[28] = P0[35] = p.bias_init ** 2
         na0 = math.sqrt(ax * ax + ay * ay + az * az)
         return FilterState(q0, (0.0, 0.0, 0.0), tuple(P0), True, (gx, gy, gz), (ax, ay, az),
-                           0.0, (0.0, 0.0, na0, 0.0, 0.0, na0), mn, mdip, mvalid and not moving0, mn, mdip,
-                           0.0, 0.0,
-                           0.0, 0.0, False, False, False)
+                           0.0, (0.0, 0.0, na0, 0.0, 0.0, na0), mn, mdip,
+                           mvalid and not moving0, mn, mdip, 0.0, 0.0, 0.0, 0.0,
+                           False, False, False)
 
     qw, qx, qy, qz = st.q
     bx, by, bz = st.bias
