@@ -1,6 +1,6 @@
 """``kinefuse log info|recover|export``: look into, repair and export recorded MCAP logs.
 
-    kinefuse log info LOG [--check] [--json]     summary (per topic counts and rates), doctor
+    kinefuse log info LOG [--check] [--json] [--plot PNG]   summary, doctor, timeline picture
     kinefuse log recover FILE...                 salvage interrupted .active segments in place
     kinefuse log export LOG --csv DIR            IMU samples, joints and orientations as CSV
 
@@ -141,12 +141,23 @@ def _cmd_info(argv: list[str]) -> int:
     p.add_argument("--check", action="store_true",
                    help="also verify structure, chunk CRCs, summary, channels and schemas")
     p.add_argument("--json", action="store_true", help="machine-readable output")
+    p.add_argument("--plot", type=Path, default=None, metavar="PNG",
+                   help="also draw a timeline (rates per topic, dropouts, warnings, segments)")
     a = p.parse_args(argv)
     try:
         s = log_summary(a.log)
     except LogFormatError as exc:
         print(f"kinefuse log info: {exc}", file=sys.stderr)
         return 1
+    if a.plot is not None:
+        from edge.recorder.timeline import write_timeline
+
+        try:
+            write_timeline([Path(x["file"]) for x in s["segments"]], a.plot)
+        except OSError as exc:
+            print(f"kinefuse log info: {exc}", file=sys.stderr)
+            return 1
+        s["plot"] = str(a.plot)
     rc = 0
     if a.check:
         from edge.recorder.check import check_log
@@ -163,6 +174,8 @@ def _cmd_info(argv: list[str]) -> int:
         print(json.dumps(s, indent=2, sort_keys=True))
         return rc
     _print_summary(s)
+    if "plot" in s:
+        print(f"timeline   {s['plot']}")
     for c in s.get("check", []):
         print(f"\ncheck {Path(c['file']).name}: {'OK' if c['ok'] else 'PROBLEMS'}")
         for line in c["passed"]:

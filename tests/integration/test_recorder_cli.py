@@ -79,3 +79,24 @@ def test_export_csv(log_dir: Path, tmp_path: Path, capsys: pytest.CaptureFixture
     assert {r["gate_accepted"] for r in j2 if r["joint"] == "left_hand"} == {"1"}
     assert (out / "joints3d.csv").exists() and (out / "orientations.csv").exists()
     assert "imu_left_upper_arm.csv: 450 rows" in capsys.readouterr().out
+
+
+def test_timeline_png(log_dir: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    import cv2
+
+    png = tmp_path / "timeline.png"
+    assert main(["log", "info", str(log_dir), "--plot", str(png)]) == 0
+    assert "timeline" in capsys.readouterr().out
+    img = cv2.imread(str(png))
+    assert img is not None and img.shape[1] == 1400
+    assert (img[:, :, 1] > 150).sum() > 1000  # green bars: the IMU topics ran at their rate
+
+
+def test_rate_bins() -> None:
+    from edge.recorder.timeline import rate_bins
+
+    t = [int(i * 1e9 / 225) for i in range(450)]  # 2 s at 225 Hz
+    r = rate_bins(t, 0, t[-1])
+    assert len(r) == 2 and r[0] == 225.0
+    assert r[1] == pytest.approx(225 / (t[-1] / 1e9 - 1))  # partial bin: per its own width
+    assert rate_bins([], 0, 0).size == 0
