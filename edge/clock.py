@@ -276,6 +276,7 @@ class ClockSync:
         self.resets = 0
         self._window: deque[_Point] = deque(maxlen=self.params.max_exchanges)
         self._last_node_us: int | None = None
+        self._prior_slope = 1000.0
 
     @property
     def exchanges(self) -> list[SyncExchange]:
@@ -283,7 +284,13 @@ class ClockSync:
         return [p.ex for p in self._window]
 
     def reset(self, boot: int) -> None:
-        """Forget the window (the node rebooted); the next exchanges start a new fit."""
+        """Forget the window (the node rebooted); the next exchanges start a new fit.
+
+        A fitted slope is kept as the prior of the new fit: a reboot restarts the node's
+        counter, not its crystal, so the skew stays about the same.
+        """
+        if self.fit is not None and self.fit.skew_fitted:
+            self._prior_slope = self.fit.slope_ns_per_us
         self.boot = boot
         self.fit = None
         self._window.clear()
@@ -311,7 +318,7 @@ class ClockSync:
         oldest = ex.host_t4_ns - self.params.window_s * 1e9
         while self._window and self._window[0].ex.host_t4_ns < oldest:
             self._window.popleft()
-        prior = 1000.0
+        prior = self._prior_slope
         if self.fit is not None:
             prior = self.fit.slope_ns_per_us
         pts = ((p.ex.host_t1_ns, p.t2_us, p.t3_us, p.ex.host_t4_ns) for p in self._window)

@@ -23,13 +23,17 @@ def test_nodes_demo_runs_and_summarises(tmp_path: Path, capsys: pytest.CaptureFi
     for r in rows.values():
         assert r["samples"] > 225  # at least a second's worth from every node
         assert r["skew_ppm"] is not None
-        assert abs(r["skew_ppm"] - r["true_skew_ppm"]) < 60
+        if r["skew_fitted"]:  # (a node rebooted late in a short run may not have it yet)
+            assert abs(r["skew_ppm"] - r["true_skew_ppm"]) < 60
+    assert all(r["skew_fitted"] for r in rows.values() if r["reboots"] == 0)
     assert rows["left_forearm"]["reboots"] == 1
     assert rows["right_forearm"]["truth"]["unplugs"] == 1
     assert any(e["node"] == "right_forearm" and e["kind"] == "disconnected"
                for e in summary["events"])
-    assert rows["torso"]["frames_lost"] == 0 and rows["torso"]["samples_lost"] == 0
-    lost = rows["left_upper_arm"]["truth"]["frames_lost_injected"]
+    # (frames the node could not write because the host fell behind are real losses too)
+    assert rows["torso"]["frames_lost"] == rows["torso"]["truth"]["frames_lost_tx_full"]
+    truth = rows["left_upper_arm"]["truth"]
+    lost = truth["frames_lost_injected"] + truth["frames_lost_tx_full"]
     assert lost - 1 <= rows["left_upper_arm"]["frames_lost"] <= lost
 
 

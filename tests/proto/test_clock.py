@@ -82,6 +82,7 @@ def test_reboot_by_boot_count_and_by_clock_jump() -> None:
     # a reboot the driver reports: boot count 1, node clock restarted near 0
     sync.add(SyncExchange(1, base, 1000, 1010, base + 500_000))
     assert sync.resets == 1 and sync.fit is not None and sync.fit.boot == 1
+    assert not sync.fit.skew_fitted and abs(sync.fit.skew_ppm - 20.0) < 3.0  # same crystal
     assert abs(sync.fit.map_u32(1005) - (base + 250_000)) < 100_000
     # an unseen reboot: same boot count, the clock is 5 s behind where the fit expects it
     base += 6 * 10**9
