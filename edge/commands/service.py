@@ -61,6 +61,9 @@ def _service_main(words: list[str], argv: list[str]) -> int:
     from edge.recorder.errors import RecorderError
     from edge.service.assemble import build_service
     from edge.service.core import ServiceError
+    from edge.service.memory import tune_malloc
+
+    tune_malloc()  # frames stay on mmap: the resident size follows what is in use
 
     try:
         svc = build_service(cfg, fuse=cfg.fusion.enabled)

@@ -25,6 +25,9 @@ def recorder_config(cfg: Config) -> RecorderConfig:
         free_space_floor_bytes=int(r.keep_free_mb * MB),
         total_size_cap_bytes=int(r.max_total_mb * MB),
         jpeg_quality=r.jpeg_quality,
+        # about 2 s of raw 720x576 frames: a writer that falls behind (a slow card, a busy
+        # CPU) drops video with dropout records before the board runs short of memory
+        queue_max_bytes=48 << 20,
     )
 
 

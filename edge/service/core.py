@@ -10,9 +10,10 @@ Threads::
 
 The fusion may fall behind: the feeder keeps at most one frame waiting and replaces it by the
 newer one, so a slow or stalled fusion skips frames (each skip is recorded as a ``fusion`` DROPS
-event) while recording goes on untouched. ``fusion.cpu_budget_pct`` caps the fusion's duty
-cycle (after a frame that took d seconds it takes no frame for d (100/budget - 1) s), so a
-pipeline slower than the camera cannot take the whole board; IMU samples are always fused.
+event) while recording goes on untouched. ``fusion.cpu_budget_pct`` caps the fusion's CPU share
+(after a frame that took c s of the fusion thread's CPU it takes no frame for
+c (100/budget - 1) s), so a pipeline slower than the camera cannot take the whole board; IMU
+samples are always fused.
 A failing reader is restarted with backoff by its supervisor without stopping the others.
 :meth:`Service.request_stop` (SIGTERM/SIGINT) drains what is buffered into the recorder and
 finishes the active segment.
@@ -440,15 +441,17 @@ class Service:
                     if budget and time.monotonic() < next_frame_s:
                         self._feeder.skip(item)  # over the CPU budget: recorded, not fused
                         continue
-                    t0 = time.monotonic()
+                    cpu0 = time.thread_time()
                     result = engine.on_frame(item)
                     if result is not None and publish is not None:
                         publish(self.parts.recorder, item, result)
                     done = self._clock()
                     if budget:
-                        # duty cycle <= budget: after a step of d s, rest d (1/budget - 1) s
-                        next_frame_s = time.monotonic() + (time.monotonic() - t0) * (
-                            1.0 / budget - 1.0)
+                        # CPU share <= budget: after a step that took c s of this thread's CPU,
+                        # rest c (1/budget - 1) s (a step that blocked without computing, or
+                        # waited for the GIL, costs no rest)
+                        used = time.thread_time() - cpu0
+                        next_frame_s = time.monotonic() + used * (1.0 / budget - 1.0)
                     if result is not None:
                         with self._lock:
                             self._fused += 1

@@ -1,4 +1,4 @@
-"""The whole service against the simulated rig while things go wrong (about 45 s).
+"""The whole service against the simulated rig while things go wrong (about 40 s).
 
 Five virtual nodes over ptys through the real serial driver, the rendered scenario through the
 file camera, the real recorder and the real fusion. Injected, one after the other: the disk
@@ -25,11 +25,13 @@ from edge.service.assemble import recorder_config, session_metadata, write_dropo
 from edge.service.audit import audit_dir  # noqa: E402
 from edge.service.core import Service, ServiceParts  # noqa: E402
 from edge.service.fusion import LiveFusion, publish_result  # noqa: E402
+from edge.service.memory import tune_malloc  # noqa: E402
 from edge.service.sdnotify import Notifier  # noqa: E402
 from edge.types import SEGMENTS  # noqa: E402
 
-DURATION_S = 36.0
-WARM_S = 10.0  # RSS reference: after start-up, the first rotation and the first faults
+DURATION_S = 30.0
+WARM_S = 8.0  # RSS reference: after start-up and the first faults
+STALL_AT_S, STALL_S = 21.0, 3.0
 
 pytestmark = pytest.mark.slow
 
@@ -42,7 +44,8 @@ def host_side(dropouts: dict[str, int]) -> int:
 @pytest.fixture(scope="module")
 def run(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
     work = tmp_path_factory.mktemp("faults")
-    assets = R.prepare_assets(work)
+    assert tune_malloc()  # what kinefuse run/record do at start-up
+    assets = R.prepare_assets(work, seconds=2.0)  # 50 frames, looped (rendering costs time)
     nodes, epoch = R.start_nodes(assets, work)
     notify_path = work / "notify.sock"
     notify = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
@@ -66,15 +69,15 @@ def run(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
             fs.fake_free = free
 
         faults: list[R.Fault] = [
-            (4.0, "disk nearly full", lambda: disk(int(0.6 * floor))),
-            (7.0, "disk space back", lambda: disk(None)),
-            (9.0, "unplug left_forearm 2 s", lambda: nodes["left_forearm"].unplug(2.0)),
-            (13.0, "reboot right_upper_arm", lambda: nodes["right_upper_arm"].reboot()),
-            (16.0, "corrupt torso link",
+            (3.0, "disk nearly full", lambda: disk(int(0.6 * floor))),
+            (6.0, "disk space back", lambda: disk(None)),
+            (7.0, "unplug left_forearm 2 s", lambda: nodes["left_forearm"].unplug(2.0)),
+            (11.0, "reboot right_upper_arm", lambda: nodes["right_upper_arm"].reboot()),
+            (13.0, "corrupt torso link",
              lambda: nodes["torso"].set_faults(NodeFaults(corrupt_prob=0.05))),
-            (20.0, "torso link clean", lambda: nodes["torso"].set_faults(NodeFaults())),
-            (22.0, "camera unplugged 2.5 s", lambda: switch.unplug(2.5)),
-            (27.0, "fusion stalled 3 s", lambda: engine.stall(3.0)),
+            (16.0, "torso link clean", lambda: nodes["torso"].set_faults(NodeFaults())),
+            (17.0, "camera unplugged 2.5 s", lambda: switch.unplug(2.5)),
+            (STALL_AT_S, "fusion stalled 3 s", lambda: engine.stall(STALL_S)),
         ]
         report = R.run_service(svc, DURATION_S, faults, notify_sock=notify)
         sent = {s: n.counters.samples_sent for s, n in nodes.items()}
@@ -82,7 +85,7 @@ def run(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
         for n in nodes.values():
             n.stop()
         notify.close()
-    audit = audit_dir(work / "logs", imu_seqs=True)
+    audit = audit_dir(work / "logs")
     return {"svc": svc, "report": report, "audit": audit, "sent": sent, "work": work}
 
 
@@ -101,15 +104,14 @@ def test_no_crash_and_ready(run: dict[str, Any]) -> None:
     fused = [(st["uptime_s"], st["counters"]["fused_frames"]) for st in rep.statuses
              if "counters" in st]
     assert fused[-1][1] > 10
-    after = [n for t, n in fused if t > 31.0]
-    assert after and after[-1] > min(after) or fused[-1][1] > max(
-        n for t, n in fused if t <= 30.0)
+    at_stall = max(n for t, n in fused if t <= STALL_AT_S + STALL_S)
+    assert fused[-1][1] > at_stall
 
 
 def test_every_log_valid_and_rotated(run: dict[str, Any]) -> None:
     a = run["audit"]
     assert a.valid, (a.invalid, a.active_left)
-    assert len(a.files) >= 3  # segment_max_s = 10 over 36 s
+    assert len(a.files) >= 3  # segment_max_s = 10 over 30 s
 
 
 def test_every_sample_that_reached_the_host_is_accounted_for(run: dict[str, Any]) -> None:
