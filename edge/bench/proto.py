@@ -3,8 +3,9 @@ clock-sync accuracy, with peers measured in the same run.
 
 - ``decode_frames_per_s``: :class:`firmware_proto.codec.Decoder` on one core, SAMPLE frames of one
   sample each (the rig's worst case: 5 nodes x 225 Hz = 1,125 frames/s), fed in 4 KiB chunks;
-  median of repeats. Peer: the same work with the ``cobs`` package's C COBS decoder
-  (split on 0x00, ``cobs.decode``, ``crc_hqx``, ``struct``), ``peer_cobs_c_frames_per_s``.
+  median of repeats. Peer: the same work with a compiled COBS decoder (``corncobs``, Rust, or
+  ``cobs``, C: split on 0x00, ``decode``, ``crc_hqx``, ``struct``),
+  ``peer_compiled_cobs_frames_per_s``.
 - ``pty_frames_per_s``: frames written into a pty master by a thread as fast as the pty takes them,
   read through pyserial on the slave and decoded.
 - ``sync_rms_us`` / ``sync_p99_us``: timestamp error of the clock fit (:mod:`edge.clock`) on the
@@ -67,11 +68,24 @@ def _time_decode(stream: bytes, chunk: int = 4096) -> tuple[float, int]:
     return time.perf_counter() - t, n
 
 
-def _time_peer(stream: bytes, chunk: int = 4096) -> tuple[float, int]:
-    """The same decode with the C COBS of the ``cobs`` package (no error counting, no resync
-    beyond split)."""
-    from cobs import cobs
+def _peer_cobs() -> tuple[str, Any] | None:
+    """The compiled COBS peer the bench extra installed: Rust ``corncobs`` or C ``cobs``."""
+    try:
+        import corncobs
 
+        return "corncobs (Rust)", corncobs
+    except ImportError:
+        pass
+    try:
+        from cobs import cobs
+
+        return "cobs (C)", cobs
+    except ImportError:
+        return None
+
+
+def _time_peer(stream: bytes, cobs: Any, chunk: int = 4096) -> tuple[float, int]:
+    """The same decode with a compiled COBS (no error counting, no resync beyond split)."""
     header = struct.Struct(HEADER_FMT)
     rec = struct.Struct("<I10hB")
     n = 0
@@ -104,13 +118,15 @@ def bench_decode(n_frames: int, repeats: int) -> dict[str, Any]:
     s1 = sample_frames(n_frames, 1)
     s3 = sample_frames(n_frames // 3, 3, seed=1)
     ours, peer, ours3 = [], [], []
+    found = _peer_cobs()
     for _ in range(repeats):  # interleaved, so machine load hits both alike
         dt, n = _time_decode(s1)
         assert n == n_frames
         ours.append(n / dt)
-        dt, n = _time_peer(s1)
-        assert n == n_frames
-        peer.append(n / dt)
+        if found is not None:
+            dt, n = _time_peer(s1, found[1])
+            assert n == n_frames
+            peer.append(n / dt)
         dt, n = _time_decode(s3)
         ours3.append(3 * n / dt)
     msg = make("SAMPLE", node=1, seq=1, items=[(1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 0)])
@@ -123,8 +139,10 @@ def bench_decode(n_frames: int, repeats: int) -> dict[str, Any]:
         decode_frames_per_s_runs=[round(x) for x in ours],
         decode_samples_per_s_spf3=round(statistics.median(ours3)),
         encode_frames_per_s=round(enc),
-        peer_cobs_c_frames_per_s=round(statistics.median(peer)),
-        decode_ratio_vs_peer=round(statistics.median(ours) / statistics.median(peer), 3),
+        peer=found[0] if found else "none installed (bench extra: corncobs or cobs)",
+        peer_compiled_cobs_frames_per_s=round(statistics.median(peer)) if peer else None,
+        decode_ratio_vs_peer=(round(statistics.median(ours) / statistics.median(peer), 3)
+                              if peer else None),
         wire_bytes_per_frame_spf1=round(len(s1) / n_frames, 1),
         wire_bytes_per_sample_spf3=round(len(s3) / (3 * (n_frames // 3)), 1),
     )
@@ -254,7 +272,8 @@ def main(words: list[str], argv: list[str]) -> int:
     res["wall_s"] = round(time.monotonic() - t0, 1)
     args.json.parent.mkdir(parents=True, exist_ok=True)
     args.json.write_text(json.dumps(res, indent=2) + "\n")
-    for k in ("decode_frames_per_s", "peer_cobs_c_frames_per_s", "decode_ratio_vs_peer",
+    for k in ("decode_frames_per_s", "peer", "peer_compiled_cobs_frames_per_s",
+              "decode_ratio_vs_peer",
               "pty_frames_per_s", "sync_rms_us", "sync_p99_us", "sync_rms_us_midpoint_peer",
               "sync_p99_us_midpoint_peer", "pty_sync_rms_us"):
         print(f"  {k:28s} {res[k]}")

@@ -5,9 +5,9 @@ from __future__ import annotations
 import binascii
 import hashlib
 import struct
+from typing import Any
 
 import pytest
-from cobs import cobs as cobs_ref
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -75,18 +75,30 @@ def test_round_trip_every_message(msg: Message) -> None:
     assert Decoder(raise_errors=True).feed(wire) == [_f32_fields(msg)]
 
 
+def _reference_cobs() -> Any:
+    """An independent COBS (Rust corncobs or C cobs, whichever the test extra installed)."""
+    try:
+        import corncobs
+
+        return corncobs
+    except ImportError:
+        return pytest.importorskip("cobs.cobs", reason="needs corncobs or cobs (test extra)")
+
+
 @settings(max_examples=300, deadline=None)
 @given(st.binary(max_size=1200))
 def test_cobs_matches_reference_implementation(data: bytes) -> None:
+    ref = _reference_cobs()
     enc = cobs_encode(data)
-    assert enc == cobs_ref.encode(data)
-    assert cobs_decode(enc) == data
+    assert enc == ref.encode(data)
+    assert cobs_decode(enc) == data == ref.decode(enc)
 
 
 @pytest.mark.parametrize("n", [0, 1, 253, 254, 255, 508, 509])
 def test_cobs_block_boundaries(n: int) -> None:
+    ref = _reference_cobs()
     for data in (b"\x01" * n, b"\x01" * n + b"\x00", b"\x00" + b"\x07" * n):
-        assert cobs_encode(data) == cobs_ref.encode(data)
+        assert cobs_encode(data) == ref.encode(data)
         assert cobs_decode(cobs_encode(data)) == data
 
 
