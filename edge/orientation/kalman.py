@@ -107,10 +107,17 @@ class FilterParams:
       ``mag_gate_timeout_s`` 5 s, or an accelerometer rejected for ``acc_reject_timeout_s`` 3 s
       (longer than low-passed linear acceleration lasts), is accepted again with the variance
       raised to the disagreement, so a drifted estimate can never lock its references out.
+    - Start and recovery: after ``acc_lp_recover_hold_s`` with the short low-pass (during which
+      the bias is not learnt), the attitude is aligned coarsely onto the settled low-passed
+      gravity and the field's heading and the attitude covariance restarts; the Kalman filter
+      then refines it (a linearised filter converges slowly from tens of degrees and would
+      read the error as a gyro bias).
     - Start: ``tilt_init`` 0.05 rad when the first sample looks static, ``tilt_init_moving``
       0.6 rad when its specific force is off g by more than ``acc_norm_soft`` or it turns faster
       than ``init_moving_rps`` 0.2 rad/s; while the tilt sigma exceeds ``recover_sigma_rad`` the
-      world-frame low-pass is shortened to ``acc_lp_recover_tau_s`` 0.3 s, and the field's dip
+      world-frame low-pass is shortened to ``acc_lp_recover_tau_s`` 0.3 s (for at least
+      ``acc_lp_recover_hold_s`` 1.5 s = 5 time constants, so it forgets the wrong frame), and the
+      field's dip
       reference is learnt only once the low-passed gravity agrees with the estimate to
       ``mag_ref_tilt_ok_rad`` 3 deg (the covariance alone can be optimistic in fast motion).
     - Rest: low-passed gyro minus bias below max(2 dps, 3 sigma of the bias), raw gyro within
@@ -129,6 +136,7 @@ class FilterParams:
     tilt_init_moving: float = 0.6
     init_moving_rps: float = 0.2
     acc_lp_recover_tau_s: float = 0.3
+    acc_lp_recover_hold_s: float = 1.5
     heading_init: float = 0.2
     gravity: float = GRAVITY_MPS2
     acc_norm_soft: float = 1.0
@@ -136,6 +144,7 @@ class FilterParams:
     acc_raw_soft: float = 5.0
     acc_lp_tau_s: float = 3.2
     velocity_change_mps: float = 1.0
+    bias_lock_sigmas: float = 3.0
     acc_lp_stages: int = 1
     acc_dir_soft_rad: float = math.radians(10.0)
     acc_dir_reject_rad: float = math.radians(25.0)
@@ -190,6 +199,8 @@ class FilterState(NamedTuple):
     # how long the gates have been rejecting measurements that are otherwise plausible (s)
     acc_reject_time: float
     mag_gate_time: float
+    # time left with the short (recovery) low-pass, so that it forgets a wrong start (s)
+    lp_recover_time: float
     # diagnostics of the last step
     acc_used: bool
     mag_used: bool
@@ -200,7 +211,7 @@ def initial_state() -> FilterState:
     """A state that initialises itself from the first accelerometer (+ magnetometer) sample."""
     z3 = (0.0, 0.0, 0.0)
     return FilterState((1.0, 0.0, 0.0, 0.0), z3, (0.0,) * 36, False, z3, z3, 0.0, z3 + z3,
-                       0.0, 0.0, False, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, False, False, False)
+                       0.0, 0.0, False, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, False, False, False)
 
 
 def _init_from(params: FilterParams, ax: float, ay: float, az: float,
@@ -253,41 +264,59 @@ def _init_from(params: FilterParams, ax: float, ay: float, az: float,
     return qn, 0.0, 0.0, False
 
 
+#: Which error-state components an update may change (gain mask): all; all but the tilt (the
+#: heading-only magnetometer); only the attitude (while the attitude is being recovered from a large
+#: error, when the linearisation cannot tell a wrong start from a gyro bias); only the heading.
+ALL = (True, True, True, True, True, True)
+NO_TILT = (False, False, True, True, True, True)
+ATTITUDE = (True, True, True, False, False, False)
+HEADING = (False, False, True, False, False, False)
+
+
 def _scalar_update(P: list[float], i: int, innov: float, r: float, dx: list[float],
-                   tilt_locked: bool) -> None:
+                   mask: tuple[bool, ...] = ALL) -> None:
     """Kalman update of the error state for a measurement of component ``i`` (H = e_i), in place.
 
-    With ``tilt_locked`` the gains on dtheta_x and dtheta_y are zeroed (the heading-only
-    magnetometer update must not tilt) and ``P`` gets the Joseph-form update for that gain,
-    ``P - K c^T - c K^T + K S K^T`` with ``c = P e_i``; it differs from the optimal
-    ``P - c c^T / S`` only in the tilt-tilt block, which then stays as it is.
+    ``mask`` zeroes the gains of the components it excludes (``NO_TILT``: the heading-only
+    magnetometer update must not tilt; ``ATTITUDE``: no bias learning during a recovery). ``P``
+    then gets the Joseph-form update for that gain, ``P - K c^T - c K^T + K S K^T`` with
+    ``c = P e_i``: it differs from the optimal ``P - c c^T / S`` only in the block of excluded
+    components, which stays as it is.
     """
     o = i * 6
-    c0, c1, c2, c3, c4, c5 = P[o], P[o + 1], P[o + 2], P[o + 3], P[o + 4], P[o + 5]
-    s = P[o + i] + r
+    c = P[o:o + 6]
+    s = c[i] + r
     if s <= 0.0:
         return
     inv = 1.0 / s
     y = (innov - dx[i]) * inv
-    if not tilt_locked:
+    c0, c1, c2, c3, c4, c5 = c
+    if mask is ALL:
         dx[0] += c0 * y
         dx[1] += c1 * y
-    dx[2] += c2 * y
-    dx[3] += c3 * y
-    dx[4] += c4 * y
-    dx[5] += c5 * y
-    out: list[float] = []
-    ext = out.extend
-    for j, cj in enumerate((c0, c1, c2, c3, c4, c5)):
-        kj = cj * inv
-        b = j * 6
-        if tilt_locked and j < 2:
-            ext((P[b], P[b + 1], P[b + 2] - kj * c2, P[b + 3] - kj * c3, P[b + 4] - kj * c4,
-                 P[b + 5] - kj * c5))
-        else:
+        dx[2] += c2 * y
+        dx[3] += c3 * y
+        dx[4] += c4 * y
+        dx[5] += c5 * y
+        out: list[float] = []
+        ext = out.extend
+        for j, cj in enumerate(c):
+            kj = cj * inv
+            b = j * 6
             ext((P[b] - kj * c0, P[b + 1] - kj * c1, P[b + 2] - kj * c2, P[b + 3] - kj * c3,
                  P[b + 4] - kj * c4, P[b + 5] - kj * c5))
-    P[:] = out
+        P[:] = out
+        return
+    for j in range(6):
+        if mask[j]:
+            dx[j] += c[j] * y
+    for j in range(6):
+        kj = c[j] * inv
+        b = j * 6
+        mj = mask[j]
+        for k in range(6):
+            if mj or mask[k]:
+                P[b + k] -= kj * c[k]
 
 
 def step(params: FilterParams, st: FilterState,
@@ -328,7 +357,7 @@ def step(params: FilterParams, st: FilterState,
         return FilterState(q0, (0.0, 0.0, 0.0), tuple(P0), True, (gx, gy, gz), (ax, ay, az),
                            0.0, (0.0, 0.0, na0, 0.0, 0.0, na0), mn, mdip,
                            mvalid and not moving0, mn, mdip, 0.0, 0.0, 0.0, 0.0,
-                           False, False, False)
+                           p.acc_lp_recover_hold_s if moving0 else 0.0, False, False, False)
 
     qw, qx, qy, qz = st.q
     bx, by, bz = st.bias
@@ -433,15 +462,18 @@ def step(params: FilterParams, st: FilterState,
     if at_rest:
         # the raw gyro measures the bias directly (white noise only)
         r_b = p.gyro_white ** 2 / dt
-        _scalar_update(P, 3, gx - bx, r_b, dx, False)
-        _scalar_update(P, 4, gy - by, r_b, dx, False)
-        _scalar_update(P, 5, gz - bz, r_b, dx, False)
+        _scalar_update(P, 3, gx - bx, r_b, dx)
+        _scalar_update(P, 4, gy - by, r_b, dx)
+        _scalar_update(P, 5, gz - bz, r_b, dx)
 
     # --- accelerometer tilt update with vector selection ---------------------------------------
     acc_used = False
     acc_ang = math.pi  # disagreement of the low-passed gravity with the estimate (rad)
+    tilt_suspect = False  # the tilt is being recovered, or disagrees more than its covariance says
     l1x, l1y, l1z, lwx, lwy, lwz = st.accw_lp
     acc_reject_time = st.acc_reject_time
+    lp_recover_time = st.lp_recover_time
+    realign = False  # the short low-pass has just settled: align coarsely, then refine
     if acc_finite:
         # The specific force in the world frame, low-passed there: zero-mean linear acceleration and
         # vibration average out (the sensor's velocity is bounded), gravity does not. This is the
@@ -454,7 +486,12 @@ def step(params: FilterParams, st: FilterState,
         sig_d = math.sqrt(p.gyro_noise ** 2 + (P[21] + P[28] + P[35]) / 3.0)
         tau_a = min(p.acc_lp_tau_s, math.sqrt(p.velocity_change_mps / (p.gravity * sig_d)))
         if max(P[0], P[7]) >= p.recover_sigma_rad ** 2:
+            lp_recover_time = p.acc_lp_recover_hold_s
+        if lp_recover_time > 0.0:
+            # the state still remembers the wrong frame: forget it quickly
             tau_a = p.acc_lp_recover_tau_s
+            lp_recover_time -= dt
+            realign = lp_recover_time <= 0.0
         wax = r00 * ax + r01 * ay + r02 * az
         way = r10 * ax + r11 * ay + r12 * az
         waz = r20 * ax + r21 * ay + r22 * az
@@ -495,6 +532,7 @@ def step(params: FilterParams, st: FilterState,
             if recovering and not passes:
                 P[0] = max(P[0], ang * ang)
                 P[7] = max(P[7], ang * ang)
+                lp_recover_time = p.acc_lp_recover_hold_s
             if recovering or passes:
                 if at_rest:
                     r_a = p.acc_rest_noise ** 2
@@ -507,8 +545,16 @@ def step(params: FilterParams, st: FilterState,
                     zx_, zy_ = lwy * f, -lwx * f
                 else:
                     zx_, zy_ = 0.0, 0.0
-                _scalar_update(P, 0, zx_, r_a, dx, False)
-                _scalar_update(P, 1, zy_, r_a, dx, False)
+                # no bias learning while the tilt is far off: a linearised filter would read a
+                # wrong start or a recovery as a gyro bias
+                # (also while the disagreement is inconsistent with the covariance: the filter is
+                # overconfident then, and the innovation says more about that than about the bias)
+                sig_lp2 = p.acc_noise ** 2 / (2.0 * tau_a)
+                inconsistent = ang * ang > p.bias_lock_sigmas ** 2 * (max(P[0], P[7]) + sig_lp2)
+                tilt_suspect = recovering or inconsistent or lp_recover_time > 0.0
+                m_a = ATTITUDE if tilt_suspect else ALL
+                _scalar_update(P, 0, zx_, r_a, dx, m_a)
+                _scalar_update(P, 1, zy_, r_a, dx, m_a)
                 acc_used = True
 
     # --- magnetometer heading update, gated by norm and dip ------------------------------------
@@ -559,7 +605,12 @@ def step(params: FilterParams, st: FilterState,
                 if (hx > 1e-6 * nm and mag_ok_time >= p.mag_min_ok_time_s
                         and (inside or recover)):
                     r_m = p.mag_noise ** 2 / dt
-                    _scalar_update(P, 2, innov, r_m, dx, True)
+                    heading_far = P[14] > p.recover_sigma_rad ** 2 or recover
+                    # a wrong tilt turns the projected field (by about tan(dip) times the tilt
+                    # error): then the heading may follow the field, but the bias must not
+                    tilt_far = max(P[0], P[7]) > p.recover_sigma_rad ** 2 or tilt_suspect
+                    _scalar_update(P, 2, innov, r_m, dx,
+                                   HEADING if (heading_far or tilt_far) else NO_TILT)
                     mag_used = True
             else:
                 mag_ok_time = 0.0
@@ -597,6 +648,25 @@ def step(params: FilterParams, st: FilterState,
     bx += dx[3]
     by += dx[4]
     bz += dx[5]
+    if realign:
+        # Coarse alignment after a start in motion or a recovery (the strapdown-INS practice):
+        # the linearised filter converges slowly from large errors and would teach the bias
+        # the wrong lesson, so rotate the estimate straight onto the settled low-passed gravity
+        # and the current field's heading, and restart the attitude covariance.
+        qw, qx, qy, qz, lw_new, l1_new = _coarse_align(
+            p, (qw, qx, qy, qz), (lwx, lwy, lwz), (l1x, l1y, l1z),
+            mag if mag_ok_in else None)
+        lwx, lwy, lwz = lw_new
+        l1x, l1y, l1z = l1_new
+        for i in range(3):
+            for k in range(3, 6):
+                P[i * 6 + k] = 0.0
+                P[k * 6 + i] = 0.0
+            for k in range(3):
+                P[i * 6 + k] = 0.0
+        P[0] = P[7] = p.tilt_init ** 2
+        P[14] = p.heading_init ** 2 if mag_ok_in else (math.pi / 2) ** 2
+        mag_ref_valid = False
     n = math.sqrt(qw * qw + qx * qx + qy * qy + qz * qz)
     if qw < 0.0:
         n = -n
@@ -604,8 +674,57 @@ def step(params: FilterParams, st: FilterState,
                        (glx, gly, glz), (alx, aly, alz), rest_time,
                        (l1x, l1y, l1z, lwx, lwy, lwz),
                        mag_norm, mag_dip, mag_ref_valid, cand_norm, cand_dip, cand_time,
-                       mag_ok_time, acc_reject_time, mag_gate_time,
+                       mag_ok_time, acc_reject_time, mag_gate_time, lp_recover_time,
                        acc_used, mag_used, at_rest)
+
+
+def _rotate_left(q: tuple[float, float, float, float], rx: float, ry: float, rz: float,
+                 vecs: list[tuple[float, float, float]]
+                 ) -> tuple[tuple[float, float, float, float], list[tuple[float, float, float]]]:
+    """Apply the world-frame rotation ``exp(r)`` to ``q`` (left) and to world vectors."""
+    tn = math.sqrt(rx * rx + ry * ry + rz * rz)
+    if tn < 1e-15:
+        return q, vecs
+    sk = math.sin(0.5 * tn) / tn
+    ew, ex, ey, ez = math.cos(0.5 * tn), rx * sk, ry * sk, rz * sk
+    qw, qx, qy, qz = q
+    qn = (ew * qw - ex * qx - ey * qy - ez * qz, ew * qx + ex * qw + ey * qz - ez * qy,
+          ew * qy - ex * qz + ey * qw + ez * qx, ew * qz + ex * qy - ey * qx + ez * qw)
+    # Rodrigues for the vectors
+    ux, uy, uz = rx / tn, ry / tn, rz / tn
+    c, sn = math.cos(tn), math.sin(tn)
+    out = []
+    for vx, vy, vz in vecs:
+        d = ux * vx + uy * vy + uz * vz
+        cx, cy, cz = uy * vz - uz * vy, uz * vx - ux * vz, ux * vy - uy * vx
+        out.append((vx * c + cx * sn + ux * d * (1 - c), vy * c + cy * sn + uy * d * (1 - c),
+                    vz * c + cz * sn + uz * d * (1 - c)))
+    return qn, out
+
+
+def _coarse_align(p: FilterParams, q: tuple[float, float, float, float],
+                  lw: tuple[float, float, float], l1: tuple[float, float, float],
+                  mag: tuple[float, float, float] | None
+                  ) -> tuple[float, float, float, float, tuple[float, float, float],
+                             tuple[float, float, float]]:
+    """Rotate ``q`` so the low-passed world gravity ``lw`` is vertical, the field points north."""
+    lx, ly, lz = lw
+    s = math.sqrt(lx * lx + ly * ly)
+    vecs = [lw, l1]
+    if s > 1e-12:
+        ang = math.atan2(s, lz)
+        q, vecs = _rotate_left(q, ly / s * ang, -lx / s * ang, 0.0, vecs)
+    if mag is not None:
+        qw, qx, qy, qz = q
+        mx, my, mz = mag
+        # world field = R(q) m, only its horizontal direction is needed
+        hx = ((1 - 2 * (qy * qy + qz * qz)) * mx + 2 * (qx * qy - qw * qz) * my
+              + 2 * (qx * qz + qw * qy) * mz)
+        hy = (2 * (qx * qy + qw * qz) * mx + (1 - 2 * (qx * qx + qz * qz)) * my
+              + 2 * (qy * qz - qw * qx) * mz)
+        if hx * hx + hy * hy > 1e-12:
+            q, vecs = _rotate_left(q, 0.0, 0.0, math.atan2(hx, hy), vecs)
+    return q[0], q[1], q[2], q[3], vecs[0], vecs[1]
 
 
 def _three(v: ArrayLike, name: str) -> list[float]:

@@ -273,3 +273,21 @@ def test_body_update_imu_uses_sample_times_and_flags() -> None:
     assert q is not None and _deg(q, q_true) < 0.5
     # 10 ms steps were used; the clipped sample restarted the rest timer (199 steps since)
     assert abs(body.filters["torso"].state.rest_time - 1.99) < 1e-6
+
+
+def test_a_start_in_motion_converges_and_keeps_the_magnetometer() -> None:
+    # The first sample carries 8 m/s^2 of linear acceleration (the clip starts mid-movement): the
+    # start is ~40 deg off, the filter must notice, converge, and not learn a wrong dip reference.
+    rate, n = 100.0, 2000
+    w = np.array([0.0, 0.2, 0.5])
+    t = np.arange(n) / rate
+    q_true = quat.mul(quat.from_rotvec([0.3, 0.0, 0.2]), quat.from_rotvec(w[None] * t[:, None]))
+    acc = quat.rotate_inv(q_true, np.array([0.0, 0.0, G]))
+    acc[:3] += np.array([8.0, 0.0, 0.0])
+    mag = quat.rotate_inv(q_true, M_WORLD)
+    gyr = np.tile(w, (n, 1))
+    f = OrientationFilter()
+    q = f.run(gyr, acc, mag, rate)
+    assert _deg(q[0], q_true[0]) > 20.0
+    assert np.degrees(quat.angle_between(q[-200:], q_true[-200:])).max() < 1.0
+    assert f.state.mag_used and f.state.mag_ref_valid
