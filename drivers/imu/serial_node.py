@@ -308,8 +308,9 @@ class SerialNodeDriver(ImuDriver):
     def _write(self, kind: str, **fields: Any) -> int:
         seq = self._seq
         self._seq = (self._seq + 1) & 0xFFFF
-        # 0xFF addresses whichever node is there until its INFO names it
-        node = self._info.node_id if self._info else self.params.node_id
+        # 0xFF addresses whichever node is there until its INFO names it (and HELLO always, unless
+        # the URI names the node: after a reconnect another node may be on the port)
+        node = self._info.node_id if self._info and kind != "HELLO" else self.params.node_id
         frame = encode(make(kind, node=0xFF if node is None else node, seq=seq, **fields))
         try:
             self._ser.write(frame)
@@ -443,8 +444,9 @@ class SerialNodeDriver(ImuDriver):
         self._n["frames"] += 1
         t = m.type
         if t == MsgType.INFO and self._info is not None and (
-                m.fields["boot_count"] != self._info.boot_count):
-            self._last_seq = None  # a new boot restarts the sequence: not a gap
+                (m.fields["boot_count"], m.fields["serial"], m.node)
+                != (self._info.boot_count, self._info.serial, self._info.node_id)):
+            self._last_seq = None  # a new boot, or another node: its own sequence, not a gap
         self._track_seq(m)
         if t == MsgType.SAMPLE:
             self._on_samples(m, t_recv)
@@ -468,7 +470,9 @@ class SerialNodeDriver(ImuDriver):
             old = self._info
             self._info = info
             self._got_info = True
-            if old is not None and info.boot_count != old.boot_count:
+            if old is not None and (info.serial, info.node_id) != (old.serial, old.node_id):
+                self._on_new_node(old, info)
+            elif old is not None and info.boot_count != old.boot_count:
                 if self._reboot_unconfirmed:  # already handled when the sequence restarted
                     self.clock.reset(info.boot_count)
                 else:
@@ -489,6 +493,19 @@ class SerialNodeDriver(ImuDriver):
         elif t == MsgType.ERROR:
             self._event(EventKind.ERROR, f"node error {m.fields['code']}: {m.fields['text']}",
                         **m.fields)
+
+    def _on_new_node(self, old: NodeInfo, new: NodeInfo) -> None:
+        """Another node answers on this port (swapped on the strap): its own clock and crystal."""
+        self.clock = ClockSync(self.params.clock)
+        self._held.clear()
+        self._sync_out.clear()
+        self._last_seq = None
+        self._last_t_us = None
+        self._reboot_unconfirmed = False
+        self._connected_at = time.monotonic_ns()
+        self._event(EventKind.INFO, f"{self.name}: node #{new.serial:08X} (id {new.node_id}) now "
+                    f"answers on {self.params.port}, was #{old.serial:08X} (id {old.node_id})",
+                    old_serial=old.serial, serial=new.serial, node_id=new.node_id)
 
     def _on_reboot(self, why: str) -> None:
         self._n["reboots"] += 1

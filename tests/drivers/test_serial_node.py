@@ -234,6 +234,32 @@ def test_samples_wait_for_the_first_clock_fit(make_node: Callable[..., VirtualNo
     assert [x.seq for x in got] == list(range(len(got)))
 
 
+def test_another_node_on_the_port_after_a_replug(make_node: Callable[..., VirtualNode],
+                                                 tmp_path: Path) -> None:
+    first = make_node()
+    with (drv := serial_driver(first.uri)):
+        collect(drv, lambda g: len(g) >= 100)
+        first.stop()  # unplugged for good; another node appears behind the same path
+        second = VirtualNode(VirtualNodeParams(
+            name="left_forearm", node_id=9, serial=0x4B46FFFF, seed=5,
+            clock=NodeClockParams(offset_us=77, skew_ppm=40.0)), link_dir=tmp_path).start()
+        try:
+            t_end = time.monotonic() + 30
+            events: list = []
+            while not any(e.kind == EventKind.INFO for e in events):
+                assert time.monotonic() < t_end, "the new node was not noticed"
+                drv.read(0.1)
+                events += drv.poll_events()
+            got = collect(drv, lambda g: len(g) >= 450)
+            st = drv.stats()
+        finally:
+            second.stop()
+    assert st.info is not None and st.info.serial == 0x4B46FFFF and st.reboots == 0
+    err_us = np.array([x.t_sample_ns - second.true_host_ns(x.t_device_us)
+                       for x in got[225:]]) / 1e3
+    assert np.sqrt(np.mean(err_us**2)) < 1000.0
+
+
 def test_a_second_reader_is_refused_clearly(make_node: Callable[..., VirtualNode]) -> None:
     node = make_node()
     with open_imu(node.uri):
