@@ -22,7 +22,8 @@ Events (``poll_events()``): CONNECTED (data: the INFO fields), DISCONNECTED, REB
 sample, ``frames_lost`` the sequence gaps since the previous DROPS), CLOCK_FIT after every
 exchange (data: ``exchange`` = :meth:`edge.clock.SyncExchange.to_dict`, ``fit`` =
 :meth:`edge.clock.ClockFit.to_dict`), STATUS (the node's 1 Hz counters), ERROR (node ERROR
-messages, refused configuration, version mismatch on a reconnect).
+messages, refused configuration, version mismatch on a reconnect), INFO (another node, by serial
+number or id, answers on the port after a replug: it gets a clock fit of its own).
 
 ``read(timeout)`` returns the :class:`edge.types.ImuSample` list that arrived (raw int16 counts and
 SI values scaled with the scales of the latest INFO, :attr:`SerialNodeDriver.scales`;
