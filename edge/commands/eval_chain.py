@@ -200,7 +200,7 @@ def evaluate_sim(scenario: str, params: FilterParams, lead_in_s: float = 3.0) ->
         # that with lead_in_s of static samples in the first pose through the node's own errors
         # (offsets, scales, hard/soft iron), so both variants start like a real session.
         dt_ns = int(np.median(np.diff(tr.t_ns)))
-        k_lead = int(lead_in_s * 1e9 / dt_ns)
+        k_lead = max(0, int(lead_in_s * 1e9 / dt_ns))
         acc0 = quat.rotate_inv(tr.sensor_quat[0], np.array([0.0, 0.0, 9.81]))
         lead = []
         for k in range(k_lead):
@@ -271,6 +271,9 @@ def main(words: list[str], argv: list[str]) -> int:
     p.add_argument("--json", type=Path, default=None)
     p.add_argument("--sim", default=None, metavar="SCENARIO",
                    help="also measure the elbow constraint on a simulated-rig scenario (TOML)")
+    p.add_argument("--sim-lead-in", type=float, default=3.0, metavar="S",
+                   help="seconds of static samples before the clip (a session's still start; "
+                        "0: start in the clip's motion)")
     p.add_argument("--mag", action="store_true",
                    help="use the magnetometers (off by default: in this recording the five "
                         "magnetometers disagree on north by up to ~150 deg)")
@@ -323,12 +326,13 @@ def main(words: list[str], argv: list[str]) -> int:
                   f"joint mean {v['mean_joint_angle_rmse_deg']:5.2f} ({angs})")
     if args.sim:
         try:
-            results["sim"] = evaluate_sim(args.sim, FilterParams())
+            results["sim"] = evaluate_sim(args.sim, FilterParams(), args.sim_lead_in)
         except (OSError, ValueError) as exc:
             print(f"kinefuse eval chain: --sim {args.sim}: {exc}", file=sys.stderr)
             return 1
         sim = results["sim"]
-        print(f"\nsimulated rig {args.sim} ({sim['duration_s']:.0f} s): RMSE deg")
+        print(f"\nsimulated rig {args.sim} ({sim['duration_s']:.0f} s, {args.sim_lead_in:g} s "
+              "still before it): RMSE deg")
         for label in ("no_constraint", "elbow_constraint"):
             v = sim[label]
             segs = " ".join(f"{x:5.2f}" for x in v["segment_rmse_deg"].values())
