@@ -60,7 +60,8 @@ def _node_process(work: str, ready: Any, stop: Any) -> None:
 
 def thread_cpu_s() -> dict[str, float]:
     """CPU seconds (user + system) of this process's live threads, summed by role: the serial
-    driver's own threads, the service's reader threads, bus, fusion, recorder writer, main."""
+    driver's own threads, the service's IMU reader threads, the camera reader (which decodes the
+    JPEG frames, as an MJPEG dongle's driver must), bus, fusion, recorder writer, main."""
     tick = os.sysconf("SC_CLK_TCK")
     out: dict[str, float] = {}
     for t in threading.enumerate():
@@ -71,7 +72,8 @@ def thread_cpu_s() -> dict[str, float]:
             continue
         name = t.name
         role = ("serial driver" if name.startswith("serial-node") else
-                "service readers" if name.startswith("reader-") else
+                "camera reader (incl. JPEG decode)" if name == "reader-camera" else
+                "IMU readers" if name.startswith("reader-") else
                 "recorder writer" if name == "kinefuse-recorder" else
                 "monitor (main)" if name == "MainThread" else name)
         out[role] = out.get(role, 0.0) + (int(fields[11]) + int(fields[12])) / tick
@@ -201,7 +203,9 @@ def main(words: list[str], argv: list[str]) -> int:
 
     logging.basicConfig(level=logging.ERROR, stream=sys.stderr)
     from edge.service import rigrun as R
+    from edge.service.memory import tune_malloc
 
+    tune_malloc()  # as kinefuse run/record do
     q = args.quick
     t_all = time.monotonic()
     work = Path(tempfile.mkdtemp(prefix="kinefuse-bench-service-"))

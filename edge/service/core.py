@@ -219,6 +219,7 @@ class Service:
         self._inbox: deque[tuple[str, Item]] = deque()
         self._events_in: deque[DriverEvent] = deque(maxlen=10_000)
         self._inbox_cond = threading.Condition()
+        self._frames_waiting = 0  # frames held by the reorder buffer (bus thread writes it)
         self._inbox_imu = 0
         self._inbox_frames = 0
         self._inbox_max_imu = inbox_max_imu
@@ -293,7 +294,10 @@ class Service:
                 else:
                     self._inbox_imu += 1
                 self._inbox.append((name, it))
-            self._inbox_cond.notify()
+            # Wake the bus for a frame, or for IMU samples a waiting frame needs (the watermark);
+            # otherwise it collects IMU samples on its 20 ms tick (400 wake-ups a second fewer).
+            if self._inbox_frames or self._frames_waiting or self._inbox_imu > 1000:
+                self._inbox_cond.notify()
         with self._lock:
             self.health.observe(name, now, len(items))
 
@@ -335,9 +339,10 @@ class Service:
             # Only once every reader has stopped: their last deliveries must still be recorded.
             stopping = self._drain.is_set()
             with self._inbox_cond:
-                if not self._inbox and not self._events_in and not stopping:
+                if not stopping and not self._inbox_frames and not self._events_in and (
+                        not self._inbox or not self._frames_waiting):
                     due = self._bus.next_due_ns()
-                    wait = 0.05 if due is None else max(0.0, min(0.05, (due - self._clock()) / NS))
+                    wait = 0.02 if due is None else max(0.0, min(0.02, (due - self._clock()) / NS))
                     self._inbox_cond.wait(wait)
                 batch = list(self._inbox)
                 self._inbox.clear()
@@ -355,6 +360,9 @@ class Service:
             for source, it in batch:
                 out.extend(self._bus.push(it.t_sample_ns, (source, it), now, source))
             out.extend(self._bus.drain() if stopping else self._bus.release(now))
+            frames_in = sum(1 for _, it in batch if isinstance(it, Frame))
+            frames_out = sum(1 for _, it in out if isinstance(it, Frame))
+            self._frames_waiting = max(0, self._frames_waiting + frames_in - frames_out)
             if len(out) > 1 and batch:  # late items from push() join the released ones
                 out.sort(key=lambda si: si[1].t_sample_ns)
             for source, it in out:

@@ -151,6 +151,7 @@ class DeviceReader:
                 self._opened = True
                 self._info = driver.info
             self._log.info("reader %s: opened %s", self.name, driver.info)
+            next_events = 0.0
             while not self._stop.is_set():
                 got = driver.read(self._timeout)
                 items: list[Item]
@@ -161,12 +162,16 @@ class DeviceReader:
                 else:
                     items = [got]
                 if items:
-                    with self._lock:
-                        self._received += len(items)
-                    self._ever_delivered.set()
+                    self._received += len(items)  # only this thread writes it
+                    if not self._ever_delivered.is_set():
+                        self._ever_delivered.set()
                     self._deliver(self.name, items)
-                for ev in driver.poll_events():
-                    self._on_event(ev)
+                # events are rare: look every 50 ms, not after each of the ~75 reads a second
+                now_s = time.monotonic()
+                if now_s >= next_events or not items:
+                    next_events = now_s + 0.05
+                    for ev in driver.poll_events():
+                        self._on_event(ev)
         except Exception as exc:  # noqa: BLE001 - any failure restarts this reader only
             with self._lock:
                 self._last_error = f"{type(exc).__name__}: {exc}"
