@@ -170,6 +170,8 @@ class _Layout:
 
 _LAYOUTS: dict[int, _Layout] = {tid: _Layout(s) for tid, s in BY_ID.items()}
 _TYPES: dict[int, MsgType] = {int(t): t for t in MsgType}
+#: tuple.__new__ skips the NamedTuple's Python-level __new__ (a third of a microsecond a frame)
+_new_message = tuple.__new__
 
 
 def encode_payload(msg: Message) -> bytes:
@@ -222,7 +224,21 @@ def encode(msg: Message, *, version: int = PROTOCOL_VERSION) -> bytes:
 
 def decode_frame(enc: bytes, *, version: int = PROTOCOL_VERSION) -> Message:
     """Decode one frame's COBS bytes (without delimiters). Raises ProtocolError subclasses."""
-    raw = cobs_decode(enc)
+    n = len(enc)
+    if 0 < n < 255 and b"\x00" not in enc:
+        # cobs_decode's fast path, inlined: this function runs once per frame
+        buf = bytearray(enc)
+        i = enc[0]
+        while i < n:
+            c = buf[i]
+            buf[i] = 0
+            i += c
+        if i > n:
+            raise FramingError(f"COBS block runs {i - n} bytes past the frame end")
+        del buf[0]
+        raw: bytes | bytearray = buf
+    else:
+        raw = cobs_decode(enc)
     if len(raw) < HEADER_SIZE + 2:
         raise ShortFrame(f"frame of {len(raw)} bytes is shorter than header + CRC")
     crc = binascii.crc_hqx(raw[:-2], 0xFFFF)
@@ -251,9 +267,12 @@ def decode_frame(enc: bytes, *, version: int = PROTOCOL_VERSION) -> Message:
         if not 1 <= count <= lay.max_count or plen != fixed + count * lay.rec_size:
             raise PayloadError(f"{lay.spec.name} with {count} records has {plen} payload bytes")
         start = HEADER_SIZE + fixed
-        items = tuple(lay.record.iter_unpack(raw[start:start + count * lay.rec_size]))
+        if count == 1:
+            items = (lay.record.unpack_from(raw, start),)
+        else:
+            items = tuple(lay.record.iter_unpack(raw[start:start + count * lay.rec_size]))
     if not lay.names:
-        return Message(_TYPES[tid], node, seq, _NO_FIELDS, items)
+        return _new_message(Message, (_TYPES[tid], node, seq, _NO_FIELDS, items))
     fields: dict[str, FieldValue] = dict(zip(lay.names, vals, strict=True))
     for name in lay.str_fields:
         b = fields[name]
@@ -262,7 +281,7 @@ def decode_frame(enc: bytes, *, version: int = PROTOCOL_VERSION) -> Message:
             fields[name] = b.rstrip(b"\x00").decode("ascii")
         except UnicodeDecodeError as exc:
             raise PayloadError(f"{lay.spec.name}.{name} is not ASCII text") from exc
-    return Message(_TYPES[tid], node, seq, fields, items)
+    return _new_message(Message, (_TYPES[tid], node, seq, fields, items))
 
 
 @dataclass(frozen=True, slots=True)
