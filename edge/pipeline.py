@@ -330,7 +330,10 @@ class FusionPipeline:
 
     def _learn(self, image: NDArray[np.uint8], joint: str, result: object) -> None:
         self._trackers[joint].learn(image, result)  # type: ignore[attr-defined]
-        self._hist[joint] = self._appearance_hist(joint)
+        # the existing dictionary template of Eq. 2 is the last template that was kept: the
+        # trackers' PCA mean is a blurred average whose histogram is narrower than any real
+        # patch's, so comparing against it would call every new patch a large change
+        self._hist[joint] = np.asarray(result.histogram, dtype=np.float32)  # type: ignore[attr-defined]
 
     def _step_calibrating(self, image: NDArray[np.uint8], t_ns: int, q: F64,
                           mask: NDArray[np.uint8]) -> FrameResult:

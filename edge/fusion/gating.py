@@ -5,7 +5,8 @@ measurement) only when all three hold:
 
 1. ``appearanceChange < appearance_threshold``: the chi-squared distance (paper Eq. 2,
    ``sum (H1 - H2)^2 / H1`` with H1 the new template's histogram, H2 the existing one's) between
-   the new template and the existing dictionary template;
+   the new template and the existing dictionary template (the pipeline keeps the histogram of the
+   last template the gate accepted);
 2. ``abs(positionChange - 3dPositionChange) < position_threshold``: ``positionChange`` is the
    Euclidean distance between the previous position estimate of the part and the tracker's new
    position, ``3dPositionChange`` the distance between the previous and the new projected position
