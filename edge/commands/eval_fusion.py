@@ -71,7 +71,7 @@ def plot_errors(run: RunResult, path: Path, joints: tuple[str, ...] = PAPER_ORDE
     pw, ph, margin = 560, 230, 48
     cols = 2
     rows = (len(joints) + cols - 1) // cols
-    img = np.full((rows * ph + 40, cols * pw, 3), 255, np.uint8)
+    img = np.full((rows * ph + 40 + 28, cols * pw, 3), 255, np.uint8)
     s = run.calibrated_from
     frames = np.arange(s, run.n_frames)
     cv2.putText(img, f"{run.name}: per-frame error (px) after camera calibration (frame {s})",
