@@ -484,6 +484,8 @@ class Service:
                 path.unlink()
             s = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM | socket.SOCK_CLOEXEC)
             s.bind(str(path))
+            # connecting needs write permission: owner and group (operators in group kinefuse)
+            os.chmod(path, 0o660)
             s.listen(4)
             s.settimeout(0.2)
         except OSError as exc:
