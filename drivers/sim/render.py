@@ -350,12 +350,18 @@ class Geometry:
         pts, q = self.body_at(2 * i)
         uv, z = self.cam.project(pts[JI])
         vis, why = self.visibility(2 * i, pts, uv, z)
+        uv_b = vis_b = None
+        if rig.scenario.camera.interlaced:
+            pts_b, _ = self.body_at(2 * i + 1)
+            uv_b, z_b = self.cam.project(pts_b[JI])
+            vis_b, _ = self.visibility(2 * i + 1, pts_b, uv_b, z_b)
         ft = FrameTruth(index=i, t_capture_ns=t_ns,
                         t_stamp_ns=t_ns + int(round(rig.scenario.camera.latency_ms * 1e6)),
                         joints_2d=uv, visible=vis, occluded_by=tuple(why),
                         joints_3d=pts[:8].copy(),
                         seg_quat=q.copy(),
-                        lamp_level=_lamp_level(rig.scenario.lighting, t_s))
+                        lamp_level=_lamp_level(rig.scenario.lighting, t_s),
+                        joints_2d_bottom=uv_b, visible_bottom=vis_b)
         if len(self._truth) > 100_000:
             self._truth.clear()
         self._truth[i] = ft

@@ -63,6 +63,9 @@ class FrameTruth:
     joints_3d: F64  # (8, 3) MODEL_JOINTS order, world m
     seg_quat: F64  # (5, 4) SEGMENTS order
     lamp_level: float  # 0 = lamp off, 1 = on (between: switch-on flicker)
+    # 576i only: the bottom field (odd rows) is captured half a frame later
+    joints_2d_bottom: F64 | None = None  # (6, 2)
+    visible_bottom: NDArray[np.bool_] | None = None  # (6,)
 
 
 class Rig:
@@ -230,6 +233,9 @@ class Rig:
             "joints_3d": np.stack([f.joints_3d for f in fts]),
             "seg_quat": np.stack([f.seg_quat for f in fts]),
             "lamp_level": np.array([f.lamp_level for f in fts]),
+            **({"joints_2d_bottom": np.stack([f.joints_2d_bottom for f in fts]),  # type: ignore[misc]
+                "visible_bottom": np.stack([f.visible_bottom for f in fts])}  # type: ignore[misc]
+               if self.scenario.camera.interlaced else {}),
             "imu_t_ns": ref,
             "imu_joints_3d": self.trajectory.joints(ref_s),
             "seg_quat_imu": seg_q,

@@ -167,7 +167,8 @@ def render_main(argv: list[str]) -> int:
     if writer is not None:
         writer.release()
     tru = {k: (v[:n] if k in ("t_ns", "t_stamp_ns", "joints_2d", "visible", "joints_3d",
-                              "seg_quat", "lamp_level") else v) for k, v in rig.truth.items()}
+                              "seg_quat", "lamp_level", "joints_2d_bottom", "visible_bottom")
+               else v) for k, v in rig.truth.items()}
     np.savez_compressed(args.out / "truth.npz", **tru)  # type: ignore[arg-type]
     files["truth"] = "truth.npz"
     blocks = rig.imu_blocks()

@@ -156,3 +156,14 @@ def test_self_occlusion_of_the_far_arm_seen_from_the_side() -> None:
     rig2 = Rig.from_scenario(sc.replace(camera=cam2, occluders=()))
     rig2.trajectory = BodyTrajectory(_n_pose_body(), Placement(3.0, 2.5, 0.0, root_motion="clip"))
     assert rig2.frame_truth(0).visible.all()
+
+
+def test_interlaced_truth_has_both_fields() -> None:
+    rig = Rig.from_scenario(_clean(interlaced=True))
+    tr = rig.frame_truth(10)
+    assert tr.joints_2d_bottom is not None and tr.visible_bottom is not None
+    later = rig.geometry.body_at(21)[0]
+    uv, _ = rig.camera.project(later[JI])
+    assert np.allclose(tr.joints_2d_bottom, uv)
+    assert rig.truth["joints_2d_bottom"].shape == (rig.n_frames, 6, 2)
+    assert Rig.from_scenario(_clean()).frame_truth(10).joints_2d_bottom is None
