@@ -478,6 +478,7 @@ class Service:
     # -- status socket ---------------------------------------------------------------------------
     def _open_status_socket(self) -> None:
         path = Path(self.cfg.service.status_socket)
+        s: socket.socket | None = None
         try:
             path.parent.mkdir(parents=True, exist_ok=True)
             with contextlib.suppress(FileNotFoundError):
@@ -489,6 +490,8 @@ class Service:
             s.listen(4)
             s.settimeout(0.2)
         except OSError as exc:
+            if s is not None:
+                s.close()
             log.warning("status socket %s unavailable (%s); kinefuse status will not work",
                         path, exc)
             return
