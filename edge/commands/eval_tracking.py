@@ -131,7 +131,7 @@ def draw_plot(curves: dict[str, dict[str, dict[int, float]]], ours: list[str],
     for seq, per in curves.items():
         img = np.full((h, w, 3), 255, np.uint8)
         last = max((max(c) for c in per.values() if c), default=1)
-        cv2.putText(img, f"{seq}: centre error (px) vs frame", (ml, 17),
+        cv2.putText(img, f"{seq}: centre error (px) vs frame (ours: seed 0)", (ml, 17),
                     cv2.FONT_HERSHEY_SIMPLEX, 0.5, (0, 0, 0), 1, cv2.LINE_AA)
         x0, x1, y0, y1 = ml, w - 170, h - mb, mt
         cv2.rectangle(img, (x0, y1), (x1, y0), (0, 0, 0), 1)
@@ -228,7 +228,7 @@ def table(results: dict[str, dict[str, dict[str, object]]], ours: list[str]) -> 
     lines = []
     for seq, res in results.items():
         lines.append(f"{seq}")
-        lines.append(f"  {'tracker':<10} {'centre err px':>13} {'success@0.5':>12} {'fps':>7}")
+        lines.append(f"  {'tracker':<14} {'centre err px':>13} {'success@0.5':>12} {'fps':>7}")
         def key(kv: tuple[str, dict[str, object]]) -> tuple[bool, float]:
             return (kv[0] not in ours, float(kv[1]["center_error_px"]))  # type: ignore[arg-type]
 
@@ -238,7 +238,7 @@ def table(results: dict[str, dict[str, dict[str, object]]], ours: list[str]) -> 
             err = float(r["center_error_px"])  # type: ignore[arg-type]
             succ = float(r["success_iou50"])  # type: ignore[arg-type]
             fps_s = "-" if fps is None else f"{float(fps):.0f}"  # type: ignore[arg-type]
-            lines.append(f"  {name:<10} {err:13.1f} {succ:12.2f} {fps_s:>7}{tag}")
+            lines.append(f"  {name:<14} {err:13.1f} {succ:12.2f} {fps_s:>7}{tag}")
     return "\n".join(lines)
 
 
