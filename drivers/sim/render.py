@@ -206,6 +206,20 @@ def _ray_boxes(o: F64, d: F64, boxes: list[tuple[F64, F64]]) -> tuple[F64, NDArr
     return best, idx, nrm
 
 
+def _ray_boxes_t(o: F64, d: F64, lo: F64, hi: F64) -> F64:
+    """Nearest hit distance (R,) of a few rays d (R,3) from o against boxes lo/hi (B,3) (inf)."""
+    if lo.shape[0] == 0:
+        return np.full(d.shape[0], np.inf)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        inv = 1.0 / d
+        t1 = (lo[None] - o) * inv[:, None]
+        t2 = (hi[None] - o) * inv[:, None]
+        tn = np.nanmax(np.minimum(t1, t2), axis=2)
+        tf = np.nanmin(np.maximum(t1, t2), axis=2)
+    t = np.where((tn <= tf) & (tn > 1e-6), tn, np.inf)
+    return np.asarray(t.min(axis=1))
+
+
 def _ray_ellipsoids(o: F64, d: F64, c: F64, a: F64, s: F64) -> F64:
     """Distance along unit rays d (R,3) from o to each ellipsoid's front surface: (R, K)."""
     w = np.transpose(a, (0, 2, 1)) / s[:, :, None]  # (K,3,3): S^-1 A^T
@@ -260,6 +274,8 @@ class Geometry:
         self.colors = {SKIN: sc.skin_bgr, SHIRT: sc.shirt_bgr, TROUSERS: sc.trousers_bgr,
                        SHOES: (35, 35, 40), HAIR_HEAD: (40, 55, 75), OCCL: (90, 90, 90)}
         self.boxes = [b for f in rig.room.furniture for b in f.boxes()]
+        self._box_lo = np.array([b[0] for b in self.boxes]).reshape(-1, 3)
+        self._box_hi = np.array([b[1] for b in self.boxes]).reshape(-1, 3)
         self.times_ns = rig.frame_times_ns()
         self._chunks: dict[int, tuple[Any, ...]] = {}
         rows = self._rows(np.array([0.0]))
@@ -382,9 +398,10 @@ class Geometry:
         te[:, ~pr.present] = np.inf
         first = np.argmin(te, axis=1)
         t_first = te[np.arange(6), first]
-        tb = _ray_boxes(o, d, self.boxes)[0] if self.boxes else np.full(6, np.inf)
+        tb = _ray_boxes_t(o, d, self._box_lo, self._box_hi)
         ob = self.occluder_boxes(self.field_time(f))
-        tob = _ray_boxes(o, d, [(lo, hi) for lo, hi, _ in ob])[0] if ob else np.full(6, np.inf)
+        tob = _ray_boxes_t(o, d, np.array([b[0] for b in ob]).reshape(-1, 3),
+                           np.array([b[1] for b in ob]).reshape(-1, 3))
         vis = np.zeros(6, dtype=bool)
         why: list[str] = []
         for k, jn in enumerate(JOINTS):
