@@ -108,12 +108,13 @@ class CameraModel:
     def project(self, xyz: ArrayLike) -> F64:
         """Pixels (..., 2) of world points (..., 3): paper Eq. 1 (plus distortion when known)."""
         X = np.asarray(xyz, dtype=np.float64)
-        if self.dist is not None and self.R is not None and self.t is not None and self.K is not None \
-                and np.any(self.dist != 0):
-            xc = X @ self.R.T + self.t
+        dist, r, t, k = self.dist, self.R, self.t, self.K
+        if dist is not None and r is not None and t is not None and k is not None \
+                and np.any(dist != 0):
+            xc = X @ r.T + t
             xn = xc[..., :2] / xc[..., 2:3]
-            xd = distort_normalised(xn, self.dist)
-            return xd @ self.K[:2, :2].T + self.K[:2, 2]
+            xd = distort_normalised(xn, dist)
+            return np.asarray(xd @ k[:2, :2].T + k[:2, 2], dtype=np.float64)
         ph = X @ self.P[:, :3].T + self.P[:, 3]
         return ph[..., :2] / ph[..., 2:3]
 
@@ -177,7 +178,8 @@ def decompose(P: ArrayLike) -> tuple[F64, F64, F64]:
     p = np.asarray(P, dtype=np.float64)
     m = p[:, :3]
     if abs(np.linalg.det(m)) < 1e-12 * np.linalg.norm(m) ** 3:
-        raise CameraModelError("projection matrix has a singular left 3x3 block (camera at infinity)")
+        raise CameraModelError(
+            "projection matrix has a singular left 3x3 block (camera at infinity)")
     c = -np.linalg.solve(m, p[:, 3])
     if np.linalg.det(m) < 0:
         m = -m
@@ -185,7 +187,8 @@ def decompose(P: ArrayLike) -> tuple[F64, F64, F64]:
     s = np.diag(np.sign(np.diag(k)))
     k = k @ s
     r = s @ r
-    return k / k[2, 2], r, c
+    return (np.asarray(k / k[2, 2], dtype=np.float64), np.asarray(r, dtype=np.float64),
+            np.asarray(c, dtype=np.float64))
 
 
 def _check_inputs(xyz: ArrayLike, uv: ArrayLike) -> tuple[F64, F64]:
@@ -527,7 +530,8 @@ def pinhole_free_root(xyz_rel: ArrayLike, uv: ArrayLike, frame_ids: ArrayLike,
 
 
 def refine_pinhole(sol: FreeRootSolution, X: F64, x: F64, fid: NDArray[np.int64],
-                   image_size: tuple[int, int], bones: F64 | None, bone_seg: NDArray[np.int64] | None,
+                   image_size: tuple[int, int], bones: F64 | None,
+                   bone_seg: NDArray[np.int64] | None,
                    floor_sigma_m: float | None = 0.05, robust_px: float = 1.5,
                    pixel_sigma: float = 2.0, heading_sigma_rad: float = 1.0) -> FreeRootSolution:
     """Robust refinement of K (f, aspect, principal point; zero skew), R, t, the roots and the
@@ -617,7 +621,8 @@ def roots_for_camera(P: ArrayLike, xyz_rel: F64, uv: F64, frame_ids: ArrayLike
 
 def robust_free_root(xyz_rel: ArrayLike, uv: ArrayLike, frame_ids: ArrayLike,
                      min_spread: float = 0.05, inlier_px: float = 8.0, iterations: int = 40,
-                     sample_frames: int = 8, seed: int = 0) -> tuple[FreeRootSolution, NDArray[np.bool_]]:
+                     sample_frames: int = 8, seed: int = 0
+                     ) -> tuple[FreeRootSolution, NDArray[np.bool_]]:
     """RANSAC over calibration frames around :func:`dlt_free_root`: returns the solution refitted
     on the inliers of the best hypothesis and the inlier mask (per point).
 
@@ -633,7 +638,7 @@ def robust_free_root(xyz_rel: ArrayLike, uv: ArrayLike, frame_ids: ArrayLike,
     best_in: NDArray[np.bool_] | None = None
     best_score = (-1, 0.0)
     k = min(sample_frames, frames.size)
-    for it in range(iterations if frames.size > k else 1):
+    for _ in range(iterations if frames.size > k else 1):
         pick = frames if frames.size <= k else rng.choice(frames, size=k, replace=False)
         sel = np.isin(fid, pick)
         try:
@@ -668,7 +673,8 @@ def pnp(K: ArrayLike, dist: ArrayLike | None, xyz: ArrayLike, uv: ArrayLike) -> 
     if not ok:
         raise CameraModelError("solvePnP failed on these correspondences")
     r, _ = cv2.Rodrigues(rvec)
-    return _pose_camera(k, d, r, tvec.ravel(), X, x, "pnp")
+    return _pose_camera(k, d, np.asarray(r, dtype=np.float64),
+                        np.asarray(tvec, dtype=np.float64).ravel(), X, x, "pnp")
 
 
 def _pose_camera(k: F64, d: F64, r: F64, t: F64, X: F64, x: F64, method: str) -> CameraModel:
@@ -729,7 +735,8 @@ class DltParams:
     caller decides what to do: keep the error and retry with a sliding window);
     ``min_spread``: see :func:`spread_ratio`; ``max_rms_px``: a solve whose reprojection RMS is
     above this is refused; ``outlier_px``: the inlier threshold of the RANSAC over frames (a
-    tracker that slipped during calibration must not bend the camera); ``refine``: follow the linear solve by
+    tracker that slipped during calibration must not bend the camera); ``refine``: follow the
+    linear solve by
     :func:`refine_free_root` with the floor prior ``floor_sigma_m`` (None: no prior).
     """
 

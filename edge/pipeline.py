@@ -229,7 +229,8 @@ class FusionPipeline:
             self.last_mask = self._bg.apply(image)
             return self.last_mask
         h, w = image.shape[:2]
-        small = cv2.resize(image, (w // k, h // k), interpolation=cv2.INTER_AREA)
+        small = np.asarray(cv2.resize(image, (w // k, h // k), interpolation=cv2.INTER_AREA),
+                           dtype=np.uint8)
         m = self._bg.apply(small)
         self.last_mask = np.asarray(cv2.resize(m, (w, h), interpolation=cv2.INTER_NEAREST))
         return self.last_mask
@@ -341,7 +342,8 @@ class FusionPipeline:
         results, centers, conf, app = self._track_all(image, mask, None, None)
         # conditions 1 and 3 only (2 needs a projection); the IMU motion is unknown in pixels,
         # so condition 2 is made vacuous by giving it the tracker's own motion.
-        scale = pixels_per_metre_from_2d(self._prev_px, self.subject) * self.subject.shoulder_width_m
+        scale = (pixels_per_metre_from_2d(self._prev_px, self.subject)
+                 * self.subject.shoulder_width_m)
         gates = gating.evaluate(self.params.gate, centers, self._prev_px, self._prev_px,
                                 centers, app, body_scale_px=scale)
         ok = np.array([g.accepted for g in gates])
@@ -367,7 +369,8 @@ class FusionPipeline:
                     1e-3, 0.04 * min(5, len(roots) - 1)) if len(roots) > 1 else np.zeros(3)
                 e0 = np.zeros((len(SEGMENTS), 3))
                 if sol.heading_rad is not None:
-                    e0[1:, 2] = np.angle(np.exp(1j * sol.heading_rad))  # each arm IMU's heading offset to the torso's
+                    # each arm IMU's heading offset to the torso's, wrapped to +-pi
+                    e0[1:, 2] = np.angle(np.exp(1j * sol.heading_rad))
                 self._start_filter(sol.camera, q, roots[-1], vel, floor_z=0.0, e0=e0)
                 self.calibration_info = {
                     "status": "calibrated", "method": sol.camera.method,
@@ -384,6 +387,7 @@ class FusionPipeline:
                     mask: NDArray[np.uint8], dt: float) -> FrameResult:
         ukf = self._ukf
         assert ukf is not None and self._prev_px is not None and self._prev_proj is not None
+        assert self._prev_track is not None
         assert self.camera is not None
         p = self.params
         ukf.predict(dt, q)

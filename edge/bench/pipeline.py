@@ -97,5 +97,6 @@ def main(words: list[str], argv: list[str]) -> int:
     print(f"pipeline ({args.tracker} x6, {params.n_particles} particles, MOG2 at 1/"
           f"{params.mog_downscale}): {out['fps']:.1f} fps (median {med * 1e3:.1f} ms/frame, p95 "
           f"{out['ms_per_frame_p95']:.1f} ms) over {len(times)} frames; six OpenCV MIL: "
-          f"{out['fps_mil6']:.1f} fps; target >= 50 fps: {'met' if out['fps'] >= 50 else 'NOT met'}")
+          f"{out['fps_mil6']:.1f} fps; target >= 50 fps: "
+          f"{'met' if out['fps'] >= 50 else 'NOT met'}")
     return 0

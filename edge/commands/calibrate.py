@@ -102,7 +102,8 @@ def render_checkerboard(K: F64, dist: F64 | None, rvec: F64, tvec: F64, pattern:
     margin = square_m
     # white border around the board, then the squares
     border = np.array([[-margin, -margin, 0], [cols * square_m - square_m + margin, -margin, 0],
-                       [cols * square_m - square_m + margin, rows * square_m - square_m + margin, 0],
+                       [cols * square_m - square_m + margin,
+                        rows * square_m - square_m + margin, 0],
                        [-margin, rows * square_m - square_m + margin, 0]], np.float64)
     border -= [square_m, square_m, 0]
     d = np.zeros(5) if dist is None else dist
@@ -121,7 +122,7 @@ def render_checkerboard(K: F64, dist: F64 | None, rvec: F64, tvec: F64, pattern:
             p, _ = cv2.projectPoints(poly, rvec, tvec, K, d)
             cv2.fillPoly(img, [np.round(p.reshape(-1, 2) * 16).astype(np.int32)], 20,
                          cv2.LINE_AA, 4)
-    return cv2.cvtColor(img, cv2.COLOR_GRAY2BGR)
+    return np.asarray(cv2.cvtColor(img, cv2.COLOR_GRAY2BGR), dtype=np.uint8)
 
 
 def _load(paths: list[str]) -> list[NDArray[np.uint8]]:
@@ -141,7 +142,7 @@ def _load(paths: list[str]) -> list[NDArray[np.uint8]]:
         im = cv2.imread(str(f))
         if im is None:
             raise CameraModelError(f"cannot read image {f}")
-        out.append(im)
+        out.append(np.asarray(im, dtype=np.uint8))
     return out
 
 

@@ -21,7 +21,6 @@ from typing import Any
 
 import cv2
 import numpy as np
-from numpy.typing import NDArray
 
 from edge.fusion.evaluate import METHODS, RunResult
 from edge.types import JOINTS
@@ -218,7 +217,8 @@ def main(words: list[str], argv: list[str]) -> int:
         cal = r.calibration
         print(f"camera: {cal.get('method', 'not calibrated')} from {cal.get('frames', '?')} "
               f"frames, reprojection RMS {cal.get('rms_px', float('nan')):.2f} px; evaluated "
-              f"frames {r.calibrated_from}..{r.n_frames - 1}; fusion {r.fusion_s / max(1, r.n_frames) * 1e3:.1f} ms/frame")
+              f"frames {r.calibrated_from}..{r.n_frames - 1}; fusion "
+              f"{r.fusion_s / max(1, r.n_frames) * 1e3:.1f} ms/frame")
         if r.name == TRAINING_SCENARIO:
             print(f"note: {r.name} is the training scenario the gate thresholds were chosen on")
         print()

@@ -33,7 +33,13 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from edge.pipeline import FrameResult, FusionPipeline, PipelineParams, boxes_from_points, make_tracker
+from edge.pipeline import (
+    FrameResult,
+    FusionPipeline,
+    PipelineParams,
+    boxes_from_points,
+    make_tracker,
+)
 from edge.skeleton import TRACKED_ROWS, Skeleton, elbow_angles
 from edge.types import JOINTS, SubjectMeasurements
 

@@ -1,4 +1,4 @@
-"""The appearance-update gate of paper Sec. II.C: three conditions, exactly as the paper states them.
+"""The appearance-update gate of paper Sec. II.C: three conditions, exactly as the paper has them.
 
 For every tracked part, the tracker's new appearance template is kept (and its position used as a
 measurement) only when all three hold:

@@ -130,5 +130,5 @@ def render(camera: CameraModel, joints: F64, bg: NDArray[np.uint8], rng: np.rand
         r = max(3, int(0.06 * scale))
         cv2.circle(img, p, r, c, -1, cv2.LINE_AA)
         cv2.circle(img, p, max(1, r // 2), (240, 240, 240), -1, cv2.LINE_AA)
-    img = img.astype(np.int16) + rng.normal(0, noise, img.shape).astype(np.int16)
-    return np.clip(img, 0, 255).astype(np.uint8)
+    noisy = img.astype(np.int16) + rng.normal(0, noise, img.shape).astype(np.int16)
+    return np.clip(noisy, 0, 255).astype(np.uint8)

@@ -28,6 +28,7 @@ skeleton, ``R`` per part from the tracker confidence. Only gated parts update.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 from filterpy.kalman import MerweScaledSigmaPoints, UnscentedKalmanFilter
@@ -129,6 +130,9 @@ class _VectorisedUKF(UnscentedKalmanFilter):  # type: ignore[misc]
     equations are filterpy's.
     """
 
+    x: F64
+    P: F64
+
     def __init__(self, *args: object, batch_residual_x: object, **kwargs: object) -> None:
         super().__init__(*args, **kwargs)
         self._batch_residual_x = batch_residual_x
@@ -142,7 +146,7 @@ class _VectorisedUKF(UnscentedKalmanFilter):  # type: ignore[misc]
             cov = cov + noise
         return x, cov
 
-    def compute_process_sigmas(self, dt: float, fx: object = None, **fx_args: object) -> None:
+    def compute_process_sigmas(self, dt: float, fx: Any = None, **fx_args: Any) -> None:
         sigmas = self.points_fn.sigma_points(self.x, self.P)
         self.sigmas_f = (fx or self.fx)(sigmas, dt, **fx_args)
 
@@ -150,8 +154,8 @@ class _VectorisedUKF(UnscentedKalmanFilter):  # type: ignore[misc]
                 **fx_args: object) -> None:
         super().predict(dt=dt, UT=self.batch_ut, fx=fx, **fx_args)
 
-    def update(self, z: F64, R: F64 | None = None, UT: object = None, hx: object = None,
-               **hx_args: object) -> None:
+    def update(self, z: F64, R: F64 | None = None, UT: Any = None, hx: Any = None,
+               **hx_args: Any) -> None:
         hx = hx or self.hx
         R = self.R if R is None else R
         self.sigmas_h = np.atleast_2d((hx)(self.sigmas_f, **hx_args))
@@ -365,7 +369,7 @@ class PoseUKF:
         return np.asarray(self.ukf.x[self.nrot + 3:].copy())
 
     def error_rotations(self) -> F64:
-        """Current error rotation vectors (5, 3) in rad (zeros when orientation is not corrected)."""
+        """Current error rotation vectors (5, 3), rad (zeros when orientation is not corrected)."""
         if self.nrot == 0:
             return np.zeros((NSEG, 3))
         return np.asarray(self.ukf.x[: self.nrot].reshape(NSEG, 3).copy())

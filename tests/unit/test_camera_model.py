@@ -3,8 +3,16 @@
 import numpy as np
 import pytest
 
-from edge.camera_model import (CameraModelError, DltAccumulator, DltParams, decompose, dlt,
-                               dlt_free_root, pnp, spread_ratio)
+from edge.camera_model import (
+    CameraModelError,
+    DltAccumulator,
+    DltParams,
+    decompose,
+    dlt,
+    dlt_free_root,
+    pnp,
+    spread_ratio,
+)
 from edge.fusion import synthetic as syn
 from edge.skeleton import Skeleton
 
@@ -78,7 +86,8 @@ def test_accumulator_rejects_a_slipped_tracker_and_reports_too_few_frames():
     cam = syn.ceiling_camera(6)
     sk = Skeleton(syn.SUBJECT)
     rel = sk.relative(m.q)[:, 2:]
-    uv = cam.project(sk.forward(m.q, m.root)[:, 2:]) + np.random.default_rng(0).normal(0, 1, (60, 6, 2))
+    noise = np.random.default_rng(0).normal(0, 1, (60, 6, 2))
+    uv = cam.project(sk.forward(m.q, m.root)[:, 2:]) + noise
     uv[30:, 2] += 60.0  # the left hand's tracker slipped onto something else
     acc = DltAccumulator()
     with pytest.raises(CameraModelError, match="calibration frames"):

@@ -4,8 +4,17 @@ import numpy as np
 import pytest
 
 from edge import quat
-from edge.skeleton import (JOINT_INDEX, Mounting, Skeleton, SkeletonError, calibrate_mounting,
-                           elbow_angles, quat_mean, reference_pose, stack_orientations)
+from edge.skeleton import (
+    JOINT_INDEX,
+    Mounting,
+    Skeleton,
+    SkeletonError,
+    calibrate_mounting,
+    elbow_angles,
+    quat_mean,
+    reference_pose,
+    stack_orientations,
+)
 from edge.types import MODEL_JOINTS, SEGMENTS, SubjectMeasurements
 
 SUBJ = SubjectMeasurements(shoulder_width_m=0.4, upper_arm_m=0.3, forearm_m=0.25, torso_m=0.5)
@@ -27,7 +36,8 @@ def test_n_pose_facing_east_matches_the_convention():
 def test_arm_raised_forward_and_torso_turned():
     q = reference_pose(np.pi / 2)  # facing north: the left shoulder is to the west (-x)
     # left upper arm raised forward: rotate the segment -90 deg about its y axis -> bone along x
-    q[SEGMENTS.index("left_upper_arm")] = quat.mul(q[0], quat.from_axis_angle([0, 1, 0], -np.pi / 2))
+    raise_fwd = quat.from_axis_angle([0, 1, 0], -np.pi / 2)
+    q[SEGMENTS.index("left_upper_arm")] = quat.mul(q[0], raise_fwd)
     j = Skeleton(SUBJ).forward(q, np.zeros(3))
     ls = j[JOINT_INDEX["left_shoulder"]]
     np.testing.assert_allclose(ls, [-0.2, 0.0, 0.5], atol=1e-12)
@@ -61,7 +71,8 @@ def test_mounting_calibration_recovers_segment_orientations():
     q_seg = quat.normalize(rng.normal(size=(20, 5, 4)))
     got = m.segment_orientations(quat.mul(q_seg, mount))
     assert np.max(quat.angle_between(got, q_seg)) < 1e-9
-    assert np.max(quat.angle_between(Mounting.identity().segment_orientations(q_seg), q_seg)) < 1e-12
+    ident = Mounting.identity().segment_orientations(q_seg)
+    assert np.max(quat.angle_between(ident, q_seg)) < 1e-12
 
 
 def test_errors_and_helpers():
