@@ -91,13 +91,26 @@ class CameraModel:
         return np.stack([u, v], axis=-1), z
 
     def pixel_rays(self) -> F64:
-        """Undistorted normalised ray (x, y) for every pixel centre, (H, W, 2) float32."""
+        """Undistorted normalised ray (x, y) for every pixel centre, (H, W, 2) float32; NaN where
+        no ray maps to the pixel (beyond the fold of a strong distortion polynomial)."""
         u, v = np.meshgrid(np.arange(self.width, dtype=np.float64),
                            np.arange(self.height, dtype=np.float64))
         pts = np.stack([u.ravel(), v.ravel()], axis=-1)[:, None, :]
         crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 30, 1e-10)
         if np.any(self.dist != 0):
-            und = cv2.undistortPoints(pts, self.K, self.dist, criteria=crit)
+            und = cv2.undistortPoints(pts, self.K, self.dist, criteria=crit).reshape(-1, 2)
+            # keep only rays that distort back onto their pixel, inside the monotonic part of the
+            # radial polynomial (a real lens shows black there: the image circle ends)
+            xd, yd = self.distort(und[:, 0], und[:, 1])
+            back = np.stack([self.K[0, 0] * xd + self.K[0, 1] * yd + self.K[0, 2],
+                             self.K[1, 1] * yd + self.K[1, 2]], axis=-1)
+            r = np.hypot(und[:, 0], und[:, 1])
+            rr = np.linspace(0.0, max(float(r.max()), 1e-6) * 1.01, 2048)
+            xr, _ = self.distort(rr, np.zeros_like(rr))
+            falling = np.flatnonzero(np.diff(xr) <= 0)
+            r_max = rr[falling[0]] if falling.size else np.inf
+            bad = (np.linalg.norm(back - pts[:, 0, :], axis=1) > 0.5) | (r >= r_max)
+            und[bad] = np.nan
         else:
             und = cv2.undistortPoints(pts, self.K, None)
         return np.asarray(und.reshape(self.height, self.width, 2), dtype=np.float32)

@@ -185,6 +185,8 @@ def _ray_boxes(o: F64, d: F64, boxes: list[tuple[F64, F64]]) -> tuple[F64, NDArr
     best = np.full(n, np.inf)
     idx = np.full(n, -1, dtype=np.int64)
     nrm = np.zeros((n, 3))
+    ok = np.isfinite(d).all(axis=1)  # no ray (outside the image circle): no hit
+    d = np.where(ok[:, None], d, np.array([0.0, 0.0, 1.0]))
     with np.errstate(divide="ignore", invalid="ignore"):
         inv = 1.0 / d
         for k, (lo, hi) in enumerate(boxes):
@@ -194,7 +196,7 @@ def _ray_boxes(o: F64, d: F64, boxes: list[tuple[F64, F64]]) -> tuple[F64, NDArr
             tmax = np.maximum(t1, t2)
             tn = np.nanmax(tmin, axis=1)
             tf = np.nanmin(tmax, axis=1)
-            hit = (tn <= tf) & (tn > 1e-6) & (tn < best)
+            hit = (tn <= tf) & (tn > 1e-6) & (tn < best) & ok
             if np.any(hit):
                 best[hit] = tn[hit]
                 idx[hit] = k
@@ -585,6 +587,9 @@ class Renderer:
         rad_off[self.window_mask] = alb[self.window_mask] * vig[self.window_mask, None]
         rad_on[self.window_mask] = alb[self.window_mask] * vig[self.window_mask, None]
         shape = (self.H, self.W, 3)
+        dark = ~np.isfinite(d).all(axis=1)  # outside the lens's image circle: black
+        rad_off[dark] = 0.0
+        rad_on[dark] = 0.0
         self.bg_off = np.clip(rad_off, 0, 255).astype(np.uint8).reshape(shape)
         self.bg_on = np.clip(rad_on, 0, 255).astype(np.uint8).reshape(shape)
         self.bg_depth = best.reshape(self.H, self.W).astype(np.float32)

@@ -167,3 +167,15 @@ def test_interlaced_truth_has_both_fields() -> None:
     assert np.allclose(tr.joints_2d_bottom, uv)
     assert rig.truth["joints_2d_bottom"].shape == (rig.n_frames, 6, 2)
     assert Rig.from_scenario(_clean()).frame_truth(10).joints_2d_bottom is None
+
+
+def test_strong_distortion_blacks_out_beyond_the_image_circle() -> None:
+    rig = Rig.from_scenario(_clean(hfov_deg=110.0, dist=(-0.3, 0.09, 0.0, 0.0, -0.01)))
+    frame, tr = rig.frame(5)
+    rays = rig.renderer.rx
+    assert np.isnan(rays).any() and not np.isnan(rays[288, 360])
+    corner = frame.image[:8, :8]
+    assert corner.max() < 40  # black, not a folded-over copy of the room
+    cam = rig.camera
+    ref, _ = cv2.projectPoints(tr.joints_3d[JI], cam.rvec, cam.tvec, cam.K, cam.dist)
+    assert np.abs(ref.reshape(-1, 2) - tr.joints_2d).max() < 1e-6
