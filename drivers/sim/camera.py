@@ -98,7 +98,8 @@ class CameraModel:
         pts = np.stack([u.ravel(), v.ravel()], axis=-1)[:, None, :]
         crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 30, 1e-10)
         if np.any(self.dist != 0):
-            und = cv2.undistortPoints(pts, self.K, self.dist, criteria=crit).reshape(-1, 2)
+            und = np.asarray(cv2.undistortPoints(pts, self.K, self.dist, criteria=crit),
+                             dtype=np.float64).reshape(-1, 2)
             # keep only rays that distort back onto their pixel, inside the monotonic part of the
             # radial polynomial (a real lens shows black there: the image circle ends)
             xd, yd = self.distort(und[:, 0], und[:, 1])

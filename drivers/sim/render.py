@@ -185,7 +185,7 @@ def _ray_boxes(o: F64, d: F64, boxes: list[tuple[F64, F64]]) -> tuple[F64, NDArr
     best = np.full(n, np.inf)
     idx = np.full(n, -1, dtype=np.int64)
     nrm = np.zeros((n, 3))
-    ok = np.isfinite(d).all(axis=1)  # no ray (outside the image circle): no hit
+    ok = np.asarray(np.isfinite(d).all(axis=1))  # no ray (outside the image circle): no hit
     d = np.where(ok[:, None], d, np.array([0.0, 0.0, 1.0]))
     with np.errstate(divide="ignore", invalid="ignore"):
         inv = 1.0 / d
