@@ -113,5 +113,5 @@ class CameraModel:
             bad = (np.linalg.norm(back - pts[:, 0, :], axis=1) > 0.5) | (r >= r_max)
             und[bad] = np.nan
         else:
-            und = cv2.undistortPoints(pts, self.K, None)
+            und = np.asarray(cv2.undistortPoints(pts, self.K, None), dtype=np.float64)
         return np.asarray(und.reshape(self.height, self.width, 2), dtype=np.float32)
