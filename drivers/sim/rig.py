@@ -78,7 +78,9 @@ class Rig:
         try:
             clip = bvh.load(path)
         except OSError as exc:
-            raise scn.ScenarioError(f"{sc.source}: cannot read motion file {path}: {exc}") from exc
+            raise scn.ScenarioError(
+                f"{sc.source}: cannot read motion file {path}: {exc} (only two clips ship in "
+                "drivers/sim/data; the others are read from ../shared/data/mocap/cmu)") from exc
         except bvh.BvhError as exc:
             raise scn.ScenarioError(f"{sc.source}: motion file: {exc}") from exc
         try:

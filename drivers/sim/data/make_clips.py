@@ -17,7 +17,6 @@ from drivers.sim import bvh, motion
 CLIPS = {
     "cmu_02_10_wash_self.bvh.gz": "cmu_02_10_wash_self_ccrig60.bvh",
     "cmu_02_05_punch_strike.bvh.gz": "cmu_02_05_punch_strike_ccrig60.bvh",
-    "cmu_02_06_bend_scoop_lift.bvh.gz": "cmu_02_06_bend_scoop_lift_arm_ccrig60.bvh",
 }
 
 
