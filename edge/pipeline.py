@@ -55,8 +55,8 @@ class PipelineParams:
     ``prior_sigma_min_px``/``prior_sigma_max_px``: bounds of the prior sd handed to the trackers
     (the UKF's predicted spread in pixels otherwise). ``box_m``: side of a part's box in metres at
     the subject when boxes are derived from the pose. ``mog_downscale``: MOG2 runs on the frame
-    shrunk by this factor (1: full size). ``recalibrate_after``: frames after which a failing
-    calibration window starts sliding.
+    shrunk by this factor (1: full size). ``seed_headings``: start the UKF's arm error rotations
+    from the heading offsets the calibration estimated (else from zero).
     """
 
     tracker: str = "lsst"
@@ -69,6 +69,7 @@ class PipelineParams:
     box_m: float = 0.2
     mog_downscale: int = 4
     seed: int = 0
+    seed_headings: bool = False
 
 
 @dataclass(frozen=True)
@@ -368,7 +369,7 @@ class FusionPipeline:
                 vel = (roots[-1] - roots[max(0, len(roots) - 6)]) / max(
                     1e-3, 0.04 * min(5, len(roots) - 1)) if len(roots) > 1 else np.zeros(3)
                 e0 = np.zeros((len(SEGMENTS), 3))
-                if sol.heading_rad is not None:
+                if sol.heading_rad is not None and self.params.seed_headings:
                     # each arm IMU's heading offset to the torso's, wrapped to +-pi
                     e0[1:, 2] = np.angle(np.exp(1j * sol.heading_rad))
                 self._start_filter(sol.camera, q, roots[-1], vel, floor_z=0.0, e0=e0)

@@ -47,7 +47,7 @@ NSEG = len(SEGMENTS)
 class UkfParams:
     """Noise model. Angles in rad, positions in m, pixels in px, times in s."""
 
-    rot_walk_rps: float = 0.03  # error-rotation random walk, rad/sqrt(s) (IMU drift rate)
+    rot_walk_rps: float = 0.1  # error-rotation random walk, rad/sqrt(s) (chosen on training)
     rot_init_rad: float = 0.05  # initial error-rotation sd (camera and IMU share one world)
     accel_mps2: float = 1.5  # root acceleration sd (constant-velocity model), m/s^2
     vel_tau_s: float = 1.0  # velocity decays with this time constant without evidence
