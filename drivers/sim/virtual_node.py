@@ -275,6 +275,7 @@ class VirtualNode:
         self._lock = threading.Lock()
         self._req_reboot = False
         self._req_unplug_s: float | None = None
+        self._req_errors: list[tuple[int, str]] = []
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self.error: BaseException | None = None
@@ -317,6 +318,11 @@ class VirtualNode:
         """Remove the pty now; a new one appears behind the same path after ``duration_s``."""
         with self._lock:
             self._req_unplug_s = duration_s
+
+    def report_error(self, code: int, text: str) -> None:
+        """Make the node send an ERROR message now (e.g. 3 = magnetometer not found)."""
+        with self._lock:
+            self._req_errors.append((code, text[:32]))
 
     def set_faults(self, faults: NodeFaults) -> None:
         with self._lock:
@@ -570,6 +576,9 @@ class VirtualNode:
             with self._lock:
                 reboot, self._req_reboot = self._req_reboot, False
                 unplug_s, self._req_unplug_s = self._req_unplug_s, None
+                errors, self._req_errors = self._req_errors, []
+            for code, text in errors:
+                self._send("ERROR", code=code, text=text)
             if reboot:
                 self._do_reboot(now)
             if unplug_s is not None:

@@ -167,6 +167,26 @@ def test_reboot_is_detected_and_streaming_resumes(make_node: Callable[..., Virtu
     assert st.frames_lost == 0
 
 
+def test_node_status_and_error_messages_become_events(
+        make_node: Callable[..., VirtualNode]) -> None:
+    node = make_node()
+    with (drv := serial_driver(node.uri)):
+        collect(drv, lambda g: len(g) >= 30)
+        node.report_error(3, "AK09916 not found")
+        events: list = []
+        t_end = time.monotonic() + 30
+        while not ({EventKind.ERROR, EventKind.STATUS} <= {e.kind for e in events}):
+            assert time.monotonic() < t_end, [e.kind for e in events]
+            drv.read(0.1)
+            events += drv.poll_events()
+        st = drv.stats()
+    err = next(e for e in events if e.kind == EventKind.ERROR)
+    assert "AK09916 not found" in err.message and err.data["code"] == 3
+    status = next(e for e in events if e.kind == EventKind.STATUS)
+    assert status.data["battery_mv"] == 3900 and status.data["uptime_ms"] > 0
+    assert st.node_status["rx_frames"] > 0
+
+
 def test_other_protocol_version_tells_the_user_to_reflash(
         make_node: Callable[..., VirtualNode]) -> None:
     node = make_node(protocol_version=PROTOCOL_VERSION ^ 0x0101)
