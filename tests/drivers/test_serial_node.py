@@ -64,7 +64,20 @@ def test_streams_scaled_samples_with_synced_times(make_node: Callable[..., Virtu
         assert isinstance(drv, SerialNodeDriver)
         assert "ICM-20948" in drv.info and "left_forearm" in drv.info
         got = collect(drv, lambda g: len(g) >= 900)  # 4 s at 225 Hz
+        node.report_error(3, "AK09916 not found")
+        events: list = []
+        t_end = time.monotonic() + 30
+        while not ({EventKind.ERROR, EventKind.STATUS} <= {e.kind for e in events}):
+            assert time.monotonic() < t_end, [e.kind for e in events]
+            got += drv.read(0.1)
+            events += drv.poll_events()
         st = drv.stats()
+    # the node's ERROR and 1 Hz STATUS messages become events
+    err = next(e for e in events if e.kind == EventKind.ERROR)
+    assert "AK09916 not found" in err.message and err.data["code"] == 3
+    status = next(e for e in events if e.kind == EventKind.STATUS)
+    assert status.data["battery_mv"] == 3900 and status.data["uptime_ms"] > 0
+    assert st.node_status["rx_frames"] > 0
     assert st.frames_lost == 0 and st.samples_lost == 0 and st.decoder_errors["crc"] == 0
     info = st.info
     assert info is not None and info.node_id == 3 and info.odr_hz == 225.0
@@ -91,10 +104,10 @@ def test_streams_scaled_samples_with_synced_times(make_node: Callable[..., Virtu
 
 
 def test_counts_loss_and_corruption_as_drops(make_node: Callable[..., VirtualNode]) -> None:
-    node = make_node(faults=NodeFaults(loss_prob=0.03, corrupt_prob=0.03))
+    node = make_node(faults=NodeFaults(loss_prob=0.05, corrupt_prob=0.05))
     params = SerialNodeParams(port=str(node.port), name="lf")
     with (drv := SerialNodeDriver(node.uri, params)):
-        got = collect(drv, lambda g: len(g) >= 1000)
+        got = collect(drv, lambda g: len(g) >= 700)
         st = drv.stats()
         drops = [e for e in drv.poll_events() if e.kind == EventKind.DROPS]
     c = node.counters
@@ -165,26 +178,6 @@ def test_reboot_is_detected_and_streaming_resumes(make_node: Callable[..., Virtu
                        for x in after[225:]]) / 1e3
     assert np.sqrt(np.mean(err_us**2)) < 1000.0
     assert st.frames_lost == 0
-
-
-def test_node_status_and_error_messages_become_events(
-        make_node: Callable[..., VirtualNode]) -> None:
-    node = make_node()
-    with (drv := serial_driver(node.uri)):
-        collect(drv, lambda g: len(g) >= 30)
-        node.report_error(3, "AK09916 not found")
-        events: list = []
-        t_end = time.monotonic() + 30
-        while not ({EventKind.ERROR, EventKind.STATUS} <= {e.kind for e in events}):
-            assert time.monotonic() < t_end, [e.kind for e in events]
-            drv.read(0.1)
-            events += drv.poll_events()
-        st = drv.stats()
-    err = next(e for e in events if e.kind == EventKind.ERROR)
-    assert "AK09916 not found" in err.message and err.data["code"] == 3
-    status = next(e for e in events if e.kind == EventKind.STATUS)
-    assert status.data["battery_mv"] == 3900 and status.data["uptime_ms"] > 0
-    assert st.node_status["rx_frames"] > 0
 
 
 def test_other_protocol_version_tells_the_user_to_reflash(
