@@ -42,6 +42,8 @@ def main(words: list[str], argv: list[str]) -> int:
     p.add_argument("--json", type=Path, required=True)
     p.add_argument("--quick", action="store_true", help="fewer frames (under ~30 s)")
     p.add_argument("--tracker", default="lsst", choices=("lsst", "ivt", "mil"))
+    p.add_argument("--particles", type=int, default=None,
+                   help="particles per tracker (default: the pipeline's default)")
     args = p.parse_args(argv)
 
     import cv2
@@ -56,6 +58,10 @@ def main(words: list[str], argv: list[str]) -> int:
     d = _frames(n)
     n = len(d["images"])
     params = PipelineParams(tracker=args.tracker)
+    if args.particles is not None:
+        if args.particles < 10:
+            p.error("--particles must be >= 10")
+        params = PipelineParams(tracker=args.tracker, n_particles=args.particles)
     pipe = FusionPipeline(d["subject"], params, with_imu_only=False)
     boxes = boxes_from_points(d["truth_px"][0], d["subject"], params.box_m)
     pipe.start(d["images"][0], d["t"][0], d["q"][0], boxes)
