@@ -331,3 +331,27 @@ def test_record_and_fuse_then_replay_is_deterministic(tmp_path: Path,
     frames = live.counts["/camera/image"]
     per_file = a.counts["/fusion/pose"] / 2
     assert frames - 26 <= per_file <= frames - 24
+
+
+def test_backoff_doubles_to_its_cap() -> None:
+    b = Backoff(initial_s=0.2, max_s=1.0)
+    assert [b.delay_s(n) for n in (1, 2, 3, 4, 9)] == [0.2, 0.4, 0.8, 1.0, 1.0]
+
+
+def test_feeder_bounds_the_imu_backlog_of_a_stuck_fusion() -> None:
+    f = FusionFeeder(max_frames=1, max_imu=100)
+    for i in range(250):
+        f.put(imu("torso", i, i))
+    assert len(f) == 100 and f.skipped_imu == 150
+    first = f.get(0.01)
+    assert isinstance(first, ImuSample) and first.seq == 150  # the oldest went first
+    assert f.take_skips() == ([], 150)
+
+
+def test_clock_residual_from_driver_events() -> None:
+    from edge.service.core import clock_residual_ns
+
+    ev = DriverEvent("torso", EventKind.CLOCK_FIT, 0, "sync", {"fit": {"residual_rms_ns": 1500.0}})
+    assert clock_residual_ns(ev) == 1500.0
+    assert clock_residual_ns(DriverEvent("x", EventKind.CLOCK_FIT, 0, "", {"residual_ns": 7})) == 7
+    assert clock_residual_ns(DriverEvent("x", EventKind.CLOCK_FIT, 0, "", {})) is None
