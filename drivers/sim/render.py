@@ -669,11 +669,14 @@ class Renderer:
         return u0, u1, v0, v1, ok
 
     def _raster(self, pr: Prims, sel: NDArray[np.int64], zbuf: F32, parity: NDArray[np.int64],
-                update: bool) -> tuple[NDArray[np.int64], NDArray[np.int64], F32, F32, F32, F32]:
+                update: bool, z_other: F32 | None = None, own_parity: int = -1
+                ) -> tuple[NDArray[np.int64], NDArray[np.int64], F32, F32, F32, F32]:
         """Batched ray casting of ellipsoids ``sel`` against ``zbuf`` (flat, modified when
         ``update``); ``parity[k]`` is 0/1 to cast only the even/odd rows of ellipsoid k (a field),
-        -1 for all rows. Returns the winning pixels: flat index, primitive, depth and the hit
-        point in each ellipsoid's unit-sphere coordinates (qx, qy, qz)."""
+        -1 for all rows. With ``z_other``, rows whose parity is not ``own_parity`` are tested
+        against it instead, and overlaps among ``sel`` are resolved without writing ``zbuf``.
+        Returns the winning pixels: flat index, primitive, depth and the hit point in each
+        ellipsoid's unit-sphere coordinates (qx, qy, qz)."""
         cam = self.cam
         W = self.W
         R, tv = cam.R, cam.t
@@ -729,10 +732,20 @@ class Renderer:
         aa = dx * dx + dy * dy + dz * dz
         b = dx * g[:, 9] + dy * g[:, 10] + dz * g[:, 11]
         lam = (b - np.sqrt(disc)) / aa
-        front = lam < zbuf[pix]
+        zc = zbuf[pix]
+        if z_other is not None:
+            zc = np.where((pix // W) % 2 != own_parity, z_other[pix], zc)
+        front = lam < zc
         ids, pix, lam = ids[front], pix[front], lam[front]
         dx, dy, dz, g = dx[front], dy[front], dz[front], g[front]
-        if update:
+        if z_other is not None:  # nearest of the cast ellipsoids per pixel, zbuf untouched
+            order = np.lexsort((lam, pix))
+            first = np.ones(order.shape[0], dtype=bool)
+            first[1:] = pix[order[1:]] != pix[order[:-1]]
+            win = order[first]
+            ids, pix, lam = ids[win], pix[win], lam[win]
+            dx, dy, dz, g = dx[win], dy[win], dz[win], g[win]
+        elif update:
             np.minimum.at(zbuf, pix, lam)
             win = lam <= zbuf[pix]
             ids, pix, lam = ids[win], pix[win], lam[win]
@@ -837,11 +850,11 @@ class Renderer:
             if hands.shape[0] == 0:
                 continue
             par_j = fields[j][1]
-            zb = zbuf
             if par_j >= 0:  # the other field's rows: as if only this field had been drawn
-                zb = zbuf.copy()
-                zb.reshape(self.H, self.W)[1 - par_j::2] = self.bg_depth[1 - par_j::2]
-            pix, k, _, qx, qy, qz = self._raster(pr, hands, zb, all_rows, update=True)
+                pix, k, _, qx, qy, qz = self._raster(pr, hands, zbuf, all_rows, update=False,
+                                                     z_other=self.zflat, own_parity=par_j)
+            else:
+                pix, k, _, qx, qy, qz = self._raster(pr, hands, zbuf, all_rows, update=True)
             if not pix.shape[0]:
                 continue
             val = self._shade(pr, pix, k, qx, qy, qz, level)
