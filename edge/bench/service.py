@@ -25,6 +25,11 @@ serial driver's threads, the service's readers, bus, fusion, recorder writer), s
 each share is visible. ``machine_load`` is the 1-minute load average at the end (the machine is
 shared). The fusion runs under its CPU budget (``fusion.cpu_budget_pct``, reported), so
 ``cpu_record_fuse_pct`` is bounded by design; ``fused_fps`` says what that budget buys here.
+
+``--soak S`` runs the fault integration test's cycle (disk nearly full, node unplugged, node
+rebooted, corrupt link, camera pulled, fusion stalled) over and over for S seconds instead, and
+writes its checks (valid logs, every received sample logged or in a dropout record, RSS growth
+after warm-up, watchdog pings); exit status 1 when one fails.
 """
 
 from __future__ import annotations
@@ -193,12 +198,62 @@ def run_fuse(cfg: Any, assets: Any, epoch: int, warm_max_s: float, measure_s: fl
             "threads": threads}
 
 
+def soak(path: Path, seconds: float) -> int:
+    """The fault cycle (edge.service.rigrun.fault_cycle) again and again for ``seconds``:
+    no crash, valid logs, every received sample accounted for, memory level, watchdog."""
+    import logging
+
+    logging.basicConfig(level=logging.ERROR, stream=sys.stderr)
+    from edge.service import rigrun as R
+    from edge.service.memory import tune_malloc
+
+    tune_malloc()
+    work = Path(tempfile.mkdtemp(prefix="kinefuse-soak-"))
+    print(f"fault soak, {seconds:.0f} s ...", file=sys.stderr, flush=True)
+    fr = R.fault_run(work, seconds, frames_s=2.0)
+    acc = R.accounting(fr)
+    ref, end, growth = R.rss_growth(fr.report, 8.0)
+    msgs = b"\n".join(fr.report.notify).decode()
+    c = fr.service.counters()
+    out = {
+        "duration_s": seconds,
+        "faults_applied": len(fr.report.faults_done),
+        "cycles": sum(1 for _, n in fr.report.faults_done if n.startswith("fusion stalled")),
+        "logs_valid": fr.audit.valid,
+        "segments": len(fr.audit.files),
+        "accounted": all(n["logged"] + n["dropped"] == n["received"] for n in acc.values()),
+        "accounting": acc,
+        "rss_mb_after_warmup": ref / 1e6,
+        "rss_mb_end": end / 1e6,
+        "rss_growth_pct": 100 * growth,
+        "ready_after_s": fr.report.ready_after_s,
+        "watchdog_pings": msgs.count("WATCHDOG=1"),
+        "critical_statuses": sum(1 for st in fr.report.statuses if st.get("ok") is False),
+        "reader_restarts": {r.name: r.stats().starts - 1 for r in fr.service.readers.values()},
+        "fused_frames": c.fused_frames,
+        "skipped_frames": c.skipped_frames,
+        "machine_load": os.getloadavg()[0],
+    }
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(out, indent=2, sort_keys=True))
+    for k in ("faults_applied", "cycles", "logs_valid", "accounted", "rss_growth_pct",
+              "watchdog_pings", "critical_statuses", "fused_frames", "skipped_frames"):
+        print(f"{k:20s} {out[k]}")
+    ok = out["logs_valid"] and out["accounted"] and growth < 0.05
+    return 0 if ok else 1
+
+
 def main(words: list[str], argv: list[str]) -> int:
     p = argparse.ArgumentParser(prog="kinefuse bench service", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--json", type=Path, required=True, help="write the results here")
     p.add_argument("--quick", action="store_true", help="short runs (under 60 s in all)")
+    p.add_argument("--soak", type=float, default=0.0, metavar="S",
+                   help="instead: run the fault cycle of the integration test repeatedly for S "
+                        "seconds (the longer fault run) and write its checks")
     args = p.parse_args(argv)
+    if args.soak:
+        return soak(args.json, args.soak)
     import logging
 
     logging.basicConfig(level=logging.ERROR, stream=sys.stderr)

@@ -366,3 +366,116 @@ def run_service(svc: Any, duration_s: float, faults: list[Fault] = (),  # type: 
 def latency_ms(svc: Any, skip_first: int = 0) -> NDArray[np.float64]:
     lat = np.asarray(list(svc.latencies_ns)[skip_first:], dtype=np.float64) / 1e6
     return lat
+
+
+# --- the fault run (the integration test runs one cycle, ``kinefuse bench service --soak`` many)
+CYCLE_S = 21.0  # one cycle of faults, from the disk filling up to the end of the fusion stall
+
+
+def fault_cycle(t0: float, nodes: dict[str, Any], switch: CameraSwitch,
+                engine: StallableEngine, fs: NearlyFullFs, floor_bytes: int) -> list[Fault]:
+    """One cycle of every fault, starting at ``t0`` s: the disk nearly full (3 s), a node
+    unplugged for 2 s, a node rebooted, a corrupt link (3 s, 5 % of frames), the camera pulled
+    for 2.5 s, the fusion stalled for 3 s (ending at ``t0 + CYCLE_S``)."""
+    from drivers.sim.virtual_node import NodeFaults
+
+    def disk(free: int | None) -> Callable[[], None]:
+        def f() -> None:
+            fs.fake_free = free
+        return f
+
+    return [
+        (t0 + 0.0, "disk nearly full", disk(int(0.6 * floor_bytes))),
+        (t0 + 3.0, "disk space back", disk(None)),
+        (t0 + 4.0, "unplug left_forearm 2 s", lambda: nodes["left_forearm"].unplug(2.0)),
+        (t0 + 8.0, "reboot right_upper_arm", lambda: nodes["right_upper_arm"].reboot()),
+        (t0 + 10.0, "corrupt torso link",
+         lambda: nodes["torso"].set_faults(NodeFaults(corrupt_prob=0.05))),
+        (t0 + 13.0, "torso link clean", lambda: nodes["torso"].set_faults(NodeFaults())),
+        (t0 + 14.0, "camera unplugged 2.5 s", lambda: switch.unplug(2.5)),
+        (t0 + 18.0, "fusion stalled 3 s", lambda: engine.stall(3.0)),
+    ]
+
+
+@dataclass
+class FaultRun:
+    """Everything a fault run leaves for its checks."""
+
+    service: Any
+    report: RunReport
+    audit: Any
+    sent: dict[str, int]
+    work: Path
+
+
+def fault_run(work: Path, duration_s: float, *, cycles_from_s: float = 3.0,
+              frames_s: float = 2.0) -> FaultRun:
+    """The whole service (record and fuse) on the virtual rig for ``duration_s`` with fault
+    cycles every :data:`CYCLE_S` + 3 s from ``cycles_from_s``; returns the run and the audit of
+    its logs. A datagram socket stands in for systemd's notify socket."""
+    import socket
+
+    from edge.recorder.recorder import Recorder
+    from edge.service.assemble import recorder_config, session_metadata, write_dropout
+    from edge.service.audit import audit_dir
+    from edge.service.core import Service, ServiceParts
+    from edge.service.fusion import LiveFusion, publish_result
+    from edge.service.sdnotify import Notifier
+
+    assets = prepare_assets(work, seconds=frames_s)
+    nodes, epoch = start_nodes(assets, work)
+    notify_path = work / "notify.sock"
+    notify = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+    notify.bind(str(notify_path))
+    notify.setblocking(False)
+    try:
+        cfg = rig_config(work, {s: n.uri for s, n in nodes.items()}, assets.camera_uri,
+                         fuse=True, init_file=assets.init_file, watchdog_s=10.0)
+        fs = NearlyFullFs()
+        switch = CameraSwitch()
+        engine = StallableEngine(LiveFusion.from_config(cfg))
+        rec = Recorder(recorder_config(cfg), session_metadata(cfg), fs=fs)
+        svc = Service(cfg, ServiceParts(
+            recorder=rec, open_driver=rig_open_driver(assets, epoch, switch), engine=engine,
+            publish=publish_result, dropout=write_dropout,
+            notifier=Notifier(env={"NOTIFY_SOCKET": str(notify_path)})))
+        floor = int(cfg.recorder.keep_free_mb * 1e6)
+        faults: list[Fault] = []
+        t = cycles_from_s
+        while t + CYCLE_S <= duration_s - 3.0 or not faults:
+            faults += fault_cycle(t, nodes, switch, engine, fs, floor)
+            t += CYCLE_S + 3.0
+        report = run_service(svc, duration_s, faults, notify_sock=notify)
+        sent = {s: n.counters.samples_sent for s, n in nodes.items()}
+    finally:
+        for n in nodes.values():
+            n.stop()
+        notify.close()
+    return FaultRun(svc, report, audit_dir(work / "logs"), sent, work)
+
+
+def host_dropped(dropouts: dict[str, int]) -> int:
+    """Dropped on the host (queues, disk), not lost before reaching it (``device`` reasons)."""
+    return sum(n for reason, n in dropouts.items() if not reason.startswith("device"))
+
+
+def accounting(run: FaultRun) -> dict[str, dict[str, int]]:
+    """Per source: samples received by the host, logged, dropped on the host (by record)."""
+    c = run.service.counters()
+    out = {}
+    for src in c.received:
+        topic = "/camera/image" if src == "camera" else f"/imu/{src}"
+        out[src] = {"received": c.received[src], "logged": run.audit.counts.get(topic, 0),
+                    "dropped": host_dropped(run.audit.dropouts.get(topic, {}))}
+    return out
+
+
+def rss_growth(report: RunReport, warm_s: float, window_s: float = 8.0) -> tuple[float, float,
+                                                                                 float]:
+    """(level after warm-up, level at the end, relative growth): medians of the 1 Hz RSS
+    samples over ``window_s`` after ``warm_s`` and over the last ``window_s``."""
+    rss = np.array(report.rss, dtype=np.float64)
+    t = rss[:, 0]
+    ref = float(np.median(rss[(t >= warm_s) & (t < warm_s + window_s), 1]))
+    end = float(np.median(rss[t >= t[-1] - window_s, 1]))
+    return ref, end, (end - ref) / ref

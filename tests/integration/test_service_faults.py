@@ -9,84 +9,31 @@ reached the host in the log or in a dropout record, memory flat, the watchdog fe
 
 from __future__ import annotations
 
-import socket
 from typing import Any
 
-import numpy as np
 import pytest
 
 pytest.importorskip("drivers.sim.virtual_node")
 pytest.importorskip("drivers.imu.serial_node")
 
-from drivers.sim.virtual_node import NodeFaults  # noqa: E402
-from edge.recorder.recorder import Recorder  # noqa: E402
 from edge.service import rigrun as R  # noqa: E402
-from edge.service.assemble import recorder_config, session_metadata, write_dropout  # noqa: E402
-from edge.service.audit import audit_dir  # noqa: E402
-from edge.service.core import Service, ServiceParts  # noqa: E402
-from edge.service.fusion import LiveFusion, publish_result  # noqa: E402
 from edge.service.memory import tune_malloc  # noqa: E402
-from edge.service.sdnotify import Notifier  # noqa: E402
 from edge.types import SEGMENTS  # noqa: E402
 
-DURATION_S = 30.0
+DURATION_S = 30.0  # one cycle of faults (R.fault_cycle) from 3 s to 24 s, then 6 s of calm
 WARM_S = 8.0  # RSS reference: after start-up and the first faults
 STALL_AT_S, STALL_S = 21.0, 3.0
 
 pytestmark = pytest.mark.slow
 
 
-def host_side(dropouts: dict[str, int]) -> int:
-    """Dropped on the host (queues, disk), not lost before reaching it (device gaps)."""
-    return sum(n for reason, n in dropouts.items() if not reason.startswith("device"))
-
-
 @pytest.fixture(scope="module")
 def run(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
     work = tmp_path_factory.mktemp("faults")
     assert tune_malloc()  # what kinefuse run/record do at start-up
-    assets = R.prepare_assets(work, seconds=2.0)  # 50 frames, looped (rendering costs time)
-    nodes, epoch = R.start_nodes(assets, work)
-    notify_path = work / "notify.sock"
-    notify = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
-    notify.bind(str(notify_path))
-    notify.setblocking(False)
-    try:
-        cfg = R.rig_config(work, {s: n.uri for s, n in nodes.items()}, assets.camera_uri,
-                           fuse=True, init_file=assets.init_file, watchdog_s=10.0)
-        fs = R.NearlyFullFs()
-        switch = R.CameraSwitch()
-        engine = R.StallableEngine(LiveFusion.from_config(cfg))
-
-        open_driver = R.rig_open_driver(assets, epoch, switch)
-        rec = Recorder(recorder_config(cfg), session_metadata(cfg), fs=fs)
-        svc = Service(cfg, ServiceParts(recorder=rec, open_driver=open_driver, engine=engine,
-                                        publish=publish_result, dropout=write_dropout,
-                                        notifier=Notifier(env={"NOTIFY_SOCKET": str(notify_path)})))
-        floor = int(cfg.recorder.keep_free_mb * 1e6)
-
-        def disk(free: int | None) -> None:
-            fs.fake_free = free
-
-        faults: list[R.Fault] = [
-            (3.0, "disk nearly full", lambda: disk(int(0.6 * floor))),
-            (6.0, "disk space back", lambda: disk(None)),
-            (7.0, "unplug left_forearm 2 s", lambda: nodes["left_forearm"].unplug(2.0)),
-            (11.0, "reboot right_upper_arm", lambda: nodes["right_upper_arm"].reboot()),
-            (13.0, "corrupt torso link",
-             lambda: nodes["torso"].set_faults(NodeFaults(corrupt_prob=0.05))),
-            (16.0, "torso link clean", lambda: nodes["torso"].set_faults(NodeFaults())),
-            (17.0, "camera unplugged 2.5 s", lambda: switch.unplug(2.5)),
-            (STALL_AT_S, "fusion stalled 3 s", lambda: engine.stall(STALL_S)),
-        ]
-        report = R.run_service(svc, DURATION_S, faults, notify_sock=notify)
-        sent = {s: n.counters.samples_sent for s, n in nodes.items()}
-    finally:
-        for n in nodes.values():
-            n.stop()
-        notify.close()
-    audit = audit_dir(work / "logs")
-    return {"svc": svc, "report": report, "audit": audit, "sent": sent, "work": work}
+    fr = R.fault_run(work, DURATION_S, cycles_from_s=3.0, frames_s=2.0)
+    return {"svc": fr.service, "report": fr.report, "audit": fr.audit, "sent": fr.sent,
+            "work": work, "fr": fr}
 
 
 def test_no_crash_and_ready(run: dict[str, Any]) -> None:
@@ -115,21 +62,15 @@ def test_every_log_valid_and_rotated(run: dict[str, Any]) -> None:
 
 
 def test_every_sample_that_reached_the_host_is_accounted_for(run: dict[str, Any]) -> None:
-    a, c = run["audit"], run["svc"].counters()
+    acc = R.accounting(run["fr"])
+    for src, n in acc.items():
+        assert n["logged"] + n["dropped"] == n["received"], (src, n)
     for seg in SEGMENTS:
-        topic = f"/imu/{seg}"
-        logged = a.counts.get(topic, 0)
-        dropped = host_side(a.dropouts.get(topic, {}))
-        assert logged + dropped == c.received[seg], (seg, logged, dropped, c.received[seg])
-        assert dropped == 0  # IMU is the last thing a full disk stops
-    logged = a.counts["/camera/image"]
-    dropped = host_side(a.dropouts.get("/camera/image", {}))
-    assert logged + dropped == c.received["camera"]
+        assert acc[seg]["dropped"] == 0  # IMU is the last thing a full disk stops
+        # every sample the node sent was received or reported lost by the driver
+        assert acc[seg]["received"] <= run["sent"][seg]
     # the nearly full disk stopped video for a while, recorded as such
-    assert a.dropouts["/camera/image"].get("disk_full", 0) > 25
-    # and every sample the nodes sent is either received or reported lost by the driver
-    for seg in SEGMENTS:
-        assert c.received[seg] <= run["sent"][seg]
+    assert run["audit"].dropouts["/camera/image"].get("disk_full", 0) > 25
 
 
 def test_faults_are_in_the_log(run: dict[str, Any]) -> None:
@@ -159,13 +100,9 @@ def test_watchdog_fed_throughout_and_status(run: dict[str, Any]) -> None:
 
 
 def test_memory_flat(run: dict[str, Any]) -> None:
-    # Level after warm-up vs level at the end, each the median over a window of 1 Hz samples
-    # (the bounded queues breathe with the load: a transient is not a leak; a leak moves the
-    # level). Limit: 5 % (the issue's bound).
-    rss = np.array(run["report"].rss, dtype=np.float64)
-    t = rss[:, 0]
-    ref = float(np.median(rss[(t >= WARM_S) & (t < WARM_S + 8), 1]))
-    end = float(np.median(rss[t >= DURATION_S - 8, 1]))
-    growth = (end - ref) / ref
-    series = " ".join(f"{v / 1e6:.0f}" for v in rss[:, 1])
+    # Level after warm-up vs level at the end, each the median over 8 s of 1 Hz samples (the
+    # bounded queues breathe with the load: a transient is not a leak; a leak moves the level).
+    # Limit: 5 % (the issue's bound).
+    ref, end, growth = R.rss_growth(run["report"], WARM_S)
+    series = " ".join(f"{v / 1e6:.0f}" for _, v in run["report"].rss)
     assert growth < 0.05, f"RSS {ref / 1e6:.0f} MB -> {end / 1e6:.0f} MB; series (MB): {series}"
