@@ -6,6 +6,11 @@ radius around its last box; a :class:`~edge.vision.base.Prior` and a mask are no
 The result's template is the box's grey patch resized to 32x32 and the confidence the
 normalised cross-correlation of that patch with the previous one (clipped to [0, 1]; 0 when
 OpenCV reports a failure).
+
+Determinism (measured): a fresh process given the same seed (``cv2.setRNGSeed`` at ``init``)
+repeats OpenCV MIL's run exactly, but a second MIL run inside the same process does not repeat
+the first: OpenCV keeps random state that ``setRNGSeed`` does not reset. Our IVT and LSST repeat
+within a process too.
 """
 
 from __future__ import annotations

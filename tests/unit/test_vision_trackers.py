@@ -229,3 +229,7 @@ def test_warp_matches_the_geometry() -> None:
     x = st[0, 0] + a[0, 0] * u + a[0, 1] * v
     y = st[0, 1] + a[1, 0] * u + a[1, 1] * v
     np.testing.assert_allclose(patch, (0.003 * x + 0.002 * y).ravel(), atol=1e-4)
+
+
+def test_single_thread_finds_the_bundled_blas() -> None:
+    assert single_thread() is True
