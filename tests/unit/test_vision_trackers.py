@@ -232,4 +232,10 @@ def test_warp_matches_the_geometry() -> None:
 
 
 def test_single_thread_finds_the_bundled_blas() -> None:
+    import glob
+    import os
+
+    libs = os.path.join(os.path.dirname(os.path.dirname(np.__file__)), "numpy.libs")
+    if not glob.glob(os.path.join(libs, "*openblas*.so*")):
+        pytest.skip("this numpy has no bundled OpenBLAS (a system BLAS: nothing to find)")
     assert single_thread() is True
