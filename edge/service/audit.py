@@ -46,6 +46,12 @@ def audit_dir(directory: str | os.PathLike[str], *, imu_seqs: bool = False) -> S
     return out
 
 
+def audit_file(path: Path, into: SessionAudit, imu_seqs: bool = False) -> None:
+    """Add one finished segment's counts to ``into`` (raises on an unreadable file)."""
+    into.files.append(path)
+    _read_file(path, into, imu_seqs)
+
+
 def _read_file(path: Path, out: SessionAudit, want_seqs: bool) -> None:
     from mcap.reader import make_reader
 

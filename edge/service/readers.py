@@ -20,6 +20,7 @@ from dataclasses import dataclass
 from typing import Any
 
 from drivers.base import Driver
+from drivers.errors import DriverError
 from edge.types import DriverEvent, EventKind, Frame, ImuSample
 
 Item = ImuSample | Frame
@@ -128,8 +129,9 @@ class DeviceReader:
             self._total_failures += 1
             delay = self._backoff.delay_s(self._failures)
             self._restart_at_ns = now + int(delay * 1e9)
-            self._log.warning("reader %s stopped (%s); restarting in %.1f s (attempt %d)",
-                              self.name, self._last_error or "no error", delay, self._failures)
+            self._log.log(logging.WARNING if self._failures <= 3 else logging.DEBUG,
+                          "reader %s stopped (%s); restarting in %.1f s (attempt %d)",
+                          self.name, self._last_error or "no error", delay, self._failures)
         if now >= self._restart_at_ns:
             self._restart_at_ns = None
             self.start()
@@ -174,9 +176,16 @@ class DeviceReader:
                         self._on_event(ev)
         except Exception as exc:  # noqa: BLE001 - any failure restarts this reader only
             with self._lock:
+                repeat = self._last_error == f"{type(exc).__name__}: {exc}"
                 self._last_error = f"{type(exc).__name__}: {exc}"
-            self._log.error("reader %s failed: %s\n%s", self.name, self._last_error,
-                            traceback.format_exc(limit=6))
+            if isinstance(exc, DriverError):
+                # the device's own words are the message (an unplugged device is not a bug);
+                # the same failure again while it stays away is only worth a debug line
+                self._log.log(logging.DEBUG if repeat else logging.ERROR,
+                              "reader %s failed: %s", self.name, self._last_error)
+            else:
+                self._log.error("reader %s failed: %s\n%s", self.name, self._last_error,
+                                traceback.format_exc(limit=6))
             self._on_event(DriverEvent(self.name, EventKind.ERROR, self._clock(),
                                        f"reader failed: {self._last_error}",
                                        {"uri": self.uri}))

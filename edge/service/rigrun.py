@@ -282,15 +282,32 @@ class StallableEngine:
 
 
 class NearlyFullFs(FileSystem):
-    """The recorder's file system, whose free space can be made to look nearly exhausted."""
+    """The recorder's file system, whose free space can be made to look nearly exhausted.
+
+    The recorder's retention deletes the oldest finished segments to keep its free-space floor;
+    what they held is tallied in ``deleted`` (an audit) before they go, so a run can still
+    account for every sample (logged, dropped with a record, or deleted by retention)."""
 
     def __init__(self) -> None:
+        from edge.service.audit import SessionAudit
+
         self.fake_free: int | None = None
+        self.deleted = SessionAudit()
 
     def free_bytes(self, directory: Path) -> int:
         if self.fake_free is not None:
             return self.fake_free
         return super().free_bytes(directory)
+
+    def remove(self, path: Path) -> None:
+        from edge.service.audit import audit_file
+
+        if path.name.endswith(".mcap"):
+            try:
+                audit_file(path, self.deleted)
+            except Exception as exc:  # noqa: BLE001 - an unreadable file is itself a finding
+                self.deleted.invalid[str(path)] = f"{type(exc).__name__}: {exc}"
+        super().remove(path)
 
 
 # --- the run ------------------------------------------------------------------------------------
@@ -406,6 +423,7 @@ class FaultRun:
     audit: Any
     sent: dict[str, int]
     work: Path
+    deleted: Any = None  # SessionAudit of the segments retention deleted during the run
 
 
 def fault_run(work: Path, duration_s: float, *, cycles_from_s: float = 3.0,
@@ -451,7 +469,7 @@ def fault_run(work: Path, duration_s: float, *, cycles_from_s: float = 3.0,
         for n in nodes.values():
             n.stop()
         notify.close()
-    return FaultRun(svc, report, audit_dir(work / "logs"), sent, work)
+    return FaultRun(svc, report, audit_dir(work / "logs"), sent, work, fs.deleted)
 
 
 def host_dropped(dropouts: dict[str, int]) -> int:
@@ -460,13 +478,21 @@ def host_dropped(dropouts: dict[str, int]) -> int:
 
 
 def accounting(run: FaultRun) -> dict[str, dict[str, int]]:
-    """Per source: samples received by the host, logged, dropped on the host (by record)."""
+    """Per source: samples received by the host, logged (in the logs left at the end, plus in
+    segments the recorder's retention deleted on the nearly full disk, ``retention``) and
+    dropped on the host with a dropout record."""
     c = run.service.counters()
+    gone = run.deleted
     out = {}
     for src in c.received:
         topic = "/camera/image" if src == "camera" else f"/imu/{src}"
-        out[src] = {"received": c.received[src], "logged": run.audit.counts.get(topic, 0),
-                    "dropped": host_dropped(run.audit.dropouts.get(topic, {}))}
+        kept = run.audit.counts.get(topic, 0)
+        deleted = gone.counts.get(topic, 0) if gone is not None else 0
+        dropped = host_dropped(run.audit.dropouts.get(topic, {}))
+        if gone is not None:
+            dropped += host_dropped(gone.dropouts.get(topic, {}))
+        out[src] = {"received": c.received[src], "logged": kept + deleted, "retention": deleted,
+                    "dropped": dropped}
     return out
 
 
