@@ -58,6 +58,11 @@ class UkfParams:
     sigma_px_min: float = 6.0  # measurement sd of a fully confident part
     sigma_px_max: float = 30.0  # ... of a part with confidence 0
     max_innovation_sigma: float | None = 4.0  # drop a part whose innovation exceeds this many sd
+    # divergence: after this many frames in a row with 2+ parts dropped by the innovation check,
+    # the root and rotation covariances are re-inflated so the filter can re-acquire the body
+    reacquire_frames: int = 8
+    reacquire_root_m: float = 0.3
+    reacquire_rot_rad: float = 0.3
     alpha: float = 0.3
     beta: float = 2.0
     kappa: float = 0.0
@@ -231,6 +236,8 @@ class PoseUKF:
         self.floor_z = floor_z_m if floor_z_m is not None else float(np.asarray(root0)[2])
         self._obs_rows: NDArray[np.int64] = np.zeros(0, dtype=np.int64)
         self._with_floor = False
+        self._diverging = 0
+        self.reacquisitions = 0  # how often the covariance was re-inflated (see UkfParams)
 
     # --- state algebra (quaternion-aware on the rotation block) ----------------------------------
     def _residual_x(self, a: F64, b: F64) -> F64:
@@ -336,6 +343,18 @@ class PoseUKF:
                 else:
                     keep.append(j)
             names = keep
+        self._diverging = self._diverging + 1 if len(rejected) >= 2 else 0
+        if self._diverging >= p.reacquire_frames:
+            # the prediction has been far from several gated parts for a while: the estimate, not
+            # the trackers, is what is wrong (a root that slid off, a heading that jumped), and a
+            # confident covariance would reject the evidence for ever
+            self._diverging = 0
+            self.reacquisitions += 1
+            r = self.nrot
+            self.ukf.P[r:r + 3, r:r + 3] += np.eye(3) * p.reacquire_root_m**2
+            self.ukf.P[r + 3:, r + 3:] += np.eye(3) * (0.5 * p.reacquire_root_m) ** 2
+            if r:
+                self.ukf.P[:r, :r] += np.eye(r) * p.reacquire_rot_rad**2
         self._obs_rows = np.array([TRACKED_ROWS[JOINTS.index(j)] for j in names], dtype=np.int64)
         self._with_floor = p.floor_sigma_m is not None
         if not names and not self._with_floor:

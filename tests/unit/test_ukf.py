@@ -92,3 +92,23 @@ def test_innovation_gate_drops_a_wild_measurement():
     r = f.update(obs)
     assert "left_hand" in r.rejected_innovation and "left_hand" not in r.used
     assert len(r.used) == 5
+
+
+def test_reacquires_after_the_estimate_slid_off():
+    # a root 0.6 m off with a confident covariance: every part is dropped by the innovation check
+    # at first; after reacquire_frames the covariance is inflated and the parts pull it back
+    m = syn.motion(60, 25.0, seed=5, walk_mps=0.0)
+    cam = syn.ceiling_camera(5)
+    sk = Skeleton(syn.SUBJECT)
+    uv = cam.project(sk.tracked(m.q, m.root))
+    p = UkfParams(sigma_px_min=2.5, sigma_px_max=20.0, root_init_m=0.01, vel_init_mps=0.01,
+                  rot_init_rad=0.01, arm_heading_init_rad=0.01)
+    ray = m.root[0] - cam.centre
+    side = np.cross(ray, [0.0, 0.0, 1.0])
+    side /= np.linalg.norm(side)  # across the view, so the offset shows in the image
+    f = PoseUKF(syn.SUBJECT, cam, m.root[0] + 0.6 * side, m.q[0], params=p)
+    for k in range(1, 60):
+        f.predict(0.04, m.q[k])
+        f.update({j: (*uv[k, i], 0.9) for i, j in enumerate(JOINTS)})
+    assert f.reacquisitions >= 1
+    assert np.linalg.norm(f.root - m.root[-1]) < 0.05
