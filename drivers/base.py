@@ -9,7 +9,7 @@ from __future__ import annotations
 import threading
 from collections import deque
 from types import TracebackType
-from typing import Generic, TypeVar
+from typing import Generic, Self, TypeVar
 
 from edge.types import DriverEvent, Frame, ImuSample
 
@@ -64,7 +64,7 @@ class Driver(Generic[T]):
         with self._events_lock:
             self._events.append(event)
 
-    def __enter__(self) -> Driver[T]:
+    def __enter__(self) -> Self:
         self.open()
         return self
 
@@ -91,5 +91,5 @@ class ImuDriver(Driver[list[ImuSample]]):
     """``read(timeout)`` returns the samples that arrived (possibly none), in order."""
 
 
-class CameraDriver(Driver["Frame | None"]):
+class CameraDriver(Driver[Frame | None]):
     """``read(timeout)`` returns the next frame, or None when none came within ``timeout``."""

@@ -1,3 +1,4 @@
-"""kinefuse edge application: clock sync, orientation, skeleton, vision, fusion, recorder, service."""
+"""kinefuse edge application: clock sync, orientation, skeleton, vision, fusion, recorder,
+service, evaluation, benchmarks and the command line."""
 
 __version__ = "0.1.0"
