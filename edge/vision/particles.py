@@ -291,6 +291,9 @@ class AffineParticleTracker(ABC):
         t = p.template
         states[:, 2] = np.clip(states[:, 2], 4.0 / t, max(self._frame_shape) / t)
         states[:, 4] = np.clip(states[:, 4], 0.1, 10.0)
+        # and its centre on the frame (outside it the patch is replicated border only).
+        states[:, 0] = np.clip(states[:, 0], 0.0, self._frame_shape[1] - 1.0)
+        states[:, 1] = np.clip(states[:, 1], 0.0, self._frame_shape[0] - 1.0)
         if prior is not None and p.prior_fraction > 0:
             k = int(round(n * p.prior_fraction))
             states[:k, 0:2] = np.asarray(prior.center_xy) + \

@@ -239,3 +239,14 @@ def test_single_thread_finds_the_bundled_blas() -> None:
     if not glob.glob(os.path.join(libs, "*openblas*.so*")):
         pytest.skip("this numpy has no bundled OpenBLAS (a system BLAS: nothing to find)")
     assert single_thread() is True
+
+
+def test_search_stays_on_the_frame() -> None:
+    rng = np.random.default_rng(2)
+    frames = [rng.integers(0, 255, (H, W), dtype=np.uint8) for _ in range(15)]
+    tr = lsst(n_particles=100, sigma_xy_px=40.0, sigma_log_scale=0.3)
+    tr.init(frames[0], (5.0, 5.0, 20.0, 20.0))
+    for f in frames[1:]:
+        r = tr.update(f)
+        assert 0 <= r.center[0] <= W - 1 and 0 <= r.center[1] <= H - 1
+        assert 4.0 <= r.box[2] <= max(H, W) + 1e-6
