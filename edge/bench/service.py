@@ -50,6 +50,8 @@ import numpy as np
 TARGETS = {"cpu_record_pct": 5.0, "cpu_record_fuse_pct": 60.0, "latency_p99_ms": 40.0,
            "rss_mb": 300.0}
 
+_HELP = (__doc__ or "").replace("``", "")  # argparse shows it as plain text
+
 
 def _node_process(work: str, ready: Any, stop: Any) -> None:
     """Child: render nothing, just run the five virtual nodes until told to stop."""
@@ -244,7 +246,7 @@ def soak(path: Path, seconds: float) -> int:
 
 
 def main(words: list[str], argv: list[str]) -> int:
-    p = argparse.ArgumentParser(prog="kinefuse bench service", description=__doc__,
+    p = argparse.ArgumentParser(prog="kinefuse bench service", description=_HELP,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--json", type=Path, required=True, help="write the results here")
     p.add_argument("--quick", action="store_true", help="short runs (under 60 s in all)")

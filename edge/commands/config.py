@@ -16,9 +16,10 @@ from typing import Any
 
 from edge.config import ConfigError, load_config, parse_set, to_toml
 
+_HELP = (__doc__ or "").replace("``", "")  # argparse shows it as plain text
 
 def main(words: list[str], argv: list[str]) -> int:
-    p = argparse.ArgumentParser(prog="kinefuse config check", description=__doc__,
+    p = argparse.ArgumentParser(prog="kinefuse config check", description=_HELP,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("file", type=Path, help="the TOML configuration file")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",

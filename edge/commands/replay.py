@@ -33,6 +33,8 @@ from edge.types import Frame, ImuSample
 class ReplayError(Exception):
     """The log cannot be replayed (no IMU data, unreadable files)."""
 
+_HELP = (__doc__ or "").replace("``", "")  # argparse shows it as plain text
+
 
 def log_inventory(files: list[Path]) -> tuple[list[str], str | None, int, dict[str, str]]:
     """(IMU nodes, camera topic or None, number of frames, session metadata) of a log."""
@@ -230,7 +232,7 @@ def _config_for(log: Path, path: Path | None, overrides: dict[str, str]) -> Conf
 
 
 def main(words: list[str], argv: list[str]) -> int:
-    p = argparse.ArgumentParser(prog="kinefuse replay", description=__doc__,
+    p = argparse.ArgumentParser(prog="kinefuse replay", description=_HELP,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("log", type=Path, help="an .mcap segment or a session directory")
     p.add_argument("--out", type=Path, required=True, help="the output .mcap file")

@@ -19,6 +19,8 @@ from typing import Any
 
 from edge.config import ConfigError, load_config, parse_set
 
+_HELP = (__doc__ or "").replace("``", "")  # argparse shows it as plain text
+
 DEFAULT_CONFIG = Path("/etc/kinefuse/kinefuse.toml")
 
 
@@ -33,7 +35,7 @@ def _setup_logging(verbose: bool) -> None:
 
 def _service_main(words: list[str], argv: list[str]) -> int:
     fuse = words[0] == "run"
-    p = argparse.ArgumentParser(prog=f"kinefuse {words[0]}", description=__doc__,
+    p = argparse.ArgumentParser(prog=f"kinefuse {words[0]}", description=_HELP,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--config", type=Path, default=DEFAULT_CONFIG,
                    help=f"TOML configuration (default {DEFAULT_CONFIG})")
