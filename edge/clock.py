@@ -30,7 +30,7 @@ from __future__ import annotations
 import math
 from collections import deque
 from collections.abc import Iterable
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -72,7 +72,8 @@ class SyncExchange:
         return (self.host_t4_ns - self.host_t1_ns) - self.node_turnaround_us * 1000
 
     def to_dict(self) -> dict[str, int]:
-        return asdict(self)
+        # field by field: dataclasses.asdict deep-copies, and this runs after every exchange
+        return {k: getattr(self, k) for k in _EXCHANGE_FIELDS}
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> SyncExchange:
@@ -159,7 +160,7 @@ class ClockFit:
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready fields, plus the derived ``skew_ppm`` and ``offset_ns`` for readers."""
-        d = asdict(self)
+        d: dict[str, Any] = {k: getattr(self, k) for k in _FIT_FIELDS}  # scalars: no deep copy
         d["skew_ppm"] = self.skew_ppm
         d["offset_ns"] = self.offset_ns
         return d
@@ -168,6 +169,10 @@ class ClockFit:
     def from_dict(cls, d: dict[str, Any]) -> ClockFit:
         """Inverse of :meth:`to_dict` (derived keys ignored)."""
         return cls(**{k: d[k] for k in cls.__dataclass_fields__})
+
+
+_EXCHANGE_FIELDS = tuple(SyncExchange.__dataclass_fields__)
+_FIT_FIELDS = tuple(ClockFit.__dataclass_fields__)
 
 
 @dataclass(frozen=True, slots=True)

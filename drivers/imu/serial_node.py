@@ -35,6 +35,8 @@ and nothing is left to return. Thread-safe: one reader thread inside, ``read`` f
 
 from __future__ import annotations
 
+import os
+import select
 import threading
 import time
 from collections import deque
@@ -78,6 +80,13 @@ class SerialNodeParams:
     reconnect_min_s: float = 0.1
     reconnect_max_s: float = 2.0
     max_queue: int = 200_000
+    #: After a read that got data, wait this long before the next one (unless a SYNC answer is
+    #: due) so that a wake-up handles several SAMPLE frames: the per-wake cost (select, read,
+    #: GIL hand-over, waking the reader) dominates the CPU at 75 frames/s. Adds at most this
+    #: much to a sample's host latency; t_sample_ns comes from the node clock, so is unchanged.
+    coalesce_s: float = 0.03
+    #: How long after a SYNC_REQ its answer is read without coalescing (t4 must be prompt).
+    sync_prompt_s: float = 0.05
     clock: ClockFitParams = field(default_factory=ClockFitParams)
 
     @classmethod
@@ -203,7 +212,11 @@ class SerialNodeDriver(ImuDriver):
         self.clock = ClockSync(self.params.clock)
         self._decoder = Decoder()
         self._ser: Any = None
+        self._fd: int | None = None  # the OS descriptor when the port is a plain POSIX serial
         self._seq = 0
+        self._sync_prompt_until = 0  # monotonic ns: read promptly until then (a SYNC is out)
+        self._si_scale: np.ndarray | None = None  # (9,) LSB -> SI for acc|gyro|mag columns
+        self._si_scale_of: NodeInfo | None = None
         self._cond = threading.Condition()
         self._queue: deque[ImuSample] = deque()
         self._stop = threading.Event()
@@ -299,6 +312,7 @@ class SerialNodeDriver(ImuDriver):
 
     def _drop_port(self) -> None:
         ser, self._ser = self._ser, None
+        self._fd = None
         self._connected = False
         if ser is not None:
             try:
@@ -319,22 +333,35 @@ class SerialNodeDriver(ImuDriver):
             raise _Link(str(exc)) from exc
         return seq
 
-    def _pump(self) -> None:
-        """Read what is there (waiting up to the port's 10 ms timeout for the first byte) and
-        handle it. (The timeout is never changed: on Linux that is a tcsetattr per call.)"""
+    def _pump(self, wait_s: float = 0.01) -> bool:
+        """Read what is there (waiting up to ``wait_s`` for the first byte) and handle it;
+        True when bytes came. A plain POSIX port is read straight from its descriptor (one
+        select and one read of everything buffered: pyserial's read(1) + in_waiting + read(n)
+        costs two selects, an ioctl and its timeout objects per wake-up); any other pyserial
+        port (loop://, spy://, rfc2217://...) through pyserial with its fixed 10 ms timeout
+        (changing that is a tcsetattr per call on Linux)."""
         ser = self._ser
         if ser is None:
             raise _Link("port closed")
+        fd = self._fd
         try:
-            data = ser.read(1)
-            if data:
-                waiting = ser.in_waiting
-                if waiting:
-                    data += ser.read(waiting)
+            if fd is not None:
+                ready, _, _ = select.select((fd,), (), (), max(wait_s, 0.0))
+                if not ready:
+                    return False
+                data = os.read(fd, 65536)
+                if not data:  # readable but empty: the device went away (as pyserial says)
+                    raise _Link("device reports readiness to read but returned no data")
+            else:
+                data = ser.read(1)
+                if data:
+                    waiting = ser.in_waiting
+                    if waiting:
+                        data += ser.read(waiting)
         except (serial.SerialException, OSError, TypeError, AttributeError) as exc:
             raise _Link(str(exc)) from exc
         if not data:
-            return
+            return False
         t_recv = time.monotonic_ns()
         for msg in self._decoder.feed(data):
             self._on_message(msg, t_recv)
@@ -343,6 +370,7 @@ class SerialNodeDriver(ImuDriver):
             self._last_vm = vm
             if self._info is None or not self._got_info:
                 raise self._mismatch(vm) from vm
+        return True
 
     def _mismatch(self, vm: VersionMismatch) -> DeviceMismatch:
         return DeviceMismatch(
@@ -376,6 +404,9 @@ class SerialNodeDriver(ImuDriver):
             hint = (" (is another program using it? e.g. a second kinefuse or a serial console)"
                     if "lock" in str(exc).lower() else "")
             raise DeviceNotFound(f"{self.name}: cannot open {p.port}: {exc}{hint}") from exc
+        # exactly pyserial's POSIX class: wrappers (spy://) must see every byte themselves
+        self._fd = self._ser.fileno() if type(self._ser) is serial.Serial and hasattr(
+            self._ser, "fileno") else None
         self._decoder.reset()
         self._last_vm = self._decoder.last_version_mismatch
         try:
@@ -435,6 +466,7 @@ class SerialNodeDriver(ImuDriver):
     def _send_sync(self) -> None:
         t1 = time.monotonic_ns()
         self._sync_out[t1] = t1
+        self._sync_prompt_until = t1 + int(self.params.sync_prompt_s * 1e9)
         self._write("SYNC_REQ", host_t1_ns=t1)
         stale = t1 - 2_000_000_000
         for k in [k for k in self._sync_out if k < stale]:
@@ -567,8 +599,19 @@ class SerialNodeDriver(ImuDriver):
                 self._on_samples(hm, ht)
         assert info is not None
         period_us = 1e6 / info.odr_hz if info.odr_hz > 0 else 0.0
+        if self._si_scale_of is not info:
+            self._si_scale = np.repeat(np.array(
+                (info.acc_scale, info.gyro_scale, info.mag_scale), np.float64), 3)
+            self._si_scale_of = info
+        # SI values of the whole frame at once (the same float64 products as per sample); each
+        # sample gets row views: (3, 3) rows acc | gyro | mag
+        si = (np.array(m.items, np.float64)[:, 1:10] * self._si_scale).reshape(-1, 3, 3)
+        # fit.map_u32 inlined (unwrap_u32 near the reference, then the line): once per sample
+        ref_us, host_ref, slope = fit.node_ref_us, fit.host_ref_ns, fit.slope_ns_per_us
+        half, u32 = 1 << 31, 1 << 32
+        t_scale, t_off, name = info.temp_scale, info.temp_offset, self.name
         out = []
-        for it in m.items:
+        for k, it in enumerate(m.items):
             t_us, ax, ay, az, gx, gy, gz, mx, my, mz, temp, flags = it
             if self._last_t_us is not None and period_us > 0:
                 dt = (t_us - self._last_t_us) % (1 << 32)
@@ -585,16 +628,12 @@ class SerialNodeDriver(ImuDriver):
                             t_last_ns=fit.map_u32(round(t_us - period_us) % (1 << 32)))
                         self._frames_lost_pending = 0
             self._last_t_us = t_us
-            t_ns = fit.map_u32(t_us)
+            t_ns = host_ref + round(slope * (((t_us - ref_us + half) % u32) - half))
             self._sample_seq += 1
-            out.append(ImuSample(
-                node=self.name, seq=self._sample_seq, t_device_us=t_us, t_sample_ns=t_ns,
-                t_recv_ns=t_recv,
-                acc_raw=(ax, ay, az), gyro_raw=(gx, gy, gz), mag_raw=(mx, my, mz),
-                acc_mps2=np.array((ax, ay, az), np.float64) * info.acc_scale,
-                gyro_rps=np.array((gx, gy, gz), np.float64) * info.gyro_scale,
-                mag_ut=np.array((mx, my, mz), np.float64) * info.mag_scale,
-                temp_c=temp * info.temp_scale + info.temp_offset, flags=flags))
+            acc, gyro, mag = si[k]
+            out.append(ImuSample(name, self._sample_seq, t_us, t_ns, t_recv, (ax, ay, az),
+                                 (gx, gy, gz), (mx, my, mz), acc, gyro, mag,
+                                 temp * t_scale + t_off, flags))
         self._n["samples"] += len(out)
         with self._cond:
             self._queue.extend(out)
@@ -652,7 +691,11 @@ class SerialNodeDriver(ImuDriver):
             period = p.sync_warmup_period_s if warm else p.sync_period_s
             self._next_sync = now + int(period * 1e9)
             self._send_sync()
-        self._pump()
+        # wait for bytes until the next SYNC_REQ is due (at most 50 ms: close() stays prompt)
+        wait = min(0.05, (self._next_sync - time.monotonic_ns()) / 1e9)
+        if self._pump(wait) and p.coalesce_s > 0 and time.monotonic_ns() >= \
+                self._sync_prompt_until and not self._need_config:
+            self._stop.wait(min(p.coalesce_s, max(0.0, (self._next_sync - now) / 1e9)))
 
 
 def _info_dict(info: NodeInfo) -> dict[str, Any]:
