@@ -83,6 +83,9 @@ class Frame:
 
     ``image`` is HxWx3 uint8 BGR (OpenCV order). ``t_sample_ns`` is the capture time on the host
     clock (the middle of the exposure where known), ``t_device_ns`` the driver's own timestamp.
+    ``jpeg``: the compressed bytes exactly as the camera delivered them, when it delivered JPEG /
+    MJPEG and ``image`` is that picture decoded unchanged (None otherwise: raw YUYV capture, RTSP,
+    a deinterlaced field); the recorder stores them as they are instead of encoding ``image``.
     """
 
     camera: str
@@ -92,6 +95,7 @@ class Frame:
     t_device_ns: int
     image: NDArray[np.uint8]
     field: str = "frame"  # "frame", or "top"/"bottom" for a bob-deinterlaced field
+    jpeg: bytes | None = None
 
 
 class EventKind(enum.Enum):
