@@ -505,8 +505,6 @@ def pinhole_free_root(xyz_rel: ArrayLike, uv: ArrayLike, frame_ids: ArrayLike,
         except CameraModelError as exc:
             last_err = exc
             continue
-        if _min_depth(sol, X, fid) < MIN_DEPTH_M:
-            continue  # a camera inside (or behind) the body is no camera
         if best is None or np.median(sol.per_point_error_px) < np.median(best.per_point_error_px):
             best = sol
     if best is None:
@@ -528,25 +526,7 @@ def pinhole_free_root(xyz_rel: ArrayLike, uv: ArrayLike, frame_ids: ArrayLike,
         sel = err < max(outlier_px, 2.0 * robust)
         if sel.sum() < X.shape[0] // 2:
             sel = err <= np.median(err)
-    Xc = heading_corrected(X, B, S, sol.heading_rad) if sol.heading_rad is not None else X
-    if _min_depth(sol, Xc, fid) < MIN_DEPTH_M:
-        raise CameraModelError(
-            f"the calibrated camera passes within {MIN_DEPTH_M} m of the subject's joints: the "
-            "calibration frames do not pin the camera down; keep collecting")
     return sol
-
-
-#: every calibration point must be at least this far in front of the camera (m)
-MIN_DEPTH_M = 0.5
-
-
-def _min_depth(sol: FreeRootSolution, X: F64, fid: NDArray[np.int64]) -> float:
-    fmap = {f: i for i, f in enumerate(sol.frames)}
-    have = np.array([int(f) in fmap for f in fid])
-    if not have.any():
-        return float("inf")
-    idx = np.array([fmap[int(f)] for f in fid[have]])
-    return float(np.min(sol.camera.depth(X[have] + sol.roots[idx])))
 
 
 def refine_pinhole(sol: FreeRootSolution, X: F64, x: F64, fid: NDArray[np.int64],

@@ -435,10 +435,12 @@ class FusionPipeline:
 
 def _slide(acc: DltAccumulator) -> DltAccumulator:
     """A fresh accumulator holding the newer half of ``acc``'s frames (a sliding window)."""
-    new = DltAccumulator(acc.params, K=acc.K, dist=acc.dist)
+    new = DltAccumulator(acc.params, K=acc.K, dist=acc.dist, image_size=acc.image_size)
     half = acc.n_frames // 2
-    for X, x, f in zip(acc._X[half:], acc._x[half:], acc._frames[half:], strict=True):
-        new.add(f, X, x)
+    with_bones = len(acc._b) == len(acc._X)
+    for k in range(half, acc.n_frames):
+        new.add(acc._frames[k], acc._X[k], acc._x[k], None,
+                acc._b[k] if with_bones else None, acc._bs[k] if with_bones else None)
     return new
 
 
