@@ -2,11 +2,17 @@
 
 The rig: five virtual IMU nodes (225 Hz each, the wire protocol over pseudo-terminals) in a
 CHILD process, so their own cost is not counted, read by the real serial driver in this process;
-the camera: the simulated scenario's rendered 720x576 frames at 25 fps as JPEG, decoded on
-read like an MJPEG capture dongle's (:class:`edge.service.rigrun.RigCamera`), in step with the
-nodes. Measured in this process (all threads: drivers, bus, recorder, fusion):
+the camera: the simulated scenario's rendered 720x576 frames at 25 fps
+(:class:`edge.service.rigrun.RigCamera`), in step with the nodes, in two forms: a raw YUYV
+capture (the analog USB dongle, ``cam+v4l2`` with the default ``fourcc=YUYV``, as the shipped
+``systemd/kinefuse.example.toml`` configures: converted to BGR on read, JPEG-encoded by the
+recorder) and an MJPEG camera (``fourcc=MJPG``: decoded on read for the fusion, its own JPEG
+bytes recorded as they are). Measured in this process (all threads: drivers, bus, recorder,
+fusion):
 
-* ``cpu_record_pct``: ``kinefuse record`` (no fusion), share of one core;
+* ``cpu_record_pct``: ``kinefuse record`` (no fusion), share of one core, with the raw YUYV
+  camera of the shipped config (the headline; also as ``cpu_record_raw_pct``);
+  ``cpu_record_mjpeg_pct`` the same with the MJPEG camera;
 * ``cpu_record_fuse_pct``: ``kinefuse run`` (record and fuse);
 * ``latency_p50_ms`` / ``latency_p99_ms``: camera frame reaching the host -> its fused pose
   handed to the recorder, over the frames the fusion took (it skips frames it has no time for;
@@ -79,7 +85,8 @@ def thread_cpu_s() -> dict[str, float]:
             continue
         name = t.name
         role = ("serial driver" if name.startswith("serial-node") else
-                "camera reader (incl. JPEG decode)" if name == "reader-camera" else
+                "camera reader (decode / colour conversion)"
+                if name == "reader-camera" else
                 "IMU readers" if name.startswith("reader-") else
                 "recorder writer" if name == "kinefuse-recorder" else
                 "monitor (main)" if name == "MainThread" else name)
@@ -105,7 +112,8 @@ def _cpu_window(fn_ready: Any, seconds: float, tick: Any = None) -> tuple[float,
     return wall, cpu
 
 
-def _service(cfg: Any, assets: Any, epoch: int, fuse: bool) -> tuple[Any, Any]:
+def _service(cfg: Any, assets: Any, epoch: int, fuse: bool, camera_mode: str = "mjpeg"
+             ) -> tuple[Any, Any]:
     from edge.service import rigrun as R
     from edge.service.assemble import make_recorder, write_dropout
     from edge.service.core import Service, ServiceParts
@@ -113,15 +121,16 @@ def _service(cfg: Any, assets: Any, epoch: int, fuse: bool) -> tuple[Any, Any]:
     from edge.service.sdnotify import Notifier
 
     engine = R.StallableEngine(LiveFusion.from_config(cfg)) if fuse else None
-    parts = ServiceParts(recorder=make_recorder(cfg), open_driver=R.rig_open_driver(assets, epoch),
+    parts = ServiceParts(recorder=make_recorder(cfg),
+                         open_driver=R.rig_open_driver(assets, epoch, camera_mode=camera_mode),
                          engine=engine, publish=publish_result if fuse else None,
                          dropout=write_dropout, notifier=Notifier(env={}))
     return Service(cfg, parts, fuse=fuse), engine
 
 
-def run_record(cfg: Any, assets: Any, epoch: int, warm_s: float, measure_s: float
-               ) -> dict[str, Any]:
-    svc, _ = _service(cfg, assets, epoch, fuse=False)
+def run_record(cfg: Any, assets: Any, epoch: int, warm_s: float, measure_s: float,
+               camera_mode: str = "raw") -> dict[str, Any]:
+    svc, _ = _service(cfg, assets, epoch, fuse=False, camera_mode=camera_mode)
     svc.start()
     try:
         _cpu_window(None, warm_s, svc.poll)
@@ -133,15 +142,15 @@ def run_record(cfg: Any, assets: Any, epoch: int, warm_s: float, measure_s: floa
             "inbox_dropped": sum(c.inbox_dropped.values()), "threads": dict(_LAST_BREAKDOWN)}
 
 
-def run_pump(cfg: Any, assets: Any, epoch: int, warm_s: float, measure_s: float
-             ) -> dict[str, Any]:
+def run_pump(cfg: Any, assets: Any, epoch: int, warm_s: float, measure_s: float,
+             camera_mode: str = "raw") -> dict[str, Any]:
     from edge.recorder.pump import pump
     from edge.service import rigrun as R
     from edge.service.assemble import make_recorder
 
     rec = make_recorder(cfg)
     rec.start()
-    open_driver = R.rig_open_driver(assets, epoch)
+    open_driver = R.rig_open_driver(assets, epoch, camera_mode=camera_mode)
     drivers = [open_driver(n, u) for n, u in cfg.device_uris().items()]
     stop = threading.Event()
     threads = [threading.Thread(target=pump, args=(d, rec, stop), daemon=True) for d in drivers]
@@ -279,9 +288,11 @@ def main(words: list[str], argv: list[str]) -> int:
         cfg_fuse = R.rig_config(work / "fuse", uris, assets.camera_uri, fuse=True,
                                 init_file=assets.init_file)
         m = 10.0 if q else 30.0
-        print(f"record only, {m:.0f} s ...", file=sys.stderr, flush=True)
-        rec = run_record(cfg_rec, assets, epoch, 3.0, m)
-        print(f"peer: recorder pump, {m:.0f} s ...", file=sys.stderr, flush=True)
+        print(f"record only, raw YUYV camera, {m:.0f} s ...", file=sys.stderr, flush=True)
+        rec = run_record(cfg_rec, assets, epoch, 3.0, m, "raw")
+        print(f"record only, MJPEG camera, {m:.0f} s ...", file=sys.stderr, flush=True)
+        rec_mj = run_record(cfg_rec, assets, epoch, 3.0, m, "mjpeg")
+        print(f"peer: recorder pump, raw camera, {m:.0f} s ...", file=sys.stderr, flush=True)
         pump_r = run_pump(cfg_rec, assets, epoch, 2.0, m * 0.6 if q else m)
         mf = 15.0 if q else 60.0
         print(f"record and fuse, {mf:.0f} s after start-up ...", file=sys.stderr, flush=True)
@@ -291,6 +302,9 @@ def main(words: list[str], argv: list[str]) -> int:
         child.join(10)
     out.update({
         "cpu_record_pct": rec["cpu_pct"],
+        "cpu_record_raw_pct": rec["cpu_pct"],
+        "cpu_record_mjpeg_pct": rec_mj["cpu_pct"],
+        "headline_camera": "raw YUYV (systemd/kinefuse.example.toml: cam+v4l2, fourcc YUYV)",
         "cpu_record_fuse_pct": fuse["cpu_pct"],
         "latency_p50_ms": fuse["latency_p50_ms"],
         "latency_p99_ms": fuse["latency_p99_ms"],
@@ -304,24 +318,30 @@ def main(words: list[str], argv: list[str]) -> int:
         "ratio_record_vs_pump": rec["cpu_pct"] / pump_r["cpu_pct"] if pump_r["cpu_pct"] else None,
         "inbox_dropped": rec["inbox_dropped"],
         "cpu_record_by_thread_pct": rec["threads"],
+        "cpu_record_mjpeg_by_thread_pct": rec_mj["threads"],
         "cpu_record_fuse_by_thread_pct": fuse["threads"],
         "fusion_cpu_budget_pct": cfg_fuse.fusion.cpu_budget_pct,
         "machine_load": os.getloadavg()[0],
         "cpu_count": os.cpu_count(),
-        "rig": "5 x 225 Hz IMU nodes over ptys + 720x576 25 fps MJPEG-like camera",
+        "rig": "5 x 225 Hz IMU nodes over ptys + 720x576 25 fps camera (record: raw YUYV "
+               "and MJPEG; record and fuse: MJPEG)",
         "targets": TARGETS,
         "wall_s": time.monotonic() - t_all,
     })
     out["targets_met"] = {k: bool(out[k] < v) for k, v in TARGETS.items()}
     args.json.parent.mkdir(parents=True, exist_ok=True)
     args.json.write_text(json.dumps(out, indent=2, sort_keys=True))
-    for k in ("cpu_record_pct", "cpu_pump_pct", "cpu_record_fuse_pct", "latency_p50_ms",
-              "latency_p99_ms", "fusion_step_p50_ms", "fused_fps", "rss_mb", "machine_load"):
+    for k in ("cpu_record_pct", "cpu_record_mjpeg_pct", "cpu_pump_pct", "cpu_record_fuse_pct",
+              "latency_p50_ms", "latency_p99_ms", "fusion_step_p50_ms", "fused_fps", "rss_mb",
+              "machine_load"):
         v = out[k]
         tgt = f"  (target < {TARGETS[k]:g}: {'met' if out['targets_met'][k] else 'NOT met'})" \
             if k in TARGETS else ""
         print(f"{k:24s} {v:8.2f}{tgt}")
     split = ", ".join(f"{k} {v:.1f}" for k, v in sorted(out["cpu_record_by_thread_pct"].items(),
                                                          key=lambda kv: -kv[1]))
-    print(f"record-only CPU by thread (% of a core): {split}")
+    print(f"record-only CPU by thread, raw camera (% of a core): {split}")
+    split = ", ".join(f"{k} {v:.1f}" for k, v in sorted(
+        out["cpu_record_mjpeg_by_thread_pct"].items(), key=lambda kv: -kv[1]))
+    print(f"record-only CPU by thread, MJPEG camera (% of a core): {split}")
     return 0

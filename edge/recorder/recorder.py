@@ -347,7 +347,11 @@ class Recorder:
     def write_frame(self, frame: Frame, jpeg_bytes: bytes | None = None) -> bool:
         """Queue a camera frame. Without ``jpeg_bytes`` (and video_format 'jpeg') the writer
         thread encodes it (OpenCV, ``jpeg_quality``); pass the bytes when the capture device
-        already delivers JPEG (MJPEG dongles, IP cameras) to avoid the cost."""
+        already delivers JPEG (MJPEG dongles, IP cameras) to avoid the cost. ``frame.jpeg``
+        (the camera's own bytes, see :class:`edge.types.Frame`) is used when ``jpeg_bytes`` is
+        not given, so a pass-through camera is never re-encoded."""
+        if jpeg_bytes is None:
+            jpeg_bytes = frame.jpeg
         nbytes = len(jpeg_bytes) if jpeg_bytes is not None else int(frame.image.nbytes)
         return self._put(_FRAME, (frame, jpeg_bytes), nbytes)
 

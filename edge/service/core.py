@@ -63,7 +63,7 @@ class RecorderLike(Protocol):
 
     def start(self) -> Any: ...
     def write_imu(self, sample: ImuSample) -> Any: ...
-    def write_frame(self, frame: Frame) -> Any: ...
+    def write_frame(self, frame: Frame, jpeg_bytes: bytes | None = None) -> Any: ...
     def write_event(self, event: DriverEvent) -> Any: ...
     def stop(self) -> Any: ...
 
@@ -367,7 +367,9 @@ class Service:
                 out.sort(key=lambda si: si[1].t_sample_ns)
             for source, it in out:
                 if isinstance(it, Frame):
-                    ok = self._safe(rec.write_frame, it)
+                    # the camera's own JPEG bytes, when it delivered JPEG: not re-encoded
+                    ok = (self._safe(rec.write_frame, it, it.jpeg) if it.jpeg is not None
+                          else self._safe(rec.write_frame, it))
                 else:
                     ok = self._safe(rec.write_imu, it)
                 if ok:

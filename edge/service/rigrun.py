@@ -94,17 +94,30 @@ class RigCamera(CameraDriver):
     """The scenario's rendered frames as a camera in step with the virtual nodes: frame ``k``
     shows scene time ``k / fps`` (looping every ``n_frames``) and is delivered at host time
     ``epoch_ns + k / fps``, the same mapping the nodes use for their samples, so the IMU and
-    the video agree. JPEG-decoded on read, like an MJPEG capture dongle (so the camera costs
-    the service what a real one would). ``t_sample_ns`` is the capture time."""
+    the video agree. ``t_sample_ns`` is the capture time. ``mode`` is what the camera costs
+    the service, as a real one would:
+
+    * ``"mjpeg"``: an MJPEG camera (V4L2 ``fourcc=MJPG``): each frame is JPEG-decoded on read
+      for the fusion and its bytes ride along as :attr:`edge.types.Frame.jpeg`, so the
+      recorder stores them without encoding;
+    * ``"raw"``: a raw YUYV capture (the analog USB dongle of the shipped example config):
+      the frames are held as YUYV 4:2:2 and converted to BGR on read (what OpenCV's V4L2
+      backend does), no JPEG bytes, so the recorder must encode every frame.
+    """
 
     schemes = ("cam+rig",)
 
-    def __init__(self, assets: RigAssets, epoch_ns: int, name: str = "camera") -> None:
+    def __init__(self, assets: RigAssets, epoch_ns: int, name: str = "camera",
+                 mode: str = "mjpeg") -> None:
         super().__init__(f"cam+rig://{assets.frames_dir}")
+        if mode not in CAMERA_MODES:
+            raise ValueError(f"camera mode {mode!r}; accepted: {', '.join(CAMERA_MODES)}")
         self.assets = assets
         self.epoch_ns = int(epoch_ns)
         self.name = name
+        self.mode = mode
         self._jpeg: list[bytes] = []
+        self._yuyv: list[np.ndarray] = []
         self._k = 0
 
     def _open(self) -> None:
@@ -112,6 +125,11 @@ class RigCamera(CameraDriver):
         if not files:
             raise DeviceNotFound(f"{self.uri}: no frames")
         self._jpeg = [f.read_bytes() for f in files]
+        if self.mode == "raw":
+            import cv2
+
+            self._yuyv = [bgr_to_yuyv(cv2.imdecode(np.frombuffer(b, np.uint8), cv2.IMREAD_COLOR))
+                          for b in self._jpeg]
         period = NS / self.assets.fps
         # start at the frame due now, as a camera that was already running would
         self._k = max(0, int((time.monotonic_ns() - self.epoch_ns) / period) + 1)
@@ -126,17 +144,42 @@ class RigCamera(CameraDriver):
             return None
         if wait > 0:
             time.sleep(wait)
-        data = np.frombuffer(self._jpeg[self._k % len(self._jpeg)], np.uint8)
-        image = cv2.imdecode(data, cv2.IMREAD_COLOR)
+        jpeg: bytes | None = None
+        if self.mode == "raw":
+            image = cv2.cvtColor(self._yuyv[self._k % len(self._yuyv)], cv2.COLOR_YUV2BGR_YUYV)
+        else:
+            jpeg = self._jpeg[self._k % len(self._jpeg)]
+            image = cv2.imdecode(np.frombuffer(jpeg, np.uint8), cv2.IMREAD_COLOR)
         if image is None:
             raise DeviceNotFound(f"{self.uri}: frame {self._k} does not decode")
         f = Frame(self.name, self._k, due, time.monotonic_ns(), due - self.epoch_ns,
-                  np.asarray(image, dtype=np.uint8))
+                  np.asarray(image, dtype=np.uint8), jpeg=jpeg)
         self._k += 1
         return f
 
     def _close(self) -> None:
         self._jpeg = []
+        self._yuyv = []
+
+
+CAMERA_MODES = ("mjpeg", "raw")
+
+
+def bgr_to_yuyv(image: np.ndarray) -> np.ndarray:
+    """HxWx3 BGR (W even) -> HxWx2 YUYV 4:2:2 (Y0 U Y1 V), as a raw V4L2 capture delivers:
+    BT.601 limited range (Y 16..235, Cb/Cr 16..240), the range OpenCV's YUV2BGR_YUYV expects;
+    chroma of the even column."""
+    import cv2
+
+    ycc = cv2.cvtColor(image, cv2.COLOR_BGR2YCrCb).astype(np.float32)  # full range
+    y = 16.0 + (219.0 / 255.0) * ycc[:, :, 0]
+    cr = 128.0 + (224.0 / 255.0) * (ycc[:, 0::2, 1] - 128.0)
+    cb = 128.0 + (224.0 / 255.0) * (ycc[:, 0::2, 2] - 128.0)
+    out = np.empty(image.shape[:2] + (2,), np.uint8)
+    out[:, :, 0] = np.rint(y)
+    out[:, 0::2, 1] = np.rint(cb)
+    out[:, 1::2, 1] = np.rint(cr)
+    return out
 
 
 class LoopedSource:
@@ -177,8 +220,8 @@ def start_nodes(assets: RigAssets, link_dir: Path) -> tuple[dict[str, Any], int]
     return nodes, epoch
 
 
-def rig_open_driver(assets: RigAssets, epoch_ns: int, switch: CameraSwitch | None = None
-                    ) -> Callable[[str, str], Any]:
+def rig_open_driver(assets: RigAssets, epoch_ns: int, switch: CameraSwitch | None = None,
+                    camera_mode: str = "mjpeg") -> Callable[[str, str], Any]:
     """``open_driver`` for :class:`edge.service.core.ServiceParts`: the IMUs by their URIs
     (the virtual nodes' ptys), the camera as a :class:`RigCamera` in step with the nodes (the
     configured ``cam+file`` URI names the same frames, for tools that read the config), behind
@@ -188,7 +231,7 @@ def rig_open_driver(assets: RigAssets, epoch_ns: int, switch: CameraSwitch | Non
     def open_driver(name: str, uri: str) -> Any:
         if name != "camera":
             return default_open_driver(name, uri)
-        cam = RigCamera(assets, epoch_ns)
+        cam = RigCamera(assets, epoch_ns, mode=camera_mode)
         return SwitchableCamera(cam, switch) if switch is not None else cam
 
     return open_driver

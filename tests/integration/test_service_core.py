@@ -72,6 +72,8 @@ class FakeImu(ImuDriver):
 
 class FakeCamera(CameraDriver):
     schemes = ("cam+fake",)
+    #: the JPEG bytes every frame carries as Frame.jpeg (an MJPEG camera), None: a raw camera
+    jpeg: bytes | None = None
 
     def _open(self) -> None:
         self.seq = 0
@@ -88,7 +90,7 @@ class FakeCamera(CameraDriver):
         self.next_t += 40_000_000
         self.seq += 1
         img = np.full((48, 64, 3), self.seq % 255, np.uint8)
-        return Frame("camera", self.seq, t, time.monotonic_ns(), t, img)
+        return Frame("camera", self.seq, t, time.monotonic_ns(), t, img, jpeg=FakeCamera.jpeg)
 
     def _close(self) -> None:
         pass
@@ -355,3 +357,52 @@ def test_clock_residual_from_driver_events() -> None:
     assert clock_residual_ns(ev) == 1500.0
     assert clock_residual_ns(DriverEvent("x", EventKind.CLOCK_FIT, 0, "", {"residual_ns": 7})) == 7
     assert clock_residual_ns(DriverEvent("x", EventKind.CLOCK_FIT, 0, "", {})) is None
+
+
+def test_camera_jpeg_is_recorded_as_delivered_not_reencoded(tmp_path: Path,
+                                                            monkeypatch: pytest.MonkeyPatch
+                                                            ) -> None:
+    """An MJPEG camera's own bytes (Frame.jpeg) reach the log byte for byte, and the recorder
+    never calls the JPEG encoder for them."""
+    import cv2
+    from mcap.reader import make_reader
+    from mcap_protobuf.decoder import DecoderFactory
+
+    ok, buf = cv2.imencode(".jpg", np.full((48, 64, 3), 77, np.uint8))
+    assert ok
+    FakeCamera.jpeg = buf.tobytes() + b"camera-own"  # trailing bytes: no encoder makes these
+    FakeImu.plan = {}
+    encodes: list[int] = []
+    real = cv2.imencode
+    monkeypatch.setattr(cv2, "imencode", lambda *a, **k: (encodes.append(1), real(*a, **k))[1])
+    try:
+        svc, _ = make_service(tmp_path, fuse=False)
+        run_for(svc, 1.2)
+    finally:
+        FakeCamera.jpeg = None
+    images = []
+    for f in sorted((tmp_path / "logs").glob("*.mcap")):
+        with open(f, "rb") as fh:
+            for _s, _ch, _m, dec in make_reader(
+                    fh, decoder_factories=[DecoderFactory()]).iter_decoded_messages(
+                    topics=["/camera/image"]):
+                images.append(bytes(dec.data))
+    assert len(images) >= 10
+    assert all(b == buf.tobytes() + b"camera-own" for b in images)
+    assert encodes == []
+
+
+def test_rig_camera_raw_mode_yuyv_round_trip() -> None:
+    """The bench's raw camera holds YUYV 4:2:2 and converts it back to BGR per frame: the
+    round trip keeps a smooth picture within a few levels (chroma is subsampled)."""
+    import cv2
+
+    from edge.service.rigrun import bgr_to_yuyv
+
+    yy, xx = np.mgrid[0:64, 0:96]
+    img = np.dstack([40 + xx, 60 + yy, 200 - xx]).astype(np.uint8)
+    yuyv = bgr_to_yuyv(img)
+    assert yuyv.shape == (64, 96, 2) and yuyv.dtype == np.uint8
+    back = cv2.cvtColor(yuyv, cv2.COLOR_YUV2BGR_YUYV)
+    assert back.shape == img.shape
+    assert np.abs(back.astype(int) - img.astype(int)).max() <= 6
