@@ -7,7 +7,9 @@ take three slashes (``cam+file:///data/clip.mp4``).
 Options: ``realtime`` 1 paces frames at the file's rate on the host clock (0, the default, gives
 them as fast as they decode); ``loop`` 1 starts again at the end; ``fps`` overrides a rate the
 container does not know (default: the container's, else 25); ``deinterlace`` and
-``field_order`` as for V4L2 (:mod:`drivers.camera.common`), default none.
+``field_order`` as for V4L2 (:mod:`drivers.camera.common`), default none. In real-time mode
+``read(timeout)`` waits at most ``timeout`` for the next frame's time (None when it is not due
+yet; that frame comes with a later read).
 
 Timestamps: frame ``k`` was taken at ``k / fps`` into the file (``t_device_ns``; constant frame
 rate assumed, as CCTV recorders write); ``t_sample_ns`` is that plus the host time at ``open``.
@@ -71,6 +73,7 @@ class FileCamera(CameraDriver):
         self._k = 0
         self._t0 = 0
         self._pending: deque[Frame] = deque()
+        self._due: Any = None  # the next decoded image, read but not yet due (realtime)
 
     @property
     def info(self) -> str:
@@ -94,25 +97,33 @@ class FileCamera(CameraDriver):
     def _read(self, timeout: float) -> Frame | None:
         if self._pending:
             return self._pending.popleft()
-        if self.eof:
-            self._sleep(min(max(timeout, 0.0), 0.05))
-            return None
-        ok, image = self._cap.read()
-        if not ok and self.loop and self._k > 0:
-            self._cap.set(cv2.CAP_PROP_POS_FRAMES, 0)
+        if self._due is None:
+            if self.eof:
+                self._sleep(min(max(timeout, 0.0), 0.05))
+                return None
             ok, image = self._cap.read()
-        if not ok or image is None:
-            self.eof = True
-            self._emit(DriverEvent(self.name, EventKind.INFO, self._clock_ns(),
-                                   f"camera {self.name}: end of {self.path} after {self._k} "
-                                   f"frames"))
-            return None
+            if not ok and self.loop and self._k > 0:
+                self._cap.set(cv2.CAP_PROP_POS_FRAMES, 0)
+                ok, image = self._cap.read()
+            if not ok or image is None:
+                self.eof = True
+                self._emit(DriverEvent(self.name, EventKind.INFO, self._clock_ns(),
+                                       f"camera {self.name}: end of {self.path} after {self._k} "
+                                       f"frames"))
+                return None
+            self._due = image
         t_dev = int(round(self._k * 1e9 / self.fps))
         t_sample = self._t0 + t_dev
         if self.realtime:
+            # Never block past the caller's timeout: the decoded frame waits in _due for its
+            # time and the next read gives it (a reader must stay responsive to stop/close).
             wait = (t_sample - self._clock_ns()) / 1e9
+            if wait > timeout:
+                self._sleep(max(timeout, 0.0))
+                return None
             if wait > 0:
                 self._sleep(wait)
+        image, self._due = self._due, None
         frames = make_frames(self.name, to_bgr(image), self._k, t_sample, self._clock_ns(),
                              t_dev, self.deinterlace, self.field_order)
         self._k += 1
@@ -120,6 +131,7 @@ class FileCamera(CameraDriver):
         return frames[0]
 
     def _close(self) -> None:
+        self._due = None
         if self._cap is not None:
             self._cap.release()
             self._cap = None

@@ -139,3 +139,29 @@ def test_rtsp_streams_counts_gaps_and_reconnects() -> None:
     assert kinds.count(EventKind.CONNECTED) >= 2 and EventKind.DISCONNECTED in kinds
     assert [e.data["dropped"] for e in ev if e.kind is EventKind.DROPS] == [3]
     assert streams[0].released
+
+
+def test_file_camera_realtime_read_honours_the_timeout(clip: Path) -> None:
+    """realtime=1: a read never sleeps past its timeout; the frame not yet due is kept and
+    handed over, in order and on time, by the read that reaches its time."""
+    clk = ManualClock()
+    t0 = clk.now_ns()
+    cam = FileCamera(f"cam+file://{clip}?realtime=1", clock_ns=clk.now_ns, sleep=clk.sleep)
+    cam.open()
+    first = cam.read(0.005)
+    assert first is not None and first.seq == 0  # due at open
+    waits = []
+    got = []
+    for _ in range(40):
+        before = clk.now_ns()
+        f = cam.read(0.005)
+        waits.append(clk.now_ns() - before)
+        if f is not None:
+            got.append(f)
+            if f.seq == 3:
+                break
+    assert max(waits) <= 5_000_000 + 1  # 5 ms timeout, although frames are 40 ms apart
+    assert [f.seq for f in got] == [1, 2, 3]
+    assert clk.now_ns() - t0 == pytest.approx(3 * 40e6, abs=5e6)
+    assert all(f.t_sample_ns == t0 + f.t_device_ns for f in got)
+    cam.close()
