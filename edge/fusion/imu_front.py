@@ -98,3 +98,27 @@ def offline_orientations(blocks: Mapping[str, RawImuBlock], scales: ImuScales,
     sensor = np.stack(sens, axis=1)
     m = mounting or Mounting.identity()
     return m.segment_orientations(sensor), sensor
+
+
+def orientations_from_samples(samples: list[ImuSample], t_frames_ns: NDArray[np.int64],
+                              mounting: Mounting | None = None,
+                              params: object | None = None) -> F64:
+    """Segment orientations (F, 5, 4) at frame times from received samples (any node order):
+    each node's samples sorted by ``t_sample_ns`` and filtered at their median rate (the same
+    filter as :func:`offline_orientations`, on what actually came over the link)."""
+    from edge.orientation import OrientationFilter
+
+    sens = []
+    for s in SEGMENTS:
+        got = sorted((x for x in samples if x.node == s), key=lambda x: x.t_sample_ns)
+        if len(got) < 2:
+            raise ValueError(f"no samples from node {s!r}")
+        t = np.array([x.t_sample_ns for x in got], dtype=np.int64)
+        gyr = np.array([x.gyro_rps for x in got])
+        acc = np.array([x.acc_mps2 for x in got])
+        mag = np.array([x.mag_ut for x in got])
+        rate = 1e9 / float(np.median(np.diff(t)))
+        q = OrientationFilter(params).run(gyr, acc, mag, rate)  # type: ignore[arg-type]
+        sens.append(_interp(t, q, np.asarray(t_frames_ns, dtype=np.int64)))
+    m = mounting or Mounting.identity()
+    return m.segment_orientations(np.stack(sens, axis=1))
