@@ -79,6 +79,9 @@ TOPICS: tuple[TopicSpec, ...] = tuple(
               "tracked 2D joints with confidence, IMU prediction and the 3 gate conditions"),
     TopicSpec("/clock/fit", "kinefuse.ClockFit", 0.0, True, "clock",
               "node clock -> host clock fits (offset, drift, residual)"),
+    TopicSpec("/clock/sync", "kinefuse.SyncExchange", 0.0, True, "clock",
+              "raw clock-sync round trips (host t1/t4, node t2/t3): edge.clock.refit redoes "
+              "the fits offline from them"),
     TopicSpec("/dropouts", "kinefuse.Dropout", 0.0, True, "dropout",
               "what was lost, where and why (queue overflow, full disk, device gaps)"),
     TopicSpec("/events", "kinefuse.DriverEvent", 0.0, True, "event",

@@ -310,6 +310,16 @@ def clock_fit(source: str, t_ns: int, offset_ns: int, drift_ppm: float, residual
     return m
 
 
+def sync_exchange(source: str, boot: int, host_t1_ns: int, node_t2_us: int, node_t3_us: int,
+                  host_t4_ns: int, utc_offset_ns: int) -> Any:
+    """kinefuse.SyncExchange; node times are raw u32 (ValueError outside 0..2**32-1)."""
+    m = S.SyncExchangeMsg(source=source, boot=int(boot), host_t1_ns=int(host_t1_ns),
+                          node_t2_us=int(node_t2_us), node_t3_us=int(node_t3_us),
+                          host_t4_ns=int(host_t4_ns))
+    _ts(m.timestamp, host_t4_ns + utc_offset_ns)
+    return m
+
+
 def dropout(topic: str, source: str, count: int, t_first_ns: int, t_last_ns: int, reason: str,
             t_ns: int, utc_offset_ns: int) -> Any:
     m = S.DropoutMsg(topic=topic, source=source, count=count, t_first_ns=t_first_ns,

@@ -13,6 +13,7 @@ from pathlib import Path
 from mcap.exceptions import McapError
 from mcap.reader import make_reader
 
+from edge.clock import SyncExchange
 from edge.recorder.errors import LogFormatError
 from edge.recorder.salvage import ACTIVE_SUFFIX
 
@@ -83,3 +84,20 @@ def session_metadata(file: Path) -> dict[str, dict[str, str]]:
             return {m.name: dict(m.metadata) for m in make_reader(fh).iter_metadata()}
     except (McapError, OSError, ValueError) as exc:
         raise LogFormatError(f"{file}: cannot read metadata: {exc}") from exc
+
+
+def read_sync_exchanges(path: str | Path) -> dict[str, list[SyncExchange]]:
+    """The raw clock-sync exchanges of a log (``/clock/sync``), by node, in log order: feed one
+    node's list to :func:`edge.clock.refit` to redo its fits offline. Raises LogFormatError."""
+    from edge.recorder import schemas as S
+
+    out: dict[str, list[SyncExchange]] = {}
+    for m in iter_messages(log_files(path), topics=["/clock/sync"]):
+        try:
+            x = S.SyncExchangeMsg.FromString(m.data)
+        except Exception as exc:  # protobuf's DecodeError: a damaged record
+            raise LogFormatError(f"/clock/sync record does not decode: {exc}") from exc
+        out.setdefault(x.source, []).append(SyncExchange(
+            int(x.boot), int(x.host_t1_ns), int(x.node_t2_us), int(x.node_t3_us),
+            int(x.host_t4_ns)))
+    return out

@@ -41,6 +41,7 @@ from typing import Any
 
 from edge import __version__
 from edge import topics as T
+from edge.clock import SyncExchange
 from edge.recorder import encode as E
 from edge.recorder.errors import RecorderError, SalvageError
 from edge.recorder.salvage import ACTIVE_SUFFIX, SalvageResult, salvage
@@ -50,7 +51,7 @@ from edge.types import DriverEvent, Frame, ImuSample
 RESERVE_NAME = ".kinefuse-reserve"
 
 # Queue item kinds (small ints: the hot path stores (kind, payload) tuples only).
-_IMU, _FRAME, _POSE, _J2D, _EVENT, _LOG, _CLOCK, _DROP, _LATCH = range(9)
+_IMU, _FRAME, _POSE, _J2D, _EVENT, _LOG, _CLOCK, _DROP, _LATCH, _SYNC = range(10)
 
 #: Degradation levels on a full disk and the topic kinds each level still writes.
 LEVEL_NAMES: tuple[str, ...] = ("all", "no_video", "imu_only", "stopped")
@@ -390,6 +391,12 @@ class Recorder:
         """Queue a clock fit (node clock -> host clock) for ``/clock/fit``."""
         return self._put(_CLOCK, (source, t_ns, offset_ns, drift_ppm, residual_ns, n_points, ok))
 
+    def write_sync_exchange(self, source: str, exchange: SyncExchange) -> bool:
+        """Queue one raw clock-sync round trip for ``/clock/sync`` (what
+        :func:`edge.clock.refit` needs to redo the fits offline; read them back with
+        :func:`edge.recorder.reading.read_sync_exchanges`)."""
+        return self._put(_SYNC, (source, exchange))
+
     def write_dropout(self, topic: str, count: int, t_first_ns: int, t_last_ns: int,
                       reason: str = "device", source: str = "") -> bool:
         """Queue a dropout noticed upstream (a node's sequence gap, a camera's missed frames)."""
@@ -448,6 +455,8 @@ class Recorder:
             return "/log", payload[2], payload[3]
         if kind == _CLOCK:
             return "/clock/fit", payload[0], payload[1]
+        if kind == _SYNC:
+            return "/clock/sync", payload[0], payload[1].host_t4_ns
         if kind == _DROP:
             return "/dropouts", payload[1], payload[3]
         return payload[0], "", 0
@@ -601,6 +610,12 @@ class Recorder:
             source, t_ns, o, d, r, npts, ok = p
             self._write_simple("/clock/fit", "clock", source, t_ns,
                                lambda: E.clock_fit(source, t_ns, o, d, r, npts, ok, off), now)
+        elif kind == _SYNC:
+            source, ex = p
+            self._write_simple("/clock/sync", "clock", source, ex.host_t4_ns,
+                               lambda: E.sync_exchange(source, ex.boot, ex.host_t1_ns,
+                                                       ex.node_t2_us, ex.node_t3_us,
+                                                       ex.host_t4_ns, off), now)
         elif kind == _DROP:
             topic, source, count, t0, t1, reason = p
             self._write_simple("/dropouts", "dropout", source, t1,

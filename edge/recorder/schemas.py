@@ -149,6 +149,16 @@ MESSAGES: tuple[Message, ...] = (
         Field("n_points", "uint32", 7),
         Field("ok", "bool", 8, "the fit is trusted"),
     )),
+    Message("SyncExchange",
+            "One raw clock-sync round trip (edge.clock.SyncExchange), for offline refits.", (
+        Field("timestamp", _TS, 1, "response receive time (host_t4_ns), UTC"),
+        Field("source", "string", 2, "node name"),
+        Field("boot", "uint32", 3, "the node's boot count"),
+        Field("host_t1_ns", "int64", 4, "host monotonic time the request was written"),
+        Field("node_t2_us", "uint32", 5, "node's raw u32 clock at the request's arrival"),
+        Field("node_t3_us", "uint32", 6, "node's raw u32 clock when it sent the response"),
+        Field("host_t4_ns", "int64", 7, "host monotonic time the response was read"),
+    )),
     Message("Dropout", "A record of data that was lost; nothing is lost silently.", (
         Field("timestamp", _TS, 1, "when the loss was noticed, UTC"),
         Field("topic", "string", 2, "topic whose messages were lost"),
@@ -235,6 +245,7 @@ FusedPoseMsg: Any = _CLASSES["FusedPose"]
 Joint2DMsg: Any = _CLASSES["Joint2D"]
 Joints2DMsg: Any = _CLASSES["Joints2D"]
 ClockFitMsg: Any = _CLASSES["ClockFit"]
+SyncExchangeMsg: Any = _CLASSES["SyncExchange"]
 DropoutMsg: Any = _CLASSES["Dropout"]
 DriverEventMsg: Any = _CLASSES["DriverEvent"]
 

@@ -43,6 +43,7 @@ from typing import Any, Protocol
 import numpy as np
 
 from drivers.base import Driver
+from edge.clock import SyncExchange
 from edge.config import Config
 from edge.service.bus import ReorderBuffer
 from edge.service.health import HealthLimits, HealthMonitor, HealthReport, expected_rate_hz
@@ -312,10 +313,21 @@ class Service:
                     self.health.observe_clock(ev.source, residual)
 
     def _write_event(self, ev: DriverEvent) -> None:
-        """One driver event into the log: clock fits as /clock/fit records, device losses also
+        """One driver event into the log: clock fits as /clock/fit records (and their raw
+        exchange as a /clock/sync record), device losses also
         as /dropouts records of the source's topic, everything else as /events."""
         rec = self.parts.recorder
         if ev.kind is EventKind.CLOCK_FIT:
+            # the raw exchange first (/clock/sync): an offline edge.clock.refit needs every one
+            ex = ev.data.get("exchange")
+            write_ex = getattr(rec, "write_sync_exchange", None)
+            if isinstance(ex, Mapping) and write_ex is not None:
+                try:
+                    exchange = SyncExchange.from_dict(dict(ex))
+                except (KeyError, TypeError, ValueError):
+                    exchange = None  # a driver's malformed event: still logged below
+                if exchange is not None:
+                    self._safe(write_ex, ev.source, exchange)
             fit = ev.data.get("fit")
             write_fit = getattr(rec, "write_clock_fit", None)
             if isinstance(fit, Mapping) and write_fit is not None:

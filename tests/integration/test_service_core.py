@@ -406,3 +406,69 @@ def test_rig_camera_raw_mode_yuyv_round_trip() -> None:
     back = cv2.cvtColor(yuyv, cv2.COLOR_YUV2BGR_YUYV)
     assert back.shape == img.shape
     assert np.abs(back.astype(int) - img.astype(int)).max() <= 6
+
+
+class FakeSyncImu(FakeImu):
+    """FakeImu that also runs clock sync as the serial driver does: a CLOCK_FIT event per
+    exchange with ``exchange`` (SyncExchange.to_dict) and ``fit`` (ClockFit.to_dict), from a
+    real ClockSync over a node clock with offset, skew, wrap-around and link jitter."""
+
+    def _open(self) -> None:
+        from edge.clock import ClockSync
+
+        super()._open()
+        self.clock = ClockSync()
+        self.rng = np.random.default_rng(5)
+        self.sent: list[Any] = []
+
+    def _read(self, timeout: float) -> list[ImuSample]:
+        from edge.clock import SyncExchange
+
+        out = super()._read(timeout)
+        t1 = time.monotonic_ns()
+        up, down = (int(x) for x in self.rng.uniform(100_000, 900_000, 2))  # link delays, ns
+        node = lambda t: int(((t * (1 + 40e-6)) // 1000 + (1 << 32) - 7_000_000) % (1 << 32))  # noqa: E731
+        ex = SyncExchange(1, t1, node(t1 + up), node(t1 + up + 30_000), t1 + up + 30_000 + down)
+        fit = self.clock.add(ex)
+        self.sent.append(ex)
+        self._emit(DriverEvent(self.node, EventKind.CLOCK_FIT, ex.host_t4_ns, "sync exchange",
+                               {"exchange": ex.to_dict(),
+                                "fit": fit.to_dict() if fit else None}))
+        return out
+
+
+def test_sync_exchanges_are_logged_and_refit_offline_matches_live(tmp_path: Path) -> None:
+    """Every raw exchange of a CLOCK_FIT event lands in /clock/sync; edge.clock.refit over the
+    log's exchanges gives exactly the driver's live fits (the last one, and every /clock/fit)."""
+    from edge.clock import refit
+    from edge.recorder import schemas as S
+    from edge.recorder.reading import iter_messages, log_files, read_sync_exchanges
+    from edge.service.assemble import make_recorder
+
+    FakeImu.plan = {}
+    drivers: dict[str, Any] = {}
+
+    def open_driver(name: str, uri: str) -> Any:
+        if name == "camera":
+            return FakeCamera(uri)
+        drivers[name] = (FakeSyncImu if name == SEGMENTS[0] else FakeImu)(uri)
+        return drivers[name]
+
+    cfg = make_config(tmp_path, fuse=False)
+    svc = Service(cfg, ServiceParts(recorder=make_recorder(cfg), open_driver=open_driver,
+                                    notifier=Notifier(env={})), fuse=False)
+    run_for(svc, 2.6)
+    node = SEGMENTS[0]
+    live = drivers[node].clock
+    logged = read_sync_exchanges(tmp_path / "logs")
+    assert set(logged) == {node}
+    assert logged[node] == drivers[node].sent  # every exchange, in order, bit for bit
+    fits = refit(logged[node])
+    assert fits[-1] is not None and fits[-1] == live.fit
+    assert fits[-1].skew_fitted and abs(fits[-1].skew_ppm - 40.0) < 20.0
+    recorded = [S.ClockFitMsg.FromString(m.data)
+                for m in iter_messages(log_files(tmp_path / "logs"), topics=["/clock/fit"])]
+    offline = [f for f in fits if f is not None]
+    assert len(recorded) == len(offline) > 50
+    assert [r.offset_ns for r in recorded] == [f.offset_ns for f in offline]
+    assert [r.drift_ppm for r in recorded] == [f.skew_ppm for f in offline]
