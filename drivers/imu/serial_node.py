@@ -611,29 +611,30 @@ class SerialNodeDriver(ImuDriver):
         half, u32 = 1 << 31, 1 << 32
         t_scale, t_off, name = info.temp_scale, info.temp_offset, self.name
         out = []
-        for k, it in enumerate(m.items):
-            t_us, ax, ay, az, gx, gy, gz, mx, my, mz, temp, flags = it
-            if self._last_t_us is not None and period_us > 0:
-                dt = (t_us - self._last_t_us) % (1 << 32)
-                if dt < (1 << 31) and dt > 1.5 * period_us:
+        seq, last_t = self._sample_seq, self._last_t_us  # locals in the loop, stored after it
+        gap_us = 1.5 * period_us if period_us > 0 else float(u32)  # no rate: no gap check
+        for (t_us, ax, ay, az, gx, gy, gz, mx, my, mz, temp, flags), (acc, gyro, mag) in zip(
+                m.items, si, strict=True):
+            if last_t is not None:
+                dt = (t_us - last_t) % u32
+                if gap_us < dt < half:
                     lost = round(dt / period_us) - 1
                     if lost > 0:
                         self._n["samples_lost"] += lost
-                        self._sample_seq += lost
-                        last = self._last_t_us
+                        seq += lost
                         self._event(
-                            EventKind.DROPS, f"{self.name}: {lost} sample(s) lost on the link",
+                            EventKind.DROPS, f"{name}: {lost} sample(s) lost on the link",
                             samples_lost=lost, frames_lost=self._frames_lost_pending,
-                            t_first_ns=fit.map_u32(round(last + period_us) % (1 << 32)),
-                            t_last_ns=fit.map_u32(round(t_us - period_us) % (1 << 32)))
+                            t_first_ns=fit.map_u32(round(last_t + period_us) % u32),
+                            t_last_ns=fit.map_u32(round(t_us - period_us) % u32))
                         self._frames_lost_pending = 0
-            self._last_t_us = t_us
-            t_ns = host_ref + round(slope * (((t_us - ref_us + half) % u32) - half))
-            self._sample_seq += 1
-            acc, gyro, mag = si[k]
-            out.append(ImuSample(name, self._sample_seq, t_us, t_ns, t_recv, (ax, ay, az),
-                                 (gx, gy, gz), (mx, my, mz), acc, gyro, mag,
+            last_t = t_us
+            seq += 1
+            out.append(ImuSample(name, seq, t_us,
+                                 host_ref + round(slope * (((t_us - ref_us + half) % u32) - half)),
+                                 t_recv, (ax, ay, az), (gx, gy, gz), (mx, my, mz), acc, gyro, mag,
                                  temp * t_scale + t_off, flags))
+        self._sample_seq, self._last_t_us = seq, last_t
         self._n["samples"] += len(out)
         with self._cond:
             self._queue.extend(out)
