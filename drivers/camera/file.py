@@ -9,7 +9,11 @@ them as fast as they decode); ``loop`` 1 starts again at the end; ``fps`` overri
 container does not know (default: the container's, else 25); ``deinterlace`` and
 ``field_order`` as for V4L2 (:mod:`drivers.camera.common`), default none. In real-time mode
 ``read(timeout)`` waits at most ``timeout`` for the next frame's time (None when it is not due
-yet; that frame comes with a later read).
+yet; that frame comes with a later read). ``jpeg`` (1, the default): an MJPEG file (FOURCC
+MJPG: a .avi a capture dongle wrote, an image sequence of .jpg) without deinterlacing is read
+as its JPEG packets, which ride along as :attr:`edge.types.Frame.jpeg` (the recorder stores
+them without re-encoding) and are decoded for ``image``; other files, or ``jpeg=0``, are
+decoded by OpenCV.
 
 Timestamps: frame ``k`` was taken at ``k / fps`` into the file (``t_device_ns``; constant frame
 rate assumed, as CCTV recorders write); ``t_sample_ns`` is that plus the host time at ``open``.
@@ -18,6 +22,7 @@ At the end ``read`` returns None, sets :attr:`FileCamera.eof` and emits one INFO
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from collections import deque
 from collections.abc import Callable
@@ -37,7 +42,7 @@ from drivers.camera.common import (
     query,
     to_bgr,
 )
-from drivers.camera.v4l2 import make_frames
+from drivers.camera.v4l2 import fourcc_text, make_frames
 from drivers.errors import DeviceNotFound, DriverError
 from edge.types import DriverEvent, EventKind, Frame
 
@@ -57,12 +62,16 @@ class FileCamera(CameraDriver):
         self.path = unquote(parts.netloc + parts.path)
         if not self.path:
             raise DriverError(f"{uri!r}: no file (cam+file://clip.mp4)")
-        q = query(uri, parts.query, {"realtime", "loop", "fps", "deinterlace", "field_order"})
+        q = query(uri, parts.query, {"realtime", "loop", "fps", "deinterlace", "field_order",
+                                     "jpeg"})
         self.realtime = opt_bool(uri, q, "realtime", False)
         self.loop = opt_bool(uri, q, "loop", False)
         self._fps_opt = opt_float(uri, q, "fps", 0.0)
         self.deinterlace = opt_choice(uri, q, "deinterlace", DEINTERLACE_MODES, "none")
         self.field_order = opt_choice(uri, q, "field_order", FIELD_ORDERS, "tff")
+        self._jpeg_opt = opt_bool(uri, q, "jpeg", True)
+        #: True once open() found an MJPEG file whose packets decode: frames carry Frame.jpeg
+        self.jpeg_passthrough = False
         self.name = parts.fragment or Path(self.path).stem or "camera"
         self._clock_ns = clock_ns
         self._sleep = sleep
@@ -73,7 +82,7 @@ class FileCamera(CameraDriver):
         self._k = 0
         self._t0 = 0
         self._pending: deque[Frame] = deque()
-        self._due: Any = None  # the next decoded image, read but not yet due (realtime)
+        self._due: Any = None  # (image, jpeg) of the next frame, read but not yet due
 
     @property
     def info(self) -> str:
@@ -91,6 +100,10 @@ class FileCamera(CameraDriver):
         fps = float(cap.get(cv2.CAP_PROP_FPS) or 0.0)
         self.fps = self._fps_opt or (fps if 0.0 < fps < 1000.0 else 25.0)
         self.frame_count = int(cap.get(cv2.CAP_PROP_FRAME_COUNT) or 0)
+        self.jpeg_passthrough = False
+        if self._jpeg_opt and self.deinterlace == "none" and \
+                fourcc_text(cap.get(cv2.CAP_PROP_FOURCC)) == "MJPG":
+            self._try_passthrough()  # (after the counts: raw mode does not know them)
         self._t0 = self._clock_ns()
         self._emit(DriverEvent(self.name, EventKind.CONNECTED, self._t0, self.info))
 
@@ -101,17 +114,17 @@ class FileCamera(CameraDriver):
             if self.eof:
                 self._sleep(min(max(timeout, 0.0), 0.05))
                 return None
-            ok, image = self._cap.read()
+            ok, got = self._grab_one()
             if not ok and self.loop and self._k > 0:
                 self._cap.set(cv2.CAP_PROP_POS_FRAMES, 0)
-                ok, image = self._cap.read()
-            if not ok or image is None:
+                ok, got = self._grab_one()
+            if not ok or got is None:
                 self.eof = True
                 self._emit(DriverEvent(self.name, EventKind.INFO, self._clock_ns(),
                                        f"camera {self.name}: end of {self.path} after {self._k} "
                                        f"frames"))
                 return None
-            self._due = image
+            self._due = got
         t_dev = int(round(self._k * 1e9 / self.fps))
         t_sample = self._t0 + t_dev
         if self.realtime:
@@ -123,12 +136,43 @@ class FileCamera(CameraDriver):
                 return None
             if wait > 0:
                 self._sleep(wait)
-        image, self._due = self._due, None
+        (image, jpeg), self._due = self._due, None
         frames = make_frames(self.name, to_bgr(image), self._k, t_sample, self._clock_ns(),
                              t_dev, self.deinterlace, self.field_order)
+        if jpeg is not None:  # deinterlace none: one frame, the file's own picture
+            frames = [dataclasses.replace(frames[0], jpeg=jpeg)]
         self._k += 1
         self._pending.extend(frames[1:])
         return frames[0]
+
+    def _try_passthrough(self) -> None:
+        """Switch the capture to raw packets (FFmpeg's CAP_PROP_FORMAT -1) when its first
+        packet is a JPEG that decodes (some AVI MJPEG omits the Huffman tables libjpeg needs:
+        then stay with OpenCV's own decoding), and rewind."""
+        cap = self._cap
+        if not cap.set(cv2.CAP_PROP_FORMAT, -1):
+            return
+        ok, buf = cap.read()
+        good = ok and buf is not None and buf.size > 2 and bytes(buf.ravel()[:2]) == b"\xff\xd8" \
+            and cv2.imdecode(buf, cv2.IMREAD_COLOR) is not None
+        cap.release()
+        cap = cv2.VideoCapture(self.path)
+        if good:
+            cap.set(cv2.CAP_PROP_FORMAT, -1)
+        self._cap = cap
+        self.jpeg_passthrough = bool(good)
+
+    def _grab_one(self) -> tuple[bool, Any]:
+        """(ok, (image, jpeg bytes or None)) of the next frame."""
+        ok, data = self._cap.read()
+        if not ok or data is None:
+            return False, None
+        if not self.jpeg_passthrough:
+            return True, (data, None)
+        image = cv2.imdecode(data, cv2.IMREAD_COLOR)
+        if image is None:
+            return False, None
+        return True, (image, data.tobytes())
 
     def _close(self) -> None:
         self._due = None

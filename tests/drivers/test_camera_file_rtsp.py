@@ -165,3 +165,26 @@ def test_file_camera_realtime_read_honours_the_timeout(clip: Path) -> None:
     assert clk.now_ns() - t0 == pytest.approx(3 * 40e6, abs=5e6)
     assert all(f.t_sample_ns == t0 + f.t_device_ns for f in got)
     cam.close()
+
+
+def test_file_camera_mjpeg_passes_the_files_jpeg_through(clip: Path) -> None:
+    """An MJPEG .avi: every frame carries the file's own JPEG packet (Frame.jpeg), which decodes
+    to the frame's image; with jpeg=0, or when deinterlacing, no bytes ride along."""
+    clk = ManualClock()
+    cam = FileCamera(f"cam+file://{clip}?loop=1", clock_ns=clk.now_ns, sleep=clk.sleep)
+    cam.open()
+    assert cam.jpeg_passthrough
+    frames = [cam.read(0.1) for _ in range(12)]  # past the end: the loop rewinds raw packets
+    assert all(f is not None and f.jpeg is not None for f in frames)
+    for k, f in enumerate(frames):
+        assert f is not None and f.jpeg is not None and f.jpeg[:2] == b"\xff\xd8"
+        dec = cv2.imdecode(np.frombuffer(f.jpeg, np.uint8), cv2.IMREAD_COLOR)
+        assert np.array_equal(dec, f.image)
+        assert float(f.image.mean()) == pytest.approx(20 * (k % 10), abs=3)
+    cam.close()
+    for uri in (f"cam+file://{clip}?jpeg=0", f"cam+file://{clip}?deinterlace=bob"):
+        other = FileCamera(uri, clock_ns=clk.now_ns, sleep=clk.sleep)
+        other.open()
+        f = other.read(0.1)
+        assert not other.jpeg_passthrough and f is not None and f.jpeg is None
+        other.close()
