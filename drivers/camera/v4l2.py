@@ -27,6 +27,14 @@ Dropped frames
     counts k - 1 drops (DROPS event); ``Frame.seq`` jumps by the same amount so downstream sees
     the hole. With ``deinterlace=bob`` each frame yields two fields, seq 2n and 2n + 1.
 
+JPEG pass-through
+    With ``fourcc=MJPG`` and ``deinterlace=none`` (an MJPEG webcam or dongle), the capture is
+    set to deliver the compressed buffers (CAP_PROP_CONVERT_RGB 0, before the first grab):
+    each one is decoded for ``Frame.image`` and rides along unchanged as ``Frame.jpeg``, so the
+    recorder stores the camera's own JPEG instead of encoding again (``jpeg=0`` turns it off).
+    Raw formats (YUYV) are converted by OpenCV as before and carry no bytes; so do bob or
+    blend fields, which are not the picture the camera sent.
+
 Unplug and reconnect
     A failed grab closes the device (DISCONNECTED event) and ``read`` returns None while the
     driver retries with back-off (0.5, 1, 2, 5, 10 s). Use the stable name under
@@ -41,6 +49,7 @@ import os
 import time
 from collections import deque
 from collections.abc import Callable
+import dataclasses
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -58,6 +67,7 @@ from drivers.camera.common import (
     backoff_s,
     blend,
     bob_fields,
+    opt_bool,
     opt_choice,
     opt_float,
     query,
@@ -111,6 +121,12 @@ class V4l2Uri:
     deinterlace: str = "bob"
     field_order: str = "tff"
     name: str = "camera"
+    jpeg: bool = True
+
+    @property
+    def passthrough(self) -> bool:
+        """Whether the camera's JPEG buffers are kept (MJPG, no deinterlacing, jpeg=1)."""
+        return self.jpeg and self.fourcc == "MJPG" and self.deinterlace == "none"
 
     @staticmethod
     def parse(uri: str) -> V4l2Uri:
@@ -121,7 +137,7 @@ class V4l2Uri:
         if not path:
             raise DriverError(f"{uri!r}: no device path (cam+v4l2:///dev/video0)")
         q = query(uri, parts.query, {"fourcc", "width", "height", "fps", "buffers",
-                                     "deinterlace", "field_order"})
+                                     "deinterlace", "field_order", "jpeg"})
         fourcc = q.get("fourcc", "YUYV")
         fourcc_code(fourcc)
         width = int(opt_float(uri, q, "width", 720))
@@ -134,7 +150,7 @@ class V4l2Uri:
             path=path, fourcc=fourcc, width=width, height=height, fps=fps, buffers=buffers,
             deinterlace=opt_choice(uri, q, "deinterlace", DEINTERLACE_MODES, "bob"),
             field_order=opt_choice(uri, q, "field_order", FIELD_ORDERS, "tff"),
-            name=parts.fragment or "camera",
+            name=parts.fragment or "camera", jpeg=opt_bool(uri, q, "jpeg", True),
         )
 
 
@@ -156,6 +172,8 @@ def configure(cap: Any, u: V4l2Uri) -> CaptureSettings:
     cap.set(cv2.CAP_PROP_FRAME_HEIGHT, u.height)
     cap.set(cv2.CAP_PROP_FPS, u.fps)
     cap.set(cv2.CAP_PROP_BUFFERSIZE, u.buffers)
+    if u.passthrough:  # the MJPEG buffers as they are (decoded by us, kept for the recorder)
+        cap.set(cv2.CAP_PROP_CONVERT_RGB, 0)
     # A dead device should fail a grab in a few frames, not after the 10 s select() default.
     cap.set(cv2.CAP_PROP_READ_TIMEOUT_MSEC, max(1000.0, 5000.0 / u.fps))
     return CaptureSettings(
@@ -283,6 +301,17 @@ class V4l2Camera(CameraDriver):
         if not ok or image is None:
             self._lost("frame could not be decoded")
             return None
+        jpeg: bytes | None = None
+        if self.cfg.passthrough and image.ndim < 3 and min(image.shape) == 1:
+            # a 1xN (or Nx1) byte buffer: the camera's JPEG (a backend that decoded anyway gives
+            # HxWx3 and no bytes)
+            jpeg = image.tobytes()
+            image = cv2.imdecode(image.reshape(-1), cv2.IMREAD_COLOR)
+            if image is None:  # one corrupt buffer: skipped (the next timestamp shows the gap)
+                self._emit(DriverEvent(self.cfg.name, EventKind.ERROR, t_recv,
+                                       f"camera {self.cfg.name}: an MJPEG frame of "
+                                       f"{len(jpeg)} bytes does not decode; skipped"))
+                return None
         t_dev = int(round(pos_ms * 1e6))
         if t_dev <= 0 or abs(t_dev - t_recv) > PLAUSIBLE_NS:
             if not self._fallback_said:
@@ -301,6 +330,8 @@ class V4l2Camera(CameraDriver):
                                    {"dropped": st.dropped, "total": self._drops.dropped_total}))
         frames = make_frames(self.cfg.name, to_bgr(image), st.seq, t_frame, t_recv, t_dev,
                              self.cfg.deinterlace, self.cfg.field_order)
+        if jpeg is not None:  # deinterlace none: one frame, the camera's own picture
+            frames = [dataclasses.replace(frames[0], jpeg=jpeg)]
         self._pending.extend(frames[1:])
         return frames[0]
 

@@ -236,3 +236,39 @@ def test_bob_fields_equal_linear_resampling_of_each_field(h: int) -> None:
         ref = cv2.remap(fld, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
         assert fields[name].shape == frame.shape
         assert np.abs(fields[name].astype(int) - ref.astype(int)).max() <= 1
+
+
+def test_mjpeg_buffers_pass_through_as_frame_jpeg() -> None:
+    """fourcc=MJPG, deinterlace=none: CONVERT_RGB off before streaming, the camera's buffer is
+    decoded for the image and kept byte for byte as Frame.jpeg; a corrupt buffer is skipped
+    with an ERROR event; YUYV (or jpeg=0) carries no bytes."""
+    clk = ManualClock(start_ns=50_000_000_000)
+    t0_ms = clk.now_ns() / 1e6
+    ok, buf = cv2.imencode(".jpg", comb(90, 90))
+    assert ok
+    raw = buf.reshape(1, -1)  # what OpenCV's V4L2 backend retrieves with CONVERT_RGB 0
+    bad = np.frombuffer(b"\xff\xd8 not a jpeg", np.uint8).reshape(1, -1)
+    cap = FakeCapture([(t0_ms, raw), (t0_ms + 40.0, bad), (t0_ms + 80.0, raw)])
+    cam, _ = _cam([cap], clk, "cam+v4l2:///dev/video0?fourcc=MJPG&deinterlace=none")
+    cam.open()
+    f = cam.read(0.1)
+    assert cap.sets_before_first_grab is not None
+    assert cv2.CAP_PROP_CONVERT_RGB in cap.sets_before_first_grab
+    assert cap.props[cv2.CAP_PROP_CONVERT_RGB] == 0
+    assert f is not None and f.jpeg == buf.tobytes()
+    assert np.array_equal(f.image, cv2.imdecode(buf, cv2.IMREAD_COLOR))
+    assert cam.read(0.1) is None  # the corrupt one
+    assert any(e.kind is EventKind.ERROR and "does not decode" in e.message
+               for e in cam.poll_events())
+    f3 = cam.read(0.1)
+    assert f3 is not None and f3.jpeg == buf.tobytes() and f3.seq == f.seq + 2
+    cam.close()
+    for uri in ("cam+v4l2:///dev/video0?deinterlace=none",
+                "cam+v4l2:///dev/video0?fourcc=MJPG&deinterlace=none&jpeg=0"):
+        cap2 = FakeCapture([(t0_ms + 120.0, comb(90, 90))])
+        cam2, _ = _cam([cap2], clk, uri)
+        cam2.open()
+        g = cam2.read(0.1)
+        assert g is not None and g.jpeg is None
+        assert cv2.CAP_PROP_CONVERT_RGB not in cap2.sets
+        cam2.close()
