@@ -6,7 +6,9 @@ to ``serial.serial_for_url``. Query options read here (the rest go back to the p
 
 ``name`` segment / node name (default: the port's file name), ``baud`` (921600), ``node`` expected
 node id (any), ``odr`` Hz, ``acc_fs`` g, ``gyro_fs`` deg/s (0 or absent: the node's default),
-``spf`` samples per SAMPLE frame (3), ``sync`` SYNC period in s (0.25).
+``spf`` samples per SAMPLE frame (3), ``sync`` SYNC period in s (0.25), ``coalesce`` s to wait
+after a read before the next (0: off, the default; e.g. 0.03 handles ~2-3 SAMPLE frames per
+wake-up, about 1 % of a core less for five nodes, at up to that much more host latency).
 
 Behaviour (see firmware_proto/PROTOCOL.md): ``open()`` opens the port, HELLO -> INFO (a node from
 another protocol version raises :class:`~drivers.errors.DeviceMismatch` telling the user to
@@ -56,7 +58,7 @@ from firmware_proto.codec import Decoder, Message, encode, make
 from firmware_proto.errors import VersionMismatch
 from firmware_proto.messages import PROTOCOL_VERSION, MsgType
 
-_OWN_KEYS = {"name", "baud", "node", "odr", "acc_fs", "gyro_fs", "spf", "sync"}
+_OWN_KEYS = {"name", "baud", "node", "odr", "acc_fs", "gyro_fs", "spf", "sync", "coalesce"}
 
 
 @dataclass(frozen=True, slots=True)
@@ -81,10 +83,11 @@ class SerialNodeParams:
     reconnect_max_s: float = 2.0
     max_queue: int = 200_000
     #: After a read that got data, wait this long before the next one (unless a SYNC answer is
-    #: due) so that a wake-up handles several SAMPLE frames: the per-wake cost (select, read,
-    #: GIL hand-over, waking the reader) dominates the CPU at 75 frames/s. Adds at most this
-    #: much to a sample's host latency; t_sample_ns comes from the node clock, so is unchanged.
-    coalesce_s: float = 0.03
+    #: due) so that a wake-up handles several SAMPLE frames (the per-wake cost: select, read,
+    #: GIL hand-over, waking the reader). Adds up to this much to a sample's host latency, and
+    #: so to the fused pose's (the bus waits for the IMU), hence off by default; t_sample_ns
+    #: comes from the node clock, so it is unchanged either way.
+    coalesce_s: float = 0.0
     #: How long after a SYNC_REQ its answer is read without coalescing (t4 must be prompt).
     sync_prompt_s: float = 0.05
     clock: ClockFitParams = field(default_factory=ClockFitParams)
@@ -118,7 +121,8 @@ class SerialNodeParams:
         p = cls(port=port, name=name, baud=num("baud", 921600),
                 node_id=num("node", -1) if "node" in own else None, odr_hz=num("odr", 0),
                 acc_fs_g=num("acc_fs", 0), gyro_fs_dps=num("gyro_fs", 0),
-                samples_per_frame=num("spf", 3), sync_period_s=num("sync", 0.25, float))
+                samples_per_frame=num("spf", 3), sync_period_s=num("sync", 0.25, float),
+                coalesce_s=num("coalesce", 0.0, float))
         p.validate(uri)
         return p
 
@@ -131,6 +135,8 @@ class SerialNodeParams:
             raise DriverError(f"{w}baud={self.baud} must be positive")
         if self.node_id is not None and not 0 <= self.node_id <= 255:
             raise DriverError(f"{w}node={self.node_id}; accepted 0..255")
+        if not 0.0 <= self.coalesce_s <= 0.2:
+            raise DriverError(f"{w}coalesce={self.coalesce_s}; accepted 0..0.2 s")
         if not 0.01 <= self.sync_period_s <= 60:
             raise DriverError(f"{w}sync={self.sync_period_s}; accepted 0.01..60 s")
         for key, v in (("odr", self.odr_hz), ("acc_fs", self.acc_fs_g),

@@ -309,3 +309,22 @@ def test_uri_options() -> None:
         SerialNodeParams.from_uri("imu+serial:///dev/ttyACM1?baud=fast")
     with pytest.raises(DriverError, match="names no port"):
         SerialNodeParams.from_uri("imu+serial://?name=x")
+
+
+def test_coalesced_reads_lose_nothing_and_keep_the_clock(
+        make_node: Callable[..., VirtualNode]) -> None:
+    """coalesce=0.03 (several SAMPLE frames per wake-up; SYNC answers still read promptly):
+    every sample, in order, scaled, on the node's true clock as without it."""
+    node = make_node()
+    with (drv := serial_driver(node.uri + "&coalesce=0.03")):
+        assert drv.params.coalesce_s == 0.03
+        got = collect(drv, lambda g: len(g) >= 700)
+        st = drv.stats()
+    assert st.samples_lost == 0 and [x.seq for x in got] == list(range(len(got)))
+    assert st.info is not None
+    np.testing.assert_allclose(got[-1].acc_mps2, np.array(got[-1].acc_raw) * st.info.acc_scale)
+    err_us = np.array([x.t_sample_ns - node.true_host_ns(x.t_device_us) for x in got[225:]]) / 1e3
+    assert np.sqrt(np.mean(err_us**2)) < 1000.0
+    assert st.fit is not None and st.fit.rtt_min_ns < 20_000_000  # t4 not delayed by coalescing
+    with pytest.raises(DriverError, match="coalesce=1.0"):
+        SerialNodeParams.from_uri("imu+serial:///dev/ttyACM1?coalesce=1")
