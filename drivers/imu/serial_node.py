@@ -605,13 +605,14 @@ class SerialNodeDriver(ImuDriver):
                 self._on_samples(hm, ht)
         assert info is not None
         period_us = 1e6 / info.odr_hz if info.odr_hz > 0 else 0.0
-        if self._si_scale_of is not info:
-            self._si_scale = np.repeat(np.array(
+        scale = self._si_scale
+        if scale is None or self._si_scale_of is not info:
+            scale = self._si_scale = np.repeat(np.array(
                 (info.acc_scale, info.gyro_scale, info.mag_scale), np.float64), 3)
             self._si_scale_of = info
         # SI values of the whole frame at once (the same float64 products as per sample); each
         # sample gets row views: (3, 3) rows acc | gyro | mag
-        si = (np.array(m.items, np.float64)[:, 1:10] * self._si_scale).reshape(-1, 3, 3)
+        si = (np.array(m.items, np.float64)[:, 1:10] * scale).reshape(-1, 3, 3)
         # fit.map_u32 inlined (unwrap_u32 near the reference, then the line): once per sample
         ref_us, host_ref, slope = fit.node_ref_us, fit.host_ref_ns, fit.slope_ns_per_us
         half, u32 = 1 << 31, 1 << 32

@@ -128,8 +128,12 @@ class RigCamera(CameraDriver):
         if self.mode == "raw":
             import cv2
 
-            self._yuyv = [bgr_to_yuyv(cv2.imdecode(np.frombuffer(b, np.uint8), cv2.IMREAD_COLOR))
-                          for b in self._jpeg]
+            self._yuyv = []
+            for k, b in enumerate(self._jpeg):
+                bgr = cv2.imdecode(np.frombuffer(b, np.uint8), cv2.IMREAD_COLOR)
+                if bgr is None:
+                    raise DeviceNotFound(f"{self.uri}: frame {k} does not decode")
+                self._yuyv.append(bgr_to_yuyv(bgr))
         period = NS / self.assets.fps
         # start at the frame due now, as a camera that was already running would
         self._k = max(0, int((time.monotonic_ns() - self.epoch_ns) / period) + 1)
@@ -145,6 +149,7 @@ class RigCamera(CameraDriver):
         if wait > 0:
             time.sleep(wait)
         jpeg: bytes | None = None
+        image: np.ndarray | None
         if self.mode == "raw":
             image = cv2.cvtColor(self._yuyv[self._k % len(self._yuyv)], cv2.COLOR_YUV2BGR_YUYV)
         else:
