@@ -473,6 +473,11 @@ def search_headings(P: ArrayLike, X: F64, x: F64, frame_ids: ArrayLike, bones: F
     return d
 
 
+#: horizontal fields of view a room camera can have (deg): the focal-length bounds of the
+#: self-calibration (a telephoto or a fisheye is not a ward camera)
+HFOV_RANGE_DEG: tuple[float, float] = (30.0, 120.0)
+
+
 def _k(f: float, aspect: float, cx: float, cy: float) -> F64:
     return np.array([[f, 0.0, cx], [0.0, f * aspect, cy], [0.0, 0.0, 1.0]])
 
@@ -480,7 +485,9 @@ def _k(f: float, aspect: float, cx: float, cy: float) -> F64:
 def pinhole_free_root(xyz_rel: ArrayLike, uv: ArrayLike, frame_ids: ArrayLike,
                       image_size: tuple[int, int], bones: ArrayLike | None = None,
                       bone_seg: ArrayLike | None = None, floor_sigma_m: float | None = 0.05,
-                      min_spread: float = 0.05, outlier_px: float = 8.0) -> FreeRootSolution:
+                      min_spread: float = 0.05, outlier_px: float = 8.0,
+                      K: ArrayLike | None = None, dist: ArrayLike | None = None
+                      ) -> FreeRootSolution:
     """A physically plausible camera (zero skew, near-square pixels, principal point near the
     image centre) with per-frame free roots and, given ``bones``, the arm IMUs' heading offsets.
 
@@ -489,19 +496,31 @@ def pinhole_free_root(xyz_rel: ArrayLike, uv: ArrayLike, frame_ids: ArrayLike,
     searched over a range of fields of view with :func:`pnp_free_root`, the best start is refined
     (:func:`refine_pinhole`, with headings searched first when bones are given), and the
     inliers at ``outlier_px`` are refitted. Raises CameraModelError when nothing fits.
+
+    With known intrinsics ``K`` (and ``dist``; ``kinefuse calibrate camera``) the pixels are
+    undistorted first, only the pose, the roots and the headings are estimated, and the returned
+    camera carries ``K``/``dist`` (its :meth:`CameraModel.project` distorts).
     """
-    X, x = _check_inputs(xyz_rel, uv)
+    import cv2
+
+    X, x_obs = _check_inputs(xyz_rel, uv)
     fid = np.asarray(frame_ids).reshape(-1)
     B = None if bones is None else np.asarray(bones, dtype=np.float64).reshape(-1, 2, 3)
     S = None if bone_seg is None else np.asarray(bone_seg, dtype=np.int64).reshape(-1, 2)
     w, h = image_size
+    kk = None if K is None else np.asarray(K, dtype=np.float64)
+    dd = np.zeros(5) if dist is None else np.asarray(dist, dtype=np.float64).ravel()
+    x = x_obs if kk is None else np.asarray(
+        cv2.undistortPoints(x_obs.reshape(-1, 1, 2), kk, dd, P=kk).reshape(-1, 2),
+        dtype=np.float64)
     best: FreeRootSolution | None = None
     last_err: CameraModelError | None = None
-    for hfov in np.radians(np.arange(30.0, 121.0, 7.5)):
-        f = 0.5 * w / np.tan(0.5 * hfov)
+    starts = [kk] if kk is not None else [
+        _k(0.5 * w / np.tan(0.5 * hf), 1.0, w / 2.0, h / 2.0)
+        for hf in np.radians(np.arange(HFOV_RANGE_DEG[0], HFOV_RANGE_DEG[1] + 1.0, 7.5))]
+    for k_start in starts:
         try:
-            sol = pnp_free_root(_k(f, 1.0, w / 2.0, h / 2.0), None, X, x, fid,
-                                min_spread=min_spread)
+            sol = pnp_free_root(k_start, None, X, x, fid, min_spread=min_spread)
         except CameraModelError as exc:
             last_err = exc
             continue
@@ -520,12 +539,23 @@ def pinhole_free_root(xyz_rel: ArrayLike, uv: ArrayLike, frame_ids: ArrayLike,
                 tuple(int(v) for v in np.unique(fid)), heading_rad=hh)
         sol = refine_pinhole(sol, X[sel], x[sel], fid[sel], image_size,
                              None if B is None else B[sel], None if S is None else S[sel],
-                             floor_sigma_m=floor_sigma_m, robust_px=robust)
+                             floor_sigma_m=floor_sigma_m, robust_px=robust, fixed_k=kk)
         Xc = heading_corrected(X, B, S, sol.heading_rad) if sol.heading_rad is not None else X
         _, _, err = roots_for_camera(sol.camera.P, Xc, x, fid)
         sel = err < max(outlier_px, 2.0 * robust)
         if sel.sum() < X.shape[0] // 2:
             sel = err <= np.median(err)
+    if kk is not None:
+        # the same pose with the lens distortion put back, errors against the observed pixels
+        c = sol.camera
+        assert c.R is not None and c.t is not None
+        fmap = {f: i for i, f in enumerate(sol.frames)}
+        on = np.array([int(f) in fmap for f in fid])
+        Xc = heading_corrected(X, B, S, sol.heading_rad) if sol.heading_rad is not None else X
+        Xw = Xc[on] + sol.roots[[fmap[int(f)] for f in fid[on]]]
+        cam = _pose_camera(kk, dd, c.R, c.t, Xw, x_obs[on], "pinhole_known_k")
+        sol = FreeRootSolution(cam, sol.roots, sol.frames, cam.reprojection_errors(Xw, x_obs[on]),
+                               sol.heading_rad)
     return sol
 
 
@@ -533,10 +563,17 @@ def refine_pinhole(sol: FreeRootSolution, X: F64, x: F64, fid: NDArray[np.int64]
                    image_size: tuple[int, int], bones: F64 | None,
                    bone_seg: NDArray[np.int64] | None,
                    floor_sigma_m: float | None = 0.05, robust_px: float = 1.5,
-                   pixel_sigma: float = 2.0, heading_sigma_rad: float = 1.0) -> FreeRootSolution:
-    """Robust refinement of K (f, aspect, principal point; zero skew), R, t, the roots and the
-    heading offsets, with soft priors: aspect 1 +- 10 %, principal point at the centre +- 10 % of
-    the image, roots on the first frame's floor height."""
+                   pixel_sigma: float = 2.0, heading_sigma_rad: float = 1.0,
+                   hfov_range_deg: tuple[float, float] = HFOV_RANGE_DEG,
+                   fixed_k: F64 | None = None) -> FreeRootSolution:
+    """Robust refinement of the focal length, R, t, the roots and the heading offsets.
+
+    The intrinsics are held to what a real camera is (hard constraints, not soft priors: a
+    robust loss would let a soft prior give way, and on a small, nearly static body it did, to
+    an aspect of 1.47 and a focal length of 35000 px): zero skew, square pixels, principal point
+    at the image centre, horizontal field of view within ``hfov_range_deg`` (bounds of the
+    least-squares). With ``fixed_k`` (known intrinsics, ``x`` already undistorted) nothing of K is
+    free. Roots are softly tied to the first frame's floor height."""
     import cv2
     from scipy.optimize import least_squares
 
@@ -555,23 +592,30 @@ def refine_pinhole(sol: FreeRootSolution, X: F64, x: F64, fid: NDArray[np.int64]
     roots_init -= roots_init[0]
     nh = 4 if bones is not None else 0
     h0 = sol.heading_rad if (nh and sol.heading_rad is not None) else np.zeros(nh)
-    z0 = np.concatenate([[np.log(k0[0, 0]), np.log(k0[1, 1] / k0[0, 0]), k0[0, 2], k0[1, 2]],
-                         rv0.ravel(), t0, roots_init[1:].ravel(), h0])
+    f_lo = 0.5 * w / np.tan(0.5 * np.radians(hfov_range_deg[1]))
+    f_hi = 0.5 * w / np.tan(0.5 * np.radians(hfov_range_deg[0]))
+    f0 = float(np.clip(np.sqrt(abs(k0[0, 0] * k0[1, 1])), f_lo * 1.0001, f_hi * 0.9999))
+    z0 = np.concatenate([[np.log(f0)], rv0.ravel(), t0, roots_init[1:].ravel(), h0])
     nr = 3 * (nf - 1)
+    lo = np.full(z0.size, -np.inf)
+    hi = np.full(z0.size, np.inf)
+    lo[0], hi[0] = np.log(f_lo), np.log(f_hi)
+    if fixed_k is not None:
+        lo[0], hi[0] = -np.inf, np.inf  # unused
 
     def unpack(z: F64) -> tuple[F64, F64, F64, F64, F64]:
-        k = _k(float(np.exp(z[0])), float(np.exp(z[1])), z[2], z[3])
-        r = _rodrigues(z[4:7])
-        roots = np.concatenate([np.zeros((1, 3)), z[10:10 + nr].reshape(-1, 3)])
-        return k, r, z[7:10], roots, z[10 + nr:]
+        k = (np.asarray(fixed_k, dtype=np.float64) if fixed_k is not None
+             else _k(float(np.exp(z[0])), 1.0, w / 2.0, h / 2.0))
+        r = _rodrigues(z[1:4])
+        roots = np.concatenate([np.zeros((1, 3)), z[7:7 + nr].reshape(-1, 3)])
+        return k, r, z[4:7], roots, z[7 + nr:]
 
     def fun(z: F64) -> F64:
         k, r, t, roots, hd = unpack(z)
         Xc = heading_corrected(X, bones, bone_seg, hd) if nh else X
         xc = (Xc + roots[idx]) @ r.T + t
         uvp = xc[:, :2] / xc[:, 2:3] * [k[0, 0], k[1, 1]] + k[:2, 2]
-        res = [((uvp - x) / pixel_sigma).ravel(),
-               [z[1] / 0.1, (z[2] - w / 2) / (0.1 * w), (z[3] - h / 2) / (0.1 * h)]]
+        res = [((uvp - x) / pixel_sigma).ravel()]
         if floor_sigma_m is not None:
             res.append(roots[1:, 2] / floor_sigma_m)
         if nh:
@@ -579,7 +623,7 @@ def refine_pinhole(sol: FreeRootSolution, X: F64, x: F64, fid: NDArray[np.int64]
         return np.concatenate(res)
 
     out = least_squares(fun, z0, method="trf", x_scale="jac", max_nfev=100, loss="soft_l1",
-                        f_scale=robust_px)
+                        f_scale=robust_px, bounds=(lo, hi))
     k, r, t, roots, hd = unpack(out.x)
     Xc = heading_corrected(X, bones, bone_seg, hd) if nh else X
     Xw = Xc + roots[idx]
@@ -816,11 +860,12 @@ class DltAccumulator:
         f = np.concatenate(self._f)
         B = np.concatenate(self._b) if len(self._b) == len(self._X) and self._b else None
         S = np.concatenate(self._bs) if B is not None else None
-        if self.K is not None:
-            sol = pnp_free_root(self.K, self.dist, X, x, f, min_spread=p.min_spread)
-        elif self.image_size is not None:
+        if self.image_size is not None:
             sol = pinhole_free_root(X, x, f, self.image_size, B, S, floor_sigma_m=p.floor_sigma_m,
-                                    min_spread=p.min_spread, outlier_px=p.outlier_px)
+                                    min_spread=p.min_spread, outlier_px=p.outlier_px,
+                                    K=self.K, dist=self.dist)
+        elif self.K is not None:
+            sol = pnp_free_root(self.K, self.dist, X, x, f, min_spread=p.min_spread)
         else:
             # a rough camera from a tolerant RANSAC (headings may still be off), then the joint
             # refinement (with headings when bones are known), then inliers at outlier_px

@@ -65,7 +65,7 @@ class PipelineParams:
     ukf: UkfParams = field(default_factory=UkfParams)
     dlt: DltParams = field(default_factory=DltParams)
     prior_sigma_min_px: float = 5.0
-    prior_sigma_max_px: float = 40.0
+    prior_sigma_max_px: float = 25.0
     box_m: float = 0.2
     mog_downscale: int = 4
     seed: int = 0

@@ -129,3 +129,37 @@ def test_spread_ratio():
     assert spread_ratio(X) > 0.3
     X[:, 2] = 0.0
     assert spread_ratio(X) < 1e-12
+
+
+def test_self_calibration_keeps_a_physical_camera_and_known_intrinsics_fix_k():
+    import cv2
+
+    m = syn.motion(40, 25.0, seed=4)
+    cam = syn.ceiling_camera(4)
+    sk = Skeleton(syn.SUBJECT)
+    rel = sk.relative(m.q)[:, 2:]
+    J = sk.forward(m.q, m.root)[:, 2:]
+    dist = np.array([-0.15, 0.03, 0.0, 0.0, 0.0])
+    rvec, _ = cv2.Rodrigues(cam.R)
+    uv = cv2.projectPoints(J.reshape(-1, 3), rvec, cam.t, cam.K, dist)[0].reshape(40, 6, 2)
+    noise = np.random.default_rng(3).normal(0, 0.5, uv.shape)
+    # self-calibration (no intrinsics): zero skew, square pixels, centred principal point,
+    # focal length within the field-of-view bounds, whatever the data pull towards
+    acc = DltAccumulator(image_size=(720, 576))
+    for f in range(40):
+        acc.add(f, rel[f], uv[f] + noise[f])
+    k, _, _ = decompose(acc.solve().camera.P)
+    assert abs(k[0, 1]) < 1e-6 * k[0, 0] and k[1, 1] == pytest.approx(k[0, 0], rel=1e-6)
+    np.testing.assert_allclose(k[:2, 2], [360.0, 288.0], atol=1e-6)
+    f_lo, f_hi = (360.0 / np.tan(np.radians(h / 2)) for h in (120.0, 30.0))
+    assert f_lo * 0.999 <= k[0, 0] <= f_hi * 1.001
+    # known intrinsics and distortion: K is kept exactly, the distorted pixels are explained
+    acc = DltAccumulator(K=cam.K, dist=dist, image_size=(720, 576))
+    for f in range(40):
+        acc.add(f, rel[f], uv[f] + noise[f])
+    sol = acc.solve()
+    assert sol.camera.method == "pinhole_known_k"
+    np.testing.assert_allclose(sol.camera.K, cam.K)
+    assert sol.camera.rms_px < 1.0
+    np.testing.assert_allclose(sol.roots, m.root - m.root[0], atol=0.03)
+    np.testing.assert_allclose(sol.camera.R, cam.R, atol=0.02)
