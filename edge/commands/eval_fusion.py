@@ -168,7 +168,11 @@ def check_targets(runs: list[RunResult]) -> list[str]:
 
 
 def run_rig_scenario(path: str, seed: int | None, stop: int | None, quiet: bool,
-                     on_result: Any = None) -> RunResult:
+                     on_result: Any = None, intrinsics: tuple[Any, Any] | str | None = None
+                     ) -> RunResult:
+    """One scenario, every method. ``intrinsics``: (K, dist) known intrinsics for ours' camera,
+    or "rig" for the simulated camera's own K and distortion (standing in for an installer's
+    checkerboard calibration; the extrinsics are still self-calibrated)."""
     from drivers.sim.rig import Rig
     from edge.fusion import evaluate as ev
     from edge.vision import single_thread
@@ -182,8 +186,14 @@ def run_rig_scenario(path: str, seed: int | None, stop: int | None, quiet: bool,
         if not quiet and (k % 25 == 0 or k == n - 1):
             print(f"\r{name}: frame {k + 1}/{n}", end="", file=sys.stderr, flush=True)
 
+    k = d = None
+    if intrinsics == "rig":
+        k, d = np.asarray(rig.camera.K, dtype=np.float64), np.asarray(rig.camera.dist, np.float64)
+    elif isinstance(intrinsics, tuple):
+        k, d = (np.asarray(v, dtype=np.float64) for v in intrinsics)
     res = ev.run(name, ev.rig_frames(rig, inp["q"], inp["n"]), rig.subject, inp["truth_px"],
-                 inp["truth_3d"], inp["visible"], progress=progress, on_result=on_result)
+                 inp["truth_3d"], inp["visible"], progress=progress, on_result=on_result,
+                 K=k, dist=d)
     if not quiet:
         print(file=sys.stderr)
     return res
@@ -198,14 +208,35 @@ def main(words: list[str], argv: list[str]) -> int:
     p.add_argument("--seed", type=int, default=None, help="override the scenarios' seeds")
     p.add_argument("--frames", type=int, default=None, help="only the first N frames")
     p.add_argument("--quiet", action="store_true", help="no progress on stderr")
+    g = p.add_mutually_exclusive_group()
+    g.add_argument("--intrinsics", type=Path, default=None,
+                   help="known camera intrinsics (JSON written by `kinefuse calibrate camera`): "
+                        "ours solves only the camera pose (PnP with a free root)")
+    g.add_argument("--rig-intrinsics", action="store_true",
+                   help="give ours the simulated camera's true K and distortion, standing in for "
+                        "an installer's checkerboard calibration (the pose is still found from "
+                        "the tracked joints; no true extrinsics, no truth 2D after frame 0)")
     args = p.parse_args(argv)
+    intr: tuple[Any, Any] | str | None = None
+    if args.rig_intrinsics:
+        intr = "rig"
+    elif args.intrinsics is not None:
+        from edge.commands.calibrate import Intrinsics
+
+        try:
+            ci = Intrinsics.from_json(args.intrinsics.read_text())
+        except (OSError, ValueError, KeyError, TypeError) as exc:
+            print(f"kinefuse eval fusion: cannot read intrinsics {args.intrinsics}: {exc}",
+                  file=sys.stderr)
+            return 2
+        intr = (ci.K, ci.dist)
     runs = []
     for sc in args.scenarios:
         if not Path(sc).is_file():
             print(f"kinefuse eval fusion: no such scenario file: {sc}", file=sys.stderr)
             return 2
         try:
-            r = run_rig_scenario(sc, args.seed, args.frames, args.quiet)
+            r = run_rig_scenario(sc, args.seed, args.frames, args.quiet, intrinsics=intr)
         except Exception as exc:  # the scenario layer's own errors carry the reason
             if type(exc).__name__ in ("ScenarioError", "CameraModelError", "PipelineError"):
                 print(f"kinefuse eval fusion: {sc}: {exc}", file=sys.stderr)
@@ -219,6 +250,11 @@ def main(words: list[str], argv: list[str]) -> int:
               f"frames, reprojection RMS {cal.get('rms_px', float('nan')):.2f} px; evaluated "
               f"frames {r.calibrated_from}..{r.n_frames - 1}; fusion "
               f"{r.fusion_s / max(1, r.n_frames) * 1e3:.1f} ms/frame")
+        if intr == "rig":
+            print("note: ours used the rig camera's true intrinsics (K, distortion), standing in "
+                  "for a checkerboard calibration; its pose was self-calibrated")
+        elif intr is not None:
+            print(f"note: ours used the intrinsics from {args.intrinsics}")
         if r.name == TRAINING_SCENARIO:
             print(f"note: {r.name} is the training scenario the gate thresholds were chosen on")
         print()

@@ -119,15 +119,18 @@ def run(name: str, frames: FrameSource, subject: SubjectMeasurements, truth_px: 
         baselines: Iterable[str] = TRACKER_METHODS,
         progress: Callable[[int, int], None] | None = None,
         on_result: Callable[[int, NDArray[np.uint8], FrameResult], None] | None = None,
-        ) -> RunResult:
-    """Run ours (+ IMU-only) and the tracker baselines over ``frames``; truth arrays (F, ...)."""
+        K: F64 | None = None, dist: F64 | None = None) -> RunResult:
+    """Run ours (+ IMU-only) and the tracker baselines over ``frames``; truth arrays (F, ...).
+
+    ``K``/``dist``: known intrinsics (a checkerboard calibration) for the pipeline's camera.
+    """
     params = params or PipelineParams()
     n = truth_px.shape[0]
     base = list(baselines)
     px = {m: np.full((n, len(JOINTS), 2), np.nan) for m in ("ours", "imu_only", *base)}
     est3 = {m: np.full((n, 8, 3), np.nan) for m in ("ours", "imu_only")}
     gate_acc = np.full((n, len(JOINTS)), np.nan)
-    pipe = FusionPipeline(subject, params)
+    pipe = FusionPipeline(subject, params, K=K, dist=dist)
     trackers: dict[str, list[Any]] = {}
     calibrated_from = n
     gates: list[list[dict[str, object]]] = []
