@@ -363,7 +363,7 @@ def salvage(path: str | os.PathLike[str], *, rename: bool = True) -> SalvageResu
     target = finished_name(p) if rename else p
     if target != p:
         os.replace(p, target)
-        _fsync_dir(target.parent)
+        fsync_dir(target.parent)
     return SalvageResult(path=target, messages=rep.message_count, chunks=len(rep.chunks),
                          kept_bytes=rep.valid_end, lost_bytes=rep.lost_bytes,
                          already_finished=rep.finished, stop_reason=rep.stop_reason,
@@ -371,7 +371,8 @@ def salvage(path: str | os.PathLike[str], *, rename: bool = True) -> SalvageResu
                                        for i, c in rep.channels.items()})
 
 
-def _fsync_dir(d: Path) -> None:
+def fsync_dir(d: Path) -> None:
+    """fsync a directory so a created or renamed entry survives a power cut (best effort)."""
     try:
         fd = os.open(d, os.O_RDONLY)
     except OSError:

@@ -21,7 +21,7 @@ from mcap.well_known import MessageEncoding, SchemaEncoding
 from mcap.writer import CompressionType, Writer
 
 from edge import topics as T
-from edge.recorder.salvage import ACTIVE_SUFFIX, finished_name
+from edge.recorder.salvage import ACTIVE_SUFFIX, finished_name, fsync_dir
 from edge.recorder.schemas import schema_data
 
 COMPRESSION: dict[str, CompressionType] = {
@@ -46,16 +46,7 @@ class FileSystem:
 
     def sync_dir(self, directory: Path) -> None:
         """fsync a directory so a created or renamed entry survives a power cut."""
-        try:
-            fd = os.open(directory, os.O_RDONLY)
-        except OSError:
-            return
-        try:
-            os.fsync(fd)
-        except OSError:
-            pass
-        finally:
-            os.close(fd)
+        fsync_dir(directory)
 
     def reserve(self, path: Path, nbytes: int) -> None:
         """Allocate ``nbytes`` on disk at ``path`` (released later to make room)."""
