@@ -781,10 +781,13 @@ class DltParams:
     above this is refused; ``outlier_px``: the inlier threshold of the RANSAC over frames (a
     tracker that slipped during calibration must not bend the camera); ``refine``: follow the
     linear solve by
-    :func:`refine_free_root` with the floor prior ``floor_sigma_m`` (None: no prior).
+    :func:`refine_free_root` with the floor prior ``floor_sigma_m`` (None: no prior);
+    ``retry_frames``: after a refused solve, how many more frames to collect before the next try
+    (a solve costs 1-8 s of CPU on this machine; trying on every frame starved the live fusion).
     """
 
     min_frames: int = 30
+    retry_frames: int = 10
     max_frames: int = 100
     min_spread: float = 0.12
     max_rms_px: float = 12.0

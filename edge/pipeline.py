@@ -199,6 +199,7 @@ class FusionPipeline:
         self.skeleton = Skeleton(subject)
         self.camera = camera
         self._acc = DltAccumulator(self.params.dlt, K=K, dist=dist)
+        self._next_solve_frame = 0  # a refused solve waits dlt.retry_frames before the next
         self._factory = tracker_factory or (
             lambda joint, seed: make_tracker(self.params.tracker, self.params.n_particles, seed))
         self._bg = BackgroundModel()
@@ -272,6 +273,7 @@ class FusionPipeline:
         self._prev_track = centers.copy()
         self._t_prev = int(t_ns)
         self._frame_index = 0
+        self._next_solve_frame = 0
         if self.camera is not None:
             self._start_filter(self.camera, q, root if root is not None else np.zeros(3),
                                np.zeros(3), floor_z=None)
@@ -356,12 +358,14 @@ class FusionPipeline:
         self._acc.add(self._frame_index, self._relative(q), centers, ok,
                       *self.skeleton.arm_bones(q))
         self._prev_px = out
-        if self._acc.n_frames >= self.params.dlt.min_frames and self._acc.ready():
+        if (self._acc.n_frames >= self.params.dlt.min_frames and self._acc.ready()
+                and self._frame_index >= self._next_solve_frame):
             try:
                 sol = self._acc.solve()
             except CameraModelError as exc:
                 self.calibration_info = {"status": "retrying", "reason": str(exc),
                                          "frames": self._acc.n_frames}
+                self._next_solve_frame = self._frame_index + self.params.dlt.retry_frames
                 if self._acc.n_frames >= self.params.dlt.max_frames:
                     self._acc = _slide(self._acc)
             else:
