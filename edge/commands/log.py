@@ -38,6 +38,7 @@ def log_summary(path: Path) -> dict[str, Any]:
     per_topic: dict[str, dict[str, Any]] = {}
     out: dict[str, Any] = {"log": str(path), "segments": [], "topics": per_topic}
     t_min, t_max = None, None
+    spans: dict[str, list[int]] = {}
     dropped: dict[str, int] = defaultdict(int)
     diag_levels: dict[str, int] = defaultdict(int)
     for f in files:
@@ -65,6 +66,12 @@ def log_summary(path: Path) -> dict[str, Any]:
                     schema = summ.schemas[ch.schema_id].name if ch.schema_id else ""
                     d = per_topic.setdefault(ch.topic, {"schema": schema, "count": 0})
                     d["count"] += n
+                # Each topic's own span of sample times, so a rate means samples per second of
+                # that topic even when it started late or the session outlived it.
+                for _s, ch, m in r.iter_messages(log_time_order=False):
+                    sp = spans.setdefault(ch.topic, [m.publish_time, m.publish_time])
+                    sp[0] = min(sp[0], m.publish_time)
+                    sp[1] = max(sp[1], m.publish_time)
                 # dropout records and diagnostics are few: read them all
                 for _s, ch, m in r.iter_messages(topics=["/dropouts", "/diagnostics"]):
                     if ch.topic == "/dropouts":
@@ -92,7 +99,8 @@ def log_summary(path: Path) -> dict[str, Any]:
             d["expected_hz"] = spec.rate_hz
         except KeyError:
             d["expected_hz"] = None
-        d["rate_hz"] = d["count"] / dur if dur > 0 else 0.0
+        first, last = spans.get(topic, (0, 0))
+        d["rate_hz"] = (d["count"] - 1) / ((last - first) / 1e9) if last > first else 0.0
     return out
 
 

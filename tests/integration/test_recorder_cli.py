@@ -100,3 +100,20 @@ def test_rate_bins() -> None:
     assert len(r) == 2 and r[0] == 225.0
     assert r[1] == pytest.approx(225 / (t[-1] / 1e9 - 1))  # partial bin: per its own width
     assert rate_bins([], 0, 0).size == 0
+
+
+def test_rate_is_per_topic_span(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    # Two nodes one after the other: each ran at 225 Hz over its own second, although the
+    # session lasted two (the old session-span rate read 112 Hz for both).
+    rec = Recorder(RecorderConfig(directory=tmp_path, free_space_floor_bytes=0),
+                   SessionMetadata(device_name="spanbox"))
+    rec.start()
+    t0 = time.monotonic_ns()
+    for k, node in enumerate(SEGMENTS[:2]):
+        for i in range(226):
+            rec.write_imu(imu_sample(node, i, t0 + k * 1_000_000_000 + int(i * 1e9 / 225)))
+    rec.stop()
+    assert main(["log", "info", str(tmp_path), "--json"]) == 0
+    js = json.loads(capsys.readouterr().out)
+    for node in SEGMENTS[:2]:
+        assert js["topics"][f"/imu/{node}"]["rate_hz"] == pytest.approx(225.0, rel=1e-3)
