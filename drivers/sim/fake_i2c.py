@@ -176,6 +176,53 @@ def _i16(values: NDArray[np.float64], lo: int = -32768, hi: int = 32767) -> NDAr
     return np.clip(np.rint(values), lo, hi).astype(np.int64)
 
 
+class _PointerRegisters:
+    """The host-bus side shared by the register-level chips: a write's first byte sets the
+    register pointer, later bytes are written from it, reads come from it, and the pointer moves
+    by the chip's own auto-increment rule (``_next``). Subclasses provide ``lock``, ``ptr``,
+    ``advance()``, ``read_reg`` and ``write_reg``."""
+
+    lock: threading.RLock
+    ptr: int
+
+    def advance(self) -> None:
+        raise NotImplementedError
+
+    def read_reg(self, addr: int) -> int:
+        raise NotImplementedError
+
+    def write_reg(self, addr: int, value: int) -> None:
+        raise NotImplementedError
+
+    def _set_pointer(self, first: int) -> None:
+        self.ptr = first & 0x7F
+
+    def _next(self, addr: int) -> int:
+        return (addr + 1) & 0x7F
+
+    def i2c_write(self, data: bytes) -> None:
+        with self.lock:
+            self.advance()
+            if not data:
+                return
+            self._set_pointer(data[0])
+            for value in data[1:]:
+                self.write_reg(self.ptr, value)
+                self.ptr = self._next(self.ptr)
+
+    def i2c_read(self, n: int) -> bytes:
+        with self.lock:
+            self.advance()
+            out = bytearray()
+            for _ in range(n):
+                out.append(self.read_reg(self.ptr))
+                self.ptr = self._next(self.ptr)
+            return bytes(out)
+
+    def aux_targets(self) -> dict[int, I2cTarget]:
+        return {}
+
+
 # --- AK09916 ------------------------------------------------------------------------------------
 class FakeAk09916:
     """The AK09916 magnetometer die inside an ICM-20948 (registers per its datasheet 9.3)."""
@@ -273,7 +320,7 @@ def _addr(name: str) -> int:
     return _M[name].addr
 
 
-class FakeIcm20948:
+class FakeIcm20948(_PointerRegisters):
     """Register-level ICM-20948 (see the module docstring). ``clock_ppm`` makes the chip's
     sample clock fast (positive) or slow; ``who_am_i`` lets a test plant a wrong chip."""
 
@@ -542,26 +589,10 @@ class FakeIcm20948:
             self._run_slave4()
 
     # -- I2cTarget
-    def i2c_write(self, data: bytes) -> None:
-        with self.lock:
-            self.advance()
-            if not data:
-                return
-            self.ptr = data[0] & 0x7F
-            for value in data[1:]:
-                self.write_reg(self.ptr, value)
-                if self.ptr != _addr("FIFO_R_W") or self.bank != 0:
-                    self.ptr = (self.ptr + 1) & 0x7F
-
-    def i2c_read(self, n: int) -> bytes:
-        with self.lock:
-            self.advance()
-            out = bytearray()
-            for _ in range(n):
-                out.append(self.read_reg(self.ptr))
-                if self.ptr != _addr("FIFO_R_W") or self.bank != 0:
-                    self.ptr = (self.ptr + 1) & 0x7F
-            return bytes(out)
+    def _next(self, addr: int) -> int:
+        if addr == _addr("FIFO_R_W") and self.bank == 0:
+            return addr  # burst access to the FIFO stays on FIFO_R_W
+        return (addr + 1) & 0x7F
 
     def aux_targets(self) -> dict[int, I2cTarget]:
         """In bypass mode (INT_PIN_CFG.BYPASS_EN) the AK09916 is on the host bus at 0x0C."""
@@ -760,7 +791,7 @@ def make_icm_rig(
 
 
 # --- LSM6DSO + LIS3MDL --------------------------------------------------------------------------
-class FakeLsm6dso:
+class FakeLsm6dso(_PointerRegisters):
     """Register-level LSM6DSO: IF_INC auto-increment, SW_RESET, ODR/FS from CTRL1_XL/CTRL2_G,
     data registers, the tagged FIFO (BDR from FIFO_CTRL3, bypass/FIFO/continuous modes,
     DIFF_FIFO and overrun in FIFO_STATUS1/2, the 0x78..0x7E read window rolling back)."""
@@ -896,30 +927,8 @@ class FakeLsm6dso:
             return 0x78  # the FIFO output window rolls back
         return (addr + 1) & 0x7F
 
-    def i2c_write(self, data: bytes) -> None:
-        with self.lock:
-            self.advance()
-            if not data:
-                return
-            self.ptr = data[0] & 0x7F
-            for value in data[1:]:
-                self.write_reg(self.ptr, value)
-                self.ptr = self._next(self.ptr)
 
-    def i2c_read(self, n: int) -> bytes:
-        with self.lock:
-            self.advance()
-            out = bytearray()
-            for _ in range(n):
-                out.append(self.read_reg(self.ptr))
-                self.ptr = self._next(self.ptr)
-            return bytes(out)
-
-    def aux_targets(self) -> dict[int, I2cTarget]:
-        return {}
-
-
-class FakeLis3mdl:
+class FakeLis3mdl(_PointerRegisters):
     """Register-level LIS3MDL: WHO_AM_I, continuous/single/power-down, DO rate, FS, STATUS_REG
     ZYXDA/ZYXOR, little-endian output, auto-increment only with sub-address bit 7 set."""
 
@@ -993,30 +1002,13 @@ class FakeLis3mdl:
             self.regs[0x27] = 0
         return value
 
-    def i2c_write(self, data: bytes) -> None:
-        with self.lock:
-            self.advance()
-            if not data:
-                return
-            self.inc = bool(data[0] & 0x80)
-            self.ptr = data[0] & 0x3F
-            for value in data[1:]:
-                self.write_reg(self.ptr, value)
-                if self.inc:
-                    self.ptr = (self.ptr + 1) & 0x3F
+    def _set_pointer(self, first: int) -> None:
+        # the sub-address MSB asks for auto-increment (LIS3MDL datasheet, I2C operation)
+        self.inc = bool(first & 0x80)
+        self.ptr = first & 0x3F
 
-    def i2c_read(self, n: int) -> bytes:
-        with self.lock:
-            self.advance()
-            out = bytearray()
-            for _ in range(n):
-                out.append(self.read_reg(self.ptr))
-                if self.inc:
-                    self.ptr = (self.ptr + 1) & 0x3F
-            return bytes(out)
-
-    def aux_targets(self) -> dict[int, I2cTarget]:
-        return {}
+    def _next(self, addr: int) -> int:
+        return (addr + 1) & 0x3F if self.inc else addr
 
 
 def make_st_rig(
