@@ -257,8 +257,7 @@ def main(words: list[str], argv: list[str]) -> int:
     table = ef.format_table(run.name, run.table()) + "\n\n" + ef.format_3d(run)
     cal = run.calibration
     table += (f"\n\ncamera: {cal.get('method', 'not calibrated')}, reprojection RMS "
-              f"{cal.get('rms_px', float('nan')):.2f} px, calibrated at frame "
-              f"{run.calibrated_from}")
+              f"{cal.get('rms_px', float('nan')):.2f} px; {run.status()}")
     (out / "table1.txt").write_text(table + "\n")
     doc = ef.summarise([run])
     doc["target_misses"] = ef.check_targets([run])

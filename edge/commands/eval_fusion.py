@@ -22,7 +22,7 @@ from typing import Any
 import cv2
 import numpy as np
 
-from edge.fusion.evaluate import METHODS, RunResult
+from edge.fusion.evaluate import METHODS, RunResult, nan_mean
 from edge.types import JOINTS
 
 #: The scenario the gate thresholds were chosen on (not to be used to judge them).
@@ -36,6 +36,12 @@ COLOURS = {"ours": (40, 40, 220), "lsst": (200, 120, 20), "ivt": (30, 160, 30),
            "mil": (160, 40, 160), "imu_only": (0, 150, 220)}
 
 
+def _cell(entry: dict[str, float]) -> str:
+    if not np.isfinite(entry["mean_px"]):
+        return "n/a"
+    return f"{entry['mean_px']:.1f} +- {entry['sd_px']:.1f}"
+
+
 def format_table(name: str, table: dict[str, dict[str, dict[str, float]]]) -> str:
     """Table I as text (mean +- sd px)."""
     head = ["method"] + [j.replace("_", " ").title() for j in PAPER_ORDER]
@@ -43,8 +49,7 @@ def format_table(name: str, table: dict[str, dict[str, dict[str, float]]]) -> st
     for m in METHODS:
         if m not in table:
             continue
-        rows.append([LABELS[m]] + [f"{table[m][j]['mean_px']:.1f} +- {table[m][j]['sd_px']:.1f}"
-                                   for j in PAPER_ORDER])
+        rows.append([LABELS[m]] + [_cell(table[m][j]) for j in PAPER_ORDER])
     w = [max(len(r[i]) for r in rows) for i in range(len(head))]
     lines = [f"Table I ({name}): mean +- sd error (px) of tracked body parts"]
     for k, r in enumerate(rows):
@@ -56,12 +61,14 @@ def format_table(name: str, table: dict[str, dict[str, dict[str, float]]]) -> st
 
 def format_3d(run: RunResult) -> str:
     lines = [f"3D joint error (mm) and elbow-angle error (deg), {run.name}:"]
+    if not run.evaluated:
+        return "\n".join(lines + [f"  n/a: {run.status()}"])
     for m in ("ours", "imu_only"):
         mm = run.errors_mm(m)
         el = run.elbow_errors_deg(m)
-        per = "  ".join(f"{j}: {np.nanmean(mm[:, i]):.0f}" for i, j in enumerate(JOINTS))
-        lines.append(f"  {LABELS[m]:<9} mean {np.nanmean(mm):.0f} mm ({per}); elbow "
-                     f"L {np.nanmean(el[:, 0]):.1f} R {np.nanmean(el[:, 1]):.1f} deg")
+        per = "  ".join(f"{j}: {nan_mean(mm[:, i]):.0f}" for i, j in enumerate(JOINTS))
+        lines.append(f"  {LABELS[m]:<9} mean {nan_mean(mm):.0f} mm ({per}); elbow "
+                     f"L {nan_mean(el[:, 0]):.1f} R {nan_mean(el[:, 1]):.1f} deg")
     return "\n".join(lines)
 
 
@@ -73,7 +80,9 @@ def plot_errors(run: RunResult, path: Path, joints: tuple[str, ...] = PAPER_ORDE
     img = np.full((rows * ph + 40 + 28, cols * pw, 3), 255, np.uint8)
     s = run.calibrated_from
     frames = np.arange(s, run.n_frames)
-    cv2.putText(img, f"{run.name}: per-frame error (px) after camera calibration (frame {s})",
+    title = (f"{run.name}: per-frame error (px) after camera calibration (frame {s})"
+             if run.evaluated else f"{run.name}: camera never calibrated, no evaluated frames")
+    cv2.putText(img, title,
                 (10, 24), cv2.FONT_HERSHEY_SIMPLEX, 0.6, (0, 0, 0), 1, cv2.LINE_AA)
     err = {m: run.errors_px(m) for m in METHODS if m in run.px}
     for k, j in enumerate(joints):
@@ -129,35 +138,53 @@ def summarise(runs: list[RunResult]) -> dict[str, Any]:
     for r in runs:
         t = r.table()
         scen[r.name] = t
-        for m in t:
-            sums[m].append(float(np.mean([t[m][j]["mean_px"] for j in JOINTS])))
         ex: dict[str, Any] = {"calibrated_from_frame": r.calibrated_from,
                               "frames": r.n_frames, "calibration": r.calibration,
-                              "gate_accept_rate": {j: float(np.nanmean(r.gate_accept[:, i]))
+                              "evaluated": r.evaluated, "status": r.status(),
+                              "gate_accept_rate": {j: nan_mean(r.gate_accept[:, i])
                                                    for i, j in enumerate(JOINTS)}}
+        extra[r.name] = ex
+        if not r.evaluated:
+            continue  # a scenario without evaluated frames does not enter the summary
+        for m in t:
+            sums[m].append(nan_mean(np.array([t[m][j]["mean_px"] for j in JOINTS])))
         for m in ("ours", "imu_only"):
             mm = r.errors_mm(m)
             el = r.elbow_errors_deg(m)
-            mms[m].append(float(np.nanmean(mm)))
-            ex[m] = {"mean_mm": float(np.nanmean(mm)),
-                     "joints_mm": {j: float(np.nanmean(mm[:, i])) for i, j in enumerate(JOINTS)},
-                     "elbow_deg": {"left": float(np.nanmean(el[:, 0])),
-                                   "right": float(np.nanmean(el[:, 1]))}}
-        extra[r.name] = ex
+            mms[m].append(nan_mean(mm))
+            ex[m] = {"mean_mm": nan_mean(mm),
+                     "joints_mm": {j: nan_mean(mm[:, i]) for i, j in enumerate(JOINTS)},
+                     "elbow_deg": {"left": nan_mean(el[:, 0]), "right": nan_mean(el[:, 1])}}
     summary: dict[str, Any] = {}
     for m in METHODS:
         if sums[m]:
-            summary[m] = {"mean_px": float(np.mean(sums[m]))}
+            summary[m] = {"mean_px": nan_mean(np.array(sums[m]))}
             if m in mms and mms[m]:
-                summary[m]["mean_mm"] = float(np.mean(mms[m]))
-    return {"scenarios": scen, "summary": summary, "details": extra,
-            "training_scenario": TRAINING_SCENARIO}
+                summary[m]["mean_mm"] = nan_mean(np.array(mms[m]))
+    doc = {"scenarios": scen, "summary": summary, "details": extra,
+           "training_scenario": TRAINING_SCENARIO,
+           "scenarios_in_summary": [r.name for r in runs if r.evaluated]}
+    return dict(_finite_or_null(doc))
+
+
+def _finite_or_null(o: Any) -> Any:
+    """NaN/inf floats as None (JSON null): strict JSON has no NaN, and null says 'no value'."""
+    if isinstance(o, dict):
+        return {k: _finite_or_null(v) for k, v in o.items()}
+    if isinstance(o, (list, tuple)):
+        return [_finite_or_null(v) for v in o]
+    if isinstance(o, (float, np.floating)) and not np.isfinite(o):
+        return None
+    return o
 
 
 def check_targets(runs: list[RunResult]) -> list[str]:
     """Where ours is not below every other method (per joint per scenario)."""
     out = []
     for r in runs:
+        if not r.evaluated:
+            out.append(f"{r.name}: {r.status()}")
+            continue
         t = r.table()
         for j in JOINTS:
             for m in ("lsst", "ivt", "mil", "imu_only"):
@@ -247,9 +274,8 @@ def main(words: list[str], argv: list[str]) -> int:
         print(format_3d(r))
         cal = r.calibration
         print(f"camera: {cal.get('method', 'not calibrated')} from {cal.get('frames', '?')} "
-              f"frames, reprojection RMS {cal.get('rms_px', float('nan')):.2f} px; evaluated "
-              f"frames {r.calibrated_from}..{r.n_frames - 1}; fusion "
-              f"{r.fusion_s / max(1, r.n_frames) * 1e3:.1f} ms/frame")
+              f"frames, reprojection RMS {cal.get('rms_px', float('nan')):.2f} px; {r.status()}; "
+              f"fusion {r.fusion_s / max(1, r.n_frames) * 1e3:.1f} ms/frame")
         if intr == "rig":
             print("note: ours used the rig camera's true intrinsics (K, distortion), standing in "
                   "for a checkerboard calibration; its pose was self-calibrated")
@@ -266,9 +292,11 @@ def main(words: list[str], argv: list[str]) -> int:
     misses = check_targets(runs)
     doc["target_misses"] = misses
     print("summary (mean px over joints and scenarios; mm for ours/imu-only):")
+    if not doc["summary"]:
+        print("  n/a: no scenario had evaluated frames")
     for m, v in doc["summary"].items():
-        mm = f", {v['mean_mm']:.0f} mm" if "mean_mm" in v else ""
-        print(f"  {LABELS[m]:<9} {v['mean_px']:.1f} px{mm}")
+        mm = f", {_num(v['mean_mm'], 0)} mm" if "mean_mm" in v else ""
+        print(f"  {LABELS[m]:<9} {_num(v['mean_px'], 1)} px{mm}")
     if misses:
         print(f"ours is not the lowest in {len(misses)} joint/method pairs:")
         for s in misses:
@@ -278,6 +306,10 @@ def main(words: list[str], argv: list[str]) -> int:
         args.json.write_text(json.dumps(doc, indent=2, default=_jsonable))
         print(f"json: {args.json}")
     return 0
+
+
+def _num(v: float | None, digits: int) -> str:
+    return "n/a" if v is None or not np.isfinite(v) else f"{v:.{digits}f}"
 
 
 def _jsonable(o: Any) -> Any:

@@ -67,25 +67,49 @@ class RunResult:
     fusion_s: float = 0.0
     frames_seen: list[int] = field(default_factory=list)
 
+    @property
+    def evaluated(self) -> bool:
+        """Whether any frame was evaluated (the camera calibrated before the run ended)."""
+        return self.calibrated_from < self.n_frames
+
+    def status(self) -> str:
+        """One line saying which frames count, or why none do."""
+        if self.evaluated:
+            return f"evaluated frames {self.calibrated_from}..{self.n_frames - 1}"
+        reason = self.calibration.get("reason")
+        return (f"camera never calibrated in {self.n_frames} frames: no evaluated frames, every "
+                "error is NaN" + (f" (last refusal: {reason})" if reason else ""))
+
     def errors_px(self, method: str) -> F64:
-        """(F', 6) pixel errors over the evaluated frames (after calibration)."""
+        """(F', 6) pixel errors over the evaluated frames (after calibration); F' may be 0."""
         s = slice(self.calibrated_from, self.n_frames)
         return np.asarray(np.linalg.norm(self.px[method][s] - self.truth_px[s], axis=-1))
 
     def table(self) -> dict[str, dict[str, dict[str, float]]]:
+        """``{method: {joint: {"mean_px", "sd_px"}}}`` over the evaluated frames.
+
+        NaN entries (never an exception or a warning) when no frame was evaluated, e.g. the
+        camera never calibrated (:meth:`status` says so), or a method has no finite estimate.
+        """
         out: dict[str, dict[str, dict[str, float]]] = {}
         for m in METHODS:
             if m not in self.px:
                 continue
             e = self.errors_px(m)
-            out[m] = {j: {"mean_px": float(np.nanmean(e[:, i])), "sd_px": float(np.nanstd(e[:, i]))}
-                      for i, j in enumerate(JOINTS)}
+            out[m] = {}
+            for i, j in enumerate(JOINTS):
+                mean, sd = nan_stats(e[:, i])
+                out[m][j] = {"mean_px": mean, "sd_px": sd}
         return out
 
     def errors_mm(self, method: str) -> F64:
+        """(F', 6) 3D joint errors (mm) after the rigid alignment; all NaN without estimates."""
         s = slice(self.calibrated_from, self.n_frames)
         est = self.est_3d[method][s]
         tru = self.truth_3d[s]
+        ok = np.all(np.isfinite(est), axis=-1) & np.all(np.isfinite(tru), axis=-1)
+        if not ok.any():
+            return np.full((est.shape[0], len(TRACKED_ROWS)), np.nan)
         al = align_yaw_translation(est.reshape(-1, 3), tru.reshape(-1, 3))
         return np.asarray(1000.0 * np.linalg.norm(al.reshape(est.shape) - tru, axis=-1)[
             :, list(TRACKED_ROWS)])
@@ -94,6 +118,20 @@ class RunResult:
         s = slice(self.calibrated_from, self.n_frames)
         return np.asarray(np.degrees(np.abs(elbow_angles(self.est_3d[method][s])
                                             - elbow_angles(self.truth_3d[s]))))
+
+
+def nan_stats(values: F64) -> tuple[float, float]:
+    """(mean, sd) of the finite values; (NaN, NaN) when there are none (no warning)."""
+    v = np.asarray(values, dtype=np.float64)
+    v = v[np.isfinite(v)]
+    if v.size == 0:
+        return float("nan"), float("nan")
+    return float(np.mean(v)), float(np.std(v))
+
+
+def nan_mean(values: F64) -> float:
+    """Mean of the finite values, NaN when there are none (no 'mean of empty slice' warning)."""
+    return nan_stats(values)[0]
 
 
 def align_yaw_translation(est: F64, truth: F64) -> F64:
