@@ -24,6 +24,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from drivers.errors import DriverError
+from edge.types import Frame
 
 DEINTERLACE_MODES = ("none", "bob", "blend")
 FIELD_ORDERS = ("tff", "bff")
@@ -160,3 +161,135 @@ class DropCounter:
 
 def backoff_s(failures: int) -> float:
     return RECONNECT_BACKOFF_S[min(max(failures, 0), len(RECONNECT_BACKOFF_S) - 1)]
+
+
+# --- JPEG pass-through with lazy decoding ------------------------------------------------------
+class JpegError(DriverError):
+    """Bytes that are not a complete baseline/progressive JPEG (no SOI, SOF or EOI marker)."""
+
+
+#: Start-of-frame markers (ITU-T T.81 Table B.1): SOF0-3, 5-7, 9-11, 13-15 (not DHT C4, JPG C8,
+#: DAC CC), each followed by length, precision, height, width.
+_SOF_MARKERS = frozenset(range(0xC0, 0xD0)) - {0xC4, 0xC8, 0xCC}
+
+
+def jpeg_size(data: bytes) -> tuple[int, int]:
+    """(height, width) in px from a JPEG's frame header, without decoding it.
+
+    Walks the marker segments from SOI (T.81 B.1.1: 0xFF marker, 2-byte big-endian length that
+    includes itself) to the first SOF. Raises :class:`JpegError` when the bytes do not start
+    with SOI, a segment runs past the end, or scan data starts before any SOF."""
+    n = len(data)
+    if n < 4 or data[0] != 0xFF or data[1] != 0xD8:
+        raise JpegError(f"not a JPEG: starts with {bytes(data[:2])!r}, not SOI (FF D8)")
+    i = 2
+    while i + 4 <= n:
+        if data[i] != 0xFF:
+            raise JpegError(f"JPEG: no marker at byte {i}")
+        marker = data[i + 1]
+        if marker == 0xFF:  # fill byte (B.1.1.2)
+            i += 1
+            continue
+        if marker == 0x01 or 0xD0 <= marker <= 0xD7:  # TEM, RSTn: no length
+            i += 2
+            continue
+        length = (data[i + 2] << 8) | data[i + 3]
+        if marker in _SOF_MARKERS:
+            if i + 9 > n:
+                break
+            height = (data[i + 5] << 8) | data[i + 6]
+            width = (data[i + 7] << 8) | data[i + 8]
+            if height == 0 or width == 0:
+                raise JpegError(f"JPEG: frame header says {width}x{height}")
+            return height, width
+        if marker == 0xDA:
+            raise JpegError("JPEG: scan data before any frame header (SOF)")
+        i += 2 + length
+    raise JpegError(f"JPEG: truncated header ({n} bytes, no frame header)")
+
+
+def check_jpeg(data: bytes) -> tuple[int, int]:
+    """(height, width) of a JPEG that looks complete: SOI, a frame header and EOI (FF D9) at the
+    end (a capture cut short, the usual corrupt MJPEG buffer, has no EOI). Cheap: no decoding,
+    so damage inside the entropy-coded data only shows when the pixels are decoded. Some
+    cameras pad buffers after EOI with zeros; those are allowed. Raises :class:`JpegError`."""
+    hw = jpeg_size(data)
+    end = len(data)
+    while end > 2 and data[end - 1] == 0:
+        end -= 1
+    if end < 4 or data[end - 2] != 0xFF or data[end - 1] != 0xD9:
+        raise JpegError(f"JPEG of {len(data)} bytes has no end-of-image marker (truncated)")
+    return hw
+
+
+def decode_jpeg(data: bytes) -> NDArray[np.uint8]:
+    """HxWx3 BGR pixels of a JPEG (OpenCV / libjpeg). Raises :class:`JpegError`."""
+    image = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
+    if image is None:
+        raise JpegError(f"JPEG of {len(data)} bytes does not decode")
+    return np.asarray(image, dtype=np.uint8)
+
+
+_IMAGE_SLOT = Frame.__dict__["image"]  # the slot Frame's image lives in
+
+
+class JpegFrame(Frame):
+    """A :class:`~edge.types.Frame` from a camera that delivers JPEG (MJPEG over V4L2, MJPEG
+    files, IP cameras' snapshots), whose ``image`` is decoded from ``jpeg`` only when first
+    read, then kept.
+
+    What a real MJPEG camera costs the host: recording stores ``jpeg`` as it arrived (no encode,
+    and with lazy decoding no decode either), so only the consumers that need pixels (the
+    fusion, for the frames it takes) pay for decoding. ``image`` is exactly
+    ``decode_jpeg(jpeg)``. Still frozen; construct with :meth:`from_jpeg`. ``height_width``
+    comes from the JPEG header, so sizes are known without decoding. Reading ``image`` of bytes
+    that do not decode raises :class:`JpegError` (the reader checks each buffer's markers with
+    :func:`check_jpeg`, which catches truncated captures, not damage inside the data).
+    Decoding from two threads at once is harmless (both get the same pixels; one is kept).
+    """
+
+    __slots__ = ("_hw",)
+    _hw: tuple[int, int]
+
+    @classmethod
+    def from_jpeg(cls, camera: str, seq: int, t_sample_ns: int, t_recv_ns: int,
+                  t_device_ns: int, jpeg: bytes, height_width: tuple[int, int] | None = None
+                  ) -> JpegFrame:
+        """A lazily decoded frame of ``jpeg``; ``height_width`` from :func:`check_jpeg` (read
+        from the header when not given). Raises :class:`JpegError` on a header that does not
+        parse."""
+        hw = height_width if height_width is not None else jpeg_size(jpeg)
+        f = cls(camera, seq, t_sample_ns, t_recv_ns, t_device_ns, None,  # type: ignore[arg-type]
+                jpeg=bytes(jpeg))
+        object.__setattr__(f, "_hw", (int(hw[0]), int(hw[1])))
+        return f
+
+    @property  # type: ignore[override]
+    def image(self) -> NDArray[np.uint8]:
+        img = _IMAGE_SLOT.__get__(self, Frame)
+        if img is None:
+            assert self.jpeg is not None
+            img = decode_jpeg(self.jpeg)
+            _IMAGE_SLOT.__set__(self, img)
+        return img  # type: ignore[no-any-return]
+
+    @image.setter
+    def image(self, value: NDArray[np.uint8] | None) -> None:
+        # only the dataclass __init__ gets here (object.__setattr__); Frame stays frozen
+        _IMAGE_SLOT.__set__(self, value)
+
+    @property
+    def decoded(self) -> bool:
+        """Whether ``image`` has been decoded already."""
+        return _IMAGE_SLOT.__get__(self, Frame) is not None
+
+    @property
+    def height_width(self) -> tuple[int, int]:
+        """(height, width) px, from the JPEG header (no decoding)."""
+        try:
+            return self._hw
+        except AttributeError:  # made by dataclasses.replace: not through from_jpeg
+            img = _IMAGE_SLOT.__get__(self, Frame)
+            hw = img.shape[:2] if img is not None else jpeg_size(self.jpeg or b"")
+            object.__setattr__(self, "_hw", (int(hw[0]), int(hw[1])))
+            return self._hw

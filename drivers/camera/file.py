@@ -12,7 +12,8 @@ container does not know (default: the container's, else 25); ``deinterlace`` and
 yet; that frame comes with a later read). ``jpeg`` (1, the default): an MJPEG file (FOURCC
 MJPG: a .avi a capture dongle wrote, an image sequence of .jpg) without deinterlacing is read
 as its JPEG packets, which ride along as :attr:`edge.types.Frame.jpeg` (the recorder stores
-them without re-encoding) and are decoded for ``image``; other files, or ``jpeg=0``, are
+them without re-encoding) in a :class:`~drivers.camera.common.JpegFrame`, decoded only when
+its ``image`` is read; other files, or ``jpeg=0``, are
 decoded by OpenCV.
 
 Timestamps: frame ``k`` was taken at ``k / fps`` into the file (``t_device_ns``; constant frame
@@ -22,7 +23,6 @@ At the end ``read`` returns None, sets :attr:`FileCamera.eof` and emits one INFO
 
 from __future__ import annotations
 
-import dataclasses
 import time
 from collections import deque
 from collections.abc import Callable
@@ -36,6 +36,9 @@ from drivers.base import CameraDriver
 from drivers.camera.common import (
     DEINTERLACE_MODES,
     FIELD_ORDERS,
+    JpegError,
+    JpegFrame,
+    check_jpeg,
     opt_bool,
     opt_choice,
     opt_float,
@@ -137,10 +140,12 @@ class FileCamera(CameraDriver):
             if wait > 0:
                 self._sleep(wait)
         (image, jpeg), self._due = self._due, None
-        frames = make_frames(self.name, to_bgr(image), self._k, t_sample, self._clock_ns(),
-                             t_dev, self.deinterlace, self.field_order)
         if jpeg is not None:  # deinterlace none: one frame, the file's own picture
-            frames = [dataclasses.replace(frames[0], jpeg=jpeg)]
+            frames: list[Frame] = [JpegFrame.from_jpeg(self.name, self._k, t_sample,
+                                                       self._clock_ns(), t_dev, jpeg, image)]
+        else:
+            frames = make_frames(self.name, to_bgr(image), self._k, t_sample, self._clock_ns(),
+                                 t_dev, self.deinterlace, self.field_order)
         self._k += 1
         self._pending.extend(frames[1:])
         return frames[0]
@@ -163,16 +168,20 @@ class FileCamera(CameraDriver):
         self.jpeg_passthrough = bool(good)
 
     def _grab_one(self) -> tuple[bool, Any]:
-        """(ok, (image, jpeg bytes or None)) of the next frame."""
+        """(ok, (image, None)) of the next frame, or in pass-through (ok, ((height, width),
+        jpeg bytes)): not decoded (the JpegFrame decodes when its image is read); a packet
+        that is not a complete JPEG ends the file as an undecodable frame does."""
         ok, data = self._cap.read()
         if not ok or data is None:
             return False, None
         if not self.jpeg_passthrough:
             return True, (data, None)
-        image = cv2.imdecode(data, cv2.IMREAD_COLOR)
-        if image is None:
+        jpeg = data.tobytes()
+        try:
+            hw = check_jpeg(jpeg)
+        except JpegError:
             return False, None
-        return True, (image, data.tobytes())
+        return True, (hw, jpeg)
 
     def _close(self) -> None:
         self._due = None

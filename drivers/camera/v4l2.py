@@ -30,8 +30,12 @@ Dropped frames
 JPEG pass-through
     With ``fourcc=MJPG`` and ``deinterlace=none`` (an MJPEG webcam or dongle), the capture is
     set to deliver the compressed buffers (CAP_PROP_CONVERT_RGB 0, before the first grab):
-    each one is decoded for ``Frame.image`` and rides along unchanged as ``Frame.jpeg``, so the
-    recorder stores the camera's own JPEG instead of encoding again (``jpeg=0`` turns it off).
+    each one rides along unchanged as ``Frame.jpeg`` in a
+    :class:`~drivers.camera.common.JpegFrame`, whose ``image`` is decoded only when read (the
+    fusion, for the frames it takes), so the recorder stores the camera's own JPEG and
+    recording costs neither an encode nor a decode (``jpeg=0`` turns it off). Each buffer's
+    markers are checked on read (a truncated buffer is skipped with an ERROR event); damage
+    inside the compressed data only shows when the image is decoded.
     Raw formats (YUYV) are converted by OpenCV as before and carry no bytes; so do bob or
     blend fields, which are not the picture the camera sent.
 
@@ -45,7 +49,6 @@ Unplug and reconnect
 
 from __future__ import annotations
 
-import dataclasses
 import os
 import time
 from collections import deque
@@ -64,9 +67,12 @@ from drivers.camera.common import (
     FIELD_ORDERS,
     PAL_FIELD_NS,
     DropCounter,
+    JpegError,
+    JpegFrame,
     backoff_s,
     blend,
     bob_fields,
+    check_jpeg,
     opt_bool,
     opt_choice,
     opt_float,
@@ -302,15 +308,19 @@ class V4l2Camera(CameraDriver):
             self._lost("frame could not be decoded")
             return None
         jpeg: bytes | None = None
+        jpeg_hw: tuple[int, int] = (0, 0)
         if self.cfg.passthrough and image.ndim < 3 and min(image.shape) == 1:
             # a 1xN (or Nx1) byte buffer: the camera's JPEG (a backend that decoded anyway gives
-            # HxWx3 and no bytes)
+            # HxWx3 and no bytes). Not decoded here: a JpegFrame decodes when its image is read
+            # (the fusion), so recording an MJPEG camera costs neither encoding nor decoding.
             jpeg = image.tobytes()
-            image = cv2.imdecode(image.reshape(-1), cv2.IMREAD_COLOR)
-            if image is None:  # one corrupt buffer: skipped (the next timestamp shows the gap)
+            try:
+                jpeg_hw = check_jpeg(jpeg)
+            except JpegError as exc:
+                # one corrupt (truncated) buffer: skipped (the next timestamp shows the gap)
                 self._emit(DriverEvent(self.cfg.name, EventKind.ERROR, t_recv,
                                        f"camera {self.cfg.name}: an MJPEG frame of "
-                                       f"{len(jpeg)} bytes does not decode; skipped"))
+                                       f"{len(jpeg)} bytes is not a complete JPEG ({exc}); skipped"))
                 return None
         t_dev = int(round(pos_ms * 1e6))
         if t_dev <= 0 or abs(t_dev - t_recv) > PLAUSIBLE_NS:
@@ -328,10 +338,11 @@ class V4l2Camera(CameraDriver):
             self._emit(DriverEvent(self.cfg.name, EventKind.DROPS, t_recv,
                                    f"camera {self.cfg.name}: {st.dropped} frame(s) dropped",
                                    {"dropped": st.dropped, "total": self._drops.dropped_total}))
+        if jpeg is not None:  # deinterlace none: one frame, the camera's own picture
+            return JpegFrame.from_jpeg(self.cfg.name, st.seq, t_frame, t_recv, t_dev, jpeg,
+                                       jpeg_hw)
         frames = make_frames(self.cfg.name, to_bgr(image), st.seq, t_frame, t_recv, t_dev,
                              self.cfg.deinterlace, self.cfg.field_order)
-        if jpeg is not None:  # deinterlace none: one frame, the camera's own picture
-            frames = [dataclasses.replace(frames[0], jpeg=jpeg)]
         self._pending.extend(frames[1:])
         return frames[0]
 

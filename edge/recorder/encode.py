@@ -112,8 +112,18 @@ def raw_image(frame: Frame, utc_offset_ns: int, frame_id: str | None = None) -> 
     return m
 
 
-def frame_info(frame: Frame, fmt: str, utc_offset_ns: int) -> Any:
+def frame_size(frame: Frame) -> tuple[int, int]:
+    """(height, width) px of a frame without decoding it: a lazily decoded JPEG frame
+    (:class:`drivers.camera.common.JpegFrame`) knows them from its header."""
+    hw = getattr(frame, "height_width", None)
+    if hw is not None:
+        return int(hw[0]), int(hw[1])
     h, w = frame.image.shape[:2]
+    return int(h), int(w)
+
+
+def frame_info(frame: Frame, fmt: str, utc_offset_ns: int) -> Any:
+    h, w = frame_size(frame)
     m = S.FrameInfoMsg(camera=frame.camera, seq=frame.seq, t_sample_ns=frame.t_sample_ns,
                        t_recv_ns=frame.t_recv_ns, t_device_ns=frame.t_device_ns,
                        field=frame.field, width=w, height=h, format=fmt)

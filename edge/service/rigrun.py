@@ -28,6 +28,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from drivers.base import CameraDriver
+from drivers.camera.common import JpegError, JpegFrame, check_jpeg
 from drivers.errors import DeviceNotFound
 from edge.config import Config, load_config
 from edge.recorder.segment import FileSystem
@@ -97,9 +98,9 @@ class RigCamera(CameraDriver):
     the video agree. ``t_sample_ns`` is the capture time. ``mode`` is what the camera costs
     the service, as a real one would:
 
-    * ``"mjpeg"``: an MJPEG camera (V4L2 ``fourcc=MJPG``): each frame is JPEG-decoded on read
-      for the fusion and its bytes ride along as :attr:`edge.types.Frame.jpeg`, so the
-      recorder stores them without encoding;
+    * ``"mjpeg"``: an MJPEG camera (V4L2 ``fourcc=MJPG``): each frame is its JPEG bytes
+      (:attr:`edge.types.Frame.jpeg`, recorded as they are) in a
+      :class:`drivers.camera.common.JpegFrame`, decoded only when the fusion reads its image;
     * ``"raw"``: a raw YUYV capture (the analog USB dongle of the shipped example config):
       the frames are held as YUYV 4:2:2 and converted to BGR on read (what OpenCV's V4L2
       backend does), no JPEG bytes, so the recorder must encode every frame.
@@ -118,6 +119,7 @@ class RigCamera(CameraDriver):
         self.mode = mode
         self._jpeg: list[bytes] = []
         self._yuyv: list[np.ndarray] = []
+        self._hw: list[tuple[int, int]] = []
         self._k = 0
 
     def _open(self) -> None:
@@ -125,6 +127,10 @@ class RigCamera(CameraDriver):
         if not files:
             raise DeviceNotFound(f"{self.uri}: no frames")
         self._jpeg = [f.read_bytes() for f in files]
+        try:
+            self._hw = [check_jpeg(b) for b in self._jpeg]
+        except JpegError as exc:
+            raise DeviceNotFound(f"{self.uri}: {exc}") from exc
         if self.mode == "raw":
             import cv2
 
@@ -148,17 +154,16 @@ class RigCamera(CameraDriver):
             return None
         if wait > 0:
             time.sleep(wait)
-        jpeg: bytes | None = None
-        image: np.ndarray | None
+        f: Frame
         if self.mode == "raw":
             image = cv2.cvtColor(self._yuyv[self._k % len(self._yuyv)], cv2.COLOR_YUV2BGR_YUYV)
+            f = Frame(self.name, self._k, due, time.monotonic_ns(), due - self.epoch_ns,
+                      np.asarray(image, dtype=np.uint8))
         else:
+            # as the V4L2 backend delivers an MJPEG buffer: markers checked, decoded on demand
             jpeg = self._jpeg[self._k % len(self._jpeg)]
-            image = cv2.imdecode(np.frombuffer(jpeg, np.uint8), cv2.IMREAD_COLOR)
-        if image is None:
-            raise DeviceNotFound(f"{self.uri}: frame {self._k} does not decode")
-        f = Frame(self.name, self._k, due, time.monotonic_ns(), due - self.epoch_ns,
-                  np.asarray(image, dtype=np.uint8), jpeg=jpeg)
+            f = JpegFrame.from_jpeg(self.name, self._k, due, time.monotonic_ns(),
+                                    due - self.epoch_ns, jpeg, self._hw[self._k % len(self._hw)])
         self._k += 1
         return f
 

@@ -9,7 +9,7 @@ import cv2
 import numpy as np
 import pytest
 
-from drivers.camera.common import DropCounter, blend, bob_fields
+from drivers.camera.common import DropCounter, JpegFrame, blend, bob_fields
 from drivers.camera.v4l2 import V4l2Camera, V4l2Uri, fourcc_code, stable_path
 from drivers.errors import DeviceNotFound, DriverError
 from drivers.registry import open_camera
@@ -240,15 +240,18 @@ def test_bob_fields_equal_linear_resampling_of_each_field(h: int) -> None:
 
 def test_mjpeg_buffers_pass_through_as_frame_jpeg() -> None:
     """fourcc=MJPG, deinterlace=none: CONVERT_RGB off before streaming, the camera's buffer is
-    decoded for the image and kept byte for byte as Frame.jpeg; a corrupt buffer is skipped
-    with an ERROR event; YUYV (or jpeg=0) carries no bytes."""
+    kept byte for byte as Frame.jpeg and decoded only when its image is read (the same pixels
+    as decoding the buffer); a corrupt buffer and a truncated one (no EOI) are skipped with an
+    ERROR event; YUYV (or jpeg=0) carries no bytes."""
     clk = ManualClock(start_ns=50_000_000_000)
     t0_ms = clk.now_ns() / 1e6
     ok, buf = cv2.imencode(".jpg", comb(90, 90))
     assert ok
     raw = buf.reshape(1, -1)  # what OpenCV's V4L2 backend retrieves with CONVERT_RGB 0
     bad = np.frombuffer(b"\xff\xd8 not a jpeg", np.uint8).reshape(1, -1)
-    cap = FakeCapture([(t0_ms, raw), (t0_ms + 40.0, bad), (t0_ms + 80.0, raw)])
+    cut = raw[:, : raw.shape[1] // 2]  # a capture cut short
+    cap = FakeCapture([(t0_ms, raw), (t0_ms + 40.0, bad), (t0_ms + 80.0, cut),
+                       (t0_ms + 120.0, raw)])
     cam, _ = _cam([cap], clk, "cam+v4l2:///dev/video0?fourcc=MJPG&deinterlace=none")
     cam.open()
     f = cam.read(0.1)
@@ -256,12 +259,16 @@ def test_mjpeg_buffers_pass_through_as_frame_jpeg() -> None:
     assert cv2.CAP_PROP_CONVERT_RGB in cap.sets_before_first_grab
     assert cap.props[cv2.CAP_PROP_CONVERT_RGB] == 0
     assert f is not None and f.jpeg == buf.tobytes()
+    assert isinstance(f, JpegFrame) and not f.decoded  # nothing decoded on read
+    assert f.height_width == (H, W)
     assert np.array_equal(f.image, cv2.imdecode(buf, cv2.IMREAD_COLOR))
-    assert cam.read(0.1) is None  # the corrupt one
-    assert any(e.kind is EventKind.ERROR and "does not decode" in e.message
-               for e in cam.poll_events())
+    assert f.decoded and f.image is f.image  # decoded once, kept
+    for _ in range(2):
+        assert cam.read(0.1) is None  # the corrupt one, the truncated one
+    errors = [e for e in cam.poll_events() if e.kind is EventKind.ERROR]
+    assert len(errors) == 2 and all("not a complete JPEG" in e.message for e in errors)
     f3 = cam.read(0.1)
-    assert f3 is not None and f3.jpeg == buf.tobytes() and f3.seq == f.seq + 2
+    assert f3 is not None and f3.jpeg == buf.tobytes() and f3.seq == f.seq + 3
     cam.close()
     for uri in ("cam+v4l2:///dev/video0?deinterlace=none",
                 "cam+v4l2:///dev/video0?fourcc=MJPG&deinterlace=none&jpeg=0"):

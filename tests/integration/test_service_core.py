@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 
 from drivers.base import CameraDriver, ImuDriver
+from drivers.camera.common import JpegFrame
 from drivers.errors import DeviceNotFound
 from edge.config import load_config
 from edge.service.audit import audit_dir
@@ -74,6 +75,8 @@ class FakeCamera(CameraDriver):
     schemes = ("cam+fake",)
     #: the JPEG bytes every frame carries as Frame.jpeg (an MJPEG camera), None: a raw camera
     jpeg: bytes | None = None
+    #: deliver drivers.camera.common.JpegFrame (decoded only when its image is read)
+    lazy = False
 
     def _open(self) -> None:
         self.seq = 0
@@ -89,6 +92,9 @@ class FakeCamera(CameraDriver):
         t = self.next_t
         self.next_t += 40_000_000
         self.seq += 1
+        if FakeCamera.lazy and FakeCamera.jpeg is not None:  # as the MJPEG V4L2 backend
+            return JpegFrame.from_jpeg("camera", self.seq, t, time.monotonic_ns(), t,
+                                       FakeCamera.jpeg)
         img = np.full((48, 64, 3), self.seq % 255, np.uint8)
         return Frame("camera", self.seq, t, time.monotonic_ns(), t, img, jpeg=FakeCamera.jpeg)
 
@@ -390,6 +396,50 @@ def test_camera_jpeg_is_recorded_as_delivered_not_reencoded(tmp_path: Path,
     assert len(images) >= 10
     assert all(b == buf.tobytes() + b"camera-own" for b in images)
     assert encodes == []
+
+
+def test_lazy_jpeg_frames_are_recorded_without_any_decode(tmp_path: Path,
+                                                         monkeypatch: pytest.MonkeyPatch
+                                                         ) -> None:
+    """Recording an MJPEG camera whose frames decode lazily (JpegFrame) costs no JPEG decode and
+    no encode: the bytes reach the log as delivered, /camera/frame_info has the header's size."""
+    import cv2
+    from mcap.reader import make_reader
+    from mcap_protobuf.decoder import DecoderFactory
+
+    data = _jpeg_bytes(np.full((48, 64, 3), 99, np.uint8))
+    calls: list[str] = []
+    real_dec, real_enc = cv2.imdecode, cv2.imencode
+    monkeypatch.setattr(cv2, "imdecode", lambda *a, **k: (calls.append("dec"), real_dec(*a))[1])
+    monkeypatch.setattr(cv2, "imencode", lambda *a, **k: (calls.append("enc"), real_enc(*a))[1])
+    FakeCamera.jpeg, FakeCamera.lazy = data, True
+    FakeImu.plan = {}
+    try:
+        svc, _ = make_service(tmp_path, fuse=False)
+        run_for(svc, 1.2)
+    finally:
+        FakeCamera.jpeg, FakeCamera.lazy = None, False
+    images, sizes = [], []
+    for f in sorted((tmp_path / "logs").glob("*.mcap")):
+        with open(f, "rb") as fh:
+            for _s, ch, _m, dec in make_reader(
+                    fh, decoder_factories=[DecoderFactory()]).iter_decoded_messages(
+                    topics=["/camera/image", "/camera/frame_info"]):
+                if ch.topic == "/camera/image":
+                    images.append(bytes(dec.data))
+                else:
+                    sizes.append((dec.width, dec.height))
+    assert len(images) >= 10 and all(b == data for b in images)
+    assert sizes and set(sizes) == {(64, 48)}
+    assert calls == []
+
+
+def _jpeg_bytes(img: np.ndarray) -> bytes:
+    import cv2
+
+    ok, buf = cv2.imencode(".jpg", img)
+    assert ok
+    return bytes(buf.tobytes())
 
 
 def test_rig_camera_raw_mode_yuyv_round_trip() -> None:
