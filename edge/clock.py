@@ -98,6 +98,13 @@ class ClockFitParams:
     method: ``"envelope"`` (minimum-delay bounds, default) or ``"midpoint"`` (see
         :func:`fit_exchanges`).
     max_skew_ppm: the slope search range of the envelope method.
+    slope_every: search the slope (the envelope method's costly part, ~0.5 ms) on every
+        ``slope_every``-th exchange only; in between the line keeps the current fit's slope
+        and only its offset is refitted to every exchange in the window. A crystal's skew
+        drifts with temperature over minutes, so at 4 exchanges/s a slope 2 s old is as good
+        (1 = search on every exchange). While the window holds fewer than 64 exchanges
+        (after a start or reboot: its span, and so the slope, still improves fast) the slope
+        is searched on every exchange.
     """
 
     window_s: float = 40.0
@@ -109,6 +116,7 @@ class ClockFitParams:
     reboot_jump_us: int = 2_000_000
     method: str = "envelope"
     max_skew_ppm: float = 1000.0
+    slope_every: int = 8
 
     def __post_init__(self) -> None:
         if self.method not in ("envelope", "midpoint"):
@@ -117,6 +125,8 @@ class ClockFitParams:
             raise ValueError(f"best_fraction must be in (0, 1], got {self.best_fraction}")
         if self.window_s <= 0 or self.max_exchanges < 1 or self.min_used < 1:
             raise ValueError("window_s, max_exchanges and min_used must be positive")
+        if self.slope_every < 1:
+            raise ValueError(f"slope_every must be >= 1, got {self.slope_every}")
 
 
 @dataclass(frozen=True, slots=True)
@@ -215,7 +225,8 @@ def _max_margin_slope(x2: np.ndarray, x3: np.ndarray, t1: np.ndarray, t4: np.nda
 
 
 def fit_exchanges(points: Iterable[tuple[int, int, int, int]], params: ClockFitParams,
-                  boot: int, prior_slope: float = 1000.0, t_fit_ns: int = 0) -> ClockFit | None:
+                  boot: int, prior_slope: float = 1000.0, t_fit_ns: int = 0, *,
+                  search_slope: bool = True) -> ClockFit | None:
     """Fit one line to exchanges given as (t1_ns, t2_us, t3_us, t4_ns), node times unwrapped.
 
     ``params.method == "envelope"`` (default): the convex-hull / minimum-delay estimate: the line
@@ -225,17 +236,23 @@ def fit_exchanges(points: Iterable[tuple[int, int, int, int]], params: ClockFitP
     maximising the (concave) margin over +-``max_skew_ppm``. ``"midpoint"``: least squares through
     the midpoints of the ``best_fraction`` of exchanges with the lowest round trip (the NTP-style
     baseline, kept for comparison). Either way, with a node span under ``min_span_s`` only the
-    offset is fitted, keeping ``prior_slope`` (ns per node us).
+    offset is fitted, keeping ``prior_slope`` (ns per node us). ``search_slope=False`` keeps
+    ``prior_slope`` although the span would allow a slope fit (it is a fitted slope of this
+    window, kept by :class:`ClockSync` between searches: ``skew_fitted`` stays true).
 
     The residual reported is the RMS of the lowest-round-trip midpoints around the line.
     Returns None when no exchange is usable.
     """
-    pts = [p for p in points if (p[3] - p[0]) - (p[2] - p[1]) * 1000 <= params.max_rtt_ms * 1e6]
-    if not pts:
+    arr = np.array(points if isinstance(points, list) else list(points), dtype=np.int64)
+    if not len(arr):
         return None
-    arr = np.array(pts, dtype=np.int64)
     rtt = (arr[:, 3] - arr[:, 0]) - (arr[:, 2] - arr[:, 1]) * 1000
-    n_window = len(pts)
+    keep = rtt <= params.max_rtt_ms * 1e6
+    if not keep.all():
+        if not keep.any():
+            return None
+        arr, rtt = arr[keep], rtt[keep]
+    n_window = len(arr)
     k = min(n_window, max(params.min_used, math.ceil(params.best_fraction * n_window)))
     best = np.argsort(rtt, kind="stable")[:k]
     # Work relative to integer references so float64 keeps sub-ns resolution.
@@ -259,7 +276,7 @@ def fit_exchanges(points: Iterable[tuple[int, int, int, int]], params: ClockFitP
             fit_slope = False
         y0 = float(np.mean(yb - slope * xb))
     else:
-        if fit_slope:
+        if fit_slope and search_slope:
             slope = _max_margin_slope(x2, x3, t1, t4, params.max_skew_ppm)
         y0 = _envelope_offset(x2, x3, t1, t4, slope)[0]
     res = ym[best] - (y0 + slope * xm[best])
@@ -269,6 +286,10 @@ def fit_exchanges(points: Iterable[tuple[int, int, int, int]], params: ClockFitP
                     n_window=n_window, rtt_min_ns=int(rtt[best[0]]),
                     rtt_max_used_ns=int(rtt[best[-1]]), t_fit_ns=t_fit_ns,
                     skew_fitted=bool(fit_slope))
+
+
+#: below this many exchanges in the window the slope is searched on every exchange
+_SEARCH_ALWAYS_BELOW = 64
 
 
 class ClockSync:
@@ -282,6 +303,7 @@ class ClockSync:
         self._window: deque[_Point] = deque(maxlen=self.params.max_exchanges)
         self._last_node_us: int | None = None
         self._prior_slope = 1000.0
+        self._since_search = 0  # exchanges since the last slope search
 
     @property
     def exchanges(self) -> list[SyncExchange]:
@@ -300,6 +322,7 @@ class ClockSync:
         self.fit = None
         self._window.clear()
         self._last_node_us = None
+        self._since_search = 0
         self.resets += 1
 
     def add(self, ex: SyncExchange) -> ClockFit | None:
@@ -326,8 +349,19 @@ class ClockSync:
         prior = self._prior_slope
         if self.fit is not None:
             prior = self.fit.slope_ns_per_us
-        pts = ((p.ex.host_t1_ns, p.t2_us, p.t3_us, p.ex.host_t4_ns) for p in self._window)
-        self.fit = fit_exchanges(pts, self.params, self.boot, prior, ex.host_t4_ns) or self.fit
+        # the slope is searched every slope_every-th exchange; on every one while the window
+        # is short (its slope still improves fast as the span grows) or has no fitted slope
+        self._since_search += 1
+        search = (self.fit is None or not self.fit.skew_fitted
+                  or self._since_search >= self.params.slope_every
+                  or len(self._window) < _SEARCH_ALWAYS_BELOW)
+        pts = [(p.ex.host_t1_ns, p.t2_us, p.t3_us, p.ex.host_t4_ns) for p in self._window]
+        fit = fit_exchanges(pts, self.params, self.boot, prior, ex.host_t4_ns,
+                            search_slope=search)
+        if fit is not None:
+            if search or not fit.skew_fitted:
+                self._since_search = 0
+            self.fit = fit
         return self.fit
 
     def to_host_ns(self, t_u32: int) -> int | None:

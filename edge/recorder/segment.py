@@ -11,12 +11,15 @@ with ENOSPC to simulate a full disk.
 
 from __future__ import annotations
 
+import io
 import os
 import shutil
+import struct
 from collections.abc import Mapping
 from pathlib import Path
 from typing import IO, Any
 
+from mcap.records import MessageIndex
 from mcap.well_known import MessageEncoding, SchemaEncoding
 from mcap.writer import CompressionType, Writer
 
@@ -29,6 +32,11 @@ COMPRESSION: dict[str, CompressionType] = {
 }
 PROFILE = ""  # protobuf channels need no ROS profile
 LIBRARY = "kinefuse-recorder"
+#: MCAP Message record (spec: opcode 0x05, u64 record length, u16 channel_id, u32 sequence,
+#: u64 log_time, u64 publish_time, then the message bytes)
+_MESSAGE_HEADER = struct.Struct("<BQHIQQ")
+_MESSAGE_OPCODE = 0x05
+_MESSAGE_FIXED = 22  # bytes of the fields before the data
 
 
 class FileSystem:
@@ -92,6 +100,7 @@ class SegmentWriter:
         self.counts: dict[int, int] = {}  # channel id -> messages handed to the writer
         self.closed = False
         self._writer.start(profile=PROFILE, library=LIBRARY)
+        self._fast = _FastMessages.attach(self._writer)
 
     # -- set-up records
     def channel(self, topic: str) -> int:
@@ -122,8 +131,11 @@ class SegmentWriter:
     # -- data
     def add(self, channel_id: int, log_time: int, publish_time: int, data: bytes,
             sequence: int = 0) -> None:
-        self._writer.add_message(channel_id=channel_id, log_time=log_time, data=data,
-                                 publish_time=publish_time, sequence=sequence & 0xFFFFFFFF)
+        if self._fast is not None:
+            self._fast.add(channel_id, log_time, publish_time, data, sequence & 0xFFFFFFFF)
+        else:
+            self._writer.add_message(channel_id=channel_id, log_time=log_time, data=data,
+                                     publish_time=publish_time, sequence=sequence & 0xFFFFFFFF)
         self.messages += 1
         self.counts[channel_id] += 1
 
@@ -165,3 +177,73 @@ class SegmentWriter:
             self._file.close()
         except OSError:
             pass
+
+
+class _FastMessages:
+    """The ``mcap`` Writer's add_message for chunked files, in one struct.pack: the same bytes,
+    statistics, chunk message indexes and chunk boundaries (a test writes one file each way and
+    compares them byte for byte), at a fraction of the cost (the public path builds a Message
+    object and packs each field separately with a seek back for the length, ~4 us a message,
+    the recorder's largest per-sample cost after the protobuf encoding).
+
+    It works on the Writer's private state, so :meth:`attach` only returns one when that state
+    looks exactly as expected (chunking on, the statistics and chunk builder present);
+    otherwise the segment uses the public ``add_message``.
+    """
+
+    __slots__ = ("_stats", "_chunks", "_chunk_size", "_finalize")
+
+    def __init__(self, stats: Any, chunks: Any, chunk_size: int, finalize: Any) -> None:
+        self._stats = stats
+        self._chunks = chunks
+        self._chunk_size = chunk_size
+        self._finalize = finalize
+
+    @classmethod
+    def attach(cls, writer: Writer) -> _FastMessages | None:
+        stats = getattr(writer, "_Writer__statistics", None)
+        chunks = getattr(writer, "_Writer__chunk_builder", None)
+        size = getattr(writer, "_Writer__chunk_size", None)
+        finalize = getattr(writer, "_Writer__finalize_chunk", None)
+        rw = getattr(chunks, "record_writer", None)
+        if (stats is None or chunks is None or not isinstance(size, int) or finalize is None
+                or not isinstance(getattr(rw, "_buffer", None), io.BytesIO)
+                or not all(hasattr(stats, k) for k in (
+                    "message_count", "message_start_time", "message_end_time",
+                    "channel_message_counts"))
+                or not all(hasattr(chunks, k) for k in (
+                    "num_messages", "message_start_time", "message_end_time",
+                    "message_indices"))):
+            return None
+        return cls(stats, chunks, size, finalize)
+
+    def add(self, channel_id: int, log_time: int, publish_time: int, data: bytes,
+            sequence: int) -> None:
+        st = self._stats
+        if st.message_count == 0:
+            st.message_start_time = log_time
+        elif log_time < st.message_start_time:
+            st.message_start_time = log_time
+        if log_time > st.message_end_time:
+            st.message_end_time = log_time
+        st.channel_message_counts[channel_id] += 1
+        st.message_count += 1
+        cb = self._chunks
+        if cb.num_messages == 0:
+            cb.message_start_time = log_time
+        elif log_time < cb.message_start_time:
+            cb.message_start_time = log_time
+        if log_time > cb.message_end_time:
+            cb.message_end_time = log_time
+        index = cb.message_indices.get(channel_id)
+        if index is None:
+            index = cb.message_indices[channel_id] = MessageIndex(channel_id=channel_id,
+                                                                  records=[])
+        buf = cb.record_writer._buffer  # replaced by a fresh one at every chunk end
+        index.records.append((log_time, buf.tell()))
+        cb.num_messages += 1
+        buf.write(_MESSAGE_HEADER.pack(_MESSAGE_OPCODE, _MESSAGE_FIXED + len(data), channel_id,
+                                       sequence, log_time, publish_time))
+        buf.write(data)
+        if buf.tell() > self._chunk_size:
+            self._finalize()

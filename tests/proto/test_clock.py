@@ -112,3 +112,33 @@ def test_bad_params_are_rejected() -> None:
         ClockFitParams(method="magic")
     with pytest.raises(ValueError, match="best_fraction"):
         ClockFitParams(best_fraction=0)
+    with pytest.raises(ValueError, match="slope_every"):
+        ClockFitParams(slope_every=0)
+
+
+def test_slope_search_every_8th_exchange_costs_no_accuracy(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    """With slope_every=8 the slope is searched on every exchange while the window holds under
+    64 exchanges, then on every 8th (offset refitted on each): about as accurate as searching
+    on every exchange, with far fewer searches."""
+    import edge.clock as C
+
+    calls = [0]
+    real = C._max_margin_slope
+
+    def counting(*a: object) -> float:
+        calls[0] += 1
+        return real(*a)  # type: ignore[arg-type]
+
+    monkeypatch.setattr(C, "_max_margin_slope", counting)
+    every = simulate_sync(60.0, skew_ppm=70.0, seed=11, params=ClockFitParams(slope_every=1))
+    n_every, calls[0] = calls[0], 0
+    sparse = simulate_sync(60.0, skew_ppm=70.0, seed=11)
+    assert ClockFitParams().slope_every == 8
+    n_ex = len(sparse.exchanges)
+    assert n_every >= n_ex - 40  # (the first ~2 s of exchanges span too little for a slope)
+    assert calls[0] < 64 + (n_ex - 64) / 8 + 2
+    rms = [float(np.sqrt(np.mean(x.errors_ns[x.probe_t_s > 15] ** 2))) for x in (every, sparse)]
+    assert rms[1] < 1.2 * rms[0] + 2_000  # ns
+    assert sparse.fits[-1] is not None and sparse.fits[-1].skew_fitted
+    assert abs(sparse.fits[-1].skew_ppm - 70.0) < 5.0
