@@ -225,8 +225,11 @@ def rig_frames(rig: Any, q_frames: F64, stop: int | None = None
         yield tr.index, int(frame.t_sample_ns), frame.image, q_frames[tr.index]
 
 
-def scenario_inputs(rig: Any, stop: int | None = None) -> dict[str, Any]:
-    """Truth arrays and IMU segment orientations at the frames' stamp times for a rig."""
+def scenario_inputs(rig: Any, stop: int | None = None, body: bool = False) -> dict[str, Any]:
+    """Truth arrays and IMU segment orientations at the frames' stamp times for a rig.
+
+    ``body``: the elbow-constrained :class:`edge.orientation.body.BodyOrientation` (True) or
+    five independent orientation filters (False)."""
     from edge.fusion.imu_front import offline_orientations
     from edge.skeleton import Mounting
 
@@ -236,7 +239,7 @@ def scenario_inputs(rig: Any, stop: int | None = None) -> dict[str, Any]:
     t_stamp = np.asarray(tru["t_stamp_ns"], dtype=np.int64)[:n]
     # the camera stamps frames late by its latency; the IMU blocks carry true times. A live
     # system sees both on the synchronised host clock; here the frame's stamp is what we know.
-    q_seg, _ = offline_orientations(rig.imu_blocks(), rig.imu_scales, t_stamp, mount)
+    q_seg, _ = offline_orientations(rig.imu_blocks(), rig.imu_scales, t_stamp, mount, body=body)
     return {"q": q_seg, "truth_px": np.asarray(tru["joints_2d"])[:n],
             "truth_3d": np.asarray(tru["joints_3d"])[:n], "visible": np.asarray(tru["visible"])[:n],
             "n": n}
