@@ -102,9 +102,9 @@ class ClockFitParams:
         ``slope_every``-th exchange only; in between the line keeps the current fit's slope
         and only its offset is refitted to every exchange in the window. A crystal's skew
         drifts with temperature over minutes, so at 4 exchanges/s a slope 2 s old is as good
-        (1 = search on every exchange). While the window holds fewer than 64 exchanges
-        (after a start or reboot: its span, and so the slope, still improves fast) the slope
-        is searched on every exchange.
+        (1 = search on every exchange). While the window spans less than 10 s (after a start
+        or reboot: its span, and so the slope, still improves fast) the slope is searched on
+        every exchange.
     """
 
     window_s: float = 40.0
@@ -288,8 +288,8 @@ def fit_exchanges(points: Iterable[tuple[int, int, int, int]], params: ClockFitP
                     skew_fitted=bool(fit_slope))
 
 
-#: below this many exchanges in the window the slope is searched on every exchange
-_SEARCH_ALWAYS_BELOW = 64
+#: while the window spans less host time than this the slope is searched on every exchange
+_SEARCH_ALWAYS_NS = 10_000_000_000
 
 
 class ClockSync:
@@ -350,11 +350,12 @@ class ClockSync:
         if self.fit is not None:
             prior = self.fit.slope_ns_per_us
         # the slope is searched every slope_every-th exchange; on every one while the window
-        # is short (its slope still improves fast as the span grows) or has no fitted slope
+        # spans under 10 s (its slope still improves fast as the span grows) or has no fitted
+        # slope
         self._since_search += 1
         search = (self.fit is None or not self.fit.skew_fitted
                   or self._since_search >= self.params.slope_every
-                  or len(self._window) < _SEARCH_ALWAYS_BELOW)
+                  or ex.host_t4_ns - self._window[0].ex.host_t4_ns < _SEARCH_ALWAYS_NS)
         pts = [(p.ex.host_t1_ns, p.t2_us, p.t3_us, p.ex.host_t4_ns) for p in self._window]
         fit = fit_exchanges(pts, self.params, self.boot, prior, ex.host_t4_ns,
                             search_slope=search)

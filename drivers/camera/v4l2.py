@@ -320,7 +320,8 @@ class V4l2Camera(CameraDriver):
                 # one corrupt (truncated) buffer: skipped (the next timestamp shows the gap)
                 self._emit(DriverEvent(self.cfg.name, EventKind.ERROR, t_recv,
                                        f"camera {self.cfg.name}: an MJPEG frame of "
-                                       f"{len(jpeg)} bytes is not a complete JPEG ({exc}); skipped"))
+                                       f"{len(jpeg)} bytes is not a complete JPEG ({exc}); "
+                                       "skipped"))
                 return None
         t_dev = int(round(pos_ms * 1e6))
         if t_dev <= 0 or abs(t_dev - t_recv) > PLAUSIBLE_NS:

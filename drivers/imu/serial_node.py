@@ -8,7 +8,9 @@ to ``serial.serial_for_url``. Query options read here (the rest go back to the p
 node id (any), ``odr`` Hz, ``acc_fs`` g, ``gyro_fs`` deg/s (0 or absent: the node's default),
 ``spf`` samples per SAMPLE frame (3), ``sync`` SYNC period in s (0.25), ``coalesce`` s to wait
 after a read before the next (0: off, the default; e.g. 0.03 handles ~2-3 SAMPLE frames per
-wake-up, about 1 % of a core less for five nodes, at up to that much more host latency).
+wake-up, at up to that much more host latency). :meth:`SerialNodeDriver.set_demand` gives the
+consumer the choice: coalesce while it does not need newer samples, read at once while it
+does (the service: while a camera frame waits for the IMUs to pass its time).
 
 Behaviour (see firmware_proto/PROTOCOL.md): ``open()`` opens the port, HELLO -> INFO (a node from
 another protocol version raises :class:`~drivers.errors.DeviceMismatch` telling the user to
@@ -44,7 +46,7 @@ import time
 from collections import deque
 from dataclasses import dataclass, field
 from pathlib import PurePosixPath
-from typing import Any
+from typing import Any, Protocol
 from urllib.parse import parse_qsl, urlencode
 
 import numpy as np
@@ -198,6 +200,12 @@ class SerialNodeStats:
     fit: ClockFit | None
 
 
+class Demand(Protocol):
+    """What :meth:`SerialNodeDriver.set_demand` takes (edge.service.readers.ImuDemand)."""
+
+    def wait(self, have_ns: int, timeout_s: float) -> bool: ...
+
+
 class _Link(Exception):
     """Internal: the port went away."""
 
@@ -221,11 +229,14 @@ class SerialNodeDriver(ImuDriver):
         self._fd: int | None = None  # the OS descriptor when the port is a plain POSIX serial
         self._seq = 0
         self._sync_prompt_until = 0  # monotonic ns: read promptly until then (a SYNC is out)
+        self._coalesce_s = self.params.coalesce_s
         self._si_scale: np.ndarray | None = None  # (9,) LSB -> SI for acc|gyro|mag columns
         self._si_scale_of: NodeInfo | None = None
         self._cond = threading.Condition()
         self._queue: deque[ImuSample] = deque()
         self._stop = threading.Event()
+        self._demand: Demand | None = None  # see set_demand
+        self._have_ns = -(1 << 62)  # t_sample_ns of the newest sample queued
         self._thread: threading.Thread | None = None
         self._fatal: DriverError | None = None
         self._info: NodeInfo | None = None
@@ -273,6 +284,21 @@ class SerialNodeDriver(ImuDriver):
         return ImuScales(chip=i.chip, acc_fs_g=i.acc_fs_g, gyro_fs_dps=i.gyro_fs_dps,
                          acc_mps2_per_lsb=i.acc_scale, gyro_rps_per_lsb=i.gyro_scale,
                          mag_ut_per_lsb=i.mag_scale, odr_hz=i.odr_hz)
+
+    def set_demand(self, demand: Demand, coalesce_s: float) -> None:
+        """Coalesce reads (handle several SAMPLE frames per wake-up: the per-wake cost is most
+        of this driver's CPU) for up to ``coalesce_s`` (0..0.2 s) after each read, unless the
+        consumer needs samples newer than those queued: ``demand.wait(have_ns, timeout_s)``
+        returns at once then, or as soon as it does (the service's
+        :class:`edge.service.readers.ImuDemand`: while a camera frame waits for the IMUs to
+        pass its time). A SYNC answer due is read promptly either way. A ``coalesce`` in the
+        URI wins over ``coalesce_s``. Call before or after ``open()``. Raises DriverError on
+        a bad value."""
+        if not 0.0 <= coalesce_s <= 0.2:
+            raise DriverError(f"{self.name}: coalesce {coalesce_s} s; accepted 0..0.2 s")
+        if "coalesce=" not in self.uri:
+            self._coalesce_s = float(coalesce_s)
+        self._demand = demand
 
     def stats(self) -> SerialNodeStats:
         n = self._n
@@ -496,6 +522,8 @@ class SerialNodeDriver(ImuDriver):
             boot = self._info.boot_count if self._info else 0
             ex = SyncExchange(boot, t1, int(m.fields["node_t2_us"]), int(m.fields["node_t3_us"]),
                               t_recv)
+            if not self._sync_out or max(self._sync_out) < t1:
+                self._sync_prompt_until = 0  # the newest request answered: coalescing resumes
             fit = self.clock.add(ex)
             self._n["sync"] += 1
             self._event(EventKind.CLOCK_FIT, "sync exchange", exchange=ex.to_dict(),
@@ -643,6 +671,8 @@ class SerialNodeDriver(ImuDriver):
                                  temp * t_scale + t_off, flags))
         self._sample_seq, self._last_t_us = seq, last_t
         self._n["samples"] += len(out)
+        if out:
+            self._have_ns = out[-1].t_sample_ns
         with self._cond:
             self._queue.extend(out)
             excess = len(self._queue) - self.params.max_queue
@@ -701,9 +731,14 @@ class SerialNodeDriver(ImuDriver):
             self._send_sync()
         # wait for bytes until the next SYNC_REQ is due (at most 50 ms: close() stays prompt)
         wait = min(0.05, (self._next_sync - time.monotonic_ns()) / 1e9)
-        if self._pump(wait) and p.coalesce_s > 0 and time.monotonic_ns() >= \
+        coalesce = self._coalesce_s
+        if self._pump(wait) and coalesce > 0 and time.monotonic_ns() >= \
                 self._sync_prompt_until and not self._need_config:
-            self._stop.wait(min(p.coalesce_s, max(0.0, (self._next_sync - now) / 1e9)))
+            wait = min(coalesce, max(0.0, (self._next_sync - now) / 1e9))
+            if self._demand is not None:  # ends early when newer samples are needed
+                self._demand.wait(self._have_ns, wait)
+            else:
+                self._stop.wait(wait)
 
 
 def _info_dict(info: NodeInfo) -> dict[str, Any]:

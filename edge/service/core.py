@@ -47,7 +47,7 @@ from edge.clock import SyncExchange
 from edge.config import Config
 from edge.service.bus import ReorderBuffer
 from edge.service.health import HealthLimits, HealthMonitor, HealthReport, expected_rate_hz
-from edge.service.readers import Backoff, DeviceReader, Item
+from edge.service.readers import Backoff, DeviceReader, ImuDemand, Item
 from edge.service.sdnotify import Notifier, watchdog_period_s
 from edge.types import DriverEvent, EventKind, Frame, ImuSample
 
@@ -205,7 +205,8 @@ class Service:
     :meth:`start` / :meth:`poll` / :meth:`shutdown` to drive it step by step (tests, bench)."""
 
     def __init__(self, cfg: Config, parts: ServiceParts, *, fuse: bool | None = None,
-                 inbox_max_imu: int = 50_000, inbox_max_frames: int = 50) -> None:
+                 inbox_max_imu: int = 50_000, inbox_max_frames: int = 50,
+                 imu_coalesce_s: float = 0.1) -> None:
         self.cfg = cfg
         self.parts = parts
         self.fuse = cfg.fusion.enabled if fuse is None else fuse
@@ -266,10 +267,17 @@ class Service:
             fusion_stall_s=max(60.0, 6 * cfg.service.watchdog_s))
         loops = ("bus", "fusion") if self.fuse else ("bus",)
         self.health = HealthMonitor(rates, loops, limits, now)
+        # The IMU readers (and serial drivers) coalesce up to imu_coalesce_s (most of their
+        # CPU is per wake-up) unless a camera frame waits in the bus for them to pass its time
+        # (the bus says so through this demand): nothing else needs IMU samples sooner (the
+        # recorder writes them, the fusion uses them up to the next frame's time).
+        self._imu_demand = ImuDemand()
         self.readers = {
             name: DeviceReader(name, uri, functools.partial(parts.open_driver, name, uri),
                                self._deliver, self._on_event, log=log, backoff=parts.backoff,
-                               clock_ns=self._clock)
+                               clock_ns=self._clock,
+                               demand=self._imu_demand if name != "camera" else None,
+                               coalesce_s=imu_coalesce_s)
             for name, uri in cfg.device_uris().items()
         }
 
@@ -375,6 +383,10 @@ class Service:
             frames_in = sum(1 for _, it in batch if isinstance(it, Frame))
             frames_out = sum(1 for _, it in out if isinstance(it, Frame))
             self._frames_waiting = max(0, self._frames_waiting + frames_in - frames_out)
+            if frames_in and self._frames_waiting:
+                # a new frame waits for the IMUs: samples up to its time are needed now
+                self._imu_demand.need(max(it.t_sample_ns for _, it in batch
+                                          if isinstance(it, Frame)))
             if len(out) > 1 and batch:  # late items from push() join the released ones
                 out.sort(key=lambda si: si[1].t_sample_ns)
             for source, it in out:
@@ -695,6 +707,7 @@ class Service:
         self._notify(lambda n: n.stopping("stopping: finishing the active log segment"))
         for r in self.readers.values():
             r.stop()
+        self._imu_demand.release()  # no coalescing waits while stopping
         for r in self.readers.values():
             if not r.join(timeout_s):
                 log.warning("reader %s did not stop within %.0f s", r.name, timeout_s)

@@ -41,6 +41,56 @@ class Backoff:
         return float(min(self.max_s, self.initial_s * self.factor ** max(0, failures - 1)))
 
 
+class ImuDemand:
+    """How recent the IMU samples must be that the consumer needs now, shared by the service
+    (one writer: the bus) and the IMU readers and drivers (waiters). Thread-safe.
+
+    The bus holds a camera frame until every IMU has delivered samples at least as recent (its
+    watermark); :meth:`need` says so with the frame's sample time. An IMU reader or serial
+    driver that has delivered samples up to ``have_ns`` calls :meth:`wait` to coalesce: it
+    returns at once when samples newer than ``have_ns`` are needed, else when a newer need
+    comes, else after the timeout. So a wake-up handles several SAMPLE frames (most of a
+    reader's CPU is per wake-up) while no frame waits longer for the IMUs than without it.
+    """
+
+    def __init__(self) -> None:
+        self._cond = threading.Condition()
+        self._until_ns = -(1 << 62)
+        self._open = True
+
+    @property
+    def until_ns(self) -> int:
+        return self._until_ns
+
+    def need(self, t_ns: int) -> None:
+        """Samples up to ``t_ns`` (host ns, sample time) are needed now."""
+        with self._cond:
+            if t_ns > self._until_ns:
+                self._until_ns = int(t_ns)
+                self._cond.notify_all()
+
+    def release(self) -> None:
+        """From now on nobody waits (shutdown: drain promptly)."""
+        with self._cond:
+            self._open = False
+            self._cond.notify_all()
+
+    def wait(self, have_ns: int, timeout_s: float) -> bool:
+        """Wait up to ``timeout_s`` unless samples newer than ``have_ns`` are needed; True when
+        they are (returned early or at once)."""
+        with self._cond:
+            if not self._open or self._until_ns > have_ns:
+                return True
+            deadline = time.monotonic() + timeout_s
+            while True:
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    return False
+                self._cond.wait(left)
+                if not self._open or self._until_ns > have_ns:
+                    return True
+
+
 @dataclass(frozen=True, slots=True)
 class ReaderStats:
     name: str
@@ -62,7 +112,8 @@ class DeviceReader:
                  deliver: Callable[[str, list[Item]], None],
                  on_event: Callable[[DriverEvent], None], *, log: logging.Logger,
                  backoff: Backoff = Backoff(), read_timeout_s: float = 0.1,
-                 clock_ns: Callable[[], int] = time.monotonic_ns) -> None:
+                 clock_ns: Callable[[], int] = time.monotonic_ns,
+                 demand: ImuDemand | None = None, coalesce_s: float = 0.0) -> None:
         self.name = name
         self.uri = uri
         self._factory = factory
@@ -72,6 +123,11 @@ class DeviceReader:
         self._backoff = backoff
         self._timeout = read_timeout_s
         self._clock = clock_ns
+        # Coalescing: after delivering IMU samples, wait up to coalesce_s for more unless newer
+        # ones are needed (ImuDemand: a frame waits for the IMUs); a driver that can coalesce
+        # its own reads (set_demand) is handed the same demand.
+        self._demand = demand
+        self._coalesce = coalesce_s if demand is not None else 0.0
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self._lock = threading.Lock()
@@ -153,7 +209,11 @@ class DeviceReader:
                 self._opened = True
                 self._info = driver.info
             self._log.info("reader %s: opened %s", self.name, driver.info)
+            set_demand = getattr(driver, "set_demand", None)
+            if self._coalesce > 0 and callable(set_demand):
+                set_demand(self._demand, self._coalesce)
             next_events = 0.0
+            coalesce, demand = self._coalesce, self._demand
             while not self._stop.is_set():
                 got = driver.read(self._timeout)
                 items: list[Item]
@@ -168,6 +228,10 @@ class DeviceReader:
                     if not self._ever_delivered.is_set():
                         self._ever_delivered.set()
                     self._deliver(self.name, items)
+                    last = items[-1]
+                    if coalesce > 0 and demand is not None and not isinstance(last, Frame):
+                        # more samples per delivery, unless newer ones are needed now
+                        demand.wait(last.t_sample_ns, coalesce)
                 # events are rare: look every 50 ms, not after each of the ~75 reads a second
                 now_s = time.monotonic()
                 if now_s >= next_events or not items:

@@ -328,3 +328,47 @@ def test_coalesced_reads_lose_nothing_and_keep_the_clock(
     assert st.fit is not None and st.fit.rtt_min_ns < 20_000_000  # t4 not delayed by coalescing
     with pytest.raises(DriverError, match="coalesce=1.0"):
         SerialNodeParams.from_uri("imu+serial:///dev/ttyACM1?coalesce=1")
+
+
+def test_demand_coalesces_reads_until_newer_samples_are_needed(
+        make_node: Callable[..., VirtualNode]) -> None:
+    """set_demand(demand, 0.2): while nobody needs newer samples the driver handles several
+    SAMPLE frames per wake-up (far fewer reads than frames); once demand.need(t) asks for
+    samples up to t, one at least that recent is read within a SAMPLE frame's period or so,
+    not after the 0.2 s coalescing wait; nothing is lost either way."""
+    from edge.service.readers import ImuDemand
+
+    node = make_node()
+    demand = ImuDemand()
+    drv = serial_driver(node.uri)
+    drv.set_demand(demand, 0.2)
+    pumps = [0]
+    real_pump = drv._pump
+
+    def counting_pump(wait_s: float = 0.01) -> bool:
+        got = real_pump(wait_s)
+        pumps[0] += got
+        return got
+
+    drv._pump = counting_pump  # type: ignore[method-assign]
+    with drv:
+        got = collect(drv, lambda g: len(g) >= 100)
+        frames0, pumps0 = drv.stats().frames, pumps[0]
+        got += collect(drv, lambda g: len(g) >= len(got) + 300)  # 1.3 s
+        frames, reads = drv.stats().frames - frames0, pumps[0] - pumps0
+        assert reads < 0.6 * frames, (reads, frames)
+        waits = []
+        for _ in range(5):
+            time.sleep(0.05)
+            got += drv.read(0.0)
+            t_need = time.monotonic_ns()
+            demand.need(t_need)
+            while not got or got[-1].t_sample_ns < t_need:
+                got += drv.read(0.5)
+            waits.append((time.monotonic_ns() - t_need) / 1e6)
+        st = drv.stats()
+    assert sorted(waits)[2] < 60.0, waits  # ms; a 3-sample frame is 13 ms at 225 Hz
+    assert st.samples_lost == 0 and [x.seq for x in got] == list(range(len(got)))
+    assert st.fit is not None and st.fit.rtt_min_ns < 20_000_000  # SYNC answers still prompt
+    with pytest.raises(DriverError, match="coalesce"):
+        drv.set_demand(demand, 0.5)

@@ -522,3 +522,35 @@ def test_sync_exchanges_are_logged_and_refit_offline_matches_live(tmp_path: Path
     assert len(recorded) == len(offline) > 50
     assert [r.offset_ns for r in recorded] == [f.offset_ns for f in offline]
     assert [r.drift_ppm for r in recorded] == [f.skew_ppm for f in offline]
+
+
+def test_imu_demand_wakes_waiters_only_for_newer_samples() -> None:
+    """ImuDemand.wait returns at once when samples newer than the waiter's are needed, sleeps
+    its timeout otherwise, and is woken by need() of a newer time or by release()."""
+    from edge.service.readers import ImuDemand
+
+    d = ImuDemand()
+    t = time.monotonic()
+    assert d.wait(0, 0.05) is False and time.monotonic() - t >= 0.045
+    d.need(1_000)
+    assert d.wait(999, 5.0) is True  # at once
+    t = time.monotonic()
+    assert d.wait(1_000, 0.05) is False  # has what is needed: sleeps
+    woke: list[float] = []
+
+    def waiter() -> None:
+        t0 = time.monotonic()
+        d.wait(1_000, 5.0)
+        woke.append(time.monotonic() - t0)
+
+    th = threading.Thread(target=waiter)
+    th.start()
+    time.sleep(0.05)
+    d.need(500)  # older than what the waiter has: keeps sleeping
+    time.sleep(0.05)
+    assert not woke
+    d.need(2_000)
+    th.join(2.0)
+    assert woke and woke[0] < 1.0
+    d.release()
+    assert d.wait(10**12, 5.0) is True

@@ -118,9 +118,9 @@ def test_bad_params_are_rejected() -> None:
 
 def test_slope_search_every_8th_exchange_costs_no_accuracy(
         monkeypatch: pytest.MonkeyPatch) -> None:
-    """With slope_every=8 the slope is searched on every exchange while the window holds under
-    64 exchanges, then on every 8th (offset refitted on each): about as accurate as searching
-    on every exchange, with far fewer searches."""
+    """With slope_every=8 the slope is searched on every exchange while the window spans under
+    10 s, then on every 8th (offset refitted on each): about as accurate as searching on every
+    exchange, with far fewer searches."""
     import edge.clock as C
 
     calls = [0]
@@ -137,7 +137,9 @@ def test_slope_search_every_8th_exchange_costs_no_accuracy(
     assert ClockFitParams().slope_every == 8
     n_ex = len(sparse.exchanges)
     assert n_every >= n_ex - 40  # (the first ~2 s of exchanges span too little for a slope)
-    assert calls[0] < 64 + (n_ex - 64) / 8 + 2
+    dense = sum(1 for e in sparse.exchanges
+                if e.host_t4_ns - sparse.exchanges[0].host_t4_ns < 10.5e9)
+    assert calls[0] < dense + (n_ex - dense) / 8 + 2
     rms = [float(np.sqrt(np.mean(x.errors_ns[x.probe_t_s > 15] ** 2))) for x in (every, sparse)]
     assert rms[1] < 1.2 * rms[0] + 2_000  # ns
     assert sparse.fits[-1] is not None and sparse.fits[-1].skew_fitted
