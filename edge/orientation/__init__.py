@@ -10,6 +10,8 @@ One IMU
       ``.update(gyro_rps, acc_mps2, mag_ut | None, dt_s) -> (4,) quat``  one sample
       ``.run(gyr (N,3), acc (N,3), mag (N,3) | None, rate_hz) -> (N,4)``   a recording
       ``.quat``, ``.bias`` (rad/s), ``.state`` (a :class:`FilterState`), ``.reset()``
+    What ``update``/``run``/``.quat`` return is ``state.q_out``: the Kalman state ``state.q``
+    turned onto a shorter-lag low-passed gravity (``FilterParams.output_tilt_correction``).
     ``step(params, state, gx, gy, gz, ax, ay, az, mag_tuple | None, dt) -> FilterState`` is the pure
     step function underneath (plain floats; ``initial_state()`` to begin). ``run(...)`` is a
     module-level shortcut. Parameters are a frozen :class:`FilterParams` whose docstring justifies

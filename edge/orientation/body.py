@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Mapping
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -119,6 +119,13 @@ class BodyOrientation:
                  nominal_dt_s: float = 1.0 / 225.0) -> None:
         self.segments = tuple(segments)
         cal = dict(mag_calibration or {})
+        if constrain:
+            # The joint constraints were designed and measured on the Kalman state; with the
+            # output tilt correction on top they lost accuracy (ring rigid chain, elbow form:
+            # 5.13 -> 5.41 deg; simulated wash_self left elbow angle 0.63 -> 0.99 deg), so a
+            # constrained body runs its filters without it until the two are designed together.
+            params = replace(params if params is not None else FilterParams(),
+                             output_tilt_correction=False)
         self.filters = {s: OrientationFilter(params, *(cal[s] if s in cal else (None, None)))
                         for s in self.segments}
         self.mounting = {s: quat.IDENTITY.copy() for s in self.segments}
@@ -137,8 +144,13 @@ class BodyOrientation:
     def _set_segment_quat(self, name: str, q_seg: F64) -> None:
         f = self.filters[name]
         q_s = quat.canonical(quat.normalize(quat.mul(q_seg, quat.conj(self.mounting[name]))))
+        # The filter's output (``f.quat``) is its Kalman state turned by the output tilt
+        # correction c (world frame, q_out = c q): the new state is the new output less c.
+        c = quat.mul(np.asarray(f.state.q_out), quat.conj(np.asarray(f.state.q)))
+        q_k = quat.canonical(quat.normalize(quat.mul(quat.conj(c), q_s)))
         w, x, y, z = (float(v) for v in q_s)
-        f.state = f.state._replace(q=(w, x, y, z))
+        kw, kx, ky, kz = (float(v) for v in q_k)
+        f.state = f.state._replace(q=(kw, kx, ky, kz), q_out=(w, x, y, z))
 
     def _var(self, name: str) -> float:
         P = self.filters[name].state.P

@@ -122,6 +122,31 @@ class FilterParams:
       ``mag_ref_tilt_ok_rad`` 3 deg (the covariance alone can be optimistic in fast motion).
     - Rest: low-passed gyro minus bias below max(2 dps, 3 sigma of the bias), raw gyro within
       4 dps of its low-pass, and acc within 0.5 m/s^2 of its low-pass, for 1.5 s.
+    - ``output_tilt_correction`` (default on): the orientation handed out (``OrientationFilter
+      .update``/``.run``/``.quat``, ``FilterState.q_out``) is the Kalman state ``q`` turned about a
+      horizontal axis so that a second world-frame low-pass of the specific force, two stages of
+      tau/2 each, is vertical; the Kalman filter itself (``FilterState.q``, bias, covariance,
+      gates, magnetometer) is unchanged. Why: the Kalman tilt is the low-passed gravity (tau)
+      filtered a second time by the Kalman correction, whose own time constant is
+      acc_noise / gyro_noise = 3 s, so its lag is about tau + 3 s = 6 s, twice the lag that the
+      bounded-velocity argument above asks for. A gyro rate error b then leaves b * 6 s of tilt.
+      For a world-frame low-pass that is rotated with every correction (as ours are) the tilt
+      left after turning the estimate onto it is b * (its own lag) minus its low-passed linear
+      acceleration, whatever the Kalman gain: two stages of tau/2 give the derived lag tau and a
+      second-order roll-off (the cascade's share of VQF's second-order inclination low-pass,
+      Laidig & Seel 2023). The turn uses the Kalman update's vector selection (scaled down by
+      the norm error and disagreement, left out beyond the hard limits and while recovering).
+      Its price: fast back-and-forth motion is rejected less than by the state's 6 s cascade
+      (see the tests). Found on BROAD (an honest note: it was designed after looking at BROAD):
+      on the translation trials the gyro's bias during motion differs from the one learnt at rest
+      by ~0.05 dps (07, 11, 16 all show it), the Kalman tilt then carries ~0.1-0.2 deg more
+      offset than VQF's, and the magnetometer's tilt compensation multiplies a tilt error about
+      north by tan(dip) ~ 2.6 into heading. Changing the Kalman filter itself instead (a fast
+      Kalman correction, or two low-pass stages inside it) helped BROAD but hurt the simulated
+      rig (an uncalibrated +-5 dps bias was then learnt from the correlated low-pass residual);
+      using the output tilt for the magnetometer's projection helped slow translation and hurt
+      fast translation and the rig; compensating the magnetometer's ~10 ms lag behind the gyro
+      (measured on BROAD) hurt fast rotation. None of those is in.
     """
 
     gyro_noise: float = 0.01
@@ -164,6 +189,7 @@ class FilterParams:
     rest_time_s: float = 1.5
     rest_lp_tau_s: float = 0.5
     use_mag: bool = True
+    output_tilt_correction: bool = True
 
     def __post_init__(self) -> None:
         for name in ("gyro_noise", "acc_noise", "acc_rest_noise", "mag_noise", "gyro_white",
@@ -205,6 +231,9 @@ class FilterState(NamedTuple):
     acc_used: bool
     mag_used: bool
     at_rest: bool
+    # the output: q with the tilt of the output low-pass (two stages, world frame) removed
+    q_out: tuple[float, float, float, float] = (1.0, 0.0, 0.0, 0.0)
+    out_lp: tuple[float, float, float, float, float, float] = (0.0,) * 6
 
 
 def initial_state() -> FilterState:
@@ -357,7 +386,8 @@ def step(params: FilterParams, st: FilterState,
         return FilterState(q0, (0.0, 0.0, 0.0), tuple(P0), True, (gx, gy, gz), (ax, ay, az),
                            0.0, (0.0, 0.0, na0, 0.0, 0.0, na0), mn, mdip,
                            mvalid and not moving0, mn, mdip, 0.0, 0.0, 0.0, 0.0,
-                           p.acc_lp_recover_hold_s if moving0 else 0.0, False, False, False)
+                           p.acc_lp_recover_hold_s if moving0 else 0.0, False, False, False,
+                           q0, (0.0, 0.0, na0, 0.0, 0.0, na0))
 
     qw, qx, qy, qz = st.q
     bx, by, bz = st.bias
@@ -471,6 +501,7 @@ def step(params: FilterParams, st: FilterState,
     acc_ang = math.pi  # disagreement of the low-passed gravity with the estimate (rad)
     tilt_suspect = False  # the tilt is being recovered, or disagrees more than its covariance says
     l1x, l1y, l1z, lwx, lwy, lwz = st.accw_lp
+    o1x, o1y, o1z, o2x, o2y, o2z = st.out_lp
     acc_reject_time = st.acc_reject_time
     lp_recover_time = st.lp_recover_time
     realign = False  # the short low-pass has just settled: align coarsely, then refine
@@ -512,6 +543,15 @@ def step(params: FilterParams, st: FilterState,
             lwy += gam * (way - lwy)
             lwz += gam * (waz - lwz)
             l1x, l1y, l1z = lwx, lwy, lwz
+        if p.output_tilt_correction:
+            # the output's low-pass: two stages of tau/2 (FilterParams.output_tilt_correction)
+            go = dt / (0.5 * tau_a + dt)
+            o1x += go * (wax - o1x)
+            o1y += go * (way - o1y)
+            o1z += go * (waz - o1z)
+            o2x += go * (o1x - o2x)
+            o2y += go * (o1y - o2y)
+            o2z += go * (o1z - o2z)
         na = math.sqrt(ax * ax + ay * ay + az * az)
         nl = math.sqrt(lwx * lwx + lwy * lwy + lwz * lwz)
         if nl > 1e-6:
@@ -643,8 +683,16 @@ def step(params: FilterParams, st: FilterState,
         # the low-passed world vector is re-expressed in the corrected world estimate
         lwx, lwy, lwz = (lwx + ty * lwz - tz * lwy, lwy + tz * lwx - tx * lwz,
                          lwz + tx * lwy - ty * lwx)
-        l1x, l1y, l1z = (l1x + ty * l1z - tz * l1y, l1y + tz * l1x - tx * l1z,
-                         l1z + tx * l1y - ty * l1x)
+        if p.acc_lp_stages == 2:
+            l1x, l1y, l1z = (l1x + ty * l1z - tz * l1y, l1y + tz * l1x - tx * l1z,
+                             l1z + tx * l1y - ty * l1x)
+        else:
+            l1x, l1y, l1z = lwx, lwy, lwz
+        if p.output_tilt_correction:
+            o1x, o1y, o1z = (o1x + ty * o1z - tz * o1y, o1y + tz * o1x - tx * o1z,
+                             o1z + tx * o1y - ty * o1x)
+            o2x, o2y, o2z = (o2x + ty * o2z - tz * o2y, o2y + tz * o2x - tx * o2z,
+                             o2z + tx * o2y - ty * o2x)
     bx += dx[3]
     by += dx[4]
     bz += dx[5]
@@ -658,6 +706,7 @@ def step(params: FilterParams, st: FilterState,
             mag if mag_ok_in else None)
         lwx, lwy, lwz = lw_new
         l1x, l1y, l1z = l1_new
+        o1x, o1y, o1z = o2x, o2y, o2z = lw_new
         for i in range(3):
             for k in range(3, 6):
                 P[i * 6 + k] = 0.0
@@ -670,12 +719,45 @@ def step(params: FilterParams, st: FilterState,
     n = math.sqrt(qw * qw + qx * qx + qy * qy + qz * qz)
     if qw < 0.0:
         n = -n
-    return FilterState((qw / n, qx / n, qy / n, qz / n), (bx, by, bz), tuple(P), True,
+    qw, qx, qy, qz = qw / n, qx / n, qy / n, qz / n
+    q_out = (qw, qx, qy, qz)
+    if p.output_tilt_correction and lp_recover_time <= 0.0:
+        q_out = _output_tilt(p, q_out, o2x, o2y, o2z)
+    return FilterState((qw, qx, qy, qz), (bx, by, bz), tuple(P), True,
                        (glx, gly, glz), (alx, aly, alz), rest_time,
                        (l1x, l1y, l1z, lwx, lwy, lwz),
                        mag_norm, mag_dip, mag_ref_valid, cand_norm, cand_dip, cand_time,
                        mag_ok_time, acc_reject_time, mag_gate_time, lp_recover_time,
-                       acc_used, mag_used, at_rest)
+                       acc_used, mag_used, at_rest, q_out, (o1x, o1y, o1z, o2x, o2y, o2z))
+
+
+def _output_tilt(p: FilterParams, q: tuple[float, float, float, float],
+                 vx: float, vy: float, vz: float) -> tuple[float, float, float, float]:
+    """``q`` turned (world frame, about a horizontal axis) so that the output low-pass ``v`` is
+    vertical: the output orientation (see ``FilterParams.output_tilt_correction``).
+
+    The same vector selection as the Kalman update: the turn is scaled down by
+    ``1 / (1 + (norm error / acc_norm_soft)^2 + (disagreement / acc_dir_soft_rad)^2)`` and left
+    out beyond ``acc_norm_reject`` / ``acc_dir_reject_rad`` (then ``q`` is returned unchanged).
+    """
+    n2 = math.sqrt(vx * vx + vy * vy + vz * vz)
+    if n2 < 1e-6:
+        return q
+    vx, vy, vz = vx / n2, vy / n2, vz / n2
+    dev = n2 - p.gravity
+    sn2 = vx * vx + vy * vy  # sin^2 of the disagreement
+    if abs(dev) >= p.acc_norm_reject or sn2 >= math.sin(p.acc_dir_reject_rad) ** 2 or vz <= 0.0:
+        return q
+    soft = p.acc_dir_soft_rad
+    wgt = 1.0 / (1.0 + (dev / p.acc_norm_soft) ** 2 + sn2 / (soft * soft))
+    # the shortest rotation taking v onto e_z is normalise(1 + vz, vy, -vx, 0); its
+    # tan(angle / 2) axis part, scaled by the weight, keeps the turn's axis and shrinks its angle
+    hx, hy = wgt * vy / (1.0 + vz), -wgt * vx / (1.0 + vz)
+    cw = 1.0 / math.sqrt(1.0 + hx * hx + hy * hy)
+    cx, cy = hx * cw, hy * cw
+    qw, qx, qy, qz = q
+    return (cw * qw - cx * qx - cy * qy, cw * qx + cx * qw + cy * qz,
+            cw * qy - cx * qz + cy * qw, cw * qz + cx * qy - cy * qx)
 
 
 def _rotate_left(q: tuple[float, float, float, float], rx: float, ry: float, rz: float,
@@ -780,11 +862,11 @@ class OrientationFilter:
             mm = _three(mag_ut, "mag_ut")
             m = self._cal((mm[0], mm[1], mm[2]))
         self.state = step(self.params, self.state, g[0], g[1], g[2], a[0], a[1], a[2], m, dt_s)
-        return np.array(self.state.q)
+        return np.array(self.state.q_out)
 
     @property
     def quat(self) -> F64:
-        return np.array(self.state.q)
+        return np.array(self.state.q_out)
 
     @property
     def bias(self) -> F64:
@@ -824,7 +906,7 @@ class OrientationFilter:
             ai = al[i]
             st = step(p, st, gi[0], gi[1], gi[2], ai[0], ai[1], ai[2],
                       tuple(ml[i]) if ml is not None else None, dt)  # type: ignore[arg-type]
-            out[i] = st.q
+            out[i] = st.q_out
         self.state = st
         return out
 

@@ -291,3 +291,74 @@ def test_a_start_in_motion_converges_and_keeps_the_magnetometer() -> None:
     assert _deg(q[0], q_true[0]) > 20.0
     assert np.degrees(quat.angle_between(q[-200:], q_true[-200:])).max() < 1.0
     assert f.state.mag_used and f.state.mag_ref_valid
+
+
+def _translating(amp_mps2: float, shift_dps: float, rate: float = 200.0, rest_s: float = 20.0,
+                 move_s: float = 60.0, seed: int = 3):
+    """A still sensor, then horizontal back-and-forth linear acceleration (bounded velocity) at a
+    fixed orientation, during which the gyro's bias differs from the one learnt at rest by
+    ``shift_dps`` (what BROAD's translation trials show: ~0.05 dps between rest and motion)."""
+    rng = np.random.default_rng(seed)
+    n0, n1 = int(rest_s * rate), int(move_s * rate)
+    tm = np.arange(n1) / rate
+    q_true = quat.from_axis_angle([0.3, -0.2, 1.0], 0.7)
+    f_w = np.tile([0.0, 0.0, G], (n0 + n1, 1))
+    f_w[n0:, 0] += amp_mps2 * np.sin(2 * np.pi * 0.7 * tm)
+    f_w[n0:, 1] += 0.7 * amp_mps2 * np.sin(2 * np.pi * 0.45 * tm + 1.0)
+    acc = quat.rotate_inv(q_true, f_w) + rng.normal(0, 0.02, f_w.shape)
+    mag = quat.rotate_inv(q_true, M_WORLD) + rng.normal(0, 0.2, f_w.shape)
+    gyr = np.array([0.01, -0.005, 0.008]) + rng.normal(0, 0.002, f_w.shape)
+    gyr[n0:] += np.radians(shift_dps) * np.array([1.0, -0.6, 0.0])
+    return gyr, acc, mag, rate, q_true, n0
+
+
+def _incl_rmse_out_and_state(params: FilterParams, data) -> tuple[float, float]:
+    gyr, acc, mag, rate, q_true, n0 = data
+    f = OrientationFilter(params)
+    out, state = [], []
+    for i in range(gyr.shape[0]):
+        out.append(f.update(gyr[i], acc[i], mag[i], 1.0 / rate))
+        state.append(f.state.q)
+    qt = np.tile(q_true, (gyr.shape[0] - n0, 1))
+
+    def rmse(q) -> float:
+        return float(np.degrees(np.sqrt(np.mean(error_angles(np.array(q)[n0:], qt)[2] ** 2))))
+
+    return rmse(out), rmse(state)
+
+
+def test_output_tilt_correction_removes_the_kalman_lag_from_a_motion_bias_shift() -> None:
+    # The Kalman tilt is the low-passed gravity (tau) filtered again by the Kalman correction
+    # (acc_noise / gyro_noise = 3 s), so a bias error b leaves b * (tau + 3 s) of tilt; the
+    # output, turned onto its own two-stage low-pass of total lag tau, leaves b * tau.
+    # Measured when written: output 0.71 deg, Kalman state 1.28 deg.
+    data = _translating(amp_mps2=1.0, shift_dps=0.2)
+    out, state = _incl_rmse_out_and_state(FilterParams(), data)
+    assert out < 0.75 * state
+    assert out < 0.9
+    off, off_state = _incl_rmse_out_and_state(FilterParams(output_tilt_correction=False), data)
+    assert off == pytest.approx(off_state) and off > 1.1  # without it the output is the state
+
+
+def test_output_tilt_correction_stays_small_under_strong_linear_acceleration() -> None:
+    # Its price: two stages of tau/2 reject fast back-and-forth motion less than the Kalman
+    # state's longer cascade (measured when written: 0.54 deg vs 0.18 deg at 3 m/s^2, 0.7 Hz).
+    out, state = _incl_rmse_out_and_state(FilterParams(), _translating(3.0, 0.0))
+    assert out < 0.8
+    assert state < 0.4
+
+
+def test_body_constraint_moves_the_kalman_state_with_the_output() -> None:
+    gyr, acc, mag, rate, _, _ = _translating(1.0, 0.2, rest_s=5.0, move_s=5.0)
+    assert not BodyOrientation().filters["torso"].params.output_tilt_correction
+    body = BodyOrientation(constrain=False)  # the correction is on: q_out differs from q
+    for i in range(gyr.shape[0]):
+        body.update({s: (gyr[i], acc[i], mag[i]) for s in body.segments}, 1.0 / rate)
+    f = body.filters["left_forearm"]
+    assert _deg(np.asarray(f.state.q_out), np.asarray(f.state.q)) > 0.01
+    turn_before = quat.mul(np.asarray(f.state.q_out), quat.conj(np.asarray(f.state.q)))
+    q_new = quat.mul(quat.from_axis_angle([1.0, 0.0, 0.0], 0.2), f.quat)
+    body._set_segment_quat("left_forearm", q_new)  # what the joint constraint does
+    assert _deg(f.quat, q_new) < 1e-6
+    turn_after = quat.mul(np.asarray(f.state.q_out), quat.conj(np.asarray(f.state.q)))
+    assert _deg(turn_after, turn_before) < 1e-6
