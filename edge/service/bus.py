@@ -83,6 +83,37 @@ class ReorderBuffer(Generic[T]):
             out.append(self._pop())
         return out
 
+    def push_many(self, items: list[tuple[int, T, str]], now_ns: int) -> list[T]:
+        """``push(t, item, now_ns, source)`` for each ``(t, item, source)`` in order, in one
+        call (the bus pushes every delivery of a 20 ms tick at once); returns what they return,
+        concatenated."""
+        out: list[T] = []
+        high = self._high
+        heap = self._heap
+        order = self._order
+        last = self._last_released_ns
+        now = int(now_ns)
+        for t_sample_ns, item, source in items:
+            prev = high.get(source)
+            if prev is None or t_sample_ns >= prev[0]:
+                high[source] = (int(t_sample_ns), now)
+            else:
+                high[source] = (prev[0], now)
+            if last is not None and t_sample_ns < last:
+                self._late += 1
+                self._released += 1
+                out.append(item)
+                continue
+            heapq.heappush(heap, (int(t_sample_ns), next(order), now, item))
+            if len(heap) > self._max_waiting:
+                self._max_waiting = len(heap)
+            if len(heap) > self.max_items:
+                self._forced += 1
+                out.append(self._pop())
+                last = self._last_released_ns
+        self._pushed += len(items)
+        return out
+
     def release(self, now_ns: int) -> list[T]:
         """Items that are due at ``now_ns``, in time order: passed by every active source's
         newest sample, or sample time or push time at least ``window_ns`` before ``now_ns``

@@ -376,30 +376,19 @@ class Service:
                 self._events += 1
             for source, (count, t0, t1) in drops.items():
                 self._record_dropout(source, count, t0, t1, "service inbox full (bus behind)")
-            out: list[tuple[str, Item]] = []
-            for source, it in batch:
-                out.extend(self._bus.push(it.t_sample_ns, (source, it), now, source))
+            out = self._bus.push_many([(it.t_sample_ns, (source, it), source)
+                                       for source, it in batch], now)
+            late = bool(out)
             out.extend(self._bus.drain() if stopping else self._bus.release(now))
-            frames_in = sum(1 for _, it in batch if isinstance(it, Frame))
+            frame_times = [it.t_sample_ns for _, it in batch if isinstance(it, Frame)]
             frames_out = sum(1 for _, it in out if isinstance(it, Frame))
-            self._frames_waiting = max(0, self._frames_waiting + frames_in - frames_out)
-            if frames_in and self._frames_waiting:
+            self._frames_waiting = max(0, self._frames_waiting + len(frame_times) - frames_out)
+            if frame_times and self._frames_waiting:
                 # a new frame waits for the IMUs: samples up to its time are needed now
-                self._imu_demand.need(max(it.t_sample_ns for _, it in batch
-                                          if isinstance(it, Frame)))
-            if len(out) > 1 and batch:  # late items from push() join the released ones
+                self._imu_demand.need(max(frame_times))
+            if late and len(out) > 1:  # late items from push() join the released ones
                 out.sort(key=lambda si: si[1].t_sample_ns)
-            for source, it in out:
-                if isinstance(it, Frame):
-                    # the camera's own JPEG bytes, when it delivered JPEG: not re-encoded
-                    ok = (self._safe(rec.write_frame, it, it.jpeg) if it.jpeg is not None
-                          else self._safe(rec.write_frame, it))
-                else:
-                    ok = self._safe(rec.write_imu, it)
-                if ok:
-                    self._recorded[source] = self._recorded.get(source, 0) + 1
-                if self.fuse:
-                    self._feeder.put(it)
+            self._write_released(rec, out)
             if self.fuse:
                 self._record_skips(final=stopping and not self._inbox and not len(self._bus))
             with self._lock:
@@ -407,16 +396,43 @@ class Service:
             if stopping and not self._inbox and not len(self._bus):
                 return
 
+    def _write_released(self, rec: RecorderLike, out: list[tuple[str, Item]]) -> None:
+        """Hand released items to the recorder (and the fusion feeder), counting per source
+        what the recorder took without raising."""
+        recorded = self._recorded
+        feed = self._feeder.put if self.fuse else None
+        write_imu = rec.write_imu
+        for source, it in out:
+            try:
+                if isinstance(it, Frame):
+                    # the camera's own JPEG bytes, when it delivered JPEG: not re-encoded
+                    if it.jpeg is not None:
+                        rec.write_frame(it, it.jpeg)
+                    else:
+                        rec.write_frame(it)
+                else:
+                    write_imu(it)
+            except Exception as exc:  # noqa: BLE001 - one bad write must not stop recording
+                self._write_failed(rec.write_frame if isinstance(it, Frame) else write_imu,
+                                   exc)
+            else:
+                recorded[source] = recorded.get(source, 0) + 1
+            if feed is not None:
+                feed(it)
+
+    def _write_failed(self, fn: Callable[..., Any], exc: Exception) -> None:
+        key = f"{getattr(fn, '__name__', fn)}:{type(exc).__name__}"
+        if key not in self._warned_writes:
+            self._warned_writes.add(key)
+            log.error("recorder %s failed: %s", getattr(fn, "__name__", fn), exc,
+                      exc_info=exc)
+
     def _safe(self, fn: Callable[..., Any], *args: Any) -> bool:
         try:
             fn(*args)
             return True
         except Exception as exc:  # noqa: BLE001 - one bad write must not stop recording
-            key = f"{getattr(fn, '__name__', fn)}:{type(exc).__name__}"
-            if key not in self._warned_writes:
-                self._warned_writes.add(key)
-                log.error("recorder %s failed: %s", getattr(fn, "__name__", fn), exc,
-                          exc_info=True)
+            self._write_failed(fn, exc)
             return False
 
     def _record_dropout(self, source: str, count: int, t0: int, t1: int, reason: str) -> None:

@@ -554,3 +554,24 @@ def test_imu_demand_wakes_waiters_only_for_newer_samples() -> None:
     assert woke and woke[0] < 1.0
     d.release()
     assert d.wait(10**12, 5.0) is True
+
+
+def test_reorder_buffer_push_many_equals_one_push_each() -> None:
+    """push_many gives what the same pushes one by one give: released items, late and forced
+    counts, and the later releases (random deliveries of 4 sources, some late, a tiny cap)."""
+    rng = np.random.default_rng(3)
+    a = ReorderBuffer[int](5_000_000, max_items=8)
+    b = ReorderBuffer[int](5_000_000, max_items=8)
+    now, n = 0, 0
+    for _ in range(300):
+        now += int(rng.integers(0, 3_000_000))
+        batch = []
+        for _ in range(int(rng.integers(0, 12))):
+            src = f"s{int(rng.integers(0, 4))}"
+            batch.append((now - int(rng.integers(-1_000_000, 9_000_000)), n, src))
+            n += 1
+        got_a = [x for t, i, src in batch for x in a.push(t, i, now, src)]
+        assert b.push_many(batch, now) == got_a
+        assert a.release(now) == b.release(now)
+        assert a.stats() == b.stats()
+    assert a.drain() == b.drain() and a.stats().late > 0 and a.stats().forced > 0
