@@ -48,6 +48,14 @@ class UkfParams:
     """Noise model. Angles in rad, positions in m, pixels in px, times in s."""
 
     rot_walk_rps: float = 0.1  # error-rotation random walk, rad/sqrt(s) (chosen on training)
+    # random walk of the error's tilt components (about the world's horizontal axes), rad/sqrt(s);
+    # None: the same as rot_walk_rps. An orientation filter's tilt is pinned by gravity and its
+    # heading is what drifts near iron, so a small value leaves vision to correct the heading
+    rot_walk_tilt_rps: float | None = None
+    # the error rotation reverts to the IMU's orientation with this time constant, s (None:
+    # a pure random walk, no anchor): a first-order Gauss-Markov error keeps a persistent offset
+    # correctable while a fused pose that slid along with a wrong tracker returns to the IMU's
+    rot_tau_s: float | None = 5.0
     rot_init_rad: float = 0.05  # initial error-rotation sd (camera and IMU share one world)
     accel_mps2: float = 1.5  # root acceleration sd (constant-velocity model), m/s^2
     vel_tau_s: float = 1.0  # velocity decays with this time constant without evidence
@@ -58,6 +66,12 @@ class UkfParams:
     sigma_px_min: float = 6.0  # measurement sd of a fully confident part
     sigma_px_max: float = 30.0  # ... of a part with confidence 0
     max_innovation_sigma: float | None = 4.0  # drop a part whose innovation exceeds this many sd
+    # covariance matching of R per part (None: off): the confidence-based sd is a floor, and an
+    # exponentially weighted estimate of the tracker's real error variance, from the part's
+    # innovations minus the predicted spread (E[y y^T] = H P H^T + R), raises it; weight per
+    # accepted measurement (0.05: a memory of ~20 measurements, a second of video)
+    adapt_r_rate: float | None = 0.05
+    sigma_px_adapt_max: float = 80.0  # ceiling of the adapted measurement sd
     # divergence: after this many frames in a row with 2+ parts dropped by the innovation check,
     # the root and rotation covariances are re-inflated so the filter can re-acquire the body
     reacquire_frames: int = 8
@@ -238,6 +252,8 @@ class PoseUKF:
         self._with_floor = False
         self._diverging = 0
         self.reacquisitions = 0  # how often the covariance was re-inflated (see UkfParams)
+        # per part (JOINTS order): the adapted measurement variance, px^2 (covariance matching)
+        self.r_adapt_px2 = np.full(len(TRACKED_ROWS), p.sigma_px_min**2)
 
     # --- state algebra (quaternion-aware on the rotation block) ----------------------------------
     def _residual_x(self, a: F64, b: F64) -> F64:
@@ -271,6 +287,9 @@ class PoseUKF:
     def _fx(self, x: F64, dt: float) -> F64:
         # Eq. 5 on the error state is the identity (module doc); the root moves at constant velocity
         out = np.array(x, dtype=np.float64, copy=True)
+        if self.nrot and self.params.rot_tau_s is not None:
+            # Gauss-Markov error: the rotation vector shrinks along its geodesic to the identity
+            out[..., : self.nrot] *= np.exp(-dt / self.params.rot_tau_s)
         out[..., self.nrot:self.nrot + 3] += dt * out[..., self.nrot + 3:]
         # a walking person does not coast for ever: without measurements the velocity decays
         # (first-order Gauss-Markov), so a frame run without accepted parts cannot fling the root
@@ -301,7 +320,10 @@ class PoseUKF:
         dt = max(float(dt), 1e-4)
         q = np.zeros((self.dim, self.dim))
         if self.nrot:
-            q[: self.nrot, : self.nrot] = np.eye(self.nrot) * p.rot_walk_rps**2 * dt
+            walk = np.full((NSEG, 3), p.rot_walk_rps**2)
+            if p.rot_walk_tilt_rps is not None:
+                walk[:, :2] = p.rot_walk_tilt_rps**2
+            q[: self.nrot, : self.nrot] = np.diag(walk.reshape(-1)) * dt
         # constant-velocity (white-acceleration) model for each axis
         g = np.array([[dt**3 / 3, dt**2 / 2], [dt**2 / 2, dt]]) * p.accel_mps2**2
         for k in range(3):
@@ -319,32 +341,63 @@ class PoseUKF:
         """The six tracked joints' pixels (6, 2) of the current estimate (JOINTS order)."""
         return self.camera.project(self.predicted_joints()[list(TRACKED_ROWS)])
 
+    def measurement_sd_px(self, joint_index: int, confidence: float) -> float:
+        """The sd (px) the update gives a part: its confidence's sd, raised by the adapted one."""
+        p = self.params
+        sd = p.sigma_px(confidence)
+        if p.adapt_r_rate is None:
+            return sd
+        return float(min(max(sd, np.sqrt(self.r_adapt_px2[joint_index])),
+                         max(sd, p.sigma_px_adapt_max)))
+
+    def _predicted_measurements(self, rows: NDArray[np.int64]) -> tuple[F64, F64]:
+        """Unscented mean (2m,) and covariance (2m, 2m) of the pixels of model rows ``rows``
+        from the predicted sigma points (no measurement noise)."""
+        self._obs_rows = rows
+        self._with_floor = False
+        sig = np.atleast_2d(self._hx(self.ukf.sigmas_f))
+        zp = self.ukf.Wm @ sig
+        dz = sig - zp
+        return np.asarray(zp), np.asarray((dz * self.ukf.Wc[:, None]).T @ dz)
+
     def update(self, observations: dict[str, tuple[float, float, float]]) -> UpdateResult:
-        """Fuse the accepted parts ``{joint: (u_px, v_px, confidence)}``; others are skipped."""
+        """Fuse the accepted parts ``{joint: (u_px, v_px, confidence)}``; others are skipped.
+
+        Each part's innovation is tested against its predicted spread plus its measurement
+        noise (Mahalanobis distance in the image, ``max_innovation_sigma``); parts that pass are
+        fused, and their innovations update the adapted measurement noise (``adapt_r_rate``).
+        """
         from edge.types import JOINTS
 
         p = self.params
         names = [j for j in JOINTS if j in observations]
         innov: dict[str, float] = {}
         rejected: list[str] = []
+        pzz_of: dict[str, F64] = {}
+        zp_of: dict[str, F64] = {}
+        if names:
+            rows = np.array([TRACKED_ROWS[JOINTS.index(j)] for j in names], dtype=np.int64)
+            zp, pzz = self._predicted_measurements(rows)
+            for k, j in enumerate(names):
+                zp_of[j] = zp[2 * k:2 * k + 2]
+                pzz_of[j] = pzz[2 * k:2 * k + 2, 2 * k:2 * k + 2]
         if p.max_innovation_sigma is not None and names:
-            joints = self.predicted_joints()
-            pred = self.camera.project(joints[list(TRACKED_ROWS)])
             keep = []
             for j in names:
                 u, v, c = observations[j]
                 i = JOINTS.index(j)
-                d = float(np.hypot(u - pred[i, 0], v - pred[i, 1]))
-                innov[j] = d
-                # compare with the part's measurement sd plus the prior's spread in pixels
-                s = np.hypot(p.sigma_px(c), self._prior_px_sd(i, joints))
-                if d > p.max_innovation_sigma * s:
+                y = np.array([u, v]) - zp_of[j]
+                innov[j] = float(np.hypot(*y))
+                s_mat = pzz_of[j] + np.eye(2) * self.measurement_sd_px(i, c) ** 2
+                d2 = float(y @ np.linalg.solve(s_mat, y))
+                if not np.isfinite(d2) or d2 > p.max_innovation_sigma**2:
                     rejected.append(j)
                 else:
                     keep.append(j)
             names = keep
         self._diverging = self._diverging + 1 if len(rejected) >= 2 else 0
-        if self._diverging >= p.reacquire_frames:
+        reacquired = self._diverging >= p.reacquire_frames
+        if reacquired:
             # the prediction has been far from several gated parts for a while: the estimate, not
             # the trackers, is what is wrong (a root that slid off, a heading that jumped), and a
             # confident covariance would reject the evidence for ever
@@ -355,13 +408,16 @@ class PoseUKF:
             self.ukf.P[r + 3:, r + 3:] += np.eye(3) * (0.5 * p.reacquire_root_m) ** 2
             if r:
                 self.ukf.P[:r, :r] += np.eye(r) * p.reacquire_rot_rad**2
+            # the update's gain comes from the sigma points: redraw them from the inflated P
+            self.ukf.sigmas_f = self.ukf.points_fn.sigma_points(self.ukf.x, self.ukf.P)
         self._obs_rows = np.array([TRACKED_ROWS[JOINTS.index(j)] for j in names], dtype=np.int64)
         self._with_floor = p.floor_sigma_m is not None
         if not names and not self._with_floor:
             return UpdateResult((), tuple(rejected), innov)
         z = [observations[j][:2] for j in names]
         zvec = np.array(z, dtype=np.float64).reshape(-1)
-        var = np.repeat([p.sigma_px(observations[j][2]) ** 2 for j in names], 2)
+        sds = [self.measurement_sd_px(JOINTS.index(j), observations[j][2]) for j in names]
+        var = np.repeat(np.square(sds), 2)
         if self._with_floor:
             assert p.floor_sigma_m is not None
             zvec = np.concatenate([zvec, [self.floor_z]])
@@ -369,6 +425,20 @@ class PoseUKF:
         self.ukf.update(zvec, R=np.diag(var))
         # keep P symmetric (rounding in P - K S K^T accumulates over thousands of frames)
         self.ukf.P = 0.5 * (self.ukf.P + self.ukf.P.T)
+        if p.adapt_r_rate is not None and not reacquired:
+            # covariance matching (Mehra 1970; Sage-Husa): E[y y^T] = H P- H^T + R, so
+            # (|y|^2 - tr(H P- H^T)) / 2 samples the part's per-axis noise variance. One sample
+            # counts at most 4x the current estimate (the variance can at most double in ~5
+            # measurements): a single innovation that says more about the state than the
+            # tracker must not silence a part. Not on a re-acquisition frame (the state was wrong).
+            a = float(p.adapt_r_rate)
+            for j, sd in zip(names, sds, strict=True):
+                i = JOINTS.index(j)
+                y = np.asarray(observations[j][:2]) - zp_of[j]
+                sample = max(0.0, (float(y @ y) - float(np.trace(pzz_of[j]))) / 2.0)
+                sample = min(sample, 4.0 * sd**2)
+                self.r_adapt_px2[i] = max(p.sigma_px_min**2,
+                                          (1.0 - a) * self.r_adapt_px2[i] + a * sample)
         return UpdateResult(tuple(names), tuple(rejected), innov)
 
     def _prior_px_sd(self, joint_row: int, joints: F64) -> float:

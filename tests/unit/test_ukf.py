@@ -95,7 +95,7 @@ def test_innovation_gate_drops_a_wild_measurement():
 
 
 def test_reacquires_after_the_estimate_slid_off():
-    # a root 0.6 m off with a confident covariance: every part is dropped by the innovation check
+    # a root 1.2 m off with a confident covariance: every part is dropped by the innovation check
     # at first; after reacquire_frames the covariance is inflated and the parts pull it back
     m = syn.motion(60, 25.0, seed=5, walk_mps=0.0)
     cam = syn.ceiling_camera(5)
@@ -106,9 +106,66 @@ def test_reacquires_after_the_estimate_slid_off():
     ray = m.root[0] - cam.centre
     side = np.cross(ray, [0.0, 0.0, 1.0])
     side /= np.linalg.norm(side)  # across the view, so the offset shows in the image
-    f = PoseUKF(syn.SUBJECT, cam, m.root[0] + 0.6 * side, m.q[0], params=p)
+    f = PoseUKF(syn.SUBJECT, cam, m.root[0] + 1.2 * side, m.q[0], params=p)
     for k in range(1, 60):
         f.predict(0.04, m.q[k])
         f.update({j: (*uv[k, i], 0.9) for i, j in enumerate(JOINTS)})
     assert f.reacquisitions >= 1
     assert np.linalg.norm(f.root - m.root[-1]) < 0.05
+
+
+def test_measurement_noise_adapts_to_a_tracker_that_is_worse_than_its_confidence_says():
+    # one part's tracker is 25 px noisy while claiming confidence 0.9 (sd ~8 px): covariance
+    # matching raises that part's R and leaves the honest parts near their floor, and the fused
+    # pose is closer to the truth than with R from the confidence alone
+    def run(rate):
+        m = syn.motion(150, 25.0, seed=7)
+        cam = syn.ceiling_camera(7)
+        sk = Skeleton(syn.SUBJECT)
+        uv = cam.project(sk.tracked(m.q, m.root))
+        rng = np.random.default_rng(7)
+        drift = quat.from_axis_angle([0, 0, 1], np.radians([3.0, -4.0, 5.0, 4.0, -3.0])[None]
+                                     * m.t_s[:, None])
+        q_imu = quat.mul(drift, m.q)
+        f = PoseUKF(syn.SUBJECT, cam, m.root[0], q_imu[0],
+                    params=UkfParams(sigma_px_min=2.5, sigma_px_max=20.0, adapt_r_rate=rate))
+        err = []
+        for k in range(1, 150):
+            f.predict(0.04, q_imu[k])
+            noise = {j: 2.0 for j in JOINTS}
+            noise["left_hand"] = 25.0
+            f.update({j: (*(uv[k, i] + rng.normal(0, noise[j], 2)), 0.9)
+                      for i, j in enumerate(JOINTS)})
+            err.append(np.linalg.norm(f.predicted_pixels() - uv[k], axis=1))
+        return f, np.array(err)[50:].mean(axis=0)
+
+    f, e_adapt = run(0.05)
+    _, e_fixed = run(None)
+    sd = np.sqrt(f.r_adapt_px2)
+    hand = JOINTS.index("left_hand")
+    assert 15.0 < sd[hand] < 40.0
+    assert np.all(np.delete(sd, hand) < 6.0)
+    assert f.measurement_sd_px(hand, 0.9) == sd[hand]
+    assert e_adapt[hand] < 0.8 * e_fixed[hand]
+    assert e_adapt.mean() < e_fixed.mean()
+
+
+def test_error_rotation_reverts_to_the_imu_with_its_time_constant_and_tilt_walks_slower():
+    m = syn.motion(3, 25.0, seed=4)
+    cam = syn.ceiling_camera(4)
+    e0 = np.zeros((5, 3))
+    e0[2] = [0.0, 0.0, 0.4]  # a 23 deg heading correction on the left forearm
+    p = UkfParams(rot_tau_s=2.0, rot_walk_tilt_rps=0.01, floor_sigma_m=None)
+    f = PoseUKF(syn.SUBJECT, cam, m.root[0], m.q[0], params=p, e0=e0)
+    for _ in range(50):  # 2 s without measurements
+        f.predict(0.04, m.q[0])
+    assert abs(f.error_rotations()[2, 2] - 0.4 * np.exp(-1.0)) < 0.01
+    # the random walk: heading components grow at rot_walk_rps, tilt ones at rot_walk_tilt_rps
+    q = np.diag(f.ukf.Q)[:15].reshape(5, 3)
+    assert np.allclose(q[:, 2], 0.1**2 * 0.04) and np.allclose(q[:, :2], 0.01**2 * 0.04)
+    # without a time constant the correction is kept (a pure random walk)
+    g = PoseUKF(syn.SUBJECT, cam, m.root[0], m.q[0],
+                params=UkfParams(floor_sigma_m=None, rot_tau_s=None), e0=e0)
+    for _ in range(50):
+        g.predict(0.04, m.q[0])
+    assert abs(g.error_rotations()[2, 2] - 0.4) < 1e-6
