@@ -300,6 +300,9 @@ ALL = (True, True, True, True, True, True)
 NO_TILT = (False, False, True, True, True, True)
 ATTITUDE = (True, True, True, False, False, False)
 HEADING = (False, False, True, False, False, False)
+#: the components each mask leaves out (their covariance block is restored after an update)
+_EXCLUDED: dict[tuple[bool, ...], tuple[int, ...]] = {
+    m: tuple(j for j in range(6) if not m[j]) for m in (NO_TILT, ATTITUDE, HEADING)}
 
 
 def _scalar_update(P: list[float], i: int, innov: float, r: float, dx: list[float],
@@ -327,25 +330,34 @@ def _scalar_update(P: list[float], i: int, innov: float, r: float, dx: list[floa
         dx[3] += c3 * y
         dx[4] += c4 * y
         dx[5] += c5 * y
-        out: list[float] = []
-        ext = out.extend
-        for j, cj in enumerate(c):
-            kj = cj * inv
+    else:
+        for j in range(6):
+            if mask[j]:
+                dx[j] += c[j] * y
+    k0, k1, k2, k3, k4, k5 = c0 * inv, c1 * inv, c2 * inv, c3 * inv, c4 * inv, c5 * inv
+    # the optimal update P - c c^T / S (one list display: the fastest way to build it in Python)
+    P[:] = [
+        P[0] - k0 * c0, P[1] - k0 * c1, P[2] - k0 * c2,
+        P[3] - k0 * c3, P[4] - k0 * c4, P[5] - k0 * c5,
+        P[6] - k1 * c0, P[7] - k1 * c1, P[8] - k1 * c2,
+        P[9] - k1 * c3, P[10] - k1 * c4, P[11] - k1 * c5,
+        P[12] - k2 * c0, P[13] - k2 * c1, P[14] - k2 * c2,
+        P[15] - k2 * c3, P[16] - k2 * c4, P[17] - k2 * c5,
+        P[18] - k3 * c0, P[19] - k3 * c1, P[20] - k3 * c2,
+        P[21] - k3 * c3, P[22] - k3 * c4, P[23] - k3 * c5,
+        P[24] - k4 * c0, P[25] - k4 * c1, P[26] - k4 * c2,
+        P[27] - k4 * c3, P[28] - k4 * c4, P[29] - k4 * c5,
+        P[30] - k5 * c0, P[31] - k5 * c1, P[32] - k5 * c2,
+        P[33] - k5 * c3, P[34] - k5 * c4, P[35] - k5 * c5,
+    ]
+    if mask is not ALL:
+        # the Joseph form for the masked gain: the block of excluded components stays as it was
+        ex = _EXCLUDED[mask]
+        for j in ex:
+            kj = c[j] * inv
             b = j * 6
-            ext((P[b] - kj * c0, P[b + 1] - kj * c1, P[b + 2] - kj * c2, P[b + 3] - kj * c3,
-                 P[b + 4] - kj * c4, P[b + 5] - kj * c5))
-        P[:] = out
-        return
-    for j in range(6):
-        if mask[j]:
-            dx[j] += c[j] * y
-    for j in range(6):
-        kj = c[j] * inv
-        b = j * 6
-        mj = mask[j]
-        for k in range(6):
-            if mj or mask[k]:
-                P[b + k] -= kj * c[k]
+            for k in ex:
+                P[b + k] += kj * c[k]
 
 
 def step(params: FilterParams, st: FilterState,
@@ -811,6 +823,8 @@ def _coarse_align(p: FilterParams, q: tuple[float, float, float, float],
 
 def _three(v: ArrayLike, name: str) -> list[float]:
     """Three Python floats from a length-3 sequence or array (fast path for 1-D ndarrays)."""
+    if type(v) is np.ndarray and v.shape == (3,) and v.dtype == np.float64:
+        return v.tolist()  # type: ignore[no-any-return]  # the common case: no checks needed
     if isinstance(v, np.ndarray):
         out = v.reshape(-1).tolist()
     else:
