@@ -202,6 +202,7 @@ def run_fuse(cfg: Any, assets: Any, epoch: int, warm_max_s: float, measure_s: fl
             time.sleep(0.05)
         calibrated = bool(engine.inner.pipeline.calibrated)
         n_lat0 = len(svc.latencies_ns)
+        n_parts0 = len(svc.latency_parts_ns)
         n_step0 = len(engine.step_ns)
         fused0 = svc.counters().fused_frames
         wall, cpu = _cpu_window(None, measure_s, svc.poll)
@@ -209,6 +210,7 @@ def run_fuse(cfg: Any, assets: Any, epoch: int, warm_max_s: float, measure_s: fl
         rss = rss_bytes()
         lat = np.asarray(list(svc.latencies_ns)[n_lat0:], dtype=np.float64) / 1e6
         steps = np.asarray(engine.step_ns[n_step0:], dtype=np.float64) / 1e6
+        parts = np.asarray(list(svc.latency_parts_ns)[n_parts0:], dtype=np.float64) / 1e6
         fused = svc.counters().fused_frames - fused0
     finally:
         svc.shutdown()
@@ -222,6 +224,14 @@ def run_fuse(cfg: Any, assets: Any, epoch: int, warm_max_s: float, measure_s: fl
     return {"cpu_pct": 100 * cpu / wall, "latency_p50_ms": pct(lat, 50),
             "latency_p99_ms": pct(lat, 99), "fusion_step_p50_ms": pct(steps, 50),
             "fusion_step_p99_ms": pct(steps, 99), "fused_fps": fused / wall,
+            # where the latency goes (medians, ms after the frame reached the host)
+            "latency_parts_p50_ms": {
+                "bus (waiting for the IMUs to pass the frame time)":
+                    pct(parts[:, 0], 50) if len(parts) else float("nan"),
+                "queued for the fusion thread":
+                    pct(parts[:, 1] - parts[:, 0], 50) if len(parts) else float("nan"),
+                "fusion step incl. JPEG decode, publish":
+                    pct(parts[:, 2] - parts[:, 1], 50) if len(parts) else float("nan")},
             "skipped_frames": c.skipped_frames, "rss_mb": rss / 1e6, "peak_rss_mb": hwm / 1e6,
             "calibrated_before_measure": calibrated, "warm_s": time.monotonic() - t0 - wall,
             "threads": threads}
@@ -337,6 +347,7 @@ def main(words: list[str], argv: list[str]) -> int:
         "fused_fps": fuse["fused_fps"],
         "fusion_step_p50_ms": fuse["fusion_step_p50_ms"],
         "fusion_step_p99_ms": fuse["fusion_step_p99_ms"],
+        "latency_parts_p50_ms": fuse["latency_parts_p50_ms"],
         "calibrated_before_measure": fuse["calibrated_before_measure"],
         "cpu_pump_pct": pump_r["cpu_pct"],
         "ratio_record_vs_pump": (rec_mj["cpu_pct"] / pump_r["cpu_pct"] if pump_r["cpu_pct"]
@@ -364,6 +375,8 @@ def main(words: list[str], argv: list[str]) -> int:
         tgt = f"  (target < {TARGETS[k]:g}: {'met' if out['targets_met'][k] else 'NOT met'})" \
             if k in TARGETS else ""
         print(f"{k:24s} {v:8.2f}{tgt}")
+    print("latency p50 by stage (ms): " + ", ".join(
+        f"{k} {v:.1f}" for k, v in out["latency_parts_p50_ms"].items()))
     split = ", ".join(f"{k} {v:.1f}" for k, v in sorted(
         out["cpu_record_mjpeg_by_thread_pct"].items(), key=lambda kv: -kv[1]))
     print(f"record-only CPU by thread, MJPEG camera (% of a core): {split}")

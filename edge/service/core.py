@@ -239,6 +239,10 @@ class Service:
         self._fusion_errors = 0
         self._events = 0
         self.latencies_ns: deque[int] = deque(maxlen=100_000)
+        #: per fused frame, ns after its t_recv_ns: (released by the bus, fusion step started,
+        #: pose handed to the recorder): where a frame's latency goes
+        self.latency_parts_ns: deque[tuple[int, int, int]] = deque(maxlen=100_000)
+        self._released_ns: dict[int, int] = {}  # id(frame) -> bus release time (fusion only)
         self._threads: list[threading.Thread] = []
         self._status_sock: socket.socket | None = None
         self._status: dict[str, Any] = {"state": "starting"}
@@ -418,6 +422,10 @@ class Service:
             else:
                 recorded[source] = recorded.get(source, 0) + 1
             if feed is not None:
+                if isinstance(it, Frame):
+                    if len(self._released_ns) > 256:  # frames the fusion skipped
+                        self._released_ns.clear()
+                    self._released_ns[id(it)] = self._clock()
                 feed(it)
 
     def _write_failed(self, fn: Callable[..., Any], exc: Exception) -> None:
@@ -492,6 +500,8 @@ class Service:
                         self._feeder.skip(item)  # over the CPU budget: recorded, not fused
                         continue
                     cpu0 = time.thread_time()
+                    started = self._clock()
+                    released = self._released_ns.pop(id(item), started)
                     result = engine.on_frame(item)
                     if result is not None and publish is not None:
                         publish(self.parts.recorder, item, result)
@@ -506,6 +516,9 @@ class Service:
                         with self._lock:
                             self._fused += 1
                             self.latencies_ns.append(done - item.t_recv_ns)
+                            t0 = item.t_recv_ns
+                            self.latency_parts_ns.append((released - t0, started - t0,
+                                                          done - t0))
                             self.health.observe("fusion", done)
                 else:
                     engine.on_imu(item)

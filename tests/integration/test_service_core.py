@@ -257,6 +257,12 @@ def test_stalled_fusion_skips_frames_recording_untouched(tmp_path: Path) -> None
     assert len(published) == len(engine.frames)
     assert engine.imu == sum(c.received[s] for s in SEGMENTS[:2])  # IMU never skipped
     assert len(svc.latencies_ns) == len(published)
+    # the latency split per fused frame: bus release <= step start <= done = the latency
+    parts = list(svc.latency_parts_ns)
+    assert len(parts) == len(published)
+    assert all(0 <= r <= s <= d for r, s, d in parts)
+    assert [d for _, _, d in parts] == list(svc.latencies_ns)
+    assert max(d - s for _, s, d in parts) > 1.0e9  # the stalled step (1.5 s)
 
 
 def test_ready_watchdog_and_status_socket(tmp_path: Path) -> None:
