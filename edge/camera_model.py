@@ -270,6 +270,8 @@ class FreeRootSolution:
     per_point_error_px: F64 = field(default_factory=lambda: np.zeros(0))
     #: heading offsets (rad) of the four arm segments relative to the torso, when estimated
     heading_rad: F64 | None = None
+    #: the refinement's final cost (half the sum of squared residuals, priors included)
+    cost: float = float("nan")
 
 
 def _free_root_system(Xr: F64, xn: F64, fidx: NDArray[np.int64], nf: int) -> F64:
@@ -478,73 +480,353 @@ def search_headings(P: ArrayLike, X: F64, x: F64, frame_ids: ArrayLike, bones: F
 HFOV_RANGE_DEG: tuple[float, float] = (30.0, 120.0)
 
 
+@dataclass(frozen=True)
+class CameraPrior:
+    """What is known of an installed room camera without a checkerboard: the soft priors and the
+    cheirality margin of the self-calibration (:func:`pinhole_free_root`), in the IMUs' world
+    (z up, metres, origin at the root of the first calibration frame).
+
+    A few seconds of a nearly static body fix the camera's rotation and where the subject is in
+    the image, but hardly the focal length: a wider lens nearer the subject and a narrower one
+    farther away along the same viewing ray give nearly the same pixels (the dolly-zoom
+    ambiguity; only the body's small depth extent, and walking along the floor, tell them
+    apart), and a few pixels of tracker noise or IMU heading error decide between them. A room
+    camera is mounted high, and its height above the subject's root says how far along that ray
+    it is.
+
+    ``height_above_root_m`` / ``height_sd_m``: the camera centre's height above the root (hip)
+    at the first calibration frame. A ward camera hangs at 2.2-3.0 m (under a 2.5-3 m ceiling)
+    and a standing adult's hip is 0.85-1.05 m high (0.53 x stature; Winter, *Biomechanics and
+    Motor Control of Human Movement*, Fig. 4.1), hence 1.6 +- 0.4 m. An installer who measured
+    the mounting height can narrow it (that height minus ~0.95 m, sd ~0.15 m). None: no prior.
+    ``roll_sd_deg``: a camera is mounted level (its image rows horizontal); None: no prior.
+    ``above_subject``: a hard constraint that the camera centre is higher than every calibration
+    joint and looks down. With the arm IMUs' heading offsets unknown (they are estimated with
+    the camera, and were 30-90 deg on the simulated rig), the body's forward extent is unknown,
+    and a camera looking down at it and one looking up from below fit the joints about equally
+    well (seen on four of six scenarios: the better fit was the upward one); for a ward camera
+    only the first is real.
+    ``min_depth_m``: cheirality: every calibration point at least this far in front of the
+    camera. The projection cannot tell a point from its mirror through the camera centre, and
+    without this the fitted camera put the subject 9-12 m behind it on two shipped scenarios.
+    """
+
+    height_above_root_m: float | None = 1.6
+    height_sd_m: float = 0.4
+    roll_sd_deg: float | None = 5.0
+    above_subject: bool = True
+    min_depth_m: float = 0.5
+
+    def residuals(self, r: F64, t: F64) -> list[float]:
+        """The prior's residuals (in standard deviations) for a camera rotation ``r`` (world ->
+        camera) and translation ``t``."""
+        out: list[float] = []
+        if self.height_above_root_m is not None:
+            c = -r.T @ t
+            out.append((float(c[2]) - self.height_above_root_m) / self.height_sd_m)
+        if self.roll_sd_deg is not None:
+            # the image x axis (row 0 of r, in world coordinates) is horizontal when level
+            out.append(float(np.arcsin(np.clip(r[0, 2], -1.0, 1.0)))
+                       / np.radians(self.roll_sd_deg))
+        return out
+
+
+#: no priors at all (the cheirality margin only)
+NO_PRIOR = CameraPrior(height_above_root_m=None, roll_sd_deg=None, above_subject=False)
+
+
 def _k(f: float, aspect: float, cx: float, cy: float) -> F64:
     return np.array([[f, 0.0, cx], [0.0, f * aspect, cy], [0.0, 0.0, 1.0]])
+
+
+def _soft_l1(e: F64, c: float) -> F64:
+    """Residuals whose squares are the soft-L1 loss ``2 c^2 (sqrt(1 + (e/c)^2) - 1)`` of ``e``
+    (equal to ``e`` near 0, growing like ``sqrt(|e|)`` far out): the robust loss applied to the
+    pixel residuals only, so that the priors stay Gaussian (scipy's ``loss=`` would bound the
+    pull of a prior as much as that of a slipped tracker)."""
+    return np.asarray(np.sign(e) * np.sqrt(2.0) * c * np.sqrt(np.sqrt(1.0 + (e / c) ** 2) - 1.0))
+
+
+def _free_root_frames(X: F64, fid: NDArray[np.int64], min_spread: float,
+                      min_frames: int = 3) -> NDArray[np.bool_]:
+    """Which points to keep (frames with 3+ points); refuses (CameraModelError) input that
+    cannot determine a camera with free per-frame roots."""
+    if fid.shape[0] != X.shape[0]:
+        raise CameraModelError(f"{fid.shape[0]} frame ids for {X.shape[0]} points")
+    _, inv0, counts = np.unique(fid, return_inverse=True, return_counts=True)
+    keep = counts[inv0] >= 3
+    frames, inv = np.unique(fid[keep], return_inverse=True)
+    if frames.size < min_frames:
+        raise CameraModelError(
+            f"the free-root camera needs at least {min_frames} frames with 3+ joints each, got "
+            f"{frames.size}")
+    if int(keep.sum()) < 6 + frames.size:
+        raise CameraModelError(f"too few points ({int(keep.sum())}) for {frames.size} frames")
+    ratio = spread_ratio(X[keep], inv)
+    if ratio < min_spread:
+        raise CameraModelError(
+            f"the body poses seen so far are too alike (spread ratio {ratio:.3f} < {min_spread}): "
+            "six joints of one pose are nearly coplanar and a moving root hides their offset; "
+            "keep collecting while the subject moves the arms")
+    return np.asarray(keep)
+
+
+def weak_perspective_rotation(xyz_rel: F64, uv: F64, frame_ids: ArrayLike
+                              ) -> tuple[F64, float, F64, tuple[int, ...]]:
+    """The camera rotation from a scaled-orthographic fit shared by all frames.
+
+    Each frame centred on its own mean, ``uv - mean ~ A (X - mean)`` with one 2x3 ``A`` for all
+    frames: linear, and insensitive to the root moving (its image is each frame's mean) and to
+    the focal length (which only scales ``A``). ``uv`` must be in isotropic pixels centred on
+    the principal point. Iteratively reweighted (Huber) so that a slipped tracker does not tilt
+    it. Returns (R world->camera, scale px/m, the image of each frame's root (F, 2), frames); the
+    camera looks along R's third row, so depth is positive by construction (no mirror).
+    Raises CameraModelError when the fit has rank < 2.
+    """
+    fid = np.asarray(frame_ids).reshape(-1)
+    frames, inv = np.unique(fid, return_inverse=True)
+    nf = frames.size
+    cnt = np.bincount(inv, minlength=nf).astype(np.float64)[:, None]
+    Xm = np.zeros((nf, 3))
+    xm = np.zeros((nf, 2))
+    np.add.at(Xm, inv, xyz_rel)
+    np.add.at(xm, inv, uv)
+    Xm /= cnt
+    xm /= cnt
+    Xc, xc = xyz_rel - Xm[inv], uv - xm[inv]
+    w = np.ones(Xc.shape[0])
+    a = np.zeros((2, 3))
+    for _ in range(6):
+        sw = np.sqrt(w)[:, None]
+        a = np.linalg.lstsq(Xc * sw, xc * sw, rcond=None)[0].T
+        r = np.linalg.norm(xc - Xc @ a.T, axis=1)
+        c = 1.345 * 1.4826 * float(np.median(r)) + 1e-9
+        w = np.minimum(1.0, c / np.maximum(r, 1e-12))
+    u, sv, vt = np.linalg.svd(a, full_matrices=False)
+    if sv[1] < 1e-3 * sv[0]:
+        raise CameraModelError(
+            "the image motion of the joints is nearly one-dimensional: it does not determine the "
+            "camera's rotation; keep collecting while the subject moves the arms")
+    r12 = u @ vt
+    rot = np.vstack([r12, np.cross(r12[0], r12[1])])
+    s = float(sv.mean())
+    b = xm - Xm @ (s * r12).T
+    return np.asarray(rot), s, np.asarray(b), tuple(int(f) for f in frames)
+
+
+def _flip_pitch(rot: F64) -> F64:
+    """The rotation with the same image x axis whose optical axis is reflected in the horizontal
+    plane (a camera looking down by the same angle instead of up, or the reverse): the one
+    weak-perspective ambiguity left when the body's forward extent is unsure."""
+    u = rot[2].copy()
+    u[2] = 0.0
+    n = np.linalg.norm(u)
+    if n < 1e-9:
+        return rot
+    u /= n
+    r2 = rot[1] - 2.0 * np.dot(rot[1], u) * u
+    return np.vstack([rot[0], r2, np.cross(rot[0], r2)])
+
+
+def _weak_scale_offsets(X: F64, q: F64, inv: NDArray[np.int64], nf: int, rot: F64
+                        ) -> tuple[float, F64, F64]:
+    """For a fixed rotation: the shared image scale, each frame's root image and the residuals
+    (px) of the weak-perspective model."""
+    p2 = X @ rot[:2].T
+    cnt = np.bincount(inv, minlength=nf).astype(np.float64)[:, None]
+    pm = np.zeros((nf, 2))
+    qm = np.zeros((nf, 2))
+    np.add.at(pm, inv, p2)
+    np.add.at(qm, inv, q)
+    pm /= cnt
+    qm /= cnt
+    dp = p2 - pm[inv]
+    s = float(np.sum(dp * (q - qm[inv])) / max(float(np.sum(dp * dp)), 1e-12))
+    b = qm - s * pm
+    return s, b, np.linalg.norm(q - s * p2 - b[inv], axis=1)
+
+
+def weak_perspective_headings(X: F64, q: F64, frame_ids: ArrayLike, bones: F64 | None,
+                              bone_seg: NDArray[np.int64] | None, look_down: bool | None,
+                              rounds: int = 3, step_deg: float = 10.0, cap_px: float = 20.0
+                              ) -> tuple[F64, float, F64, tuple[int, ...], F64 | None]:
+    """:func:`weak_perspective_rotation` alternated with 1-D searches of the four arm heading
+    offsets (as :func:`search_headings`, but on the linear weak-perspective model: cheap).
+
+    ``look_down``: True keeps the optical axis pointing down (flipping the pitch with
+    :func:`_flip_pitch` when a refit points it up), False up, None free. ``q`` are isotropic
+    pixels about the principal point. Returns (R, scale px/m, root images (F, 2), frames,
+    headings or None).
+    """
+    fid = np.asarray(frame_ids).reshape(-1)
+    frames, inv = np.unique(fid, return_inverse=True)
+    nf = frames.size
+
+    def orient(r: F64) -> F64:
+        if look_down is None or (r[2, 2] < 0) == look_down:
+            return r
+        return _flip_pitch(r)
+
+    rot = orient(weak_perspective_rotation(X, q, fid)[0])
+    h = np.zeros(4)
+    if bones is None or bone_seg is None:
+        s, b, _ = _weak_scale_offsets(X, q, inv, nf, rot)
+        return rot, s, b, tuple(int(f) for f in frames), None
+    grid = np.radians(np.arange(-180.0, 180.0, step_deg))
+    for rnd in range(rounds):
+        s, b, _ = _weak_scale_offsets(heading_corrected(X, bones, bone_seg, h), q, inv, nf, rot)
+        p2s = s * rot[:2]
+        for k in (0, 2, 1, 3):  # upper arms first (they move the elbow and the hand)
+            costs = []
+            for g in grid:
+                trial = h.copy()
+                trial[k] = g
+                e = np.linalg.norm(q - heading_corrected(X, bones, bone_seg, trial) @ p2s.T
+                                   - b[inv], axis=1)
+                costs.append(float(np.sum(np.minimum(e, cap_px) ** 2)))
+            h[k] = grid[int(np.argmin(costs))]
+        Xh = heading_corrected(X, bones, bone_seg, h)
+        if rnd < rounds - 1:
+            rot = orient(weak_perspective_rotation(Xh, q, fid)[0])
+    s, b, _ = _weak_scale_offsets(heading_corrected(X, bones, bone_seg, h), q, inv, nf, rot)
+    return rot, s, b, tuple(int(f) for f in frames), h
+
+
+def _weak_start(rot: F64, s: float, b: F64, frames: tuple[int, ...], k: F64, X: F64, x: F64,
+                fid: NDArray[np.int64]) -> FreeRootSolution:
+    """A perspective camera with intrinsics ``k`` and rotation ``rot`` placed so that the body
+    has the fitted image scale ``s`` (depth f/s) and each frame's root its fitted image ``b``
+    (isotropic pixels about the principal point)."""
+    f = float(k[0, 0])
+    z = f / s
+    c = np.column_stack([b / s, np.full(len(frames), z)])  # each root in camera coordinates
+    t = c[0]
+    roots = (c - c[0]) @ rot  # R^T (c_f - c_0), row-wise
+    fmap = {fr: i for i, fr in enumerate(frames)}
+    Xw = X + roots[[fmap[int(v)] for v in fid]]
+    cam = _pose_camera(k, np.zeros(5), rot, t, Xw, x, "pinhole_free_root")
+    return FreeRootSolution(cam, roots, frames, cam.reprojection_errors(Xw, x))
+
+
+def _in_front(sol: FreeRootSolution, X: F64, fid: NDArray[np.int64],
+              min_depth_m: float) -> bool:
+    """Cheirality: whether every calibration frame's body (its root-relative points, heading
+    corrected by the caller, plus the frame's root) lies ``min_depth_m`` or more in front."""
+    fmap = {int(f): i for i, f in enumerate(sol.frames)}
+    on = np.array([int(f) in fmap for f in fid])
+    if not on.any():
+        return False
+    Xw = X[on] + sol.roots[[fmap[int(f)] for f in fid[on]]]
+    return bool(np.all(sol.camera.depth(Xw) >= min_depth_m * (1.0 - 1e-6)))
+
+
+def _above(sol: FreeRootSolution, X: F64, fid: NDArray[np.int64], tol_m: float = 0.01) -> bool:
+    """Whether the camera centre is higher than every calibration joint (``X`` heading
+    corrected by the caller, plus each frame's root)."""
+    fmap = {int(f): i for i, f in enumerate(sol.frames)}
+    on = np.array([int(f) in fmap for f in fid])
+    if not on.any():
+        return False
+    z = X[on, 2] + sol.roots[[fmap[int(f)] for f in fid[on]], 2]
+    return bool(float(sol.camera.centre[2]) >= float(z.max()) - tol_m)
 
 
 def pinhole_free_root(xyz_rel: ArrayLike, uv: ArrayLike, frame_ids: ArrayLike,
                       image_size: tuple[int, int], bones: ArrayLike | None = None,
                       bone_seg: ArrayLike | None = None, floor_sigma_m: float | None = 0.05,
                       min_spread: float = 0.05, outlier_px: float = 8.0,
-                      K: ArrayLike | None = None, dist: ArrayLike | None = None
+                      K: ArrayLike | None = None, dist: ArrayLike | None = None,
+                      prior: CameraPrior | None = None,
+                      start_hfov_deg: Sequence[float] = (45.0, 65.0, 95.0)
                       ) -> FreeRootSolution:
-    """A physically plausible camera (zero skew, near-square pixels, principal point near the
-    image centre) with per-frame free roots and, given ``bones``, the arm IMUs' heading offsets.
+    """A physically plausible camera (zero skew, square pixels, principal point at the image
+    centre, subject in front) with per-frame free roots and, given ``bones``, the arm IMUs'
+    heading offsets.
 
     A general 3x4 DLT fitted to a small, nearly static body explains the calibration frames
-    perfectly and extrapolates badly (its K comes out with a large skew). Here the focal length is
-    searched over a range of fields of view with :func:`pnp_free_root`, the best start is refined
-    (:func:`refine_pinhole`, with headings searched first when bones are given), and the
-    inliers at ``outlier_px`` are refitted. Raises CameraModelError when nothing fits.
+    perfectly and extrapolates badly (its K comes out with a large skew), and the linear
+    free-root DLT is so ill-conditioned with tracker noise that its cameras land inside the body.
+    Here the rotation comes from a robust scaled-orthographic fit
+    (:func:`weak_perspective_rotation`), which puts the subject in front by construction; from
+    it one start per focal length in ``start_hfov_deg`` (horizontal fields of view) is refined
+    (:func:`refine_pinhole`, with the headings searched first when bones are given, then twice
+    more on the inliers at ``outlier_px``), and the start with the lowest robust cost plus
+    ``prior`` penalty (default :class:`CameraPrior`) whose subject is in front of it wins.
+    Raises CameraModelError when the input is degenerate or no start keeps the subject in front.
 
     With known intrinsics ``K`` (and ``dist``; ``kinefuse calibrate camera``) the pixels are
-    undistorted first, only the pose, the roots and the headings are estimated, and the returned
-    camera carries ``K``/``dist`` (its :meth:`CameraModel.project` distorts).
+    undistorted first, only the pose, the roots and the headings are estimated (one start, the
+    height and roll priors still apply), and the returned camera carries ``K``/``dist`` (its
+    :meth:`CameraModel.project` distorts).
     """
     import cv2
 
     X, x_obs = _check_inputs(xyz_rel, uv)
     fid = np.asarray(frame_ids).reshape(-1)
+    pr = prior if prior is not None else CameraPrior()
     B = None if bones is None else np.asarray(bones, dtype=np.float64).reshape(-1, 2, 3)
     S = None if bone_seg is None else np.asarray(bone_seg, dtype=np.int64).reshape(-1, 2)
+    keep = _free_root_frames(X, fid, min_spread)
+    X, x_obs, fid = X[keep], x_obs[keep], fid[keep]
+    if B is not None and S is not None:
+        B, S = B[keep], S[keep]
     w, h = image_size
     kk = None if K is None else np.asarray(K, dtype=np.float64)
     dd = np.zeros(5) if dist is None else np.asarray(dist, dtype=np.float64).ravel()
     x = x_obs if kk is None else np.asarray(
         cv2.undistortPoints(x_obs.reshape(-1, 1, 2), kk, dd, P=kk).reshape(-1, 2),
         dtype=np.float64)
-    best: FreeRootSolution | None = None
-    last_err: CameraModelError | None = None
-    starts = [kk] if kk is not None else [
-        _k(0.5 * w / np.tan(0.5 * hf), 1.0, w / 2.0, h / 2.0)
-        for hf in np.radians(np.arange(HFOV_RANGE_DEG[0], HFOV_RANGE_DEG[1] + 1.0, 7.5))]
-    for k_start in starts:
-        try:
-            sol = pnp_free_root(k_start, None, X, x, fid, min_spread=min_spread)
-        except CameraModelError as exc:
-            last_err = exc
-            continue
-        if best is None or np.median(sol.per_point_error_px) < np.median(best.per_point_error_px):
-            best = sol
-    if best is None:
-        raise last_err or CameraModelError("no camera fits the calibration points")
-    sol = best
-    sel = np.ones(X.shape[0], bool)
-    for rnd, robust in enumerate((6.0, 3.0, 1.5)):
-        if B is not None and S is not None and rnd < 2:
-            h0 = sol.heading_rad if sol.heading_rad is not None else np.zeros(4)
-            hh = search_headings(sol.camera.P, X, x, fid, B, S, start=h0)
-            sol = FreeRootSolution(sol.camera, roots_for_camera(
-                sol.camera.P, heading_corrected(X, B, S, hh), x, fid)[0],
-                tuple(int(v) for v in np.unique(fid)), heading_rad=hh)
-        sol = refine_pinhole(sol, X[sel], x[sel], fid[sel], image_size,
-                             None if B is None else B[sel], None if S is None else S[sel],
-                             floor_sigma_m=floor_sigma_m, robust_px=robust, fixed_k=kk)
+    if kk is not None:
+        ks = [kk]
+    else:
+        ks = [_k(0.5 * w / np.tan(0.5 * np.radians(hf)), 1.0, w / 2.0, h / 2.0)
+              for hf in start_hfov_deg]
+    k_ref = ks[0]
+    # isotropic pixels about the principal point (the weak fit needs no focal length)
+    q = (x - k_ref[:2, 2]) * [1.0, k_ref[0, 0] / k_ref[1, 1]]
+    weak = [weak_perspective_headings(X, q, fid, B, S, look_down=d)
+            for d in ((True,) if pr.above_subject else (True, False))]
+    best: tuple[float, FreeRootSolution] | None = None
+    behind = 0
+    for (rot, s, b, frames, h_weak), k_start in ((w_, k_) for w_ in weak for k_ in ks):
+        sol = _weak_start(rot, s, b, frames, k_start, X, x, fid)
+        if h_weak is not None:
+            sol = FreeRootSolution(sol.camera, sol.roots, sol.frames, heading_rad=h_weak)
+        sel = np.ones(X.shape[0], bool)
+        for rnd, robust in enumerate((6.0, 3.0, 1.5)):
+            if B is not None and S is not None and rnd == (0 if h_weak is None else 1):
+                h0 = sol.heading_rad if sol.heading_rad is not None else np.zeros(4)
+                hh = search_headings(sol.camera.P, X, x, fid, B, S, start=h0)
+                sol = FreeRootSolution(sol.camera, roots_for_camera(
+                    sol.camera.P, heading_corrected(X, B, S, hh), x, fid)[0],
+                    tuple(int(v) for v in np.unique(fid)), heading_rad=hh)
+            sol = refine_pinhole(sol, X[sel], x[sel], fid[sel], image_size,
+                                 None if B is None else B[sel], None if S is None else S[sel],
+                                 floor_sigma_m=floor_sigma_m, robust_px=robust, fixed_k=kk,
+                                 prior=pr)
+            Xc = heading_corrected(X, B, S, sol.heading_rad) if sol.heading_rad is not None else X
+            _, _, err = roots_for_camera(sol.camera.P, Xc, x, fid)
+            last_sel = sel
+            sel = err < max(outlier_px, 2.0 * robust)
+            if sel.sum() < X.shape[0] // 2:
+                sel = err <= np.median(err)
         Xc = heading_corrected(X, B, S, sol.heading_rad) if sol.heading_rad is not None else X
-        _, _, err = roots_for_camera(sol.camera.P, Xc, x, fid)
-        sel = err < max(outlier_px, 2.0 * robust)
-        if sel.sum() < X.shape[0] // 2:
-            sel = err <= np.median(err)
+        c = sol.camera
+        assert c.R is not None and c.t is not None
+        if not _in_front(sol, Xc[last_sel], fid[last_sel], pr.min_depth_m) or (
+                pr.above_subject and not _above(sol, Xc[last_sel], fid[last_sel])):
+            behind += 1
+            continue
+        score = float(np.sum(_soft_l1(err / 2.0, 1.5) ** 2)) + float(
+            np.sum(np.square(pr.residuals(c.R, c.t))))
+        if best is None or score < best[0]:
+            best = (score, sol)
+    if best is None:
+        raise CameraModelError(
+            f"every camera that fits puts part of the subject behind it or nearer than "
+            f"{pr.min_depth_m} m" + (" or below the camera" if pr.above_subject else "")
+            + f" ({behind} starts); keep collecting while the subject moves")
+    sol = best[1]
     if kk is not None:
         # the same pose with the lens distortion put back, errors against the observed pixels
         c = sol.camera
@@ -555,7 +837,7 @@ def pinhole_free_root(xyz_rel: ArrayLike, uv: ArrayLike, frame_ids: ArrayLike,
         Xw = Xc[on] + sol.roots[[fmap[int(f)] for f in fid[on]]]
         cam = _pose_camera(kk, dd, c.R, c.t, Xw, x_obs[on], "pinhole_known_k")
         sol = FreeRootSolution(cam, sol.roots, sol.frames, cam.reprojection_errors(Xw, x_obs[on]),
-                               sol.heading_rad)
+                               sol.heading_rad, sol.cost)
     return sol
 
 
@@ -565,7 +847,8 @@ def refine_pinhole(sol: FreeRootSolution, X: F64, x: F64, fid: NDArray[np.int64]
                    floor_sigma_m: float | None = 0.05, robust_px: float = 1.5,
                    pixel_sigma: float = 2.0, heading_sigma_rad: float = 1.0,
                    hfov_range_deg: tuple[float, float] = HFOV_RANGE_DEG,
-                   fixed_k: F64 | None = None) -> FreeRootSolution:
+                   fixed_k: F64 | None = None, prior: CameraPrior | None = None
+                   ) -> FreeRootSolution:
     """Robust refinement of the focal length, R, t, the roots and the heading offsets.
 
     The intrinsics are held to what a real camera is (hard constraints, not soft priors: a
@@ -573,14 +856,17 @@ def refine_pinhole(sol: FreeRootSolution, X: F64, x: F64, fid: NDArray[np.int64]
     an aspect of 1.47 and a focal length of 35000 px): zero skew, square pixels, principal point
     at the image centre, horizontal field of view within ``hfov_range_deg`` (bounds of the
     least-squares). With ``fixed_k`` (known intrinsics, ``x`` already undistorted) nothing of K is
-    free. Roots are softly tied to the first frame's floor height."""
+    free. Pixel residuals (sd ``pixel_sigma``) have a soft-L1 loss at ``robust_px`` sd; the
+    roots are softly tied to the first frame's floor height (``floor_sigma_m``); ``prior``
+    (default :class:`NO_PRIOR`) adds its height and roll terms and a cheirality barrier at its
+    ``min_depth_m``. The returned solution's ``cost`` is half the sum of squared residuals."""
     import cv2
     from scipy.optimize import least_squares
 
+    pr = prior if prior is not None else NO_PRIOR
     w, h = image_size
     k0, r0, c0 = decompose(sol.camera.P)
     t0 = -r0 @ c0
-    rv0, _ = cv2.Rodrigues(r0)
     frames = sorted(set(int(v) for v in fid))
     fmap = {f: i for i, f in enumerate(frames)}
     idx = np.array([fmap[int(f)] for f in fid])
@@ -589,7 +875,10 @@ def refine_pinhole(sol: FreeRootSolution, X: F64, x: F64, fid: NDArray[np.int64]
     for f, i in fmap.items():
         if f in sol.frames:
             roots_init[i] = sol.roots[sol.frames.index(f)]
+    # the world origin is the first kept frame's root: move the camera with it
+    t0 = t0 + r0 @ roots_init[0]
     roots_init -= roots_init[0]
+    rv0, _ = cv2.Rodrigues(r0)
     nh = 4 if bones is not None else 0
     h0 = sol.heading_rad if (nh and sol.heading_rad is not None) else np.zeros(nh)
     f_lo = 0.5 * w / np.tan(0.5 * np.radians(hfov_range_deg[1]))
@@ -599,9 +888,10 @@ def refine_pinhole(sol: FreeRootSolution, X: F64, x: F64, fid: NDArray[np.int64]
     nr = 3 * (nf - 1)
     lo = np.full(z0.size, -np.inf)
     hi = np.full(z0.size, np.inf)
-    lo[0], hi[0] = np.log(f_lo), np.log(f_hi)
-    if fixed_k is not None:
-        lo[0], hi[0] = -np.inf, np.inf  # unused
+    if fixed_k is None:
+        lo[0], hi[0] = np.log(f_lo), np.log(f_hi)
+    n = X.shape[0]
+    npr = len(pr.residuals(np.eye(3), np.zeros(3)))
 
     def unpack(z: F64) -> tuple[F64, F64, F64, F64, F64]:
         k = (np.asarray(fixed_k, dtype=np.float64) if fixed_k is not None
@@ -613,23 +903,67 @@ def refine_pinhole(sol: FreeRootSolution, X: F64, x: F64, fid: NDArray[np.int64]
     def fun(z: F64) -> F64:
         k, r, t, roots, hd = unpack(z)
         Xc = heading_corrected(X, bones, bone_seg, hd) if nh else X
-        xc = (Xc + roots[idx]) @ r.T + t
-        uvp = xc[:, :2] / xc[:, 2:3] * [k[0, 0], k[1, 1]] + k[:2, 2]
-        res = [((uvp - x) / pixel_sigma).ravel()]
+        Xw = Xc + roots[idx]
+        xc = Xw @ r.T + t
+        depth = xc[:, 2]
+        # behind the camera the projection is meaningless; the barrier below pushes it out
+        zs = np.maximum(depth, 1e-3)[:, None]
+        uvp = xc[:, :2] / zs * [k[0, 0], k[1, 1]] + k[:2, 2]
+        # barriers (2 cm scale): cheirality, and the camera above every joint when required
+        bar = np.maximum(0.0, pr.min_depth_m - depth)
+        if pr.above_subject:
+            bar = bar + np.maximum(0.0, Xw[:, 2] - float((-r.T @ t)[2]))
+        res = [_soft_l1((uvp - x) / pixel_sigma, robust_px).ravel(), bar / 0.02]
         if floor_sigma_m is not None:
             res.append(roots[1:, 2] / floor_sigma_m)
         if nh:
             res.append(hd / heading_sigma_rad)
+        if npr:
+            res.append(np.asarray(pr.residuals(r, t)))
         return np.concatenate(res)
 
-    out = least_squares(fun, z0, method="trf", x_scale="jac", max_nfev=100, loss="soft_l1",
-                        f_scale=robust_px, bounds=(lo, hi))
+    # forward differences grouped by the structure: a frame's root moves only that frame's
+    # rows (and its floor row), so every frame's root x (then y, then z) is stepped at once;
+    # 7 + 3 + 4 evaluations per Jacobian instead of one per unknown
+    groups: list[NDArray[np.int64]] = [np.array([c]) for c in range(7)]
+    groups += [7 + 3 * np.arange(nf - 1) + c for c in range(3) if nf > 1]
+    groups += [np.array([7 + nr + c]) for c in range(nh)]
+
+    def jac(z: F64) -> F64:
+        f0 = fun(z)
+        jm = np.zeros((f0.size, z.size))
+        for g in groups:
+            step = 1e-6 * np.maximum(1.0, np.abs(z[g]))
+            # stay inside the focal-length bounds
+            if g[0] == 0 and z[0] + step[0] > hi[0]:
+                step = -step
+            zp = z.copy()
+            zp[g] += step
+            df = fun(zp) - f0
+            if g.size == 1:
+                jm[:, g[0]] = df / step[0]
+                continue
+            # split the change among the group's columns: column c owns the rows of its frame
+            for j, c in enumerate(g):
+                jm[own[j], c] = df[own[j]] / step[j]
+        return jm
+
+    # the rows each frame's root owns: its points' pixel and barrier rows, and its floor row
+    own: list[NDArray[np.int64]] = []
+    for fr in range(1, nf):
+        pts_f = np.flatnonzero(idx == fr)
+        r_f = [2 * pts_f, 2 * pts_f + 1, 2 * n + pts_f]
+        if floor_sigma_m is not None:
+            r_f.append(np.array([3 * n + fr - 1]))
+        own.append(np.concatenate(r_f))
+    out = least_squares(fun, z0, jac=jac, method="trf", x_scale="jac", max_nfev=100,
+                        bounds=(lo, hi), tr_solver="exact")
     k, r, t, roots, hd = unpack(out.x)
     Xc = heading_corrected(X, bones, bone_seg, hd) if nh else X
     Xw = Xc + roots[idx]
     cam = _pose_camera(k, np.zeros(5), r, t, Xw, x, "pinhole_free_root")
     return FreeRootSolution(cam, roots, tuple(frames), cam.reprojection_errors(Xw, x),
-                            hd if nh else None)
+                            hd if nh else None, float(out.cost))
 
 
 def _rodrigues(rv: F64) -> F64:
@@ -646,18 +980,25 @@ def roots_for_camera(P: ArrayLike, xyz_rel: F64, uv: F64, frame_ids: ArrayLike
     """Given a camera, each frame's root by linear least squares; returns (roots, index, errors).
 
     ``index`` maps every point to its frame's row in ``roots``; ``errors`` are per-point pixels.
+    (The frames' 3x3 normal equations are accumulated and solved together: the heading search
+    calls this hundreds of times.)
     """
     p = np.asarray(P, dtype=np.float64)
     fid = np.asarray(frame_ids).reshape(-1)
     frames, inv = np.unique(fid, return_inverse=True)
-    roots = np.zeros((frames.size, 3))
-    for k in range(frames.size):
-        sel = inv == k
-        Xh = _h(xyz_rel[sel])
-        u, v = uv[sel, 0], uv[sel, 1]
-        a = np.concatenate([u[:, None] * p[2, :3] - p[0, :3], v[:, None] * p[2, :3] - p[1, :3]])
-        b = np.concatenate([Xh @ p[0] - u * (Xh @ p[2]), Xh @ p[1] - v * (Xh @ p[2])])
-        roots[k] = np.linalg.lstsq(a, b, rcond=None)[0]
+    Xh = _h(xyz_rel)
+    u, v = uv[:, 0], uv[:, 1]
+    au = u[:, None] * p[2, :3] - p[0, :3]
+    av = v[:, None] * p[2, :3] - p[1, :3]
+    bu = Xh @ p[0] - u * (Xh @ p[2])
+    bv = Xh @ p[1] - v * (Xh @ p[2])
+    ata = np.zeros((frames.size, 3, 3))
+    atb = np.zeros((frames.size, 3))
+    np.add.at(ata, inv, au[:, :, None] * au[:, None, :] + av[:, :, None] * av[:, None, :])
+    np.add.at(atb, inv, au * bu[:, None] + av * bv[:, None])
+    # a tiny ridge keeps a frame whose rays are parallel (one point) solvable
+    ata += 1e-12 * np.trace(ata, axis1=1, axis2=2)[:, None, None] * np.eye(3)
+    roots = np.linalg.solve(ata, atb[..., None])[..., 0]
     cam = CameraModel(P=p)
     err = cam.reprojection_errors(xyz_rel + roots[inv], uv)
     return roots, inv, err
@@ -794,6 +1135,7 @@ class DltParams:
     outlier_px: float = 8.0
     refine: bool = True
     floor_sigma_m: float | None = 0.05
+    prior: CameraPrior = field(default_factory=CameraPrior)
 
 
 class DltAccumulator:
@@ -866,7 +1208,7 @@ class DltAccumulator:
         if self.image_size is not None:
             sol = pinhole_free_root(X, x, f, self.image_size, B, S, floor_sigma_m=p.floor_sigma_m,
                                     min_spread=p.min_spread, outlier_px=p.outlier_px,
-                                    K=self.K, dist=self.dist)
+                                    K=self.K, dist=self.dist, prior=p.prior)
         elif self.K is not None:
             sol = pnp_free_root(self.K, self.dist, X, x, f, min_spread=p.min_spread)
         else:

@@ -148,7 +148,10 @@ def test_self_calibration_keeps_a_physical_camera_and_known_intrinsics_fix_k():
     acc = DltAccumulator(image_size=(720, 576))
     for f in range(40):
         acc.add(f, rel[f], uv[f] + noise[f])
-    k, _, _ = decompose(acc.solve().camera.P)
+    sol = acc.solve()
+    k, _, _ = decompose(sol.camera.P)
+    # cheirality: the body is in front of the camera (the projection alone cannot tell)
+    assert np.all(sol.camera.depth(rel + sol.roots[:, None, :]) > 0.5)
     assert abs(k[0, 1]) < 1e-6 * k[0, 0] and k[1, 1] == pytest.approx(k[0, 0], rel=1e-6)
     np.testing.assert_allclose(k[:2, 2], [360.0, 288.0], atol=1e-6)
     f_lo, f_hi = (360.0 / np.tan(np.radians(h / 2)) for h in (120.0, 30.0))
