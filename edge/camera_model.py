@@ -500,6 +500,12 @@ class CameraPrior:
     Motor Control of Human Movement*, Fig. 4.1), hence 1.6 +- 0.4 m. An installer who measured
     the mounting height can narrow it (that height minus ~0.95 m, sd ~0.15 m). None: no prior.
     ``roll_sd_deg``: a camera is mounted level (its image rows horizontal); None: no prior.
+    ``hfov_deg`` / ``focal_log_sd``: a weak prior on the focal length, log-normal about the
+    horizontal field of view of a typical ward CCTV camera (a 2.8-6 mm lens on a 1/3" sensor:
+    50-95 deg; 75 deg at the centre, sd 0.35 in log focal length: a factor 1.4). When the
+    frames cannot pin the focal length (a nearly static subject), the estimate otherwise ran to
+    a bound of the 30-120 deg range, whichever way the noise pushed. None: no prior (the bounds
+    only). Not used with known intrinsics.
     ``above_subject``: a hard constraint that the camera centre is higher than every calibration
     joint and looks down. With the arm IMUs' heading offsets unknown (they are estimated with
     the camera, and were 30-90 deg on the simulated rig), the body's forward extent is unknown,
@@ -514,6 +520,8 @@ class CameraPrior:
     height_above_root_m: float | None = 1.6
     height_sd_m: float = 0.4
     roll_sd_deg: float | None = 5.0
+    hfov_deg: float | None = 75.0
+    focal_log_sd: float = 0.35
     above_subject: bool = True
     min_depth_m: float = 0.5
 
@@ -530,9 +538,17 @@ class CameraPrior:
                        / np.radians(self.roll_sd_deg))
         return out
 
+    def focal_residual(self, f_px: float, width_px: int) -> list[float]:
+        """The focal-length prior's residual (sd) for a focal length ``f_px`` (px)."""
+        if self.hfov_deg is None:
+            return []
+        f0 = 0.5 * width_px / np.tan(0.5 * np.radians(self.hfov_deg))
+        return [float(np.log(f_px / f0)) / self.focal_log_sd]
+
 
 #: no priors at all (the cheirality margin only)
-NO_PRIOR = CameraPrior(height_above_root_m=None, roll_sd_deg=None, above_subject=False)
+NO_PRIOR = CameraPrior(height_above_root_m=None, roll_sd_deg=None, hfov_deg=None,
+                       above_subject=False)
 
 
 def _k(f: float, aspect: float, cx: float, cy: float) -> F64:
@@ -819,6 +835,8 @@ def pinhole_free_root(xyz_rel: ArrayLike, uv: ArrayLike, frame_ids: ArrayLike,
             continue
         score = float(np.sum(_soft_l1(err / 2.0, 1.5) ** 2)) + float(
             np.sum(np.square(pr.residuals(c.R, c.t))))
+        if kk is None:
+            score += float(np.sum(np.square(pr.focal_residual(c.focal_px, w))))
         if best is None or score < best[0]:
             best = (score, sol)
     if best is None:
@@ -920,6 +938,8 @@ def refine_pinhole(sol: FreeRootSolution, X: F64, x: F64, fid: NDArray[np.int64]
             res.append(hd / heading_sigma_rad)
         if npr:
             res.append(np.asarray(pr.residuals(r, t)))
+        if fixed_k is None:
+            res.append(np.asarray(pr.focal_residual(float(k[0, 0]), w)))
         return np.concatenate(res)
 
     # forward differences grouped by the structure: a frame's root moves only that frame's

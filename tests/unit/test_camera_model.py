@@ -4,13 +4,16 @@ import numpy as np
 import pytest
 
 from edge.camera_model import (
+    NO_PRIOR,
     CameraModelError,
     DltAccumulator,
     DltParams,
     decompose,
     dlt,
     dlt_free_root,
+    pinhole_free_root,
     pnp,
+    roots_for_camera,
     spread_ratio,
 )
 from edge.fusion import synthetic as syn
@@ -166,3 +169,73 @@ def test_self_calibration_keeps_a_physical_camera_and_known_intrinsics_fix_k():
     assert sol.camera.rms_px < 1.0
     np.testing.assert_allclose(sol.roots, m.root - m.root[0], atol=0.03)
     np.testing.assert_allclose(sol.camera.R, cam.R, atol=0.02)
+
+
+def _synthetic_calibration(seed, n=40, noise_px=1.0, walk_mps=0.3, cam=None):
+    m = syn.motion(n, 25.0, seed=seed, walk_mps=walk_mps)
+    cam = cam or syn.ceiling_camera(seed)
+    sk = Skeleton(syn.SUBJECT)
+    rel = sk.relative(m.q)[:, 2:]
+    uv = cam.project(sk.forward(m.q, m.root)[:, 2:])
+    uv = uv + np.random.default_rng(seed).normal(0.0, noise_px, uv.shape)
+    return m, cam, rel, uv
+
+
+@pytest.mark.parametrize("seed", [0, 5, 7])
+def test_self_calibration_recovers_focal_length_and_camera_centre(seed):
+    # a ceiling camera (2.6-3.0 m up, 3.5-5 m away, 650-900 px) and a subject moving the arms
+    # and walking at up to 0.3 m/s; 1 px tracker noise, 40 frames (1.6 s)
+    m, cam, rel, uv = _synthetic_calibration(seed)
+    acc = DltAccumulator(image_size=(720, 576))
+    for f in range(len(rel)):
+        acc.add(f, rel[f], uv[f])
+    sol = acc.solve()
+    assert sol.camera.focal_px == pytest.approx(cam.K[0, 0], rel=0.12)
+    # the world of the solution is anchored at the first frame's root
+    assert np.linalg.norm(sol.camera.centre - (cam.centre - m.root[0])) < 0.5
+    assert np.all(sol.camera.depth(rel + sol.roots[:, None, :]) > 0.5)
+
+
+def test_cheirality_when_the_mirror_camera_fits_as_well():
+    # a distant narrow camera (8.5 m, 34 deg): perspective is weak, and the camera turned
+    # 180 deg about its axis with the subject as far BEHIND it explains the pixels about as
+    # well; the self-calibration must return the one with the subject in front
+    eye = np.array([6.0, -6.0, 3.0])
+    cam = syn.look_at(eye, np.array([0.0, 0.0, 1.1]), focal_px=1180.0)
+    m, _, rel, uv = _synthetic_calibration(3, noise_px=1.0, walk_mps=0.0, cam=cam)
+    assert cam.R is not None and cam.t is not None
+    fid = np.repeat(np.arange(len(rel)), 6)
+    J = (rel + m.root[:, None, :]).reshape(-1, 3)
+    z0 = float(np.median((J @ cam.R.T + cam.t)[:, 2]))
+    d = np.diag([-1.0, -1.0, 1.0])
+    mirror_p = cam.K @ np.concatenate([d @ cam.R, (d @ cam.t - [0, 0, 2 * z0])[:, None]], axis=1)
+    _, _, err_m = roots_for_camera(mirror_p, rel.reshape(-1, 3), uv.reshape(-1, 2), fid)
+    _, _, err_t = roots_for_camera(cam.P, rel.reshape(-1, 3), uv.reshape(-1, 2), fid)
+    assert np.sqrt(np.mean(err_m**2)) < np.sqrt(np.mean(err_t**2)) + 1.0  # equally good fits
+    sol = pinhole_free_root(rel.reshape(-1, 3), uv.reshape(-1, 2), fid, (720, 576))
+    assert np.all(sol.camera.depth(rel + sol.roots[:, None, :]) > 0.5)
+    assert sol.camera.centre[2] > 1.0  # above the subject, as the real one
+    assert np.linalg.norm(sol.camera.centre - (eye - m.root[0])) < 2.0
+    # without the ceiling prior a solution must still have the subject in front
+    free = pinhole_free_root(rel.reshape(-1, 3), uv.reshape(-1, 2), fid, (720, 576),
+                             prior=NO_PRIOR)
+    assert np.all(free.camera.depth(rel + free.roots[:, None, :]) > 0.5)
+
+
+def test_self_calibration_refuses_degenerate_input_with_a_clear_error():
+    from edge.skeleton import reference_pose
+
+    sk = Skeleton(syn.SUBJECT)
+    cam = syn.ceiling_camera(1)
+    # a subject standing in the N-pose while walking: every frame's joints in one plane
+    flat = np.stack([sk.relative(reference_pose(0.3))[2:] + [0.1 * a, 0.0, 0.0]
+                     for a in range(40)])
+    acc = DltAccumulator(image_size=(720, 576))
+    for f in range(40):
+        acc.add(f, flat[f], cam.project(flat[f]))
+    with pytest.raises(CameraModelError, match="too alike"):
+        acc.solve()
+    fid = np.repeat(np.arange(2), 6)
+    with pytest.raises(CameraModelError, match="at least 3 frames"):
+        pinhole_free_root(flat[:2].reshape(-1, 3), cam.project(flat[:2]).reshape(-1, 2), fid,
+                          (720, 576))
