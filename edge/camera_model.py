@@ -500,12 +500,12 @@ class CameraPrior:
     Motor Control of Human Movement*, Fig. 4.1), hence 1.6 +- 0.4 m. An installer who measured
     the mounting height can narrow it (that height minus ~0.95 m, sd ~0.15 m). None: no prior.
     ``roll_sd_deg``: a camera is mounted level (its image rows horizontal); None: no prior.
-    ``hfov_deg`` / ``focal_log_sd``: a weak prior on the focal length, log-normal about the
-    horizontal field of view of a typical ward CCTV camera (a 2.8-6 mm lens on a 1/3" sensor:
-    50-95 deg; 75 deg at the centre, sd 0.35 in log focal length: a factor 1.4). When the
-    frames cannot pin the focal length (a nearly static subject), the estimate otherwise ran to
-    a bound of the 30-120 deg range, whichever way the noise pushed. None: no prior (the bounds
-    only). Not used with known intrinsics.
+    ``hfov_deg`` / ``focal_log_sd``: an optional weak prior on the focal length, log-normal
+    about a horizontal field of view (e.g. 75 deg, sd 0.35 in log focal length: a factor 1.4,
+    for a typical ward CCTV lens). Off by default (None: the 30-120 deg bounds only): measured,
+    it moved none of the estimates that ran to a bound on the rig's data (the frames pull harder
+    than such a prior) and it biased a well-determined synthetic 50 deg camera by 0.6 m. Not
+    used with known intrinsics.
     ``above_subject``: a hard constraint that the camera centre is higher than every calibration
     joint and looks down. With the arm IMUs' heading offsets unknown (they are estimated with
     the camera, and were 30-90 deg on the simulated rig), the body's forward extent is unknown,
@@ -520,7 +520,7 @@ class CameraPrior:
     height_above_root_m: float | None = 1.6
     height_sd_m: float = 0.4
     roll_sd_deg: float | None = 5.0
-    hfov_deg: float | None = 75.0
+    hfov_deg: float | None = None
     focal_log_sd: float = 0.35
     above_subject: bool = True
     min_depth_m: float = 0.5
