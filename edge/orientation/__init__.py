@@ -32,9 +32,13 @@ One IMU
 Calibration (``calibration.py``)
     ``fit_mag_calibration(mag (N,3)) -> MagCalibration(offset, matrix, field_norm, residual_rms)``
     hard/soft iron from a recording (``m_cal = matrix @ (m_raw - offset)``; pass ``offset`` and
-    ``matrix`` to the filter). ``mounting_from_pose(q_sensor, facing_rad) -> q_m`` sensor-to-segment
-    rotation from the static N-pose (``q_segment = q_sensor * q_m``), ``facing_yaw`` the facing
-    direction from the torso sensor, ``average_quaternion``.
+    ``matrix`` to the filter). ``OnlineHardIron(HardIronParams())`` ``.update(m, dt)``,
+    ``.offset`` (None until trusted), ``.offset_sd_ut``, ``.field_ut``: the hard-iron offset
+    estimated while the sensor turns (recursive least squares on the sphere); opt-in in the filter
+    with ``OrientationFilter(..., online_hard_iron=True)``.
+    ``mounting_from_pose(q_sensor, facing_rad) -> q_m`` sensor-to-segment rotation from the
+    static N-pose (``q_segment = q_sensor * q_m``), ``facing_yaw`` the facing direction from the
+    torso sensor, ``average_quaternion``.
 
 Body (``body.py``)
     ``BodyOrientation(params=None, segments=SEGMENTS, joints=ARM_JOINTS, constrain=True,

@@ -52,6 +52,7 @@ from typing import NamedTuple
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from edge.orientation.calibration import HardIronParams, OnlineHardIron
 from edge.types import GRAVITY_MPS2
 
 F64 = NDArray[np.float64]
@@ -821,6 +822,26 @@ def _coarse_align(p: FilterParams, q: tuple[float, float, float, float],
     return q[0], q[1], q[2], q[3], vecs[0], vecs[1]
 
 
+def _qmul(a: tuple[float, float, float, float],
+          b: tuple[float, float, float, float]) -> tuple[float, float, float, float]:
+    aw, ax, ay, az = a
+    bw, bx, by, bz = b
+    return (aw * bw - ax * bx - ay * by - az * bz, aw * bx + ax * bw + ay * bz - az * by,
+            aw * by - ax * bz + ay * bw + az * bx, aw * bz + ax * by - ay * bx + az * bw)
+
+
+def _rot(q: tuple[float, float, float, float], v: F64) -> tuple[float, float, float]:
+    """``R(q) v`` (sensor -> world)."""
+    qw, qx, qy, qz = q
+    x, y, z = float(v[0]), float(v[1]), float(v[2])
+    return ((1 - 2 * (qy * qy + qz * qz)) * x + 2 * (qx * qy - qw * qz) * y
+            + 2 * (qx * qz + qw * qy) * z,
+            2 * (qx * qy + qw * qz) * x + (1 - 2 * (qx * qx + qz * qz)) * y
+            + 2 * (qy * qz - qw * qx) * z,
+            2 * (qx * qz - qw * qy) * x + 2 * (qy * qz + qw * qx) * y
+            + (1 - 2 * (qx * qx + qy * qy)) * z)
+
+
 def _three(v: ArrayLike, name: str) -> list[float]:
     """Three Python floats from a length-3 sequence or array (fast path for 1-D ndarrays)."""
     if type(v) is np.ndarray and v.shape == (3,) and v.dtype == np.float64:
@@ -840,12 +861,25 @@ class OrientationFilter:
     ``update`` takes one sample and returns the sensor -> ENU quaternion ``[w, x, y, z]``
     (identity until the first valid accelerometer sample). ``mag_offset``/``mag_matrix`` apply a
     hard/soft-iron calibration (``m_cal = M (m_raw - offset)``, see :func:`fit_mag_calibration`).
+    ``online_hard_iron`` (True or a :class:`HardIronParams`; off by default) also estimates a
+    remaining hard-iron offset while the sensor turns (:class:`OnlineHardIron`, on the calibrated
+    stream, ``.hard_iron``): once trusted it is subtracted, and each time it moves by more than
+    half its acceptance bound the heading is turned onto the corrected field and the field
+    reference is learnt again. Until it is trusted (a few seconds of turning) the field is used
+    uncorrected, so it does not replace a calibration at installation; it keeps a stale one right.
     """
 
     def __init__(self, params: FilterParams | None = None,
-                 mag_offset: ArrayLike | None = None, mag_matrix: ArrayLike | None = None) -> None:
+                 mag_offset: ArrayLike | None = None, mag_matrix: ArrayLike | None = None,
+                 online_hard_iron: bool | HardIronParams = False) -> None:
         self.params = params if params is not None else FilterParams()
         self.state = initial_state()
+        #: the online hard-iron estimator (on the calibrated stream), if enabled
+        self.hard_iron: OnlineHardIron | None = None
+        self._hi_applied: tuple[float, float, float] | None = None
+        if online_hard_iron is not False:
+            self.hard_iron = OnlineHardIron(online_hard_iron if isinstance(
+                online_hard_iron, HardIronParams) else None)
         self._off = (tuple(float(v) for v in np.asarray(mag_offset, float).reshape(3))
                      if mag_offset is not None else None)
         self._mat = (tuple(float(v) for v in np.asarray(mag_matrix, float).reshape(9))
@@ -853,6 +887,9 @@ class OrientationFilter:
 
     def reset(self) -> None:
         self.state = initial_state()
+        if self.hard_iron is not None:
+            self.hard_iron.reset()
+        self._hi_applied = None
 
     def _cal(self, m: tuple[float, float, float]) -> tuple[float, float, float]:
         x, y, z = m
@@ -875,8 +912,45 @@ class OrientationFilter:
         if mag_ut is not None:
             mm = _three(mag_ut, "mag_ut")
             m = self._cal((mm[0], mm[1], mm[2]))
+            if self.hard_iron is not None:
+                m = self._online_offset(m, dt_s)
         self.state = step(self.params, self.state, g[0], g[1], g[2], a[0], a[1], a[2], m, dt_s)
         return np.array(self.state.q_out)
+
+    def _online_offset(self, m: tuple[float, float, float],
+                       dt_s: float) -> tuple[float, float, float]:
+        hi = self.hard_iron
+        assert hi is not None
+        hi.update(m, dt_s)
+        off = hi.offset
+        if off is not None:
+            a = self._hi_applied
+            moved = (a is None or math.dist(a, off.tolist()) > 0.5 * hi.params.accept_sd_ut)
+            if moved:
+                # A new offset turns the corrected field: the learnt field reference (norm, dip)
+                # no longer holds and the heading must follow the corrected field quickly
+                # instead of being gated against it, so drop the reference and let the heading
+                # variance grow to its initial value (a positive diagonal term: P stays PSD).
+                # The heading is turned straight onto the corrected field (the coarse alignment
+                # of a start): from an error of tens of degrees the Kalman update would take
+                # several of its 6 s time constants.
+                self._hi_applied = (float(off[0]), float(off[1]), float(off[2]))
+                st = self.state
+                if st.initialized:
+                    a = self._hi_applied
+                    mc = np.array([m[0] - a[0], m[1] - a[1], m[2] - a[2]])
+                    mw = _rot(st.q, mc)
+                    if math.hypot(mw[0], mw[1]) > 1e-6 * float(np.linalg.norm(mc)):
+                        ang = math.atan2(mw[0], mw[1])  # heading error: rotate by +ang about up
+                        hz = (math.cos(0.5 * ang), 0.0, 0.0, math.sin(0.5 * ang))
+                        st = st._replace(q=_qmul(hz, st.q), q_out=_qmul(hz, st.q_out))
+                    P = list(st.P)
+                    P[14] = max(P[14], self.params.heading_init ** 2)
+                    self.state = st._replace(P=tuple(P), mag_ref_valid=False, mag_ok_time=0.0)
+        a = self._hi_applied
+        if a is None:
+            return m
+        return m[0] - a[0], m[1] - a[1], m[2] - a[2]
 
     @property
     def quat(self) -> F64:
@@ -915,11 +989,18 @@ class OrientationFilter:
         gl = g.tolist()
         al = a.tolist()
         ml = mm.tolist() if mm is not None else None
+        hi = self.hard_iron
         for i in range(g.shape[0]):
             gi = gl[i]
             ai = al[i]
-            st = step(p, st, gi[0], gi[1], gi[2], ai[0], ai[1], ai[2],
-                      tuple(ml[i]) if ml is not None else None, dt)  # type: ignore[arg-type]
+            mi: tuple[float, float, float] | None = None
+            if ml is not None:
+                mi = (ml[i][0], ml[i][1], ml[i][2])
+                if hi is not None:
+                    self.state = st  # the hand-over of a new offset may turn the state
+                    mi = self._online_offset(mi, dt)
+                    st = self.state
+            st = step(p, st, gi[0], gi[1], gi[2], ai[0], ai[1], ai[2], mi, dt)
             out[i] = st.q_out
         self.state = st
         return out

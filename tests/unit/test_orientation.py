@@ -362,3 +362,59 @@ def test_body_constraint_moves_the_kalman_state_with_the_output() -> None:
     assert _deg(f.quat, q_new) < 1e-6
     turn_after = quat.mul(np.asarray(f.state.q_out), quat.conj(np.asarray(f.state.q)))
     assert _deg(turn_after, turn_before) < 1e-6
+
+
+def _turning_with_hard_iron(offset, rate: float = 50.0, still_s: float = 5.0,
+                            turn_s: float = 60.0, seed: int = 5):
+    """Still, then turning through many directions (body rates: sums of sines), with a hard-iron
+    offset on the magnetometer."""
+    rng = np.random.default_rng(seed)
+    n = int((still_s + turn_s) * rate)
+    t = np.arange(n) / rate
+    w = (t > still_s)[:, None] * np.stack(
+        [1.2 * np.sin(0.31 * t) + 0.5 * np.sin(1.3 * t),
+         1.0 * np.sin(0.23 * t + 1) + 0.4 * np.sin(0.9 * t),
+         0.8 * np.sin(0.17 * t + 2) + 0.6 * np.sin(1.1 * t)], 1)
+    q = np.empty((n, 4))
+    q[0] = quat.IDENTITY
+    for i in range(1, n):
+        q[i] = quat.normalize(quat.mul(q[i - 1], quat.from_rotvec(w[i - 1] / rate)))
+    acc = quat.rotate_inv(q, np.array([0.0, 0.0, G])) + rng.normal(0, 0.02, (n, 3))
+    mag = quat.rotate_inv(q, M_WORLD) + np.asarray(offset) + rng.normal(0, 0.3, (n, 3))
+    gyr = w + rng.normal(0, 0.002, (n, 3))
+    return gyr, acc, mag, rate, q
+
+
+def test_online_hard_iron_is_found_while_turning_and_the_heading_follows() -> None:
+    off = np.array([10.0, -8.0, 5.0])
+    gyr, acc, mag, rate, q = _turning_with_hard_iron(off)
+    f = OrientationFilter(online_hard_iron=True)
+    est = f.run(gyr, acc, mag, rate)
+    assert f.hard_iron is not None and f.hard_iron.offset is not None
+    assert np.linalg.norm(f.hard_iron.offset - off) < 0.5
+    last = slice(-int(20 * rate), None)
+    heading = np.degrees(error_angles(est[last], q[last])[1])
+    plain = OrientationFilter().run(gyr, acc, mag, rate)
+    heading_plain = np.degrees(error_angles(plain[last], q[last])[1])
+    assert np.sqrt(np.mean(heading ** 2)) < 3.0
+    assert np.sqrt(np.mean(heading_plain ** 2)) > 10.0  # the offset matters here
+
+
+def test_online_hard_iron_stays_unknown_while_still_and_ignores_a_passing_magnet() -> None:
+    from edge.orientation.calibration import OnlineHardIron
+
+    rng = np.random.default_rng(2)
+    still = OnlineHardIron()
+    m0 = np.array([3.0, 20.0, -40.0])
+    for _ in range(2000):  # a still sensor: its noise ball must not be fitted as a tiny sphere
+        still.update(tuple(m0 + rng.normal(0, 0.3, 3)), 0.02)
+    assert still.offset is None
+    off = np.array([10.0, -8.0, 5.0])
+    _, _, mag, rate, _ = _turning_with_hard_iron(off, still_s=0.0, turn_s=40.0)
+    hi = OnlineHardIron()
+    for m in mag[:1500]:
+        hi.update(tuple(m), 1.0 / rate)
+    assert hi.offset is not None
+    for m in mag[1500:1750]:  # 5 s with a magnet's 30 uT added
+        hi.update(tuple(m + np.array([30.0, 0.0, 0.0])), 1.0 / rate)
+    assert np.linalg.norm(hi.offset - off) < 1.0
