@@ -15,6 +15,8 @@ Deinterlacing 576i (PAL: 50 fields/s, two fields per 40 ms frame, 20 ms apart)
 
 from __future__ import annotations
 
+import contextlib
+import threading
 from collections.abc import Mapping
 from dataclasses import dataclass
 from urllib.parse import parse_qs
@@ -245,11 +247,12 @@ class JpegFrame(Frame):
     comes from the JPEG header, so sizes are known without decoding. Reading ``image`` of bytes
     that do not decode raises :class:`JpegError` (the reader checks each buffer's markers with
     :func:`check_jpeg`, which catches truncated captures, not damage inside the data).
-    Decoding from two threads at once is harmless (both get the same pixels; one is kept).
+    A thread reading ``image`` while another decodes it waits for that decode.
     """
 
-    __slots__ = ("_hw",)
+    __slots__ = ("_hw", "_lock")
     _hw: tuple[int, int]
+    _lock: threading.Lock
 
     @classmethod
     def from_jpeg(cls, camera: str, seq: int, t_sample_ns: int, t_recv_ns: int,
@@ -262,15 +265,22 @@ class JpegFrame(Frame):
         f = cls(camera, seq, t_sample_ns, t_recv_ns, t_device_ns, None,  # type: ignore[arg-type]
                 jpeg=bytes(jpeg))
         object.__setattr__(f, "_hw", (int(hw[0]), int(hw[1])))
+        object.__setattr__(f, "_lock", threading.Lock())
         return f
 
     @property  # type: ignore[override]
     def image(self) -> NDArray[np.uint8]:
         img = _IMAGE_SLOT.__get__(self, Frame)
         if img is None:
-            assert self.jpeg is not None
-            img = decode_jpeg(self.jpeg)
-            _IMAGE_SLOT.__set__(self, img)
+            lock = getattr(self, "_lock", None)  # (none after pickling or replace())
+            with lock if lock is not None else contextlib.nullcontext():
+                # a second thread arriving during the decode waits for it instead of
+                # decoding again (the service may start decoding ahead of the fusion)
+                img = _IMAGE_SLOT.__get__(self, Frame)
+                if img is None:
+                    assert self.jpeg is not None
+                    img = decode_jpeg(self.jpeg)
+                    _IMAGE_SLOT.__set__(self, img)
         return img  # type: ignore[no-any-return]
 
     @image.setter

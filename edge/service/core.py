@@ -276,12 +276,15 @@ class Service:
         # (the bus says so through this demand): nothing else needs IMU samples sooner (the
         # recorder writes them, the fusion uses them up to the next frame's time).
         self._imu_demand = ImuDemand()
+        self._fusion_busy = False  # a frame's step is running (fusion thread writes it)
+        self._next_frame_s = 0.0  # monotonic s before which the fusion takes no frame (budget)
         self.readers = {
             name: DeviceReader(name, uri, functools.partial(parts.open_driver, name, uri),
                                self._deliver, self._on_event, log=log, backoff=parts.backoff,
                                clock_ns=self._clock,
                                demand=self._imu_demand if name != "camera" else None,
-                               coalesce_s=imu_coalesce_s)
+                               coalesce_s=imu_coalesce_s,
+                               after_deliver=self._decode_ahead if name == "camera" else None)
             for name, uri in cfg.device_uris().items()
         }
 
@@ -313,6 +316,19 @@ class Service:
                 self._inbox_cond.notify()
         with self._lock:
             self.health.observe(name, now, len(items))
+
+    def _decode_ahead(self, items: list[Item]) -> None:
+        """Camera reader thread, after delivering: decode a lazily decoded JPEG frame
+        (:class:`drivers.camera.common.JpegFrame`) the fusion is going to take (fusing, not
+        busy, not resting for its CPU budget), so the decode runs while the frame waits in the
+        bus for the IMUs instead of inside the fusion step's latency. Frames the fusion will
+        skip are never decoded (recording needs only their bytes)."""
+        if not self.fuse or self._fusion_busy or time.monotonic() < self._next_frame_s:
+            return
+        for it in items:
+            if isinstance(it, Frame) and getattr(it, "decoded", True) is False:
+                with contextlib.suppress(Exception):  # the fusion meets (and counts) it again
+                    _ = it.image
 
     def _on_event(self, ev: DriverEvent) -> None:
         with self._inbox_cond:
@@ -484,7 +500,6 @@ class Service:
         publish = self.parts.publish
         last_err = 0
         budget = self.cfg.fusion.cpu_budget_pct / 100.0
-        next_frame_s = 0.0
         while True:
             item = self._feeder.get(0.1)
             now = self._clock()
@@ -496,13 +511,17 @@ class Service:
                 continue
             try:
                 if isinstance(item, Frame):
-                    if budget and time.monotonic() < next_frame_s:
+                    if budget and time.monotonic() < self._next_frame_s:
                         self._feeder.skip(item)  # over the CPU budget: recorded, not fused
                         continue
                     cpu0 = time.thread_time()
                     started = self._clock()
                     released = self._released_ns.pop(id(item), started)
-                    result = engine.on_frame(item)
+                    self._fusion_busy = True
+                    try:
+                        result = engine.on_frame(item)
+                    finally:
+                        self._fusion_busy = False
                     if result is not None and publish is not None:
                         publish(self.parts.recorder, item, result)
                     done = self._clock()
@@ -511,7 +530,7 @@ class Service:
                         # rest c (1/budget - 1) s (a step that blocked without computing, or
                         # waited for the GIL, costs no rest)
                         used = time.thread_time() - cpu0
-                        next_frame_s = time.monotonic() + used * (1.0 / budget - 1.0)
+                        self._next_frame_s = time.monotonic() + used * (1.0 / budget - 1.0)
                     if result is not None:
                         with self._lock:
                             self._fused += 1

@@ -106,14 +106,18 @@ class ReaderStats:
 
 class DeviceReader:
     """Reads one device. ``factory()`` builds an unopened driver; ``deliver(name, items)`` and
-    ``on_event(event)`` are called from the reader thread and must not block for long."""
+    ``on_event(event)`` are called from the reader thread and must not block for long;
+    ``after_deliver(items)`` (optional) right after each delivery, in the reader thread (work
+    that may take a while but should not hold up the delivery). ``demand`` and ``coalesce_s``:
+    see :class:`ImuDemand`."""
 
     def __init__(self, name: str, uri: str, factory: Callable[[], Driver[Any]],
                  deliver: Callable[[str, list[Item]], None],
                  on_event: Callable[[DriverEvent], None], *, log: logging.Logger,
                  backoff: Backoff = Backoff(), read_timeout_s: float = 0.1,
                  clock_ns: Callable[[], int] = time.monotonic_ns,
-                 demand: ImuDemand | None = None, coalesce_s: float = 0.0) -> None:
+                 demand: ImuDemand | None = None, coalesce_s: float = 0.0,
+                 after_deliver: Callable[[list[Item]], None] | None = None) -> None:
         self.name = name
         self.uri = uri
         self._factory = factory
@@ -128,6 +132,7 @@ class DeviceReader:
         # its own reads (set_demand) is handed the same demand.
         self._demand = demand
         self._coalesce = coalesce_s if demand is not None else 0.0
+        self._after_deliver = after_deliver  # called in this thread after each delivery
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self._lock = threading.Lock()
@@ -228,6 +233,8 @@ class DeviceReader:
                     if not self._ever_delivered.is_set():
                         self._ever_delivered.set()
                     self._deliver(self.name, items)
+                    if self._after_deliver is not None:
+                        self._after_deliver(items)
                     last = items[-1]
                     if coalesce > 0 and demand is not None and not isinstance(last, Frame):
                         # more samples per delivery, unless newer ones are needed now

@@ -581,3 +581,33 @@ def test_reorder_buffer_push_many_equals_one_push_each() -> None:
         assert a.release(now) == b.release(now)
         assert a.stats() == b.stats()
     assert a.drain() == b.drain() and a.stats().late > 0 and a.stats().forced > 0
+
+
+def test_camera_reader_decodes_ahead_only_the_frames_the_fusion_will_take(
+        tmp_path: Path) -> None:
+    """The camera reader decodes a lazily decoded JPEG frame after delivering it only when the
+    fusion is on, idle and not resting for its CPU budget (the decode then overlaps the frame's
+    wait for the IMUs); otherwise the frame stays undecoded (recording needs its bytes only)."""
+    data = _jpeg_bytes(np.full((48, 64, 3), 40, np.uint8))
+
+    def frame() -> JpegFrame:
+        return JpegFrame.from_jpeg("camera", 1, 0, 0, 0, data)
+
+    (tmp_path / "a").mkdir()
+    (tmp_path / "b").mkdir()
+    rec_only, _ = make_service(tmp_path / "a", fuse=False)
+    f = frame()
+    rec_only._decode_ahead([f])
+    assert not f.decoded
+    svc, _ = make_service(tmp_path / "b", fuse=True, engine=FakeEngine())
+    f = frame()
+    svc._decode_ahead([f])
+    assert f.decoded
+    svc._fusion_busy = True  # a step is running: this frame may be replaced before it is taken
+    f = frame()
+    svc._decode_ahead([f])
+    assert not f.decoded
+    svc._fusion_busy = False
+    svc._next_frame_s = time.monotonic() + 60.0  # resting for the CPU budget: it will be skipped
+    svc._decode_ahead([f])
+    assert not f.decoded
