@@ -611,10 +611,10 @@ def weak_perspective_rotation(xyz_rel: F64, uv: F64, frame_ids: ArrayLike
     xm /= cnt
     Xc, xc = xyz_rel - Xm[inv], uv - xm[inv]
     w = np.ones(Xc.shape[0])
-    a = np.zeros((2, 3))
+    a: F64 = np.zeros((2, 3))
     for _ in range(6):
         sw = np.sqrt(w)[:, None]
-        a = np.linalg.lstsq(Xc * sw, xc * sw, rcond=None)[0].T
+        a = np.asarray(np.linalg.lstsq(Xc * sw, xc * sw, rcond=None)[0].T, dtype=np.float64)
         r = np.linalg.norm(xc - Xc @ a.T, axis=1)
         c = 1.345 * 1.4826 * float(np.median(r)) + 1e-9
         w = np.minimum(1.0, c / np.maximum(r, 1e-12))
@@ -1018,10 +1018,10 @@ def roots_for_camera(P: ArrayLike, xyz_rel: F64, uv: F64, frame_ids: ArrayLike
     np.add.at(atb, inv, au * bu[:, None] + av * bv[:, None])
     # a tiny ridge keeps a frame whose rays are parallel (one point) solvable
     ata += 1e-12 * np.trace(ata, axis1=1, axis2=2)[:, None, None] * np.eye(3)
-    roots = np.linalg.solve(ata, atb[..., None])[..., 0]
+    roots = np.asarray(np.linalg.solve(ata, atb[..., None])[..., 0], dtype=np.float64)
     cam = CameraModel(P=p)
     err = cam.reprojection_errors(xyz_rel + roots[inv], uv)
-    return roots, inv, err
+    return roots, np.asarray(inv, dtype=np.int64), err
 
 
 def robust_free_root(xyz_rel: ArrayLike, uv: ArrayLike, frame_ids: ArrayLike,

@@ -1,5 +1,7 @@
 """Normalised DLT, free-root DLT, PnP and their refusal of degenerate input."""
 
+import pathlib
+
 import numpy as np
 import pytest
 
@@ -8,11 +10,14 @@ from edge.camera_model import (
     CameraModelError,
     DltAccumulator,
     DltParams,
+    _k,
     decompose,
     dlt,
     dlt_free_root,
+    heading_corrected,
     pinhole_free_root,
     pnp,
+    pnp_free_root,
     roots_for_camera,
     spread_ratio,
 )
@@ -239,3 +244,25 @@ def test_self_calibration_refuses_degenerate_input_with_a_clear_error():
     with pytest.raises(CameraModelError, match="at least 3 frames"):
         pinhole_free_root(flat[:2].reshape(-1, 3), cam.project(flat[:2]).reshape(-1, 2), fid,
                           (720, 576))
+
+
+def test_demo_calibration_frames_give_a_camera_in_front_and_above():
+    # the 30 calibration frames of the short demo (`kinefuse demo --seconds 2`, short_test:
+    # the LSST trackers' 2D joints and the live IMU pose, arm bones for the heading search),
+    # saved from the pipeline. The linear free-root DLT starts put the camera inside the body
+    # with part of it behind (median error ~200 px), which is why a cheirality check on them
+    # refused every solve and the demo never calibrated
+    z = np.load(pathlib.Path(__file__).parent / "data" / "demo_calibration_frames.npz")
+    X, uv, fid = z["xyz_rel"], z["uv"], z["frame"].astype(np.int64)
+    lin = pnp_free_root(_k(469.0, 1.0, 360.0, 288.0), None, X, uv, fid)
+    fmap = {f: i for i, f in enumerate(lin.frames)}
+    assert lin.camera.depth(X + lin.roots[[fmap[int(f)] for f in fid]]).min() < 0.0
+    sol = pinhole_free_root(X, uv, fid, (720, 576), z["bones"], z["bone_seg"].astype(np.int64))
+    assert sol.heading_rad is not None
+    fmap = {f: i for i, f in enumerate(sol.frames)}
+    on = np.array([int(f) in fmap for f in fid])
+    Xw = heading_corrected(X, z["bones"], z["bone_seg"].astype(np.int64), sol.heading_rad)[on] \
+        + sol.roots[[fmap[int(f)] for f in fid[on]]]
+    assert sol.camera.depth(Xw).min() > 0.5
+    assert sol.camera.centre[2] > Xw[:, 2].max() - 0.01
+    assert sol.camera.rms_px < 12.0
