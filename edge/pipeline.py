@@ -53,7 +53,15 @@ class PipelineParams:
 
     ``tracker``: "lsst" (the paper's choice), "ivt" or "mil". ``n_particles``: per tracker.
     ``prior_sigma_min_px``/``prior_sigma_max_px``: bounds of the prior sd handed to the trackers
-    (the UKF's predicted spread in pixels otherwise). ``box_m``: side of a part's box in metres at
+    (the UKF's predicted spread in pixels otherwise). ``relocate_after_frames``: a part not used
+    for this many frames in a row is taken as lost and its tracker is moved to the fused
+    (IMU-predicted) position (re-acquisition); until then it keeps tracking from its own
+    position. 0 (default): moved on the first rejection. A later move avoids a lock-out (a
+    tracker moved onto a fused pose that is off reads as jumping when it re-finds its part, so
+    condition 2 rejects it again), but on the rig it kept drifting trackers and measured worse
+    (first 400 frames, ours mean px, 5 against 0: short_test 21.6 / 17.8, wash_self 38.0 / 35.4,
+    punch_walking 41.5 / 49.8, bend_scoop_lift 89.5 / 59.1, v_wash 50.4 / 37.4). ``box_m``: side
+    of a part's box in metres at
     the subject when boxes are derived from the pose. ``mog_downscale``: MOG2 runs on the frame
     shrunk by this factor (1: full size). ``seed_headings``: start the UKF's arm error rotations
     from the heading offsets the calibration estimated (else from zero).
@@ -70,6 +78,7 @@ class PipelineParams:
     mog_downscale: int = 4
     seed: int = 0
     seed_headings: bool = False
+    relocate_after_frames: int = 0
 
 
 @dataclass(frozen=True)
@@ -211,6 +220,7 @@ class FusionPipeline:
         self._prev_px: F64 | None = None  # previous position estimates (the output)
         self._prev_track: F64 | None = None  # the trackers' previous positions (gate input)
         self._prev_proj: F64 | None = None  # previous projected pose
+        self._unused_run = np.zeros(len(JOINTS), dtype=np.int64)  # frames in a row not used
         self._t_prev: int | None = None
         self._frame_index = 0
         self.calibration_info: dict[str, object] = {}
@@ -274,6 +284,7 @@ class FusionPipeline:
         self._t_prev = int(t_ns)
         self._frame_index = 0
         self._next_solve_frame = 0
+        self._unused_run[:] = 0
         if self.camera is not None:
             self._start_filter(self.camera, q, root if root is not None else np.zeros(3),
                                np.zeros(3), floor_z=None)
@@ -413,12 +424,20 @@ class FusionPipeline:
         upd = ukf.update(obs)
         fused3 = ukf.predicted_joints()
         fused = self.camera.project(fused3[list(TRACKED_ROWS)])
-        # parts not used fall back to the (now corrected) IMU-predicted position
+        # parts not used fall back to the (now corrected) IMU-predicted position in the output;
+        # their trackers are re-acquired from the fused position after relocate_after_frames
+        # (see PipelineParams: later avoids a gate lock-out, sooner stops drifting trackers)
+        used = np.array([j in upd.used for j in JOINTS])
+        self._unused_run = np.where(used, 0, self._unused_run + 1)
+        moved = np.zeros(len(JOINTS), dtype=bool)
         for i, j in enumerate(JOINTS):
-            if j not in upd.used:
+            lost = not np.all(np.isfinite(centers[i]))
+            if not used[i] and (self._unused_run[i] > p.relocate_after_frames or lost):
                 tr = self._trackers[j]
                 b = results[i].box  # type: ignore[attr-defined]
                 tr.relocate(box_around(fused[i], max(b[2], b[3])))  # type: ignore[attr-defined]
+                self._unused_run[i] = 0
+                moved[i] = True
         io_px = io_3d = None
         if self._imu_only is not None:
             self._imu_only.predict(dt, q)
@@ -427,10 +446,9 @@ class FusionPipeline:
             io_px = self.camera.project(io_3d[list(TRACKED_ROWS)])
         self._prev_px = fused.copy()
         self._prev_proj = fused.copy()
-        # the trackers' own previous estimates: where each tracker now stands (rejected ones
+        # the trackers' own previous estimates: where each tracker now stands (relocated ones
         # were moved to the fused position)
-        self._prev_track = np.where(np.array([j in upd.used for j in JOINTS])[:, None], centers,
-                                    fused)
+        self._prev_track = np.where(moved[:, None], fused, centers)
         return FrameResult(self._frame_index, t_ns, True, fused, centers, conf, tuple(gates),
                            fused_3d=fused3, predicted_px=pred, imu_only_px=io_px,
                            imu_only_3d=io_3d, orientations=ukf.orientations(),

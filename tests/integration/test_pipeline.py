@@ -76,3 +76,65 @@ def test_errors_out_of_order():
         pipe.step(img, 0, np.tile(quat.IDENTITY, (5, 1)))
     with pytest.raises(PipelineError, match="first-frame boxes"):
         pipe.start(img, 0, np.tile(quat.IDENTITY, (5, 1)))
+
+
+class _TruthTracker:
+    """Lost (150 px off) for the first frames, then finds its part exactly wherever it was put."""
+
+    def __init__(self, joint, truth):
+        self.i = JOINTS.index(joint)
+        self.truth = truth  # (F, 6, 2), indexed by the frame counter set by the test
+        self.k = 0
+        self.relocations = 0
+        self.appearance = np.full((32, 32), 0.5, np.float32)
+
+    def init(self, image, box):
+        pass
+
+    def track(self, image, prior=None, mask=None):
+        from edge.vision.base import TrackResult, histogram
+
+        c = self.truth[self.k, self.i] + (150.0 if self.k < 5 else 0.0)  # lost, then found
+        return TrackResult(box=(c[0] - 10, c[1] - 10, 20, 20), center=(float(c[0]), float(c[1])),
+                           confidence=0.9, template=self.appearance,
+                           histogram=histogram(self.appearance))
+
+    def learn(self, image, result):
+        pass
+
+    def relocate(self, box):
+        self.relocations += 1
+
+
+@pytest.mark.parametrize("after", [0, 5])
+def test_a_rejected_tracker_keeps_its_own_position_so_the_gate_cannot_lock_itself_out(after):
+    # a known camera but a root 0.4 m off: the fused pose is far from every part, and the
+    # trackers are lost for the first frames (rejected). A tracker moved to that fused pose at once
+    # (after=0) then jumps back to its part, which condition 2 reads as a jump the IMU did not
+    # make: rejected, moved back, for ever. Left to track from its own position (after=5) its
+    # motion matches the IMU's from the next frame on and it is accepted. (0 is the default: on
+    # the rig, trackers kept after rejection drifted more than this lock-out cost.)
+    m, cam, q, J, uv = _scene(n=40, seed=4)
+    trackers = {}
+
+    def factory(joint, seed):
+        trackers[joint] = _TruthTracker(joint, uv)
+        return trackers[joint]
+
+    side = np.cross(m.root[0] - cam.centre, [0.0, 0.0, 1.0])
+    root0 = m.root[0] + 0.4 * side / np.linalg.norm(side)
+    pipe = FusionPipeline(syn.SUBJECT, PipelineParams(relocate_after_frames=after), camera=cam,
+                          tracker_factory=factory)
+    img = np.zeros((576, 720, 3), np.uint8)
+    pipe.start(img, 0, m.q[0], boxes_from_points(uv[0], syn.SUBJECT), root=root0)
+    used = []
+    for k in range(1, 40):
+        for tr in trackers.values():
+            tr.k = k
+        r = pipe.step(img, int(k * 40e6), m.q[k])
+        used.append(len(r.used))
+    err = np.linalg.norm(r.fused_px - uv[39], axis=1).mean()
+    if after == 0:
+        assert sum(used[-20:]) == 0 and err > 30.0
+    else:
+        assert sum(used[-20:]) >= 100 and err < 5.0
