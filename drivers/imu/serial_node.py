@@ -44,6 +44,7 @@ import select
 import threading
 import time
 from collections import deque
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import PurePosixPath
 from typing import Any, Protocol
@@ -236,6 +237,8 @@ class SerialNodeDriver(ImuDriver):
         self._queue: deque[ImuSample] = deque()
         self._stop = threading.Event()
         self._demand: Demand | None = None  # see set_demand
+        self._sink: Callable[[list[ImuSample]], None] | None = None  # see set_sink
+        self._sink_failed = False
         self._have_ns = -(1 << 62)  # t_sample_ns of the newest sample queued
         self._thread: threading.Thread | None = None
         self._fatal: DriverError | None = None
@@ -299,6 +302,16 @@ class SerialNodeDriver(ImuDriver):
         if "coalesce=" not in self.uri:
             self._coalesce_s = float(coalesce_s)
         self._demand = demand
+
+    def set_sink(self, sink: Callable[[list[ImuSample]], None] | None) -> None:
+        """Hand the samples of each SAMPLE frame to ``sink`` from the driver's own thread, in
+        order, instead of queueing them for :meth:`read` (None: back to the queue). Saves the
+        consumer a thread wake-up and a hand-over per frame; ``read`` then returns only what
+        was queued before (or after a sink that raised: those samples are queued and the sink
+        is not called again, with an ERROR event) and still raises the fatal errors. ``sink``
+        must be thread-safe and quick."""
+        self._sink = sink
+        self._sink_failed = False
 
     def stats(self) -> SerialNodeStats:
         n = self._n
@@ -673,6 +686,15 @@ class SerialNodeDriver(ImuDriver):
         self._n["samples"] += len(out)
         if out:
             self._have_ns = out[-1].t_sample_ns
+        sink = self._sink
+        if sink is not None and not self._sink_failed and out:
+            try:
+                sink(out)
+                return
+            except Exception as exc:  # noqa: BLE001 - the consumer's bug: keep the samples
+                self._sink_failed = True
+                self._event(EventKind.ERROR, f"{self.name}: sample sink failed "
+                            f"({type(exc).__name__}: {exc}); queueing for read() instead")
         with self._cond:
             self._queue.extend(out)
             excess = len(self._queue) - self.params.max_queue

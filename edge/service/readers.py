@@ -205,6 +205,13 @@ class DeviceReader:
                                self._starts, self._total_failures, self._last_error, self._info)
 
     # -- the thread ------------------------------------------------------------------------------
+    def _sink(self, items: list[Item]) -> None:
+        """Deliver from a driver's own thread (drivers with ``set_sink``)."""
+        self._received += len(items)  # only the driver's one thread calls this
+        if not self._ever_delivered.is_set():
+            self._ever_delivered.set()
+        self._deliver(self.name, items)
+
     def _run(self) -> None:
         driver: Driver[Any] | None = None
         try:
@@ -217,6 +224,11 @@ class DeviceReader:
             set_demand = getattr(driver, "set_demand", None)
             if self._coalesce > 0 and callable(set_demand):
                 set_demand(self._demand, self._coalesce)
+            set_sink = getattr(driver, "set_sink", None)
+            if callable(set_sink):
+                # the driver's thread delivers itself: no wake-up of this thread per frame
+                # (which then only waits in read() for a fatal error, and polls events)
+                set_sink(self._sink)
             next_events = 0.0
             coalesce, demand = self._coalesce, self._demand
             while not self._stop.is_set():

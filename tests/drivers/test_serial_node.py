@@ -372,3 +372,37 @@ def test_demand_coalesces_reads_until_newer_samples_are_needed(
     assert st.fit is not None and st.fit.rtt_min_ns < 20_000_000  # SYNC answers still prompt
     with pytest.raises(DriverError, match="coalesce"):
         drv.set_demand(demand, 0.5)
+
+
+def test_sink_gets_every_sample_from_the_driver_thread(
+        make_node: Callable[..., VirtualNode]) -> None:
+    """set_sink: each SAMPLE frame's samples go to the sink in order (read() gets none); a sink
+    that raises is dropped: its samples and the later ones are queued for read(), with an ERROR
+    event, so nothing is lost."""
+    import threading
+
+    node = make_node()
+    got: list[ImuSample] = []
+    threads: set[str] = set()
+    fail = threading.Event()
+
+    def sink(items: list[ImuSample]) -> None:
+        if fail.is_set():
+            raise RuntimeError("consumer bug")
+        threads.add(threading.current_thread().name)
+        got.extend(items)
+
+    with (drv := serial_driver(node.uri)):
+        drv.set_sink(sink)
+        t_end = time.monotonic() + 30
+        while len(got) < 300:
+            assert drv.read(0.1) == []
+            assert time.monotonic() < t_end
+        fail.set()
+        queued = collect(drv, lambda g: len(g) >= 100)
+        events = drv.poll_events()
+        st = drv.stats()
+    both = got + queued
+    assert threads == {"serial-node-left_forearm"}
+    assert [x.seq for x in both] == list(range(len(both))) and st.samples_lost == 0
+    assert any(e.kind is EventKind.ERROR and "sink failed" in e.message for e in events)
