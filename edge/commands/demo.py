@@ -227,6 +227,7 @@ def main(words: list[str], argv: list[str]) -> int:
     print(f"kinefuse demo: {sc.stem}, {n} frames ({n / fps:.1f} s) of a simulated clinic: five "
           "virtual IMU nodes over ptys + the virtual CCTV camera -> recorder + fusion", flush=True)
     logs = out / "logs"
+    old_logs = set(logs.glob("*.mcap")) if logs.is_dir() else set()  # from earlier runs
     rec = Recorder(RecorderConfig(directory=logs, name="demo"),
                    SessionMetadata(device_name="demo", subject=rig.subject,
                                    rig={"scenario": sc.stem, "frames": n}))
@@ -270,7 +271,8 @@ def main(words: list[str], argv: list[str]) -> int:
     print(render_nodes(cap["nodes"]["nodes"]))
     print()
     print(table)
-    logs_written = list(status.finished_segments) or sorted(logs.glob("*.mcap"))
+    # this run's segments only (an earlier demo's logs in the same folder are not this run's)
+    logs_written = list(status.finished_segments) or sorted(set(logs.glob("*.mcap")) - old_logs)
     wall = time.monotonic() - t0
     print(f"\nwrote to {out}/:")
     for path in logs_written:

@@ -11,12 +11,15 @@ from edge.commands import demo
 def test_short_demo_writes_every_artefact(tmp_path, capsys):
     pytest.importorskip("drivers.sim.render", reason="the simulated rig's renderer is needed")
     out = tmp_path / "demo"
+    (out / "logs").mkdir(parents=True)
+    (out / "logs" / "earlier_run.mcap").write_bytes(b"")  # a previous demo's log in the folder
     rc = demo.main(["demo"], ["--out", str(out), "--seconds", "2.0", "--baselines", "lsst",
                               "--quiet"])
     assert rc == 0
     text = capsys.readouterr().out
     assert "Table I" in text and "MCAP log" in text and "wall time" in text
-    logs = list((out / "logs").glob("*.mcap"))
+    assert "earlier_run.mcap" not in text  # only this run's logs are reported as written
+    logs = [p for p in (out / "logs").glob("*.mcap") if p.name != "earlier_run.mcap"]
     assert logs and all(p.stat().st_size > 10_000 for p in logs)
     for name in ("table1.txt", "fusion.json", "overlay.png", "nodes_summary.json",
                  "short_test_errors.png"):
