@@ -206,6 +206,17 @@ def _envelope_offset(x2: np.ndarray, x3: np.ndarray, t1: np.ndarray, t4: np.ndar
     return (lo + hi) / 2.0, (hi - lo) / 2.0
 
 
+def _undominated(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Indices of the lines (values ``a`` at one end of an interval, ``b`` at the other) that
+    are the maximum somewhere on it: a line with another at least as high at both ends (so,
+    being lines, everywhere between) never is."""
+    order = np.argsort(-a, kind="stable")
+    bs = b[order]
+    keep = np.ones(len(bs), dtype=bool)
+    keep[1:] = bs[1:] > np.maximum.accumulate(bs)[:-1]
+    return order[keep]
+
+
 def _max_margin_slope(x2: np.ndarray, x3: np.ndarray, t1: np.ndarray, t4: np.ndarray,
                       max_skew_ppm: float) -> float:
     """The slope (ns per node us) maximising the envelope margin, which is concave in the slope:
@@ -214,14 +225,22 @@ def _max_margin_slope(x2: np.ndarray, x3: np.ndarray, t1: np.ndarray, t4: np.nda
     lo = 1000.0 / (1 + max_skew_ppm * 1e-6)
     hi = 1000.0 / (1 - max_skew_ppm * 1e-6)
     best = (lo + hi) / 2
+    # Only exchanges whose bound can be the binding one somewhere in [lo, hi] matter (the
+    # bounds are lines in the slope): usually a handful of the window's ~160.
+    up = _undominated(t1 - lo * x2, t1 - hi * x2)
+    dn = _undominated(-(t4 - lo * x3), -(t4 - hi * x3))  # the minimum of the upper bounds
+    x2, t1, x3, t4 = x2[up], t1[up], x3[dn], t4[dn]
+    x2c, t1c, x3c, t4c = x2[None, :], t1[None, :], x3[None, :], t4[None, :]
     for _ in range(6):
-        s = np.linspace(lo, hi, 33)
-        low = np.max(t1[None, :] - s[:, None] * x2[None, :], axis=1)
-        high = np.min(t4[None, :] - s[:, None] * x3[None, :], axis=1)
-        k = int(np.argmax(high - low))
-        best = float(s[k])
-        lo, hi = float(s[max(k - 1, 0)]), float(s[min(k + 1, 32)])
+        s = (lo + (hi - lo) * _GRID)[:, None]
+        margin = (t4c - s * x3c).min(axis=1) - (t1c - s * x2c).max(axis=1)
+        k = int(margin.argmax())
+        best = float(s[k, 0])
+        lo, hi = float(s[max(k - 1, 0), 0]), float(s[min(k + 1, 32), 0])
     return best
+
+
+_GRID = np.linspace(0.0, 1.0, 33)
 
 
 def fit_exchanges(points: Iterable[tuple[int, int, int, int]], params: ClockFitParams,

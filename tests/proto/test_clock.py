@@ -144,3 +144,33 @@ def test_slope_search_every_8th_exchange_costs_no_accuracy(
     assert rms[1] < 1.2 * rms[0] + 2_000  # ns
     assert sparse.fits[-1] is not None and sparse.fits[-1].skew_fitted
     assert abs(sparse.fits[-1].skew_ppm - 70.0) < 5.0
+
+
+def test_slope_search_on_the_binding_exchanges_equals_the_search_on_all() -> None:
+    """_max_margin_slope keeps only the exchanges whose bound can bind somewhere in the slope
+    range: the slope found is the one the same grid search over every exchange finds."""
+    import edge.clock as C
+
+    def brute(x2: np.ndarray, x3: np.ndarray, t1: np.ndarray, t4: np.ndarray) -> float:
+        lo, hi = 1000.0 / (1 + 1e-3), 1000.0 / (1 - 1e-3)
+        best = (lo + hi) / 2
+        for _ in range(6):
+            s = (lo + (hi - lo) * np.linspace(0.0, 1.0, 33))[:, None]
+            m = (t4[None] - s * x3[None]).min(axis=1) - (t1[None] - s * x2[None]).max(axis=1)
+            k = int(m.argmax())
+            best = float(s[k, 0])
+            lo, hi = float(s[max(k - 1, 0), 0]), float(s[min(k + 1, 32), 0])
+        return best
+
+    rng = np.random.default_rng(9)
+    for _ in range(20):
+        n = int(rng.integers(5, 200))
+        x = np.sort(rng.uniform(-2e7, 2e7, n))  # node us around the reference
+        skew = 1000.0 / (1 + rng.uniform(-200e-6, 200e-6))
+        d1, d2 = rng.exponential(3e5, n) + 1e5, rng.exponential(3e5, n) + 1e5
+        t1 = skew * x - d1
+        t4 = skew * (x + 50.0) + d2
+        x2, x3 = x, x + 50.0
+        assert C._max_margin_slope(x2, x3, t1, t4, 1000.0) == pytest.approx(
+            brute(x2, x3, t1, t4), abs=1e-9)
+        assert len(C._undominated(t1 - 999.0 * x2, t1 - 1001.0 * x2)) < n or n < 8
