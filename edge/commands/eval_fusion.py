@@ -195,11 +195,13 @@ def check_targets(runs: list[RunResult]) -> list[str]:
 
 
 def run_rig_scenario(path: str, seed: int | None, stop: int | None, quiet: bool,
-                     on_result: Any = None, intrinsics: tuple[Any, Any] | str | None = None
-                     ) -> RunResult:
+                     on_result: Any = None, intrinsics: tuple[Any, Any] | str | None = None,
+                     body: bool = False) -> RunResult:
     """One scenario, every method. ``intrinsics``: (K, dist) known intrinsics for ours' camera,
     or "rig" for the simulated camera's own K and distortion (standing in for an installer's
-    checkerboard calibration; the extrinsics are still self-calibrated)."""
+    checkerboard calibration; the extrinsics are still self-calibrated). ``body``: the IMU stage
+    is BodyOrientation (elbow constraint) instead of five independent filters (ours and
+    IMU-only both)."""
     from drivers.sim.rig import Rig
     from edge.fusion import evaluate as ev
     from edge.vision import single_thread
@@ -207,7 +209,7 @@ def run_rig_scenario(path: str, seed: int | None, stop: int | None, quiet: bool,
     single_thread()
     rig = Rig.from_scenario(path, seed=seed)
     name = rig.scenario.name if hasattr(rig.scenario, "name") else Path(path).stem
-    inp = ev.scenario_inputs(rig, stop)
+    inp = ev.scenario_inputs(rig, stop, body=body)
 
     def progress(k: int, n: int) -> None:
         if not quiet and (k % 25 == 0 or k == n - 1):
@@ -235,6 +237,9 @@ def main(words: list[str], argv: list[str]) -> int:
     p.add_argument("--seed", type=int, default=None, help="override the scenarios' seeds")
     p.add_argument("--frames", type=int, default=None, help="only the first N frames")
     p.add_argument("--quiet", action="store_true", help="no progress on stderr")
+    p.add_argument("--body-orientation", action="store_true",
+                   help="IMU stage: BodyOrientation (the elbow as a 2-DOF joint) instead of five "
+                        "independent orientation filters, for ours and IMU-only")
     g = p.add_mutually_exclusive_group()
     g.add_argument("--intrinsics", type=Path, default=None,
                    help="known camera intrinsics (JSON written by `kinefuse calibrate camera`): "
@@ -263,7 +268,8 @@ def main(words: list[str], argv: list[str]) -> int:
             print(f"kinefuse eval fusion: no such scenario file: {sc}", file=sys.stderr)
             return 2
         try:
-            r = run_rig_scenario(sc, args.seed, args.frames, args.quiet, intrinsics=intr)
+            r = run_rig_scenario(sc, args.seed, args.frames, args.quiet, intrinsics=intr,
+                                 body=args.body_orientation)
         except Exception as exc:  # the scenario layer's own errors carry the reason
             if type(exc).__name__ in ("ScenarioError", "CameraModelError", "PipelineError"):
                 print(f"kinefuse eval fusion: {sc}: {exc}", file=sys.stderr)
