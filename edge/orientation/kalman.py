@@ -39,6 +39,12 @@ Gyro bias
     Observable through the cross-covariance during motion; at rest it is measured directly
     (the raw gyro reading is a measurement of the bias with the gyro's white noise).
 
+Output
+    What the filter hands out (``FilterState.q_out``) is ``q`` turned about a horizontal axis onto
+    a second, shorter-lag world-frame low-pass of the specific force (two stages of tau/2): the
+    Kalman tilt lags the low-pass plus its own correction time constant, the output only the
+    low-pass (``FilterParams.output_tilt_correction`` gives the derivation and the measurements).
+
 Everything is plain Python floats and the ``math`` module: for 6 states, numpy's per-call overhead
 costs more than the arithmetic (see ``kinefuse bench orientation``).
 """
