@@ -802,7 +802,7 @@ def pinhole_free_root(xyz_rel: ArrayLike, uv: ArrayLike, frame_ids: ArrayLike,
     q = (x - k_ref[:2, 2]) * [1.0, k_ref[0, 0] / k_ref[1, 1]]
     weak = [weak_perspective_headings(X, q, fid, B, S, look_down=d)
             for d in ((True,) if pr.above_subject else (True, False))]
-    best: tuple[float, FreeRootSolution] | None = None
+    best: tuple[float, FreeRootSolution, NDArray[np.bool_]] | None = None
     behind = 0
     for (rot, s, b, frames, h_weak), k_start in ((w_, k_) for w_ in weak for k_ in ks):
         sol = _weak_start(rot, s, b, frames, k_start, X, x, fid)
@@ -838,13 +838,13 @@ def pinhole_free_root(xyz_rel: ArrayLike, uv: ArrayLike, frame_ids: ArrayLike,
         if kk is None:
             score += float(np.sum(np.square(pr.focal_residual(c.focal_px, w))))
         if best is None or score < best[0]:
-            best = (score, sol)
+            best = (score, sol, last_sel)
     if best is None:
         raise CameraModelError(
             f"every camera that fits puts part of the subject behind it or nearer than "
             f"{pr.min_depth_m} m" + (" or below the camera" if pr.above_subject else "")
             + f" ({behind} starts); keep collecting while the subject moves")
-    sol = best[1]
+    sol, inl = best[1], best[2]
     if kk is not None:
         # the same pose with the lens distortion put back, errors against the observed pixels
         c = sol.camera
@@ -853,7 +853,9 @@ def pinhole_free_root(xyz_rel: ArrayLike, uv: ArrayLike, frame_ids: ArrayLike,
         on = np.array([int(f) in fmap for f in fid])
         Xc = heading_corrected(X, B, S, sol.heading_rad) if sol.heading_rad is not None else X
         Xw = Xc[on] + sol.roots[[fmap[int(f)] for f in fid[on]]]
-        cam = _pose_camera(kk, dd, c.R, c.t, Xw, x_obs[on], "pinhole_known_k")
+        # RMS on the last refinement's inliers, as for the self-calibrated camera
+        fin = inl[on]
+        cam = _pose_camera(kk, dd, c.R, c.t, Xw[fin], x_obs[on][fin], "pinhole_known_k")
         sol = FreeRootSolution(cam, sol.roots, sol.frames, cam.reprojection_errors(Xw, x_obs[on]),
                                sol.heading_rad, sol.cost)
     return sol
