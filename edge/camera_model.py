@@ -736,7 +736,7 @@ def _in_front(sol: FreeRootSolution, X: F64, fid: NDArray[np.int64],
     return bool(np.all(sol.camera.depth(Xw) >= min_depth_m * (1.0 - 1e-6)))
 
 
-def _above(sol: FreeRootSolution, X: F64, fid: NDArray[np.int64], tol_m: float = 0.01) -> bool:
+def _above(sol: FreeRootSolution, X: F64, fid: NDArray[np.int64], tol_m: float = 0.05) -> bool:
     """Whether the camera centre is higher than every calibration joint (``X`` heading
     corrected by the caller, plus each frame's root)."""
     fmap = {int(f): i for i, f in enumerate(sol.frames)}
@@ -821,7 +821,7 @@ def pinhole_free_root(xyz_rel: ArrayLike, uv: ArrayLike, frame_ids: ArrayLike,
                                  floor_sigma_m=floor_sigma_m, robust_px=robust, fixed_k=kk,
                                  prior=pr)
             Xc = heading_corrected(X, B, S, sol.heading_rad) if sol.heading_rad is not None else X
-            _, _, err = roots_for_camera(sol.camera.P, Xc, x, fid)
+            err = roots_for_camera(sol.camera.P, Xc, x, fid, robust_px=outlier_px / 2.0)[2]
             last_sel = sel
             sel = err < max(outlier_px, 2.0 * robust)
             if sel.sum() < X.shape[0] // 2:
@@ -829,8 +829,11 @@ def pinhole_free_root(xyz_rel: ArrayLike, uv: ArrayLike, frame_ids: ArrayLike,
         Xc = heading_corrected(X, B, S, sol.heading_rad) if sol.heading_rad is not None else X
         c = sol.camera
         assert c.R is not None and c.t is not None
-        if not _in_front(sol, Xc[last_sel], fid[last_sel], pr.min_depth_m) or (
-                pr.above_subject and not _above(sol, Xc[last_sel], fid[last_sel])):
+        # checked on every point of the solution's frames (the IMU pose of a point whose pixel
+        # is an outlier is still the body), with 5 cm of slack for the barriers that acted on
+        # the inliers only
+        if not _in_front(sol, Xc, fid, pr.min_depth_m - 0.05) or (
+                pr.above_subject and not _above(sol, Xc, fid, tol_m=0.05)):
             behind += 1
             continue
         score = float(np.sum(_soft_l1(err / 2.0, 1.5) ** 2)) + float(
@@ -997,13 +1000,15 @@ def _rodrigues(rv: F64) -> F64:
     return np.asarray(np.eye(3) + np.sin(th) * kx + (1 - np.cos(th)) * kx @ kx)
 
 
-def roots_for_camera(P: ArrayLike, xyz_rel: F64, uv: F64, frame_ids: ArrayLike
-                     ) -> tuple[F64, NDArray[np.int64], F64]:
+def roots_for_camera(P: ArrayLike, xyz_rel: F64, uv: F64, frame_ids: ArrayLike,
+                     robust_px: float | None = None) -> tuple[F64, NDArray[np.int64], F64]:
     """Given a camera, each frame's root by linear least squares; returns (roots, index, errors).
 
     ``index`` maps every point to its frame's row in ``roots``; ``errors`` are per-point pixels.
-    (The frames' 3x3 normal equations are accumulated and solved together: the heading search
-    calls this hundreds of times.)
+    With ``robust_px``, a few reweighting rounds (Huber weights at that many pixels) keep one
+    slipped tracker from dragging its frame's root, and with it every other point of the frame
+    out of the inliers. (The frames' 3x3 normal equations are accumulated and solved together:
+    the heading search calls this hundreds of times.)
     """
     p = np.asarray(P, dtype=np.float64)
     fid = np.asarray(frame_ids).reshape(-1)
@@ -1014,15 +1019,21 @@ def roots_for_camera(P: ArrayLike, xyz_rel: F64, uv: F64, frame_ids: ArrayLike
     av = v[:, None] * p[2, :3] - p[1, :3]
     bu = Xh @ p[0] - u * (Xh @ p[2])
     bv = Xh @ p[1] - v * (Xh @ p[2])
-    ata = np.zeros((frames.size, 3, 3))
-    atb = np.zeros((frames.size, 3))
-    np.add.at(ata, inv, au[:, :, None] * au[:, None, :] + av[:, :, None] * av[:, None, :])
-    np.add.at(atb, inv, au * bu[:, None] + av * bv[:, None])
-    # a tiny ridge keeps a frame whose rays are parallel (one point) solvable
-    ata += 1e-12 * np.trace(ata, axis1=1, axis2=2)[:, None, None] * np.eye(3)
-    roots = np.asarray(np.linalg.solve(ata, atb[..., None])[..., 0], dtype=np.float64)
+    aa = au[:, :, None] * au[:, None, :] + av[:, :, None] * av[:, None, :]
+    ab = au * bu[:, None] + av * bv[:, None]
     cam = CameraModel(P=p)
-    err = cam.reprojection_errors(xyz_rel + roots[inv], uv)
+    wts = np.ones(fid.shape[0])
+    for rnd in range(1 if robust_px is None else 4):
+        ata = np.zeros((frames.size, 3, 3))
+        atb = np.zeros((frames.size, 3))
+        np.add.at(ata, inv, wts[:, None, None] * aa)
+        np.add.at(atb, inv, wts[:, None] * ab)
+        # a tiny ridge keeps a frame whose rays are parallel (one point) solvable
+        ata += 1e-12 * np.trace(ata, axis1=1, axis2=2)[:, None, None] * np.eye(3)
+        roots = np.asarray(np.linalg.solve(ata, atb[..., None])[..., 0], dtype=np.float64)
+        err = cam.reprojection_errors(xyz_rel + roots[inv], uv)
+        if robust_px is not None:
+            wts = np.minimum(1.0, robust_px / np.maximum(err, 1e-9))
     return roots, np.asarray(inv, dtype=np.int64), err
 
 

@@ -263,6 +263,20 @@ def test_demo_calibration_frames_give_a_camera_in_front_and_above():
     on = np.array([int(f) in fmap for f in fid])
     Xw = heading_corrected(X, z["bones"], z["bone_seg"].astype(np.int64), sol.heading_rad)[on] \
         + sol.roots[[fmap[int(f)] for f in fid[on]]]
-    assert sol.camera.depth(Xw).min() > 0.5
-    assert sol.camera.centre[2] > Xw[:, 2].max() - 0.01
+    assert sol.camera.depth(Xw).min() > 0.45
+    assert sol.camera.centre[2] > Xw[:, 2].max() - 0.05
     assert sol.camera.rms_px < 12.0
+
+
+def test_known_intrinsics_rms_leaves_out_a_slipped_tracker():
+    m, cam, rel, uv = _synthetic_calibration(6, noise_px=1.0)
+    uv = uv.copy()
+    uv[25:, 2] += 60.0  # the left hand's tracker slipped onto something else
+    acc = DltAccumulator(K=cam.K, dist=np.zeros(5), image_size=(720, 576))
+    for f in range(len(rel)):
+        acc.add(f, rel[f], uv[f])
+    sol = acc.solve()
+    np.testing.assert_allclose(sol.camera.K, cam.K)
+    # the RMS the pipeline compares with max_rms_px is over the inliers (as self-calibrated)
+    assert sol.camera.rms_px < 2.0
+    assert np.median(sol.per_point_error_px[2::6][25:]) > 30.0  # the slipped points stay out
