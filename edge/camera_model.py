@@ -1023,7 +1023,7 @@ def roots_for_camera(P: ArrayLike, xyz_rel: F64, uv: F64, frame_ids: ArrayLike,
     ab = au * bu[:, None] + av * bv[:, None]
     cam = CameraModel(P=p)
     wts = np.ones(fid.shape[0])
-    for rnd in range(1 if robust_px is None else 4):
+    for _ in range(1 if robust_px is None else 4):
         ata = np.zeros((frames.size, 3, 3))
         atb = np.zeros((frames.size, 3))
         np.add.at(ata, inv, wts[:, None, None] * aa)
