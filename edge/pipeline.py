@@ -60,7 +60,15 @@ class PipelineParams:
     tracker moved onto a fused pose that is off reads as jumping when it re-finds its part, so
     condition 2 rejects it again), but on the rig it kept drifting trackers and measured worse
     (first 400 frames, ours mean px, 5 against 0: short_test 21.6 / 17.8, wash_self 38.0 / 35.4,
-    punch_walking 41.5 / 49.8, bend_scoop_lift 89.5 / 59.1, v_wash 50.4 / 37.4). ``box_m``: side
+    punch_walking 41.5 / 49.8, bend_scoop_lift 89.5 / 59.1, v_wash 50.4 / 37.4).
+    ``lockout_frames``: after this many frames in a row with fewer than two parts used, the
+    gate is taken as locked out (conditions 2 and 3 compare with a fused pose that is off; see
+    :meth:`FusionPipeline._step_fused`): for one frame it judges the trackers by their own
+    motion (conditions 1 and 3 against their previous raw answers, 2 vacuous, as while
+    calibrating) and the UKF's covariance is re-inflated. None (default): never; with 25 it
+    fired on bend_scoop_lift and v_wash, whose trackers were really lost, and made them worse
+    (first 400 frames, ours 143.8 -> 196.5 and 42.7 -> 52.7 px; the other four never fired).
+    ``box_m``: side
     of a part's box in metres at
     the subject when boxes are derived from the pose. ``mog_downscale``: MOG2 runs on the frame
     shrunk by this factor (1: full size). ``seed_headings``: start the UKF's arm error rotations
@@ -79,6 +87,7 @@ class PipelineParams:
     seed: int = 0
     seed_headings: bool = False
     relocate_after_frames: int = 0
+    lockout_frames: int | None = None
 
 
 @dataclass(frozen=True)
@@ -221,6 +230,9 @@ class FusionPipeline:
         self._prev_track: F64 | None = None  # the trackers' previous positions (gate input)
         self._prev_proj: F64 | None = None  # previous projected pose
         self._unused_run = np.zeros(len(JOINTS), dtype=np.int64)  # frames in a row not used
+        self._prev_raw: F64 | None = None  # the trackers' raw answers on the previous frame
+        self._lock_run = 0  # frames in a row with fewer than two parts used
+        self.lockout_breaks = 0  # how often the gate lock-out was broken (diagnostics)
         self._t_prev: int | None = None
         self._frame_index = 0
         self.calibration_info: dict[str, object] = {}
@@ -285,6 +297,8 @@ class FusionPipeline:
         self._frame_index = 0
         self._next_solve_frame = 0
         self._unused_run[:] = 0
+        self._prev_raw = centers.copy()
+        self._lock_run = 0
         if self.camera is not None:
             self._start_filter(self.camera, q, root if root is not None else np.zeros(3),
                                np.zeros(3), floor_z=None)
@@ -414,8 +428,20 @@ class FusionPipeline:
         results, centers, conf, app = self._track_all(image, mask, pred, sigma)
         neck = joints[1]
         scale = float(self.camera.jacobian_scale(neck)) * self.subject.shoulder_width_m
-        gates = gating.evaluate(p.gate, centers, self._prev_track, self._prev_proj, pred, app,
-                                body_scale_px=scale)
+        prev_raw = self._prev_raw if self._prev_raw is not None else self._prev_track
+        self._prev_raw = centers.copy()
+        if p.lockout_frames is not None and self._lock_run >= p.lockout_frames:
+            # locked out: rejected trackers were moved onto a fused pose that is off, so every
+            # one that re-finds its part seems to jump (condition 2) and to stretch its links
+            # (condition 3). Judge them once by their own motion, and let the filter move
+            gates = gating.evaluate(p.gate, centers, prev_raw, prev_raw, centers, app,
+                                    body_scale_px=scale)
+            ukf.reacquire()
+            self.lockout_breaks += 1
+            self._lock_run = 0
+        else:
+            gates = gating.evaluate(p.gate, centers, self._prev_track, self._prev_proj, pred,
+                                    app, body_scale_px=scale)
         obs: dict[str, tuple[float, float, float]] = {}
         for i, j in enumerate(JOINTS):
             if gates[i].accepted:
@@ -429,6 +455,7 @@ class FusionPipeline:
         # (see PipelineParams: later avoids a gate lock-out, sooner stops drifting trackers)
         used = np.array([j in upd.used for j in JOINTS])
         self._unused_run = np.where(used, 0, self._unused_run + 1)
+        self._lock_run = self._lock_run + 1 if used.sum() < 2 else 0
         moved = np.zeros(len(JOINTS), dtype=bool)
         for i, j in enumerate(JOINTS):
             lost = not np.all(np.isfinite(centers[i]))

@@ -402,14 +402,7 @@ class PoseUKF:
             # the trackers, is what is wrong (a root that slid off, a heading that jumped), and a
             # confident covariance would reject the evidence for ever
             self._diverging = 0
-            self.reacquisitions += 1
-            r = self.nrot
-            self.ukf.P[r:r + 3, r:r + 3] += np.eye(3) * p.reacquire_root_m**2
-            self.ukf.P[r + 3:, r + 3:] += np.eye(3) * (0.5 * p.reacquire_root_m) ** 2
-            if r:
-                self.ukf.P[:r, :r] += np.eye(r) * p.reacquire_rot_rad**2
-            # the update's gain comes from the sigma points: redraw them from the inflated P
-            self.ukf.sigmas_f = self.ukf.points_fn.sigma_points(self.ukf.x, self.ukf.P)
+            self.reacquire()
         self._obs_rows = np.array([TRACKED_ROWS[JOINTS.index(j)] for j in names], dtype=np.int64)
         self._with_floor = p.floor_sigma_m is not None
         if not names and not self._with_floor:
@@ -440,6 +433,19 @@ class PoseUKF:
                 self.r_adapt_px2[i] = max(p.sigma_px_min**2,
                                           (1.0 - a) * self.r_adapt_px2[i] + a * sample)
         return UpdateResult(tuple(names), tuple(rejected), innov)
+
+    def reacquire(self) -> None:
+        """Re-inflate the root and rotation covariances (``reacquire_root_m``/``_rot_rad``) after
+        a predict, so the next update can move the estimate to measurements far from it."""
+        p = self.params
+        self.reacquisitions += 1
+        r = self.nrot
+        self.ukf.P[r:r + 3, r:r + 3] += np.eye(3) * p.reacquire_root_m**2
+        self.ukf.P[r + 3:, r + 3:] += np.eye(3) * (0.5 * p.reacquire_root_m) ** 2
+        if r:
+            self.ukf.P[:r, :r] += np.eye(r) * p.reacquire_rot_rad**2
+        # the update's gain comes from the sigma points: redraw them from the inflated P
+        self.ukf.sigmas_f = self.ukf.points_fn.sigma_points(self.ukf.x, self.ukf.P)
 
     def _prior_px_sd(self, joint_row: int, joints: F64) -> float:
         """Rough pixel sd of a joint under the current covariance (a few metres-to-px terms)."""

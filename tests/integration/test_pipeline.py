@@ -106,14 +106,16 @@ class _TruthTracker:
         self.relocations += 1
 
 
-@pytest.mark.parametrize("after", [0, 5])
-def test_a_rejected_tracker_keeps_its_own_position_so_the_gate_cannot_lock_itself_out(after):
+@pytest.mark.parametrize(("after", "lockout"), [(0, None), (5, None), (0, 10)])
+def test_the_gate_does_not_lock_itself_out_behind_a_wrong_fused_pose(after, lockout):
     # a known camera but a root 0.4 m off: the fused pose is far from every part, and the
     # trackers are lost for the first frames (rejected). A tracker moved to that fused pose at once
     # (after=0) then jumps back to its part, which condition 2 reads as a jump the IMU did not
     # make: rejected, moved back, for ever. Left to track from its own position (after=5) its
     # motion matches the IMU's from the next frame on and it is accepted. (0 is the default: on
-    # the rig, trackers kept after rejection drifted more than this lock-out cost.)
+    # the rig, trackers kept after rejection drifted more than this lock-out cost.) With the
+    # lock-out breaker (lockout=10; off by default) the gate judges the trackers by their own
+    # motion once after 10 frames with fewer than two parts used, and the filter follows.
     m, cam, q, J, uv = _scene(n=40, seed=4)
     trackers = {}
 
@@ -123,8 +125,9 @@ def test_a_rejected_tracker_keeps_its_own_position_so_the_gate_cannot_lock_itsel
 
     side = np.cross(m.root[0] - cam.centre, [0.0, 0.0, 1.0])
     root0 = m.root[0] + 0.4 * side / np.linalg.norm(side)
-    pipe = FusionPipeline(syn.SUBJECT, PipelineParams(relocate_after_frames=after), camera=cam,
-                          tracker_factory=factory)
+    pipe = FusionPipeline(syn.SUBJECT, PipelineParams(relocate_after_frames=after,
+                                                      lockout_frames=lockout),
+                          camera=cam, tracker_factory=factory)
     img = np.zeros((576, 720, 3), np.uint8)
     pipe.start(img, 0, m.q[0], boxes_from_points(uv[0], syn.SUBJECT), root=root0)
     used = []
@@ -134,7 +137,8 @@ def test_a_rejected_tracker_keeps_its_own_position_so_the_gate_cannot_lock_itsel
         r = pipe.step(img, int(k * 40e6), m.q[k])
         used.append(len(r.used))
     err = np.linalg.norm(r.fused_px - uv[39], axis=1).mean()
-    if after == 0:
+    if after == 0 and lockout is None:
         assert sum(used[-20:]) == 0 and err > 30.0
     else:
         assert sum(used[-20:]) >= 100 and err < 5.0
+    assert pipe.lockout_breaks == (0 if lockout is None else 1)
