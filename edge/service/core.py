@@ -52,6 +52,9 @@ from edge.service.sdnotify import Notifier, watchdog_period_s
 from edge.types import DriverEvent, EventKind, Frame, ImuSample
 
 NS = 1_000_000_000
+#: The bus's longest sleep: IMU samples wait at most this long in the inbox (nothing needs them
+#: sooner; a frame, or a delivery while a frame waits for the IMUs, wakes the bus at once)
+_BUS_TICK_S = 0.05
 log = logging.getLogger("kinefuse.service")
 
 
@@ -310,9 +313,12 @@ class Service:
                 else:
                     self._inbox_imu += 1
                 self._inbox.append((name, it))
-            # Wake the bus for a frame, or for IMU samples a waiting frame needs (the watermark);
-            # otherwise it collects IMU samples on its 20 ms tick (400 wake-ups a second fewer).
-            if self._inbox_frames or self._frames_waiting or self._inbox_imu > 1000:
+            # Wake the bus for a frame, or for IMU samples that take this source past the time
+            # of the frame waiting for the IMUs (the watermark); otherwise it collects IMU
+            # samples on its 50 ms tick (hundreds of wake-ups a second fewer).
+            if self._inbox_frames or self._inbox_imu > 1000 or (
+                    self._frames_waiting and items
+                    and items[-1].t_sample_ns >= self._imu_demand.until_ns):
                 self._inbox_cond.notify()
         with self._lock:
             self.health.observe(name, now, len(items))
@@ -382,7 +388,8 @@ class Service:
                 if not stopping and not self._inbox_frames and not self._events_in and (
                         not self._inbox or not self._frames_waiting):
                     due = self._bus.next_due_ns()
-                    wait = 0.02 if due is None else max(0.0, min(0.02, (due - self._clock()) / NS))
+                    wait = _BUS_TICK_S if due is None else max(
+                        0.0, min(_BUS_TICK_S, (due - self._clock()) / NS))
                     self._inbox_cond.wait(wait)
                 batch = list(self._inbox)
                 self._inbox.clear()

@@ -481,15 +481,23 @@ class FakeSyncImu(FakeImu):
         from edge.clock import SyncExchange
 
         out = super()._read(timeout)
-        t1 = time.monotonic_ns()
-        up, down = (int(x) for x in self.rng.uniform(100_000, 900_000, 2))  # link delays, ns
+        now = time.monotonic_ns()
+        # one exchange every 25 ms of host time, however often read() is called (the service
+        # coalesces reads), as the serial driver's own SYNC schedule does
+        next_t1 = getattr(self, "next_t1", now)
         node = lambda t: int(((t * (1 + 40e-6)) // 1000 + (1 << 32) - 7_000_000) % (1 << 32))  # noqa: E731
-        ex = SyncExchange(1, t1, node(t1 + up), node(t1 + up + 30_000), t1 + up + 30_000 + down)
-        fit = self.clock.add(ex)
-        self.sent.append(ex)
-        self._emit(DriverEvent(self.node, EventKind.CLOCK_FIT, ex.host_t4_ns, "sync exchange",
-                               {"exchange": ex.to_dict(),
-                                "fit": fit.to_dict() if fit else None}))
+        while next_t1 <= now:
+            t1 = next_t1
+            next_t1 += 25_000_000
+            up, down = (int(x) for x in self.rng.uniform(100_000, 900_000, 2))  # delays, ns
+            ex = SyncExchange(1, t1, node(t1 + up), node(t1 + up + 30_000),
+                              t1 + up + 30_000 + down)
+            fit = self.clock.add(ex)
+            self.sent.append(ex)
+            self._emit(DriverEvent(self.node, EventKind.CLOCK_FIT, ex.host_t4_ns,
+                                   "sync exchange", {"exchange": ex.to_dict(),
+                                                     "fit": fit.to_dict() if fit else None}))
+        self.next_t1 = next_t1
         return out
 
 
