@@ -225,11 +225,14 @@ def rig_frames(rig: Any, q_frames: F64, stop: int | None = None
         yield tr.index, int(frame.t_sample_ns), frame.image, q_frames[tr.index]
 
 
-def scenario_inputs(rig: Any, stop: int | None = None, body: bool = False) -> dict[str, Any]:
+def scenario_inputs(rig: Any, stop: int | None = None, body: bool = False,
+                    mag_calibration: bool = False) -> dict[str, Any]:
     """Truth arrays and IMU segment orientations at the frames' stamp times for a rig.
 
     ``body``: the elbow-constrained :class:`edge.orientation.body.BodyOrientation` (True) or
-    five independent orientation filters (False)."""
+    five independent orientation filters (False). ``mag_calibration``: each node's magnetometer
+    corrected by the rig's hidden hard and soft iron, standing in for an installation
+    figure-of-eight calibration (``fit_mag_calibration``); off: the raw field, as before."""
     from edge.fusion.imu_front import offline_orientations
     from edge.skeleton import Mounting
 
@@ -239,7 +242,15 @@ def scenario_inputs(rig: Any, stop: int | None = None, body: bool = False) -> di
     t_stamp = np.asarray(tru["t_stamp_ns"], dtype=np.int64)[:n]
     # the camera stamps frames late by its latency; the IMU blocks carry true times. A live
     # system sees both on the synchronised host clock; here the frame's stamp is what we know.
-    q_seg, _ = offline_orientations(rig.imu_blocks(), rig.imu_scales, t_stamp, mount, body=body)
+    cal = None
+    if mag_calibration:
+        from edge.types import SEGMENTS
+
+        cal = {s: (np.asarray(rig.nodes[s].hard_iron_ut, dtype=np.float64),
+                   np.linalg.inv(np.asarray(rig.nodes[s].soft_iron, dtype=np.float64)))
+               for s in SEGMENTS}
+    q_seg, _ = offline_orientations(rig.imu_blocks(), rig.imu_scales, t_stamp, mount, body=body,
+                                    mag_calibration=cal)
     return {"q": q_seg, "truth_px": np.asarray(tru["joints_2d"])[:n],
             "truth_3d": np.asarray(tru["joints_3d"])[:n], "visible": np.asarray(tru["visible"])[:n],
             "n": n}

@@ -25,7 +25,13 @@ from edge.types import SEGMENTS, ImuSample, ImuScales, RawImuBlock, SampleFlags
 F64 = NDArray[np.float64]
 
 
-def _body(mounting: Mounting, params: object | None, batched: bool = False) -> object:
+MagCalibration = Mapping[str, tuple[F64, F64]]
+"""Per segment (hard-iron offset uT (3,), soft-iron correction matrix (3, 3)), as
+:func:`edge.orientation.calibration.fit_mag_calibration` finds them at installation."""
+
+
+def _body(mounting: Mounting, params: object | None, batched: bool = False,
+          mag_calibration: MagCalibration | None = None) -> object:
     """A BodyOrientation whose segment orientations follow ``mounting``'s convention.
 
     ``batched``: the caller feeds all five nodes' samples of one period in one update, so each
@@ -36,7 +42,8 @@ def _body(mounting: Mounting, params: object | None, batched: bool = False) -> o
     from edge.orientation.body import ARM_JOINTS, BodyOrientation
 
     joints = tuple(replace(j, tau_s=0.5 * j.tau_s) for j in ARM_JOINTS) if batched else ARM_JOINTS
-    body = BodyOrientation(params, joints=joints)  # type: ignore[arg-type]
+    body = BodyOrientation(params, joints=joints,  # type: ignore[arg-type]
+                           mag_calibration=mag_calibration)
     # Mounting: q_sensor = q_segment * q_mount; BodyOrientation: q_segment = q_filter * m
     for i, s in enumerate(SEGMENTS):
         body.mounting[s] = quat.conj(np.asarray(mounting.q_mount[i], dtype=np.float64))
@@ -115,16 +122,20 @@ def _interp(t_src: NDArray[np.int64], q: F64, t_dst: NDArray[np.int64]) -> F64:
 
 def offline_orientations(blocks: Mapping[str, RawImuBlock], scales: ImuScales,
                          t_frames_ns: NDArray[np.int64], mounting: Mounting | None = None,
-                         params: object | None = None, body: bool = False) -> tuple[F64, F64]:
+                         params: object | None = None, body: bool = False,
+                         mag_calibration: MagCalibration | None = None) -> tuple[F64, F64]:
     """Run the IMU stage over whole raw blocks; return (segment, sensor) orientations
     (F, 5, 4) at the frame times (same clock as the blocks' ``t_true_ns``).
 
     ``body``: :class:`BodyOrientation` (elbow constraint), the five nodes' samples merged in time
-    order as they would arrive live; else five independent filters."""
+    order as they would arrive live; else five independent filters. ``mag_calibration``: each
+    node's magnetometer calibration (else the raw field)."""
     from edge.orientation import OrientationFilter
 
+    cal = dict(mag_calibration or {})
     if body:
-        return _offline_body(blocks, scales, t_frames_ns, mounting or Mounting.identity(), params)
+        return _offline_body(blocks, scales, t_frames_ns, mounting or Mounting.identity(), params,
+                             cal or None)
     sens = []
     for s in SEGMENTS:
         b = blocks[s]
@@ -133,7 +144,8 @@ def offline_orientations(blocks: Mapping[str, RawImuBlock], scales: ImuScales,
         mag = b.mag.astype(np.float64) * scales.mag_ut_per_lsb
         t = np.asarray(b.t_true_ns, dtype=np.int64)
         rate = 1e9 / float(np.median(np.diff(t)))
-        q = OrientationFilter(params).run(gyr, acc, mag, rate)  # type: ignore[arg-type]
+        q = OrientationFilter(params, *cal.get(s, (None, None))).run(  # type: ignore[arg-type]
+            gyr, acc, mag, rate)
         sens.append(_interp(t, q, np.asarray(t_frames_ns, dtype=np.int64)))
     sensor = np.stack(sens, axis=1)
     m = mounting or Mounting.identity()
@@ -142,11 +154,12 @@ def offline_orientations(blocks: Mapping[str, RawImuBlock], scales: ImuScales,
 
 def _offline_body(blocks: Mapping[str, RawImuBlock], scales: ImuScales,
                   t_frames_ns: NDArray[np.int64], mounting: Mounting,
-                  params: object | None) -> tuple[F64, F64]:
+                  params: object | None,
+                  mag_calibration: MagCalibration | None = None) -> tuple[F64, F64]:
     """BodyOrientation over whole blocks: the k-th samples of the five nodes (the same nominal
     rate) go in as one update, so the elbow constraints run once per sample period, not once per
     node sample (five times cheaper, the same constraint rate per joint)."""
-    body = _body(mounting, params, batched=True)
+    body = _body(mounting, params, batched=True, mag_calibration=mag_calibration)
     data = []
     for s in SEGMENTS:
         b = blocks[s]

@@ -59,3 +59,16 @@ def test_live_front_with_the_body_stage_constrains_the_elbows(rig):
             if k > len(samples) // 2 and k % 25 == 0:
                 viol[body].append(_violation(f.orientations_at(s.t_sample_ns)))
     assert np.mean(viol[True]) < 0.5 * np.mean(viol[False])
+
+
+def test_a_magnetometer_calibration_removes_the_hard_iron_heading_error(rig):
+    from edge.fusion.evaluate import scenario_inputs
+
+    qt = np.asarray(rig.truth["seg_quat"])[:60]
+    raw = scenario_inputs(rig, 60)["q"]
+    cal = scenario_inputs(rig, 60, mag_calibration=True)["q"]
+    err = {k: np.degrees(quat.angle(quat.mul(v, quat.conj(qt))))[20:].mean(axis=0)
+           for k, v in (("raw", raw), ("cal", cal))}
+    # the rig's nodes carry tens of uT of hard iron: uncalibrated, headings are tens of degrees off
+    assert err["raw"].max() > 30.0
+    assert err["cal"].mean() < 0.5 * err["raw"].mean()
