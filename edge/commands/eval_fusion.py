@@ -196,12 +196,13 @@ def check_targets(runs: list[RunResult]) -> list[str]:
 
 def run_rig_scenario(path: str, seed: int | None, stop: int | None, quiet: bool,
                      on_result: Any = None, intrinsics: tuple[Any, Any] | str | None = None,
-                     body: bool = False) -> RunResult:
+                     body: bool = False, mag_calibration: bool = False) -> RunResult:
     """One scenario, every method. ``intrinsics``: (K, dist) known intrinsics for ours' camera,
     or "rig" for the simulated camera's own K and distortion (standing in for an installer's
     checkerboard calibration; the extrinsics are still self-calibrated). ``body``: the IMU stage
     is BodyOrientation (elbow constraint) instead of five independent filters (ours and
-    IMU-only both)."""
+    IMU-only both). ``mag_calibration``: the nodes' magnetometers corrected by the rig's hard and
+    soft iron (standing in for an installation calibration)."""
     from drivers.sim.rig import Rig
     from edge.fusion import evaluate as ev
     from edge.vision import single_thread
@@ -209,7 +210,7 @@ def run_rig_scenario(path: str, seed: int | None, stop: int | None, quiet: bool,
     single_thread()
     rig = Rig.from_scenario(path, seed=seed)
     name = rig.scenario.name if hasattr(rig.scenario, "name") else Path(path).stem
-    inp = ev.scenario_inputs(rig, stop, body=body)
+    inp = ev.scenario_inputs(rig, stop, body=body, mag_calibration=mag_calibration)
 
     def progress(k: int, n: int) -> None:
         if not quiet and (k % 25 == 0 or k == n - 1):
@@ -240,6 +241,10 @@ def main(words: list[str], argv: list[str]) -> int:
     p.add_argument("--body-orientation", action="store_true",
                    help="IMU stage: BodyOrientation (the elbow as a 2-DOF joint) instead of five "
                         "independent orientation filters, for ours and IMU-only")
+    p.add_argument("--rig-mag-calibration", action="store_true",
+                   help="correct each node's magnetometer by the rig's hidden hard and soft iron, "
+                        "standing in for an installation figure-of-eight calibration (ours and "
+                        "IMU-only)")
     g = p.add_mutually_exclusive_group()
     g.add_argument("--intrinsics", type=Path, default=None,
                    help="known camera intrinsics (JSON written by `kinefuse calibrate camera`): "
@@ -269,7 +274,8 @@ def main(words: list[str], argv: list[str]) -> int:
             return 2
         try:
             r = run_rig_scenario(sc, args.seed, args.frames, args.quiet, intrinsics=intr,
-                                 body=args.body_orientation)
+                                 body=args.body_orientation,
+                                 mag_calibration=args.rig_mag_calibration)
         except Exception as exc:  # the scenario layer's own errors carry the reason
             if type(exc).__name__ in ("ScenarioError", "CameraModelError", "PipelineError"):
                 print(f"kinefuse eval fusion: {sc}: {exc}", file=sys.stderr)
