@@ -16,6 +16,13 @@ of the IMU pose and the matching 2D points, and projects with Eq. 1:
   roots follow as ``r_f = M^-1 (m_f - m_0)``. One frame's six joints are nearly coplanar (and with a
   free translation they fix nothing), so frames are accumulated while the subject moves its arms
   (:class:`DltAccumulator`), and the conditioning is checked before anything is returned.
+* :func:`pinhole_free_root` (what :class:`DltAccumulator` uses once it knows the image size) fits
+  a physical camera instead: zero skew, square pixels, centred principal point, bounded field of
+  view; rotation from a robust scaled-orthographic fit (:func:`weak_perspective_rotation`,
+  :func:`weak_perspective_headings`), then a robust refinement of focal length, pose, roots and
+  arm heading offsets with cheirality (the subject in front) and :class:`CameraPrior` (a ward
+  camera above the subject, looking down, at a typical height, level). The linear free-root DLT
+  is too ill-conditioned with tracker noise to start it (its cameras landed inside the body).
 * :func:`pnp` (and :func:`pnp_free_root`) use intrinsics from a checkerboard calibration
   (``kinefuse calibrate camera``) and solve only the pose.
 
@@ -1157,7 +1164,9 @@ class DltParams:
     linear solve by
     :func:`refine_free_root` with the floor prior ``floor_sigma_m`` (None: no prior);
     ``retry_frames``: after a refused solve, how many more frames to collect before the next try
-    (a solve costs 1-8 s of CPU on this machine; trying on every frame starved the live fusion).
+    (a solve costs 1-8 s of CPU on this machine; trying on every frame starved the live fusion);
+    ``prior``: the :class:`CameraPrior` of the self-calibration (and of the known-K pose: the
+    height, roll and above-subject terms).
     """
 
     min_frames: int = 30
