@@ -60,9 +60,21 @@ def _ts(msg: Any, utc_ns: int) -> None:
 # --- IMU ------------------------------------------------------------------------------------------
 def imu_message(s: ImuSample, utc_offset_ns: int) -> Any:
     """``kinefuse.ImuSample`` for one sample (timestamp = t_sample_ns mapped to UTC)."""
-    m = S.ImuSampleMsg(node=s.node, seq=s.seq, t_device_us=s.t_device_us & 0xFFFFFFFF,
-                       t_sample_ns=s.t_sample_ns, t_recv_ns=s.t_recv_ns,
-                       temp_c=s.temp_c, flags=int(s.flags))
+    return fill_imu_message(S.ImuSampleMsg(), s, utc_offset_ns)
+
+
+def fill_imu_message(m: Any, s: ImuSample, utc_offset_ns: int) -> Any:
+    """Set every field of the ``kinefuse.ImuSample`` ``m`` from ``s`` and return it. Reusing
+    one message per node (the recorder's writer thread does) serialises to exactly the bytes of
+    a fresh :func:`imu_message` (every field is assigned, so nothing of the previous sample
+    stays) at about three quarters of the cost."""
+    m.node = s.node
+    m.seq = s.seq
+    m.t_device_us = s.t_device_us & 0xFFFFFFFF
+    m.t_sample_ns = s.t_sample_ns
+    m.t_recv_ns = s.t_recv_ns
+    m.temp_c = s.temp_c
+    m.flags = int(s.flags)
     m.timestamp.seconds, m.timestamp.nanos = divmod(s.t_sample_ns + utc_offset_ns, 1_000_000_000)
     r = m.acc_raw
     r.x, r.y, r.z = s.acc_raw

@@ -226,6 +226,7 @@ class Recorder:
         self._level_changed_ns = 0
         self._reopen_after_ns = 0
         self._latched: dict[str, Any] = {}
+        self._imu_msgs: dict[str, Any] = {}  # node -> its kinefuse.ImuSample, reused
         self._written: dict[str, int] = {}
         self._last_seen: dict[str, int] = {}
         self._silent: set[str] = set()
@@ -576,8 +577,13 @@ class Recorder:
             seg = self._writable(topic, "imu", p.node, p.t_recv_ns, now)
             if seg is None:
                 return
+            msg = self._imu_msgs.get(p.node)
+            if msg is None:  # one message per node, refilled (only this thread uses them)
+                msg = self._imu_msgs[p.node] = E.imu_message(p, off)
+            else:
+                E.fill_imu_message(msg, p, off)
             seg.add(seg.channel(topic), p.t_recv_ns + off, p.t_sample_ns + off,
-                    E.imu_message(p, off).SerializeToString(), p.seq)
+                    msg.SerializeToString(), p.seq)
             self._count(topic)
         elif kind == _FRAME:
             self._handle_frame(p[0], p[1], now)

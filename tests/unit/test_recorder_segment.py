@@ -43,3 +43,36 @@ def test_fast_message_path_writes_the_same_bytes(tmp_path: Path,
         assert summary is not None and summary.statistics is not None
         assert summary.statistics.message_count == 600
         assert sum(1 for _ in reader.iter_messages()) == 600
+
+
+def test_a_reused_imu_message_serialises_as_a_fresh_one() -> None:
+    """encode.fill_imu_message on one message per node gives the bytes of a fresh imu_message
+    for every sample, whatever the previous one held (zeros after non-zeros, NaN, -0.0,
+    negative counts, sequence and clock wrap values)."""
+    from edge.recorder import encode as E
+    from edge.types import ImuSample
+
+    rng = np.random.default_rng(8)
+    specials = [0.0, -0.0, float("nan"), 1e-300, -9.81]
+    reused = None
+    for i in range(400):
+        def vec() -> np.ndarray:
+            if rng.random() < 0.3:
+                return np.array([specials[int(rng.integers(0, len(specials)))]
+                                 for _ in range(3)])
+            return rng.normal(0, 10, 3)
+
+        def raw() -> tuple[int, int, int]:
+            if rng.random() < 0.3:
+                return (0, 0, 0)
+            return tuple(int(x) for x in rng.integers(-32768, 32768, 3))  # type: ignore[return-value]
+
+        s = ImuSample("torso" if i % 3 else "left_forearm", int(rng.integers(0, 2**40)) * (i % 2),
+                      int(rng.integers(0, 2**33)), int(rng.integers(-2**62, 2**62)),
+                      int(rng.integers(0, 2**62)) * (i % 5 != 0), raw(), raw(), raw(), vec(),
+                      vec(), vec(), specials[i % len(specials)], int(rng.integers(0, 4)))
+        off = int(rng.integers(-2**40, 2**60))
+        fresh = E.imu_message(s, off).SerializeToString()
+        reused = E.fill_imu_message(reused, s, off) if reused is not None else \
+            E.imu_message(s, off)
+        assert reused.SerializeToString() == fresh
