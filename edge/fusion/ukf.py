@@ -56,6 +56,12 @@ class UkfParams:
     # a pure random walk, no anchor): a first-order Gauss-Markov error keeps a persistent offset
     # correctable while a fused pose that slid along with a wrong tracker returns to the IMU's
     rot_tau_s: float | None = 5.0
+    # correlation of the upper arm's and forearm's error-rotation walks (0: independent): a common
+    # correction of the whole arm keeps the elbow angle the two IMUs measure between them. Off:
+    # each IMU's heading error is its own (hard iron), which 0.9 corrects more slowly (the drift
+    # test's bone error 5.7 deg instead of < 5); on the rig (first 400 frames) 0.9 lowered the
+    # elbow-angle error on 4 of 6 scenarios and the px error on 4 of 6, raised both on the others
+    arm_walk_correlation: float = 0.0
     rot_init_rad: float = 0.05  # initial error-rotation sd (camera and IMU share one world)
     accel_mps2: float = 1.5  # root acceleration sd (constant-velocity model), m/s^2
     vel_tau_s: float = 1.0  # velocity decays with this time constant without evidence
@@ -323,7 +329,14 @@ class PoseUKF:
             walk = np.full((NSEG, 3), p.rot_walk_rps**2)
             if p.rot_walk_tilt_rps is not None:
                 walk[:, :2] = p.rot_walk_tilt_rps**2
-            q[: self.nrot, : self.nrot] = np.diag(walk.reshape(-1)) * dt
+            qr = np.diag(walk.reshape(-1)) * dt
+            rho = float(np.clip(p.arm_walk_correlation, 0.0, 0.999))
+            if rho > 0.0:
+                for ua, fa in ((1, 2), (3, 4)):  # SEGMENTS order: torso, L ua, L fa, R ua, R fa
+                    c = rho * np.sqrt(walk[ua] * walk[fa]) * dt
+                    qr[3 * ua:3 * ua + 3, 3 * fa:3 * fa + 3] = np.diag(c)
+                    qr[3 * fa:3 * fa + 3, 3 * ua:3 * ua + 3] = np.diag(c)
+            q[: self.nrot, : self.nrot] = qr
         # constant-velocity (white-acceleration) model for each axis
         g = np.array([[dt**3 / 3, dt**2 / 2], [dt**2 / 2, dt]]) * p.accel_mps2**2
         for k in range(3):

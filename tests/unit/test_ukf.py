@@ -169,3 +169,37 @@ def test_error_rotation_reverts_to_the_imu_with_its_time_constant_and_tilt_walks
     for _ in range(50):
         g.predict(0.04, m.q[0])
     assert abs(g.error_rotations()[2, 2] - 0.4) < 1e-6
+
+
+def test_correlated_arm_walk_corrects_the_whole_arm_and_keeps_the_imu_elbow():
+    # a hand measured off its prediction: with correlated upper-arm/forearm walks the correction
+    # turns the whole arm (the elbow angle between the two IMUs stays), independent walks bend
+    # the elbow instead
+    m = syn.motion(3, 25.0, seed=6)
+    cam = syn.ceiling_camera(6)
+
+    def elbow_change(rho):
+        p = UkfParams(arm_walk_correlation=rho, rot_init_rad=1e-3, arm_heading_init_rad=1e-3,
+                      floor_sigma_m=None, root_init_m=1e-3, vel_init_mps=1e-3)
+        f = PoseUKF(syn.SUBJECT, cam, m.root[0], m.q[0], params=p)
+        for _ in range(25):  # 1 s of walk: the covariance is the process noise's
+            f.predict(0.04, m.q[0])
+        q0 = f.orientations()
+        pred = f.predicted_pixels()
+        i = JOINTS.index("left_hand")
+        f.update({"left_hand": (pred[i, 0] + 25.0, pred[i, 1] - 15.0, 1.0)})
+        q1 = f.orientations()
+        moved = np.linalg.norm(f.predicted_pixels()[i] - pred[i])
+        rel0 = quat.mul(quat.conj(q0[1]), q0[2])
+        rel1 = quat.mul(quat.conj(q1[1]), q1[2])
+        return float(np.degrees(quat.angle(quat.mul(rel1, quat.conj(rel0))))), moved
+
+    bend_c, moved_c = elbow_change(0.9)
+    bend_i, moved_i = elbow_change(0.0)
+    assert moved_c > 5.0 and moved_i > 5.0  # both follow the hand
+    assert bend_c < 0.5 * bend_i
+    f = PoseUKF(syn.SUBJECT, cam, m.root[0], m.q[0], params=UkfParams(arm_walk_correlation=0.9))
+    f.predict(0.04, m.q[0])
+    q = f.ukf.Q
+    assert np.allclose(np.diag(q[3:6, 6:9]), 0.9 * np.diag(q[3:6, 3:6]))
+    assert np.allclose(q[0:3, 3:6], 0.0)  # the torso's walk is its own
