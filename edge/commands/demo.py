@@ -272,7 +272,8 @@ def main(words: list[str], argv: list[str]) -> int:
     print()
     print(table)
     # this run's segments only (an earlier demo's logs in the same folder are not this run's)
-    logs_written = list(status.finished_segments) or sorted(set(logs.glob("*.mcap")) - old_logs)
+    written = list(status.finished_segments) or sorted(logs.glob("*.mcap"))
+    logs_written = [p for p in written if Path(p) not in old_logs]
     wall = time.monotonic() - t0
     print(f"\nwrote to {out}/:")
     for path in logs_written:

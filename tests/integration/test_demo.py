@@ -12,14 +12,15 @@ def test_short_demo_writes_every_artefact(tmp_path, capsys):
     pytest.importorskip("drivers.sim.render", reason="the simulated rig's renderer is needed")
     out = tmp_path / "demo"
     (out / "logs").mkdir(parents=True)
-    (out / "logs" / "earlier_run.mcap").write_bytes(b"")  # a previous demo's log in the folder
+    # a previous demo's log in the folder, named as the recorder names its segments
+    (out / "logs" / "demo_20000101T000000Z_000.mcap").write_bytes(b"")
     rc = demo.main(["demo"], ["--out", str(out), "--seconds", "2.0", "--baselines", "lsst",
                               "--quiet"])
     assert rc == 0
     text = capsys.readouterr().out
     assert "Table I" in text and "MCAP log" in text and "wall time" in text
-    assert "earlier_run.mcap" not in text  # only this run's logs are reported as written
-    logs = [p for p in (out / "logs").glob("*.mcap") if p.name != "earlier_run.mcap"]
+    assert "demo_20000101T000000Z_000" not in text  # only this run's logs are reported
+    logs = [p for p in (out / "logs").glob("*.mcap") if not p.name.startswith("demo_2000")]
     assert logs and all(p.stat().st_size > 10_000 for p in logs)
     for name in ("table1.txt", "fusion.json", "overlay.png", "nodes_summary.json",
                  "short_test_errors.png"):
