@@ -39,6 +39,7 @@ and nothing is left to return. Thread-safe: one reader thread inside, ``read`` f
 
 from __future__ import annotations
 
+import math
 import os
 import select
 import threading
@@ -201,8 +202,15 @@ class SerialNodeStats:
     fit: ClockFit | None
 
 
+#: wake this long after the covering SAMPLE frame's last sample time (_wait_for_covering_frame)
+_COVER_MARGIN_NS = 1_000_000
+
+
 class Demand(Protocol):
     """What :meth:`SerialNodeDriver.set_demand` takes (edge.service.readers.ImuDemand)."""
+
+    @property
+    def until_ns(self) -> int: ...
 
     def wait(self, have_ns: int, timeout_s: float) -> bool: ...
 
@@ -758,9 +766,33 @@ class SerialNodeDriver(ImuDriver):
                 self._sync_prompt_until and not self._need_config:
             wait = min(coalesce, max(0.0, (self._next_sync - now) / 1e9))
             if self._demand is not None:  # ends early when newer samples are needed
-                self._demand.wait(self._have_ns, wait)
+                if self._demand.wait(self._have_ns, wait):
+                    self._wait_for_covering_frame(self._demand.until_ns)
             else:
                 self._stop.wait(wait)
+
+    def _wait_for_covering_frame(self, until_ns: int) -> None:
+        """Samples up to ``until_ns`` are needed: sleep until about when the SAMPLE frame
+        holding them can arrive, so one read takes it together with the frames buffered
+        meanwhile (instead of one read for those now and another for it). A frame cannot
+        arrive before its last sample is measured: with ``spf`` samples at ``odr`` after the
+        newest sample handed on, that is a whole number of frame periods later; the wake-up is
+        1 ms after it (the frame's way over the link; a wake-up before it would read only the
+        buffered frames, select() returning at once for them), never more than a frame period
+        away, and not while a SYNC answer is due. At most that 1 ms is added to the samples'
+        delivery when the link is faster."""
+        info = self._info
+        if info is None or info.odr_hz <= 0 or info.samples_per_frame < 1:
+            return
+        frame_ns = info.samples_per_frame * 1e9 / info.odr_hz
+        ahead = until_ns - self._have_ns
+        if ahead <= 0:
+            return
+        last_ns = self._have_ns + math.ceil(ahead / frame_ns) * frame_ns
+        now = time.monotonic_ns()
+        delay_ns = last_ns + _COVER_MARGIN_NS - now
+        if 0 < delay_ns <= frame_ns + _COVER_MARGIN_NS and now >= self._sync_prompt_until:
+            self._stop.wait(delay_ns / 1e9)
 
 
 def _info_dict(info: NodeInfo) -> dict[str, Any]:

@@ -357,17 +357,22 @@ def test_demand_coalesces_reads_until_newer_samples_are_needed(
         got += collect(drv, lambda g: len(g) >= len(got) + 300)  # 1.3 s
         frames, reads = drv.stats().frames - frames0, pumps[0] - pumps0
         assert reads < 0.6 * frames, (reads, frames)
-        waits = []
-        for _ in range(5):
+        waits, reads_per_need = [], []
+        for _ in range(7):
             time.sleep(0.05)
             got += drv.read(0.0)
             t_need = time.monotonic_ns()
+            pumps0 = pumps[0]
             demand.need(t_need)
             while not got or got[-1].t_sample_ns < t_need:
                 got += drv.read(0.5)
             waits.append((time.monotonic_ns() - t_need) / 1e6)
+            reads_per_need.append(pumps[0] - pumps0)
         st = drv.stats()
-    assert sorted(waits)[2] < 60.0, waits  # ms; a 3-sample frame is 13 ms at 225 Hz
+    assert sorted(waits)[3] < 60.0, waits  # ms; a 3-sample frame is 13 ms at 225 Hz
+    # the frames buffered while coalescing and the one holding the needed sample: one read
+    # (the driver sleeps until that frame can have arrived instead of reading the others first)
+    assert sorted(reads_per_need)[3] <= 1, reads_per_need
     assert st.samples_lost == 0 and [x.seq for x in got] == list(range(len(got)))
     assert st.fit is not None and st.fit.rtt_min_ns < 20_000_000  # SYNC answers still prompt
     with pytest.raises(DriverError, match="coalesce"):
