@@ -609,13 +609,8 @@ def weak_perspective_rotation(xyz_rel: F64, uv: F64, frame_ids: ArrayLike
     fid = np.asarray(frame_ids).reshape(-1)
     frames, inv = np.unique(fid, return_inverse=True)
     nf = frames.size
-    cnt = np.bincount(inv, minlength=nf).astype(np.float64)[:, None]
-    Xm = np.zeros((nf, 3))
-    xm = np.zeros((nf, 2))
-    np.add.at(Xm, inv, xyz_rel)
-    np.add.at(xm, inv, uv)
-    Xm /= cnt
-    xm /= cnt
+    Xm = _frame_means(xyz_rel, inv, nf)
+    xm = _frame_means(uv, inv, nf)
     Xc, xc = xyz_rel - Xm[inv], uv - xm[inv]
     w = np.ones(Xc.shape[0])
     a: F64 = np.zeros((2, 3))
@@ -637,6 +632,14 @@ def weak_perspective_rotation(xyz_rel: F64, uv: F64, frame_ids: ArrayLike
     return np.asarray(rot), s, np.asarray(b), tuple(int(f) for f in frames)
 
 
+def _frame_means(values: F64, inv: NDArray[np.int64], nf: int) -> F64:
+    """The mean of the rows of ``values`` (N, D) per frame, ``inv`` (N,) giving each row's frame
+    index in 0..nf-1 (every frame has at least one row)."""
+    out = np.zeros((nf, values.shape[1]))
+    np.add.at(out, inv, values)
+    return out / np.bincount(inv, minlength=nf).astype(np.float64)[:, None]
+
+
 def _flip_pitch(rot: F64) -> F64:
     """The rotation with the same image x axis whose optical axis is reflected in the horizontal
     plane (a camera looking down by the same angle instead of up, or the reverse): the one
@@ -656,13 +659,8 @@ def _weak_scale_offsets(X: F64, q: F64, inv: NDArray[np.int64], nf: int, rot: F6
     """For a fixed rotation: the shared image scale, each frame's root image and the residuals
     (px) of the weak-perspective model."""
     p2 = X @ rot[:2].T
-    cnt = np.bincount(inv, minlength=nf).astype(np.float64)[:, None]
-    pm = np.zeros((nf, 2))
-    qm = np.zeros((nf, 2))
-    np.add.at(pm, inv, p2)
-    np.add.at(qm, inv, q)
-    pm /= cnt
-    qm /= cnt
+    pm = _frame_means(p2, inv, nf)
+    qm = _frame_means(q, inv, nf)
     dp = p2 - pm[inv]
     s = float(np.sum(dp * (q - qm[inv])) / max(float(np.sum(dp * dp)), 1e-12))
     b = qm - s * pm
