@@ -47,6 +47,7 @@ from edge.clock import SyncExchange
 from edge.config import Config
 from edge.service.bus import ReorderBuffer
 from edge.service.health import HealthLimits, HealthMonitor, HealthReport, expected_rate_hz
+from edge.service.memory import HeapTrimmer
 from edge.service.readers import Backoff, DeviceReader, ImuDemand, Item
 from edge.service.sdnotify import Notifier, watchdog_period_s
 from edge.types import DriverEvent, EventKind, Frame, ImuSample
@@ -281,6 +282,9 @@ class Service:
         self._imu_demand = ImuDemand()
         self._fusion_busy = False  # a frame's step is running (fusion thread writes it)
         self._next_frame_s = 0.0  # monotonic s before which the fusion takes no frame (budget)
+        # the heaps keep freed frames and temporaries (fast, edge.service.memory); what a
+        # transient backlog left is given back once the resident size rises above its level
+        self._trimmer = HeapTrimmer()
         self.readers = {
             name: DeviceReader(name, uri, functools.partial(parts.open_driver, name, uri),
                                self._deliver, self._on_event, log=log, backoff=parts.backoff,
@@ -632,6 +636,7 @@ class Service:
         if now - self._last_health_ns < NS:
             return None
         self._last_health_ns = now
+        self._trimmer.tick(time.monotonic())
         self._recorder_diagnostics()
         report = self._evaluate(now)
         if report.ok and self._ready:

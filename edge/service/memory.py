@@ -1,37 +1,120 @@
 """Process memory settings for the service (glibc only; a no-op elsewhere).
 
 The service moves a camera frame of 1.2 MB (720x576 BGR) through several queues 25 times a
-second. glibc's malloc serves allocations above ``M_MMAP_THRESHOLD`` with ``mmap`` and gives them
-back on free, but by default it raises that threshold to the size of every mmapped block freed
-(up to 32 MB, mallopt(3) "M_MMAP_THRESHOLD"), after which frames come from the heap, fragment it,
-and the resident size ratchets up with every transient backlog (a slow disk, a busy fusion)
-without ever coming down. Pinning the threshold (which also switches the dynamic adjustment off)
-keeps big buffers on mmap, so the resident size follows what is really in use; capping the
-number of malloc arenas (``M_ARENA_MAX``, 8 per core by default) bounds the per-thread heaps of a
-service with about twenty threads.
+second, and the fusion step makes a dozen frame-sized temporaries per frame (grey float32
+copies, integral images, masks: 0.4-3.3 MB each). glibc's malloc serves allocations above
+``M_MMAP_THRESHOLD`` with a fresh ``mmap`` and unmaps them on free; every page of such a block is
+then a page fault (and a zeroing) on first touch. An earlier setting pinned that threshold at
+256 KB so frames stayed on mmap; it made every temporary of the fusion step an mmap/munmap pair
+and the step 1.8-2.4x slower (measured here: the standalone pipeline 18.7 -> 34.1 ms a frame
+with that setting alone; inside the service 16 -> 38 ms). A freed block at the top of a heap is
+likewise given back (and re-faulted by the next allocation) above ``M_TRIM_THRESHOLD``, 128 KB
+when set explicitly (mallopt(3)).
+
+So both are pinned high (which also switches glibc's dynamic adjustment off): frames and
+temporaries come from the heaps and their pages are reused, not re-faulted. What the heaps keep
+after a transient backlog (a slow disk, a stalled fusion) is given back by :class:`HeapTrimmer`,
+which calls ``malloc_trim(0)`` (every arena, free pages inside the heaps too) when the resident
+size has risen above its settled level, so the resident size still follows what is in use.
+Capping the number of malloc arenas (``M_ARENA_MAX``, 8 per core by default) bounds the
+per-thread heaps of a service with about twenty threads.
 """
 
 from __future__ import annotations
 
 import ctypes
 import ctypes.util
+import os
+from collections.abc import Callable
 
-M_ARENA_MAX = -8
+M_TRIM_THRESHOLD = -1
 M_MMAP_THRESHOLD = -3
+M_ARENA_MAX = -8
+
+MIB = 1024 * 1024
 
 
-def tune_malloc(mmap_threshold: int = 256 * 1024, arena_max: int = 4) -> bool:
-    """Apply the settings above; True when glibc accepted both."""
+def _libc() -> ctypes.CDLL | None:
     name = ctypes.util.find_library("c")
     if not name:
-        return False
+        return None
     try:
-        libc = ctypes.CDLL(name)
-        mallopt = libc.mallopt
-    except (OSError, AttributeError):
+        return ctypes.CDLL(name)
+    except OSError:
+        return None
+
+
+def tune_malloc(mmap_threshold: int = 16 * MIB, trim_threshold: int = 64 * MIB,
+                arena_max: int = 4) -> bool:
+    """Apply the settings above (bytes; ``mmap_threshold`` above the largest per-frame buffer,
+    3.3 MB); True when glibc accepted all three."""
+    libc = _libc()
+    mallopt = getattr(libc, "mallopt", None)
+    if mallopt is None:
         return False
     mallopt.argtypes = [ctypes.c_int, ctypes.c_int]
     mallopt.restype = ctypes.c_int
-    ok1 = mallopt(M_MMAP_THRESHOLD, int(mmap_threshold)) == 1
-    ok2 = mallopt(M_ARENA_MAX, int(arena_max)) == 1
-    return ok1 and ok2
+    ok = [mallopt(M_MMAP_THRESHOLD, int(mmap_threshold)) == 1,
+          mallopt(M_TRIM_THRESHOLD, int(trim_threshold)) == 1,
+          mallopt(M_ARENA_MAX, int(arena_max)) == 1]
+    return all(ok)
+
+
+def malloc_trim() -> bool:
+    """glibc ``malloc_trim(0)``: free pages of every arena back to the system. True when memory
+    was released; False when nothing was (or not glibc)."""
+    fn = getattr(_libc(), "malloc_trim", None)
+    if fn is None:
+        return False
+    fn.argtypes = [ctypes.c_size_t]
+    fn.restype = ctypes.c_int
+    return bool(fn(0))
+
+
+def rss_bytes() -> int:
+    """Resident set size of this process in bytes (Linux /proc; 0 where unavailable)."""
+    try:
+        with open("/proc/self/statm") as f:
+            return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE")
+    except (OSError, ValueError, IndexError):
+        return 0
+
+
+class HeapTrimmer:
+    """Gives the heaps' free memory back after a transient, not on every tick.
+
+    :meth:`tick` (about once a second): once ``settle_s`` seconds have passed since the last trim
+    (or the start) the resident size then is the settled level; when the resident size is later
+    more than ``slack_bytes`` above it, ``trim()`` runs and the level is measured again
+    ``settle_s`` later. Trimming in steady state would only make the next fusion steps re-fault
+    their temporaries (about one slow frame per trim), so it happens only after growth.
+    ``trim`` and ``rss`` are injectable (tests). Not thread-safe (the monitor thread)."""
+
+    def __init__(self, slack_bytes: int = 8 * MIB, settle_s: float = 5.0,
+                 trim: Callable[[], bool] = malloc_trim,
+                 rss: Callable[[], int] = rss_bytes) -> None:
+        if slack_bytes <= 0 or settle_s < 0:
+            raise ValueError(f"HeapTrimmer needs slack_bytes > 0 and settle_s >= 0, got "
+                             f"{slack_bytes}, {settle_s}")
+        self.slack_bytes = int(slack_bytes)
+        self.settle_s = float(settle_s)
+        self._trim = trim
+        self._rss = rss
+        self._since_s: float | None = None  # start of the current settling period
+        self._level: int | None = None  # settled resident size, bytes
+        self.trims = 0
+
+    def tick(self, now_s: float) -> bool:
+        """One check at monotonic time ``now_s`` (s). True when it trimmed."""
+        if self._since_s is None:
+            self._since_s = now_s
+        if self._level is None:
+            if now_s - self._since_s >= self.settle_s:
+                self._level = self._rss()
+            return False
+        if self._rss() <= self._level + self.slack_bytes:
+            return False
+        self._trim()
+        self.trims += 1
+        self._since_s, self._level = now_s, None
+        return True
