@@ -67,7 +67,9 @@ class LiveFusion:
         params = pipeline_params or PipelineParams()
         params = replace(params, tracker=tracker, **({"gate": gate} if gate is not None else {}))
         self.subject = subject
-        self.pipeline = FusionPipeline(subject, params)
+        # without the IMU-only baseline UKF (an evaluation baseline, FrameResult.imu_only_*):
+        # the service publishes only the fused pose, and the second filter cost ~2 ms a frame
+        self.pipeline = FusionPipeline(subject, params, with_imu_only=False)
         self.skeleton = Skeleton(subject)
         self.front = ImuFront()
         self._mount_frames = max(1, int(round(mount_s * camera_fps)))
