@@ -56,6 +56,9 @@ NS = 1_000_000_000
 #: The bus's longest sleep: IMU samples wait at most this long in the inbox (nothing needs them
 #: sooner; a frame, or a delivery while a frame waits for the IMUs, wakes the bus at once)
 _BUS_TICK_S = 0.05
+#: a frame is decoded ahead when the fusion's CPU-budget rest ends within this (s): a frame waits
+#: ~14 ms (median, this rig) in the bus for the IMUs, so such a frame is taken, not skipped
+_DECODE_AHEAD_S = 0.010
 log = logging.getLogger("kinefuse.service")
 
 
@@ -332,8 +335,11 @@ class Service:
         (:class:`drivers.camera.common.JpegFrame`) the fusion is going to take (fusing, not
         busy, not resting for its CPU budget), so the decode runs while the frame waits in the
         bus for the IMUs instead of inside the fusion step's latency. Frames the fusion will
-        skip are never decoded (recording needs only their bytes)."""
-        if not self.fuse or self._fusion_busy or time.monotonic() < self._next_frame_s:
+        skip are never decoded (recording needs only their bytes); a frame arriving in the last
+        ``_DECODE_AHEAD_S`` of the fusion's rest is decoded, as the rest is usually over before the
+        IMUs release it from the bus."""
+        if (not self.fuse or self._fusion_busy
+                or time.monotonic() + _DECODE_AHEAD_S < self._next_frame_s):
             return
         for it in items:
             if isinstance(it, Frame) and getattr(it, "decoded", True) is False:
