@@ -312,9 +312,9 @@ class SerialNodeDriver(ImuDriver):
         self._demand = demand
 
     def set_sink(self, sink: Callable[[list[ImuSample]], None] | None) -> None:
-        """Hand the samples of each SAMPLE frame to ``sink`` from the driver's own thread, in
-        order, instead of queueing them for :meth:`read` (None: back to the queue). Saves the
-        consumer a thread wake-up and a hand-over per frame; ``read`` then returns only what
+        """Hand the samples of each read (one or more SAMPLE frames) to ``sink`` from the
+        driver's own thread, in order, instead of queueing them for :meth:`read` (None: back
+        to the queue). Saves the consumer a thread wake-up and a hand-over per frame; ``read`` then returns only what
         was queued before (or after a sink that raised: those samples are queued and the sink
         is not called again, with an ERROR event) and still raises the fatal errors. ``sink``
         must be thread-safe and quick."""
@@ -416,8 +416,27 @@ class SerialNodeDriver(ImuDriver):
         if not data:
             return False
         t_recv = time.monotonic_ns()
+        # Runs of SAMPLE frames that continue the sequence, with scales and a clock fit there
+        # and nothing held, are handled in one pass (one array for their SI values and times,
+        # one hand-over): the same order and values as frame by frame, since such a frame
+        # changes no state but the sequence; any other message ends the run first.
+        run: list[Message] = []
+        sample_t = MsgType.SAMPLE
         for msg in self._decoder.feed(data):
+            last = self._last_seq
+            if (msg.type is sample_t and last is not None and msg.seq == (last + 1) & 0xFFFF
+                    and self._info is not None and self.clock.fit is not None
+                    and not self._held):
+                self._n["frames"] += 1
+                self._last_seq = msg.seq
+                run.append(msg)
+                continue
+            if run:
+                self._emit_samples(run, t_recv)
+                run = []
             self._on_message(msg, t_recv)
+        if run:
+            self._emit_samples(run, t_recv)
         vm = self._decoder.last_version_mismatch
         if vm is not None and vm is not self._last_vm:
             self._last_vm = vm
@@ -652,25 +671,41 @@ class SerialNodeDriver(ImuDriver):
             held, self._held = self._held, deque()
             for hm, ht in held:
                 self._on_samples(hm, ht)
-        assert info is not None
+        self._emit_samples((m,), t_recv)
+
+    def _emit_samples(self, frames: Any, t_recv: int) -> None:
+        """The samples of consecutive SAMPLE frames (all received at ``t_recv``): SI values and
+        host times for all of them at once, drops from timestamp gaps, then the hand-over.
+        Needs ``self._info`` and a clock fit."""
+        info = self._info
+        fit = self.clock.fit
+        assert info is not None and fit is not None
         period_us = 1e6 / info.odr_hz if info.odr_hz > 0 else 0.0
         scale = self._si_scale
         if scale is None or self._si_scale_of is not info:
             scale = self._si_scale = np.repeat(np.array(
                 (info.acc_scale, info.gyro_scale, info.mag_scale), np.float64), 3)
             self._si_scale_of = info
-        # SI values of the whole frame at once (the same float64 products as per sample); each
-        # sample gets row views: (3, 3) rows acc | gyro | mag
-        si = (np.array(m.items, np.float64)[:, 1:10] * scale).reshape(-1, 3, 3)
-        # fit.map_u32 inlined (unwrap_u32 near the reference, then the line): once per sample
+        items = frames[0].items if len(frames) == 1 else [
+            it for f in frames for it in f.items]
+        # One int64 array of the records: SI values (the same float64 products as per sample;
+        # each sample gets row views: (3, 3) rows acc | gyro | mag), the temperature, and the
+        # host times: fit.map_u32 (unwrap near the reference, then the line) vectorised, exact
+        # as the scalar form (|node us - ref| < 2**31 is exact in float64; np.rint rounds half
+        # to even as round() does).
+        arr = np.array(items, np.int64)
+        si = (arr[:, 1:10] * scale).reshape(-1, 3, 3)
         ref_us, host_ref, slope = fit.node_ref_us, fit.host_ref_ns, fit.slope_ns_per_us
         half, u32 = 1 << 31, 1 << 32
-        t_scale, t_off, name = info.temp_scale, info.temp_offset, self.name
+        host_ns = (np.rint(slope * (((arr[:, 0] - ref_us + half) % u32) - half)).astype(
+            np.int64) + host_ref).tolist()
+        temps = (arr[:, 10] * info.temp_scale + info.temp_offset).tolist()
+        name = self.name
         out = []
         seq, last_t = self._sample_seq, self._last_t_us  # locals in the loop, stored after it
         gap_us = 1.5 * period_us if period_us > 0 else float(u32)  # no rate: no gap check
-        for (t_us, ax, ay, az, gx, gy, gz, mx, my, mz, temp, flags), (acc, gyro, mag) in zip(
-                m.items, si, strict=True):
+        for it, (acc, gyro, mag), t_ns, temp in zip(items, si, host_ns, temps, strict=True):
+            t_us = it[0]
             if last_t is not None:
                 dt = (t_us - last_t) % u32
                 if gap_us < dt < half:
@@ -686,10 +721,8 @@ class SerialNodeDriver(ImuDriver):
                         self._frames_lost_pending = 0
             last_t = t_us
             seq += 1
-            out.append(ImuSample(name, seq, t_us,
-                                 host_ref + round(slope * (((t_us - ref_us + half) % u32) - half)),
-                                 t_recv, (ax, ay, az), (gx, gy, gz), (mx, my, mz), acc, gyro, mag,
-                                 temp * t_scale + t_off, flags))
+            out.append(ImuSample(name, seq, t_us, t_ns, t_recv, it[1:4], it[4:7], it[7:10],
+                                 acc, gyro, mag, temp, it[11]))
         self._sample_seq, self._last_t_us = seq, last_t
         self._n["samples"] += len(out)
         if out:

@@ -411,3 +411,42 @@ def test_sink_gets_every_sample_from_the_driver_thread(
     assert threads == {"serial-node-left_forearm"}
     assert [x.seq for x in both] == list(range(len(both))) and st.samples_lost == 0
     assert any(e.kind is EventKind.ERROR and "sink failed" in e.message for e in events)
+
+
+def test_batched_frames_give_the_scalar_values() -> None:
+    """A run of SAMPLE frames handled in one pass gives exactly the per-sample arithmetic:
+    fit.map_u32 host times (across the u32 wrap), float64 SI products, temperature, flags,
+    raw tuples, sequence numbers, and the drop count of a timestamp gap inside the run."""
+    from drivers.imu.serial_node import NodeInfo
+    from edge.clock import ClockFit
+    from firmware_proto.codec import make
+
+    drv = SerialNodeDriver("imu+serial://loop://?name=t")
+    info = NodeInfo(node_id=1, serial=7, firmware="1.0.0", boot_count=1, chip="icm20948",
+                    acc_fs_g=8, gyro_fs_dps=2000, acc_scale=0.0023942, gyro_scale=0.00106526,
+                    mag_scale=0.15, temp_scale=1 / 333.87, temp_offset=21.0, odr_hz=225.0,
+                    samples_per_frame=3)
+    fit = ClockFit(boot=1, node_ref_us=(1 << 32) - 3000, host_ref_ns=123_456_789_012,
+                   slope_ns_per_us=1000.0123456789, residual_rms_ns=0.0, n_used=4, n_window=4,
+                   rtt_min_ns=0, rtt_max_used_ns=0, t_fit_ns=0, skew_fitted=True)
+    drv._info, drv.clock.fit = info, fit
+    t0 = (1 << 32) - 6000
+    ts = [(t0 + round(k * 1e6 / 225)) % (1 << 32) for k in range(9) if k != 4]  # one lost
+    rng = np.random.default_rng(3)
+    items = [(t, *rng.integers(-32768, 32767, 10).tolist(), k % 3) for k, t in enumerate(ts)]
+    frames = [make("SAMPLE", node=1, seq=s, items=items[3 * s:3 * s + 3]) for s in range(3)]
+    got: list[ImuSample] = []
+    drv.set_sink(got.extend)
+    drv._emit_samples(frames, 42)
+    assert len(got) == len(items)
+    assert [s.seq for s in got] == [0, 1, 2, 3, 5, 6, 7, 8]
+    for s, it in zip(got, items, strict=True):
+        assert s.t_device_us == it[0] and s.t_recv_ns == 42 and s.flags == it[11]
+        assert s.t_sample_ns == fit.map_u32(it[0]) and type(s.t_sample_ns) is int
+        assert (s.acc_raw, s.gyro_raw, s.mag_raw) == (it[1:4], it[4:7], it[7:10])
+        assert s.acc_mps2.tolist() == [v * info.acc_scale for v in it[1:4]]
+        assert s.gyro_rps.tolist() == [v * info.gyro_scale for v in it[4:7]]
+        assert s.mag_ut.tolist() == [v * info.mag_scale for v in it[7:10]]
+        assert s.temp_c == it[10] * info.temp_scale + info.temp_offset
+    drops = [e for e in drv.poll_events() if e.kind is EventKind.DROPS]
+    assert [e.data["samples_lost"] for e in drops] == [1]
