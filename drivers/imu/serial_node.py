@@ -314,10 +314,10 @@ class SerialNodeDriver(ImuDriver):
     def set_sink(self, sink: Callable[[list[ImuSample]], None] | None) -> None:
         """Hand the samples of each read (one or more SAMPLE frames) to ``sink`` from the
         driver's own thread, in order, instead of queueing them for :meth:`read` (None: back
-        to the queue). Saves the consumer a thread wake-up and a hand-over per frame; ``read`` then returns only what
-        was queued before (or after a sink that raised: those samples are queued and the sink
-        is not called again, with an ERROR event) and still raises the fatal errors. ``sink``
-        must be thread-safe and quick."""
+        to the queue). Saves the consumer a thread wake-up and a hand-over per frame; ``read``
+        then returns only what was queued before (or after a sink that raised: those samples
+        are queued and the sink is not called again, with an ERROR event) and still raises the
+        fatal errors. ``sink`` must be thread-safe and quick."""
         self._sink = sink
         self._sink_failed = False
 
