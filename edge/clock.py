@@ -246,7 +246,8 @@ _GRID = np.linspace(0.0, 1.0, 33)
 def fit_exchanges(points: Iterable[tuple[int, int, int, int]], params: ClockFitParams,
                   boot: int, prior_slope: float = 1000.0, t_fit_ns: int = 0, *,
                   search_slope: bool = True) -> ClockFit | None:
-    """Fit one line to exchanges given as (t1_ns, t2_us, t3_us, t4_ns), node times unwrapped.
+    """Fit one line to exchanges given as (t1_ns, t2_us, t3_us, t4_ns), node times unwrapped
+    (an iterable of tuples, or an (N, 4) int64 array, which is not modified).
 
     ``params.method == "envelope"`` (default): the convex-hull / minimum-delay estimate: the line
     that leaves the largest equal margin to the causality bounds of every exchange (the binding
@@ -262,7 +263,10 @@ def fit_exchanges(points: Iterable[tuple[int, int, int, int]], params: ClockFitP
     The residual reported is the RMS of the lowest-round-trip midpoints around the line.
     Returns None when no exchange is usable.
     """
-    arr = np.array(points if isinstance(points, list) else list(points), dtype=np.int64)
+    if isinstance(points, np.ndarray):
+        arr = points.astype(np.int64, copy=False)
+    else:
+        arr = np.array(points if isinstance(points, list) else list(points), dtype=np.int64)
     if not len(arr):
         return None
     rtt = (arr[:, 3] - arr[:, 0]) - (arr[:, 2] - arr[:, 1]) * 1000
@@ -320,6 +324,11 @@ class ClockSync:
         self.boot: int | None = None
         self.resets = 0
         self._window: deque[_Point] = deque(maxlen=self.params.max_exchanges)
+        # The window's (t1, t2, t3, t4) rows as int64, rows [_lo, _hi) of _rows, kept in step
+        # with _window (building the array from the deque on every exchange cost about a
+        # third of a refit)
+        self._rows = np.empty((2 * self.params.max_exchanges + 1, 4), np.int64)
+        self._lo = self._hi = 0
         self._last_node_us: int | None = None
         self._prior_slope = 1000.0
         self._since_search = 0  # exchanges since the last slope search
@@ -340,6 +349,7 @@ class ClockSync:
         self.boot = boot
         self.fit = None
         self._window.clear()
+        self._lo = self._hi = 0
         self._last_node_us = None
         self._since_search = 0
         self.resets += 1
@@ -361,10 +371,19 @@ class ClockSync:
                 t2 = ex.node_t2_us
                 t3 = unwrap_u32(ex.node_t3_us, t2)
         self._last_node_us = t3
+        if len(self._window) == self._window.maxlen:
+            self._lo += 1  # the deque drops its oldest on append
         self._window.append(_Point(ex, t2, t3))
+        if self._hi == len(self._rows):  # compact the live rows to the front
+            n = self._hi - self._lo
+            self._rows[:n] = self._rows[self._lo:self._hi]
+            self._lo, self._hi = 0, n
+        self._rows[self._hi] = (ex.host_t1_ns, t2, t3, ex.host_t4_ns)
+        self._hi += 1
         oldest = ex.host_t4_ns - self.params.window_s * 1e9
         while self._window and self._window[0].ex.host_t4_ns < oldest:
             self._window.popleft()
+            self._lo += 1
         prior = self._prior_slope
         if self.fit is not None:
             prior = self.fit.slope_ns_per_us
@@ -375,9 +394,8 @@ class ClockSync:
         search = (self.fit is None or not self.fit.skew_fitted
                   or self._since_search >= self.params.slope_every
                   or ex.host_t4_ns - self._window[0].ex.host_t4_ns < _SEARCH_ALWAYS_NS)
-        pts = [(p.ex.host_t1_ns, p.t2_us, p.t3_us, p.ex.host_t4_ns) for p in self._window]
-        fit = fit_exchanges(pts, self.params, self.boot, prior, ex.host_t4_ns,
-                            search_slope=search)
+        fit = fit_exchanges(self._rows[self._lo:self._hi], self.params, self.boot, prior,
+                            ex.host_t4_ns, search_slope=search)
         if fit is not None:
             if search or not fit.skew_fitted:
                 self._since_search = 0

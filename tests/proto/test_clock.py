@@ -8,7 +8,15 @@ import numpy as np
 import pytest
 
 from drivers.sim.node_clock import LinkParams, NodeClock, NodeClockParams, simulate_sync
-from edge.clock import ClockFit, ClockFitParams, ClockSync, SyncExchange, refit, unwrap_u32
+from edge.clock import (
+    ClockFit,
+    ClockFitParams,
+    ClockSync,
+    SyncExchange,
+    fit_exchanges,
+    refit,
+    unwrap_u32,
+)
 
 U32 = 1 << 32
 
@@ -174,3 +182,30 @@ def test_slope_search_on_the_binding_exchanges_equals_the_search_on_all() -> Non
         assert C._max_margin_slope(x2, x3, t1, t4, 1000.0) == pytest.approx(
             brute(x2, x3, t1, t4), abs=1e-9)
         assert len(C._undominated(t1 - 999.0 * x2, t1 - 1001.0 * x2)) < n or n < 8
+
+
+def test_window_array_tracks_the_window_exactly() -> None:
+    """ClockSync's cached int64 rows of the window give the same fit as the window's exchanges
+    listed afresh, through the max_exchanges cap, the time-window expiry, compaction of the
+    buffer and a reset (reboot)."""
+    params = ClockFitParams(max_exchanges=16, window_s=5.0, slope_every=3)
+    cs = ClockSync(params)
+    rng = np.random.default_rng(5)
+    t = 1_000_000_000
+    boot = 1
+    for i in range(300):
+        t += int(rng.integers(50_000_000, 400_000_000))
+        node = (t // 1000 * 1_000_050 // 1_000_000 + 17) % (1 << 32)
+        if i == 150:
+            boot = 2
+        ex = SyncExchange(boot, t, node + int(rng.integers(0, 900)), node + 1000,
+                          t + 1_100_000 + int(rng.integers(0, 2_000_000)))
+        prior = cs.fit.slope_ns_per_us if cs.fit is not None else None
+        fit = cs.add(ex)
+        pts = [(p.ex.host_t1_ns, p.t2_us, p.t3_us, p.ex.host_t4_ns) for p in cs._window]
+        assert cs._rows[cs._lo:cs._hi].tolist() == [list(r) for r in pts]
+        assert fit is not None and fit.n_window == len(pts)
+        if prior is not None and fit.skew_fitted:
+            again = fit_exchanges(pts, params, cs.boot, fit.slope_ns_per_us, ex.host_t4_ns,
+                                  search_slope=False)
+            assert again is not None and again.host_ref_ns == fit.host_ref_ns
