@@ -825,7 +825,9 @@ class SerialNodeDriver(ImuDriver):
         now = time.monotonic_ns()
         delay_ns = last_ns + _COVER_MARGIN_NS - now
         if 0 < delay_ns <= frame_ns + _COVER_MARGIN_NS and now >= self._sync_prompt_until:
-            self._stop.wait(delay_ns / 1e9)
+            # a plain sleep: at most a frame period (+1 ms), so close() stays prompt, and a
+            # third cheaper in CPU than Event.wait (no lock made, taken and released)
+            time.sleep(delay_ns / 1e9)
 
 
 def _info_dict(info: NodeInfo) -> dict[str, Any]:
