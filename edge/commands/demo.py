@@ -41,6 +41,7 @@ def _capture(rig: Any, n_frames: int, recorder: Any, quiet: bool) -> dict[str, A
     """Stream the nodes and the camera in real time; returns samples, frames and node rows."""
     from drivers.imu.serial_node import SerialNodeDriver
     from drivers.sim.virtual_node import VirtualNode, VirtualNodeParams
+    from edge.service.core import write_driver_event
     from edge.types import SEGMENTS, Frame, ImuSample
 
     blocks = rig.imu_blocks()
@@ -71,7 +72,10 @@ def _capture(rig: Any, n_frames: int, recorder: Any, quiet: bool) -> dict[str, A
                 for smp in got:
                     recorder.write_imu(smp)
                 samples += got
-                drv.poll_events()
+                for ev in drv.poll_events():
+                    # clock fits with their raw exchanges (/clock/sync, /clock/fit) and the
+                    # drivers' events, as the service logs them
+                    write_driver_event(recorder, ev)
             now = time.monotonic_ns()
             while k < n_frames and t_ref + int(t_stamp[k]) <= now:
                 img, _ = rig.renderer.render(k)

@@ -62,6 +62,36 @@ _DECODE_AHEAD_S = 0.010
 log = logging.getLogger("kinefuse.service")
 
 
+def write_driver_event(rec: Any, ev: DriverEvent,
+                       safe: Callable[..., Any] = lambda fn, *args: fn(*args)) -> bool:
+    """Write one driver event through the recorder ``rec``: a clock fit as its raw exchange
+    (/clock/sync: an offline edge.clock.refit needs every one) and the fit (/clock/fit),
+    anything else (and a clock event without a fit) to /events. ``safe(fn, *args)`` makes each
+    write (the service passes one that logs a failed write and goes on). Recorders without the
+    clock writers (test fakes) skip those records. Returns True when the event was written as a
+    clock fit."""
+    if ev.kind is EventKind.CLOCK_FIT:
+        ex = ev.data.get("exchange")
+        write_ex = getattr(rec, "write_sync_exchange", None)
+        if isinstance(ex, Mapping) and write_ex is not None:
+            try:
+                exchange = SyncExchange.from_dict(dict(ex))
+            except (KeyError, TypeError, ValueError):
+                exchange = None  # a driver's malformed event: still logged below
+            if exchange is not None:
+                safe(write_ex, ev.source, exchange)
+        fit = ev.data.get("fit")
+        write_fit = getattr(rec, "write_clock_fit", None)
+        if isinstance(fit, Mapping) and write_fit is not None:
+            safe(write_fit, ev.source, ev.t_ns, int(fit.get("offset_ns", 0)),
+                 float(fit.get("skew_ppm", 0.0)),
+                 float(fit.get("residual_rms_ns", float("nan"))),
+                 int(fit.get("n_used", 0)), bool(fit.get("skew_fitted", True)))
+            return True
+    safe(rec.write_event, ev)
+    return False
+
+
 class ServiceError(Exception):
     """The service could not start (no recorder, bad status socket path, ...)."""
 
@@ -357,30 +387,10 @@ class Service:
                     self.health.observe_clock(ev.source, residual)
 
     def _write_event(self, ev: DriverEvent) -> None:
-        """One driver event into the log: clock fits as /clock/fit records (and their raw
-        exchange as a /clock/sync record), device losses also
-        as /dropouts records of the source's topic, everything else as /events."""
-        rec = self.parts.recorder
-        if ev.kind is EventKind.CLOCK_FIT:
-            # the raw exchange first (/clock/sync): an offline edge.clock.refit needs every one
-            ex = ev.data.get("exchange")
-            write_ex = getattr(rec, "write_sync_exchange", None)
-            if isinstance(ex, Mapping) and write_ex is not None:
-                try:
-                    exchange = SyncExchange.from_dict(dict(ex))
-                except (KeyError, TypeError, ValueError):
-                    exchange = None  # a driver's malformed event: still logged below
-                if exchange is not None:
-                    self._safe(write_ex, ev.source, exchange)
-            fit = ev.data.get("fit")
-            write_fit = getattr(rec, "write_clock_fit", None)
-            if isinstance(fit, Mapping) and write_fit is not None:
-                self._safe(write_fit, ev.source, ev.t_ns, int(fit.get("offset_ns", 0)),
-                           float(fit.get("skew_ppm", 0.0)),
-                           float(fit.get("residual_rms_ns", float("nan"))),
-                           int(fit.get("n_used", 0)), bool(fit.get("skew_fitted", True)))
-                return
-        self._safe(rec.write_event, ev)
+        """One driver event into the log (:func:`write_driver_event`); a device's lost samples
+        also as /dropouts records of the source's topic."""
+        if write_driver_event(self.parts.recorder, ev, self._safe):
+            return
         if ev.kind is EventKind.DROPS and ev.source in self.readers:
             lost = ev.data.get("samples_lost", ev.data.get("count"))
             if isinstance(lost, int) and lost > 0:

@@ -32,7 +32,7 @@ def test_short_demo_writes_every_artefact(tmp_path, capsys):
                                   "right_elbow", "right_hand"}
     nodes = json.loads((out / "nodes_summary.json").read_text())["nodes"]
     assert len(nodes) == 5 and all(n["samples"] > 300 for n in nodes)
-    # the log holds the IMU samples, the frames and the fused poses
+    # the log holds the IMU samples, the frames, the fused poses
     from mcap.reader import make_reader
 
     topics = set()
@@ -43,3 +43,5 @@ def test_short_demo_writes_every_artefact(tmp_path, capsys):
     assert "/camera/image" in topics
     assert any(t.startswith("/imu") for t in topics)
     assert "/fusion/pose" in topics
+    # and the clock sync, raw exchanges included, so a reviewer can refit the clocks offline
+    assert {"/clock/sync", "/clock/fit"} <= topics
