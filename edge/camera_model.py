@@ -1223,6 +1223,17 @@ class DltAccumulator:
             self._bs.append(np.asarray(bone_seg, dtype=np.int64).reshape(-1, 2)[ok])
         self._frames.append(frame_id)
 
+    def points(self) -> tuple[F64, F64, NDArray[np.int64], F64 | None, NDArray[np.int64] | None]:
+        """The accumulated points: root-relative 3D (N, 3), pixels (N, 2), frame ids (N,), arm
+        bones (N, 2, 3) and their segment ids (N, 2) (None when not given). Raises
+        CameraModelError when there are none."""
+        if not self._X:
+            raise CameraModelError("no calibration points accumulated yet")
+        with_bones = bool(self._b) and len(self._b) == len(self._X)
+        return (np.concatenate(self._X), np.concatenate(self._x), np.concatenate(self._f),
+                np.concatenate(self._b) if with_bones else None,
+                np.concatenate(self._bs) if with_bones else None)
+
     def spread(self) -> float:
         if not self._X:
             return 0.0

@@ -34,6 +34,7 @@ from numpy.typing import NDArray
 from edge import quat
 from edge.camera_model import CameraModel, CameraModelError, DltAccumulator, DltParams
 from edge.fusion import gating
+from edge.fusion.calib_guide import CalibrationGuide, GuideParams
 from edge.fusion.gating import GateDecision, GateParams
 from edge.fusion.ukf import PoseUKF, UkfParams
 from edge.skeleton import TRACKED_ROWS, Skeleton
@@ -88,6 +89,7 @@ class PipelineParams:
     seed_headings: bool = False
     relocate_after_frames: int = 0
     lockout_frames: int | None = None
+    calib_guide: GuideParams | None = field(default_factory=GuideParams)
 
 
 @dataclass(frozen=True)
@@ -217,6 +219,8 @@ class FusionPipeline:
         self.skeleton = Skeleton(subject)
         self.camera = camera
         self._acc = DltAccumulator(self.params.dlt, K=K, dist=dist)
+        self._guide: CalibrationGuide | None = None
+        self.guide_drifted = np.zeros(len(JOINTS), dtype=np.int64)  # parts judged drifted
         self._next_solve_frame = 0  # a refused solve waits dlt.retry_frames before the next
         self._factory = tracker_factory or (
             lambda joint, seed: make_tracker(self.params.tracker, self.params.n_particles, seed))
@@ -299,6 +303,9 @@ class FusionPipeline:
         self._unused_run[:] = 0
         self._prev_raw = centers.copy()
         self._lock_run = 0
+        self._guide = (CalibrationGuide(self.params.calib_guide)
+                       if self.params.calib_guide is not None else None)
+        self.guide_drifted[:] = 0
         if self.camera is not None:
             self._start_filter(self.camera, q, root if root is not None else np.zeros(3),
                                np.zeros(3), floor_z=None)
@@ -367,21 +374,47 @@ class FusionPipeline:
     def _step_calibrating(self, image: NDArray[np.uint8], t_ns: int, q: F64,
                           mask: NDArray[np.uint8]) -> FrameResult:
         assert self._prev_px is not None
-        results, centers, conf, app = self._track_all(image, mask, None, None)
+        p = self.params
+        g = self._guide
+        rel = self._relative(q)
+        bones, seg = self.skeleton.arm_bones(q)
+        pred = sigma = None
+        if g is not None:
+            # the weak-perspective guide fitted on the calibration points so far (module
+            # edge.fusion.calib_guide): the trackers search around its prediction
+            pred = g.predict(rel, bones, seg)
+            sd = g.prior_sd_px(rel)
+            if pred is not None and sd is not None:
+                sigma = np.full(len(JOINTS), np.clip(sd, p.prior_sigma_min_px,
+                                                     p.prior_sigma_max_px))
+        results, centers, conf, app = self._track_all(image, mask, pred, sigma)
         # conditions 1 and 3 only (2 needs a projection); the IMU motion is unknown in pixels,
         # so condition 2 is made vacuous by giving it the tracker's own motion.
         scale = (pixels_per_metre_from_2d(self._prev_px, self.subject)
                  * self.subject.shoulder_width_m)
         gates = gating.evaluate(self.params.gate, centers, self._prev_px, self._prev_px,
                                 centers, app, body_scale_px=scale)
-        ok = np.array([g.accepted for g in gates])
+        ok = np.array([d.accepted for d in gates])
+        out = np.where(np.isfinite(centers), centers, self._prev_px)
+        chk = g.check(rel, centers, bones, seg) if g is not None else None
+        if chk is not None:
+            # a part far from where the IMU pose puts it has drifted: it stays out of the
+            # calibration, learns nothing, and its tracker is moved back onto the prediction
+            ok &= ~chk.drifted
+            for i, j in enumerate(JOINTS):
+                if chk.drifted[i]:
+                    b = results[i].box  # type: ignore[attr-defined]
+                    self._trackers[j].relocate(  # type: ignore[attr-defined]
+                        box_around(chk.predicted_px[i], max(b[2], b[3])))
+                    out[i] = chk.predicted_px[i]
+            self.guide_drifted += chk.drifted
         for i, j in enumerate(JOINTS):
             if ok[i]:
                 self._learn(image, j, results[i])
-        out = np.where(np.isfinite(centers), centers, self._prev_px)
         self._prev_track = out.copy()
-        self._acc.add(self._frame_index, self._relative(q), centers, ok,
-                      *self.skeleton.arm_bones(q))
+        self._acc.add(self._frame_index, rel, centers, ok, bones, seg)
+        if g is not None and self._acc.n_frames:
+            g.fit(*self._acc.points())
         self._prev_px = out
         if (self._acc.n_frames >= self.params.dlt.min_frames and self._acc.ready()
                 and self._frame_index >= self._next_solve_frame):
