@@ -243,7 +243,8 @@ class Service:
 
     def __init__(self, cfg: Config, parts: ServiceParts, *, fuse: bool | None = None,
                  inbox_max_imu: int = 50_000, inbox_max_frames: int = 50,
-                 imu_coalesce_s: float = 0.1) -> None:
+                 imu_coalesce_s: float = 0.1, fusion_imu_lead_ms: float = 25.0,
+                 fusion_imu_wait_ms: float = 20.0) -> None:
         self.cfg = cfg
         self.parts = parts
         self.fuse = cfg.fusion.enabled if fuse is None else fuse
@@ -258,13 +259,36 @@ class Service:
         self._inbox: deque[tuple[str, Item]] = deque()
         self._events_in: deque[DriverEvent] = deque(maxlen=10_000)
         self._inbox_cond = threading.Condition()
-        self._frames_waiting = 0  # frames held by the reorder buffer (bus thread writes it)
+        if fusion_imu_lead_ms < 0 or fusion_imu_wait_ms < 0:
+            raise ServiceError(f"fusion_imu_lead_ms {fusion_imu_lead_ms} and fusion_imu_wait_ms "
+                               f"{fusion_imu_wait_ms} must be >= 0")
+        #: a frame goes to the fusion once every active IMU has delivered samples within this
+        #: of its time (the engine extrapolates the rest: LiveFusion.orientations_at), or ...
+        self._fusion_lead_ns = int(round(fusion_imu_lead_ms * 1e6))
+        #: ... at the latest this long after it reached the host
+        self._fusion_wait_ns = int(round(fusion_imu_wait_ms * 1e6))
+        #: a frame not yet handed to the fusion, then the items that arrived after it (bus thread)
+        self._fusion_pending: list[Item] = []
+        #: the sample time an IMU delivery must reach to wake the bus for a pending frame
+        #: (None: nothing pending); written under _inbox_cond
+        self._fusion_wake_ns: int | None = None
+        self._bus_kick = False  # something urgent is in the inbox (under _inbox_cond)
+        self._extrap = self._new_extrap(self._clock())  # fusion thread: see _note_extrapolation
+        #: fused frames logged as extrapolated so far (in /events; the fusion thread counts)
+        self.extrapolated_frames = 0
         self._inbox_imu = 0
         self._inbox_frames = 0
         self._inbox_max_imu = inbox_max_imu
         self._inbox_max_frames = inbox_max_frames
         self._drop_pending: dict[str, list[int]] = {}  # source -> [count, t_first, t_last]
-        self._bus = ReorderBuffer[tuple[str, Item]](int(cfg.service.reorder_window_ms * 1e6))
+        window_ns = int(cfg.service.reorder_window_ms * 1e6)
+        if not self.fuse:
+            # Recording alone asks no IMU reader for promptness, so each delivers once per
+            # coalescing period (imu_coalesce_s) and the bus takes it on its tick: a source
+            # is silent for up to about their sum, and a shorter window would count it as
+            # gone and release the others past it (out of order, "late"). Memory: ~0.25 s.
+            window_ns = max(window_ns, int((imu_coalesce_s + 3 * _BUS_TICK_S) * NS))
+        self._bus = ReorderBuffer[tuple[str, Item]](window_ns)
         self._feeder = FusionFeeder()
         self._skip_frames: list[Frame] = []
         self._skip_imu = 0
@@ -350,12 +374,14 @@ class Service:
                 else:
                     self._inbox_imu += 1
                 self._inbox.append((name, it))
-            # Wake the bus for a frame, or for IMU samples that take this source past the time
-            # of the frame waiting for the IMUs (the watermark); otherwise it collects IMU
-            # samples on its 50 ms tick (hundreds of wake-ups a second fewer).
-            if self._inbox_frames or self._inbox_imu > 1000 or (
-                    self._frames_waiting and items
-                    and items[-1].t_sample_ns >= self._imu_demand.until_ns):
+            # Wake the bus only for the fusion: a frame (it goes to the fusion as soon as the
+            # IMUs are near its time), or IMU samples that bring this source near the time of
+            # the frame pending for the fusion. Recording needs no promptness: the bus collects
+            # everything else on its 50 ms tick (hundreds of wake-ups a second fewer).
+            wake = self._fusion_wake_ns
+            if (self.fuse and self._inbox_frames) or self._inbox_imu > 1000 or (
+                    wake is not None and items and items[-1].t_sample_ns >= wake):
+                self._bus_kick = True
                 self._inbox_cond.notify()
         with self._lock:
             self.health.observe(name, now, len(items))
@@ -378,8 +404,7 @@ class Service:
 
     def _on_event(self, ev: DriverEvent) -> None:
         with self._inbox_cond:
-            self._events_in.append(ev)
-            self._inbox_cond.notify()
+            self._events_in.append(ev)  # logged on the bus's next tick (~20 clock fits a second)
         if ev.kind is EventKind.CLOCK_FIT:
             residual = clock_residual_ns(ev)
             if residual is not None:
@@ -405,12 +430,16 @@ class Service:
             # Only once every reader has stopped: their last deliveries must still be recorded.
             stopping = self._drain.is_set()
             with self._inbox_cond:
-                if not stopping and not self._inbox_frames and not self._events_in and (
-                        not self._inbox or not self._frames_waiting):
+                if not stopping and not self._bus_kick:
                     due = self._bus.next_due_ns()
+                    if self._fusion_pending:  # the latest a pending frame goes to the fusion
+                        t = self._fusion_pending[0].t_recv_ns + self._fusion_wait_ns
+                        due = t if due is None else min(due, t)
                     wait = _BUS_TICK_S if due is None else max(
                         0.0, min(_BUS_TICK_S, (due - self._clock()) / NS))
-                    self._inbox_cond.wait(wait)
+                    if wait > 0:
+                        self._inbox_cond.wait(wait)
+                self._bus_kick = False
                 batch = list(self._inbox)
                 self._inbox.clear()
                 self._inbox_imu = self._inbox_frames = 0
@@ -427,12 +456,8 @@ class Service:
                                        for source, it in batch], now)
             late = bool(out)
             out.extend(self._bus.drain() if stopping else self._bus.release(now))
-            frame_times = [it.t_sample_ns for _, it in batch if isinstance(it, Frame)]
-            frames_out = sum(1 for _, it in out if isinstance(it, Frame))
-            self._frames_waiting = max(0, self._frames_waiting + len(frame_times) - frames_out)
-            if frame_times and self._frames_waiting:
-                # a new frame waits for the IMUs: samples up to its time are needed now
-                self._imu_demand.need(max(frame_times))
+            if self.fuse:
+                self._feed_fusion(batch, now, stopping)
             if late and len(out) > 1:  # late items from push() join the released ones
                 out.sort(key=lambda si: si[1].t_sample_ns)
             self._write_released(rec, out)
@@ -443,11 +468,60 @@ class Service:
             if stopping and not self._inbox and not len(self._bus):
                 return
 
+    def _feed_fusion(self, batch: list[tuple[str, Item]], now: int, stopping: bool) -> None:
+        """Bus thread: hand the fusion this batch in arrival order (each device's own order;
+        the fusion's IMU stage is per node, it needs no order across nodes), except frames:
+        a frame waits (in ``_fusion_pending``) until every active IMU source has delivered
+        samples within ``fusion_imu_lead_ms`` of its time, or for ``fusion_imu_wait_ms`` after
+        it reached the host at the longest; the engine extrapolates each node's orientation
+        over what is missing (LiveFusion.orientations_at). Waiting until every IMU passed the
+        frame time instead cost a frame ~14 ms here (a 3-sample SAMPLE frame reaches the
+        host after its last sample) and more with slower links. The recorder's copy of each
+        item still leaves the reorder buffer in time order."""
+        feed = self._feeder.put
+        pending = self._fusion_pending
+        for _, it in batch:
+            if isinstance(it, Frame):
+                pending.append(it)
+            elif not pending or it.t_sample_ns <= pending[0].t_sample_ns:
+                feed(it)  # measured before every waiting frame: as in time order
+            else:
+                # behind the last waiting frame measured before it (the fusion then sees each
+                # frame after exactly the samples up to its time that have arrived)
+                at = len(pending)
+                for i in range(1, len(pending)):
+                    if isinstance(pending[i], Frame) and pending[i].t_sample_ns > it.t_sample_ns:
+                        at = i
+                        break
+                pending.insert(at, it)
+        if not pending:
+            return
+        mark = self._bus.watermark_ns(now)
+        while pending:
+            # the first pending entry is always a frame (IMU samples queue only behind one)
+            head = pending[0]
+            assert isinstance(head, Frame)
+            if not (stopping or mark >= head.t_sample_ns - self._fusion_lead_ns
+                    or now - head.t_recv_ns >= self._fusion_wait_ns):
+                break
+            pending.pop(0)
+            if len(self._released_ns) > 256:  # frames the fusion skipped
+                self._released_ns.clear()
+            self._released_ns[id(head)] = self._clock()
+            feed(head)
+            while pending and not isinstance(pending[0], Frame):
+                feed(pending.pop(0))
+        wake = pending[0].t_sample_ns - self._fusion_lead_ns if pending else None
+        with self._inbox_cond:
+            self._fusion_wake_ns = wake
+        if wake is not None:
+            # the IMUs behind the frame by more than the lead read what they have now
+            self._imu_demand.need(wake)
+
     def _write_released(self, rec: RecorderLike, out: list[tuple[str, Item]]) -> None:
-        """Hand released items to the recorder (and the fusion feeder), counting per source
-        what the recorder took without raising."""
+        """Hand released items to the recorder, counting per source what the recorder took
+        without raising."""
         recorded = self._recorded
-        feed = self._feeder.put if self.fuse else None
         write_imu = rec.write_imu
         for source, it in out:
             try:
@@ -464,12 +538,6 @@ class Service:
                                    exc)
             else:
                 recorded[source] = recorded.get(source, 0) + 1
-            if feed is not None:
-                if isinstance(it, Frame):
-                    if len(self._released_ns) > 256:  # frames the fusion skipped
-                        self._released_ns.clear()
-                    self._released_ns[id(it)] = self._clock()
-                feed(it)
 
     def _write_failed(self, fn: Callable[..., Any], exc: Exception) -> None:
         key = f"{getattr(fn, '__name__', fn)}:{type(exc).__name__}"
@@ -533,7 +601,9 @@ class Service:
             with self._lock:
                 self.health.progress("fusion", now)
             if self._bus_done.is_set() and (item is None or time.monotonic() > self._tail_until):
-                return  # the bus is flushed and what it fed is fused (or the tail took too long)
+                # the bus is flushed and what it fed is fused (or the tail took too long)
+                self._note_extrapolation(None, None, now)
+                return
             if item is None:
                 continue
             try:
@@ -559,6 +629,8 @@ class Service:
                         used = time.thread_time() - cpu0
                         self._next_frame_s = time.monotonic() + used * (1.0 / budget - 1.0)
                     if result is not None:
+                        self._note_extrapolation(item, getattr(engine, "last_extrapolation_ns",
+                                                               None), done)
                         with self._lock:
                             self._fused += 1
                             self.latencies_ns.append(done - item.t_recv_ns)
@@ -575,6 +647,42 @@ class Service:
                     last_err = now
                     log.error("fusion failed on %s: %s", type(item).__name__, exc,
                               exc_info=True)
+
+    def _note_extrapolation(self, frame: Frame | None, extra: Any, now: int) -> None:
+        """Fusion thread: tally how far the engine carried each node's orientation past its
+        newest sample for ``frame`` (``extra``: node -> ns, the engine's
+        ``last_extrapolation_ns``; engines without it extrapolate nothing) and log it as a
+        ``fusion`` INFO event on /events at most once a second: the frames fused with
+        extrapolated IMU orientations (their seqs), and per node how often and how far (ms,
+        max and mean), so a reviewer sees which poses rest on it (replay, with every sample
+        there, interpolates instead). ``frame`` None: write what is tallied now (the end)."""
+        st = self._extrap
+        if frame is not None:
+            st["frames"] += 1
+            if isinstance(extra, Mapping) and extra:
+                st["seqs"].append(frame.seq)
+                for node, ns in extra.items():
+                    n, total, top = st["nodes"].get(node, (0, 0, 0))
+                    st["nodes"][node] = (n + 1, total + int(ns), max(top, int(ns)))
+        if (frame is not None and now - st["t_ns"] < NS) or not st["seqs"]:
+            return
+        nodes = {node: {"frames": n, "mean_ms": total / n / 1e6, "max_ms": top / 1e6}
+                 for node, (n, total, top) in sorted(st["nodes"].items())}
+        seqs = list(st["seqs"])
+        top_ms = max(v["max_ms"] for v in nodes.values())
+        msg = (f"fusion: IMU orientations extrapolated to the frame time on {len(seqs)} of "
+               f"{st['frames']} fused frame(s) (at most {top_ms:.1f} ms; the samples just "
+               "before those frames arrived after them)")
+        self._safe(self.parts.recorder.write_event, DriverEvent(
+            "fusion", EventKind.INFO, now, msg,
+            {"extrapolated_frames": len(seqs), "fused_frames": st["frames"], "seqs": seqs,
+             "nodes": nodes}))
+        self.extrapolated_frames += len(seqs)
+        self._extrap = self._new_extrap(now)
+
+    @staticmethod
+    def _new_extrap(now: int) -> dict[str, Any]:
+        return {"t_ns": now, "frames": 0, "seqs": [], "nodes": {}}
 
     # -- status socket ---------------------------------------------------------------------------
     def _open_status_socket(self) -> None:

@@ -30,6 +30,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from edge import quat
 from edge.config import Config
 from edge.types import JOINTS, MODEL_JOINTS, SEGMENTS, Frame, ImuSample, SubjectMeasurements
 
@@ -59,7 +60,8 @@ class LiveFusion:
     def __init__(self, subject: SubjectMeasurements, *, tracker: str = "lsst",
                  gate: Any = None, camera_fps: float = 25.0,
                  mount_s: float = 1.0, bootstrap: Bootstrap | None = None,
-                 mounting: Any = None, pipeline_params: Any = None) -> None:
+                 mounting: Any = None, pipeline_params: Any = None,
+                 max_extrapolation_ms: float = 25.0) -> None:
         from edge.fusion.imu_front import ImuFront
         from edge.pipeline import FusionPipeline, PipelineParams
         from edge.skeleton import Skeleton
@@ -79,6 +81,15 @@ class LiveFusion:
         self._started = False
         self._warned_no_bootstrap = False
         self.frames_seen = 0
+        if max_extrapolation_ms < 0:
+            raise ValueError(f"max_extrapolation_ms must be >= 0, got {max_extrapolation_ms}")
+        self.max_extrapolation_ns = int(round(max_extrapolation_ms * 1e6))
+        #: per node: (t_sample_ns, gyro rad/s (3,), ns since the sample before) of the newest
+        self._newest: dict[str, tuple[int, F64, int]] = {}
+        #: the nodes whose orientation the last frame carried forward over samples that were
+        #: measured before it but had not arrived (more than 1.5 sample periods past the
+        #: newest), and how far (ns); see orientations_at
+        self.last_extrapolation_ns: dict[str, int] = {}
 
     @classmethod
     def from_config(cls, cfg: Config, bootstrap: Bootstrap | None = None) -> LiveFusion:
@@ -98,6 +109,51 @@ class LiveFusion:
     # -- FusionEngine --------------------------------------------------------------------------
     def on_imu(self, s: ImuSample) -> None:
         self.front.push(s)
+        prev = self._newest.get(s.node)
+        if prev is None or s.t_sample_ns > prev[0]:
+            period = s.t_sample_ns - prev[0] if prev is not None else 0
+            self._newest[s.node] = (s.t_sample_ns, np.asarray(s.gyro_rps, dtype=np.float64),
+                                    period)
+
+    def orientations_at(self, t_ns: int, sensor: bool = False) -> F64:
+        """Segment (or, ``sensor``: sensor) orientations (5, 4) at ``t_ns``.
+
+        Between a node's samples: the front's slerp. Past a node's newest sample: the newest
+        orientation carried forward by the newest bias-corrected gyro rate,
+        ``q(t) = q_n exp((w_n - b) (t - t_n))`` (the filters' own propagation step,
+        edge.orientation.kalman), for at most ``max_extrapolation_ns``; beyond that it is
+        held (a node that stopped sending). In time order (replay) that is less than one
+        sample period (the front held the newest before); live, the service hands a frame
+        to the fusion before the samples measured just before it have arrived (a 3-sample
+        SAMPLE frame reaches the host ~14 ms after its first sample is measured): the nodes
+        carried over such missing samples are left in :attr:`last_extrapolation_ns` (the
+        service logs them)."""
+        q = self.front.sensor_orientations_at(t_ns)
+        extra: dict[str, int] = {}
+        limit = self.max_extrapolation_ns
+        for i, seg in enumerate(SEGMENTS):
+            newest = self._newest.get(seg)
+            if newest is None or t_ns <= newest[0] or limit <= 0:
+                continue
+            rate = newest[1] - self._gyro_bias(seg)
+            if not np.all(np.isfinite(rate)):
+                continue  # a clipped or missing reading: hold, as without extrapolation
+            dt_ns = min(t_ns - newest[0], limit)
+            if newest[2] > 0 and t_ns - newest[0] > 1.5 * newest[2]:
+                extra[seg] = dt_ns  # samples before the frame have not arrived (live)
+            q[i] = quat.mul(q[i], quat.from_rotvec(rate * (dt_ns * 1e-9)))
+        self.last_extrapolation_ns = extra
+        return q if sensor else self.front.mounting.segment_orientations(q)
+
+    def _gyro_bias(self, seg: str) -> F64:
+        """The node filter's current gyro bias estimate (rad/s), zeros when the front's stage
+        has none to offer (BodyOrientation)."""
+        # (the front keeps its filters to itself; read, never written)
+        if getattr(self.front, "_body", None) is not None:
+            return np.zeros(3)
+        filt = getattr(self.front, "_filters", {}).get(seg)
+        bias = getattr(filt, "bias", None)
+        return np.zeros(3) if bias is None else np.asarray(bias, dtype=np.float64)
 
     def on_frame(self, frame: Frame) -> Any:
         """The pipeline's FrameResult, an :class:`ImuOnlyResult`, or None while calibrating."""
@@ -108,13 +164,13 @@ class LiveFusion:
             return None  # not every node has reported yet
         t = frame.t_sample_ns
         if self._mounting is None:
-            self._mount_buf.append(self.front.sensor_orientations_at(t))
+            self._mount_buf.append(self.orientations_at(t, sensor=True))
             if len(self._mount_buf) < self._mount_frames:
                 return None
             self._mounting = calibrate_mounting(np.stack(self._mount_buf))
             self._mount_buf = []
         self.front.mounting = self._mounting
-        q = self.front.orientations_at(t)
+        q = self.orientations_at(t)
         if not self._started:
             boxes = self._bootstrap(frame) if self._bootstrap is not None else None
             if boxes is None:

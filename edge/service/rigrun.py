@@ -321,6 +321,11 @@ class StallableEngine:
     def stall(self, seconds: float) -> None:
         self._stall_s = seconds
 
+    @property
+    def last_extrapolation_ns(self) -> Any:
+        """The inner engine's (LiveFusion.last_extrapolation_ns), None when it has none."""
+        return getattr(self.inner, "last_extrapolation_ns", None)
+
     def on_imu(self, sample: Any) -> None:
         self.inner.on_imu(sample)
 

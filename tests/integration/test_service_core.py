@@ -57,8 +57,17 @@ class FakeImu(ImuDriver):
             self.p["fail_after"] = None
             self.p["absent_until"] = time.monotonic() + self.p.get("absent_s", 0.0)
             raise DeviceNotFound(f"{self.uri}: device disappeared")
-        time.sleep(0.01)
-        now = time.monotonic_ns()
+        lag = self.p.get("lag_s")
+        if lag is None:
+            time.sleep(0.01)
+            now = time.monotonic_ns()
+        else:
+            # a link with this latency: a sample is there lag_s after its time, a read
+            # returns at once what is there (as the serial driver's buffered bytes)
+            now = time.monotonic_ns() - int(lag * 1e9)
+            if self.next_t > now:
+                time.sleep(min(timeout, (self.next_t - now) / 1e9))
+                now = time.monotonic_ns() - int(lag * 1e9)
         out = []
         period = int(1e9 / self.rate)
         while self.next_t <= now:
@@ -214,10 +223,13 @@ def test_record_only_accounts_for_every_sample(tmp_path: Path) -> None:
         assert a.counts.get(f"/imu/{seg}", 0) + a.dropped(f"/imu/{seg}") == c.received[seg]
         assert a.imu_seqs[seg] == sorted(a.imu_seqs[seg])  # the bus keeps each node in order
     assert a.counts["/camera/image"] + a.dropped("/camera/image") == c.received["camera"]
+    # recording alone coalesces the IMU reads to ~0.1 s: the bus's window still orders them
+    assert c.late == 0
 
 
 def test_unplugged_reader_restarts_with_backoff_others_continue(tmp_path: Path) -> None:
-    FakeImu.plan = {"torso": {"fail_after": 30, "absent_s": 0.8}}
+    # unplugged after 3 reads: ~0.3 s, as record-only IMU reads are coalesced to ~0.1 s each
+    FakeImu.plan = {"torso": {"fail_after": 3, "absent_s": 0.8}}
     svc, _ = make_service(tmp_path, fuse=False)
     run_for(svc, 3.0)
     st = {r.name: r for r in (r.stats() for r in svc.readers.values())}
@@ -619,3 +631,103 @@ def test_camera_reader_decodes_ahead_only_the_frames_the_fusion_will_take(
     svc._next_frame_s = time.monotonic() + 60.0  # resting for the CPU budget: it will be skipped
     svc._decode_ahead([f])
     assert not f.decoded
+
+
+PERIOD_NS = 5_000_000  # FakeImu's 200 Hz
+
+
+class GapEngine(FakeEngine):
+    """Notes, for every frame, how far each node's newest sample fed before it lies behind the
+    frame's time (ns; > 0: the engine would extrapolate), and offers that as
+    ``last_extrapolation_ns`` as LiveFusion does."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.newest: dict[str, int] = {}
+        self.gaps: list[dict[str, int]] = []
+        self.order_ok = True
+        self.last_extrapolation_ns: dict[str, int] = {}
+
+    def on_imu(self, s: ImuSample) -> None:
+        super().on_imu(s)
+        if s.t_sample_ns <= self.newest.get(s.node, -1):
+            self.order_ok = False
+        self.newest[s.node] = s.t_sample_ns
+
+    def on_frame(self, f: Frame) -> Any:
+        gap = {n: f.t_sample_ns - t for n, t in self.newest.items()}
+        self.gaps.append(gap)
+        # as LiveFusion: the nodes with samples missing (more than 1.5 periods behind)
+        self.last_extrapolation_ns = {n: g for n, g in gap.items() if g > 1.5 * PERIOD_NS}
+        return super().on_frame(f)
+
+
+@pytest.mark.parametrize("lead_ms", [0.0, 25.0])
+def test_frames_go_to_the_fusion_once_the_imus_are_within_the_lead(
+        tmp_path: Path, lead_ms: float) -> None:
+    """A frame reaches the fusion once every IMU has delivered samples within
+    ``fusion_imu_lead_ms`` of its time (lead 0: once every IMU passed it, the old rule), after
+    all delivered samples measured before it; each node's samples in order, none lost, and the
+    recorder's log still in time order per node. With a lead, frames are fused before some
+    node passed their time (the engine extrapolates: logged as a fusion INFO event)."""
+    from edge.service.assemble import make_recorder
+
+    # samples reach the host 15 ms after they are measured (a 3-sample SAMPLE frame at 225 Hz
+    # arrives ~14 ms after its first sample)
+    FakeImu.plan = {s: {"lag_s": 0.015} for s in SEGMENTS[:2]}
+    cfg = make_config(tmp_path, fuse=True)
+    engine = GapEngine()
+    parts = ServiceParts(recorder=make_recorder(cfg), open_driver=open_fake, engine=engine,
+                         publish=lambda rec, f, r: None, notifier=Notifier(env={}))
+    # a long wait: every release here is by the lead rule, none by the deadline
+    svc = Service(cfg, parts, fuse=True, fusion_imu_lead_ms=lead_ms, fusion_imu_wait_ms=1000.0)
+    svc._bus.window_ns = 10**9  # nor by a source that paused coalescing (a loaded machine)
+    run_for(svc, 1.6)
+    c = svc.counters()
+    # both nodes heard from; the last frames are handed over at shutdown whatever the IMUs
+    gaps = [g for g in engine.gaps if len(g) == 2][2:-3]
+    assert len(gaps) > 15
+    worst = [max(g.values()) for g in gaps]
+    bus_ms = sorted(r / 1e6 for r, _, _ in list(svc.latency_parts_ns)[2:-3])
+    assert max(worst) <= max(lead_ms * 1e6, PERIOD_NS)
+    assert engine.order_ok
+    assert engine.imu == sum(c.received[s] for s in SEGMENTS[:2])
+    a = audit_dir(tmp_path / "logs", imu_seqs=True)
+    assert a.valid
+    for seg in SEGMENTS[:2]:
+        assert a.imu_seqs[seg] == sorted(a.imu_seqs[seg])
+        assert a.counts[f"/imu/{seg}"] + a.dropped(f"/imu/{seg}") == c.received[seg]
+    logged = [m for src, kind, m in a.events if src == "fusion" and kind == "info"]
+    if lead_ms:
+        # samples 15 ms late: the frames go on at once, a few samples before them missing
+        assert sum(w > 1.5 * PERIOD_NS for w in worst) > len(worst) // 2
+        assert bus_ms[len(bus_ms) // 2] < 10.0
+        assert logged and "extrapolated" in logged[0]
+    else:
+        # each frame waited for the sample after it (15 ms late, less at most one period)
+        assert bus_ms[0] >= 15.0 - PERIOD_NS / 1e6
+        assert svc.extrapolated_frames <= 3  # only frames handed over at shutdown
+    # every frame fused over missing samples is logged, and only those
+    assert svc.extrapolated_frames == sum(1 for g in engine.gaps
+                                         if any(v > 1.5 * PERIOD_NS for v in g.values()))
+
+
+def test_fusion_deadline_releases_a_frame_a_silent_imu_holds(tmp_path: Path) -> None:
+    """A node that stops delivering (but is still active in the bus's window) holds a frame
+    from the fusion for at most fusion_imu_wait_ms after it reached the host."""
+    from edge.service.assemble import make_recorder
+
+    FakeImu.plan = {}
+    cfg = make_config(tmp_path, fuse=True)
+    engine = GapEngine()
+    parts = ServiceParts(recorder=make_recorder(cfg), open_driver=open_fake, engine=engine,
+                         publish=lambda rec, f, r: None, notifier=Notifier(env={}))
+    svc = Service(cfg, parts, fuse=True, fusion_imu_lead_ms=0.0, fusion_imu_wait_ms=5.0)
+    svc._bus.window_ns = 10**10  # a silent source stays active: only the deadline releases
+    run_for(svc, 1.2)
+    parts_ms = [r / 1e6 for r, _, _ in svc.latency_parts_ns]
+    assert len(parts_ms) > 15
+    # released by the deadline (5 ms) or earlier, never after a node's 10 ms batch plus a tick
+    assert sorted(parts_ms)[len(parts_ms) // 2] < 9.0
+    with pytest.raises(Exception, match="must be >= 0"):
+        Service(cfg, parts, fuse=True, fusion_imu_wait_ms=-1.0)
