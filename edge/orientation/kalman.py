@@ -27,8 +27,10 @@ Accelerometer (tilt) update, gated by vector selection
 
 Magnetometer (heading-only) update, gated by field norm and dip
     The horizontal part of ``R m`` should point north (+y in ENU); its heading angle measures
-    ``dtheta_z`` only, and the update never changes the tilt (the tilt gains are zeroed, the
-    covariance is updated in the exact Joseph form for that gain). The field's norm and dip are
+    ``dtheta_z`` plus ``-tan(dip)`` times the tilt error about the horizontal field direction
+    (``FilterParams.mag_tilt_coupling``: the tilt error turns the projected field), and the update
+    never changes the tilt (the tilt gains are zeroed, the covariance is updated in the exact
+    Joseph form for that gain). The field's norm and dip are
     compared with a reference learned online; samples outside ``mag_norm_tol`` / ``mag_dip_tol_rad``
     are rejected. If a different field stays steady for ``mag_new_ref_time_s`` it becomes the new
     reference (recovery after moving into a new, homogeneous field). While the magnetometer is
@@ -154,6 +156,26 @@ class FilterParams:
       using the output tilt for the magnetometer's projection helped slow translation and hurt
       fast translation and the rig; compensating the magnetometer's ~10 ms lag behind the gyro
       (measured on BROAD) hurt fast rotation. None of those is in.
+    - ``mag_tilt_coupling`` (default on): the magnetometer update uses the linearised measurement
+      model of the heading innovation instead of treating it as a measurement of the heading
+      error alone. With ``q_true = exp(dtheta) q`` the projected field is ``m_w - dtheta x m_w``;
+      the innovation ``atan2(m_e, m_n)`` then changes by
+      ``dtheta_z - tan(dip) (u_e dtheta_x + u_n dtheta_y)`` (``u`` the unit horizontal field
+      direction, ``dip`` signed, negative when the field points down): a tilt error about north
+      is read as heading times tan(dip), ~2.6 at BROAD's -69 deg. So
+      ``H = [-tan(dip) u_e, -tan(dip) u_n, 1, 0, 0, 0]``, at the learnt reference dip (the best
+      estimate of the true field; a single sample's geometry carries its noise) or at the sample's
+      own while there is no reference. The gain mask is unchanged (``NO_TILT``: the magnetometer
+      still cannot tilt the state), but the covariance now knows the heading estimate carries
+      ``tan(dip)`` times the tilt error, so the innovation variance includes that tilt
+      uncertainty and every later accelerometer tilt correction also takes back the heading it
+      had caused (the cross-covariance does it). No parameter is involved. Measured after the
+      derivation (BROAD, 8 trials, mean total RMSE deg): 2.22 -> 2.18; halves of four
+      (02/11/25/31, 07/16/27/34): 1.416 -> 1.373, 3.025 -> 2.996; translation 0.99 -> 0.90
+      (VQF 0.82); worse on tapping 1.48 -> 1.60 and vibration 6.66 -> 6.75 (the disturbed tilt
+      now reaches the heading through the coupling too). The sample-geometry variant (``H`` from
+      each sample's field) gave 2.20, halves 1.363 / 3.041 (fast rotation 1.58 -> 1.64). The
+      simulated rig's per-IMU error and BodyOrientation's improve too (see the package notes).
     """
 
     gyro_noise: float = 0.01
@@ -197,6 +219,7 @@ class FilterParams:
     rest_lp_tau_s: float = 0.5
     use_mag: bool = True
     output_tilt_correction: bool = True
+    mag_tilt_coupling: bool = True
 
     def __post_init__(self) -> None:
         for name in ("gyro_noise", "acc_noise", "acc_rest_noise", "mag_noise", "gyro_white",
@@ -365,6 +388,52 @@ def _scalar_update(P: list[float], i: int, innov: float, r: float, dx: list[floa
             b = j * 6
             for k in ex:
                 P[b + k] += kj * c[k]
+
+
+def _heading_update(P: list[float], h0: float, h1: float, innov: float, r: float,
+                    dx: list[float], mask: tuple[bool, ...],
+                    up: tuple[float, float, float]) -> None:
+    """Kalman update for the magnetometer heading with ``H = [h0, h1, 1, 0, 0, 0]``, in place.
+
+    The heading of the projected field depends on the tilt error as well (``h0, h1``: see
+    ``FilterParams.mag_tilt_coupling``). The magnetometer must never tilt the state, neither
+    directly nor through the gyro bias, so the gain is restricted: no tilt gain, the heading gain
+    ``c_z / S`` (``c = P H^T``), and the bias gain projected onto ``up`` (world up in sensor
+    coordinates, unit), the only bias component that turns the heading; ``mask`` ``HEADING``
+    drops the bias gain too. The covariance gets the Joseph form for that gain,
+    ``P - K c^T - c K^T + S K K^T``, exact for any gain (the tilt is a "consider" state, as in a
+    Schmidt-Kalman filter: its uncertainty enters ``S`` and the cross-covariances, its estimate is
+    left alone).
+    """
+    c0 = h0 * P[0] + h1 * P[6] + P[12]
+    c1 = h0 * P[1] + h1 * P[7] + P[13]
+    c2 = h0 * P[2] + h1 * P[8] + P[14]
+    c3 = h0 * P[3] + h1 * P[9] + P[15]
+    c4 = h0 * P[4] + h1 * P[10] + P[16]
+    c5 = h0 * P[5] + h1 * P[11] + P[17]
+    s = h0 * c0 + h1 * c1 + c2 + r
+    if s <= 0.0:
+        return
+    inv = 1.0 / s
+    y = (innov - (h0 * dx[0] + h1 * dx[1] + dx[2])) * inv
+    kz = c2 * inv
+    if mask[3]:
+        ux, uy, uz = up
+        kb = (ux * c3 + uy * c4 + uz * c5) * inv
+        k3, k4, k5 = ux * kb, uy * kb, uz * kb
+    else:
+        k3 = k4 = k5 = 0.0
+    dx[2] += kz * y * s
+    dx[3] += k3 * y * s
+    dx[4] += k4 * y * s
+    dx[5] += k5 * y * s
+    K = (0.0, 0.0, kz, k3, k4, k5)
+    c = (c0, c1, c2, c3, c4, c5)
+    for i in range(6):
+        ki, ci = K[i], c[i]
+        o = i * 6
+        for j in range(6):
+            P[o + j] += s * ki * K[j] - ki * c[j] - ci * K[j]
 
 
 def step(params: FilterParams, st: FilterState,
@@ -668,8 +737,21 @@ def step(params: FilterParams, st: FilterState,
                     # a wrong tilt turns the projected field (by about tan(dip) times the tilt
                     # error): then the heading may follow the field, but the bias must not
                     tilt_far = max(P[0], P[7]) > p.recover_sigma_rad ** 2 or tilt_suspect
-                    _scalar_update(P, 2, innov, r_m, dx,
-                                   HEADING if (heading_far or tilt_far) else NO_TILT)
+                    m_h = HEADING if (heading_far or tilt_far) else NO_TILT
+                    # the coupling is a linearisation about a small tilt and heading error: while
+                    # either is being recovered the field only pulls the heading, as it always did
+                    if p.mag_tilt_coupling and m_h is NO_TILT:
+                        # d(innov)/d(dtheta) = [-tan(dip) * (east, north) unit of the field, 1]
+                        # (FilterParams.mag_tilt_coupling), at the learnt field's dip
+                        if mag_ref_valid:
+                            tk = -math.tan(mag_dip) / hx
+                            h0, h1 = tk * mwx, tk * mwy
+                        else:
+                            tk = -mwz / (hx * hx)
+                            h0, h1 = tk * mwx, tk * mwy
+                        _heading_update(P, h0, h1, innov, r_m, dx, m_h, (r20, r21, r22))
+                    else:
+                        _scalar_update(P, 2, innov, r_m, dx, m_h)
                     mag_used = True
             else:
                 mag_ok_time = 0.0
