@@ -165,17 +165,30 @@ class FilterParams:
       is read as heading times tan(dip), ~2.6 at BROAD's -69 deg. So
       ``H = [-tan(dip) u_e, -tan(dip) u_n, 1, 0, 0, 0]``, at the learnt reference dip (the best
       estimate of the true field; a single sample's geometry carries its noise) or at the sample's
-      own while there is no reference. The gain mask is unchanged (``NO_TILT``: the magnetometer
-      still cannot tilt the state), but the covariance now knows the heading estimate carries
-      ``tan(dip)`` times the tilt error, so the innovation variance includes that tilt
-      uncertainty and every later accelerometer tilt correction also takes back the heading it
-      had caused (the cross-covariance does it). No parameter is involved. Measured after the
-      derivation (BROAD, 8 trials, mean total RMSE deg): 2.22 -> 2.18; halves of four
-      (02/11/25/31, 07/16/27/34): 1.416 -> 1.373, 3.025 -> 2.996; translation 0.99 -> 0.90
-      (VQF 0.82); worse on tapping 1.48 -> 1.60 and vibration 6.66 -> 6.75 (the disturbed tilt
-      now reaches the heading through the coupling too). The sample-geometry variant (``H`` from
-      each sample's field) gave 2.20, halves 1.363 / 3.041 (fast rotation 1.58 -> 1.64). The
-      simulated rig's per-IMU error and BodyOrientation's improve too (see the package notes).
+      own while there is no reference. The magnetometer still cannot tilt the state: the tilt is a
+      "consider" state (no gain; its uncertainty enters the innovation variance and the
+      cross-covariances), and the bias gain is restricted to the bias component about the vertical
+      (the only one that turns the heading; unrestricted, the field tilted a sensor without
+      accelerometer by 47 deg through the bias in 20 s); the covariance gets the Joseph form for
+      that gain. The covariance now knows that the heading estimate carries tan(dip) times the
+      tilt error, so later accelerometer tilt corrections take back the heading a tilt error had
+      caused. While the tilt or the heading is being recovered (the linearisation does not hold)
+      the update is the uncoupled one. No parameter is involved. Why: BROAD's slow translation
+      (trial 11) showed the Kalman state's tilt offset about north 0.16 deg against VQF's 0.05,
+      i.e. ~0.3 deg of its heading deficit, and projecting with the true tilt (an oracle) took
+      its heading RMSE from 1.06 to 0.71 deg; projecting with the output tilt instead (tried in
+      the previous session too) helps trial 11 but hurts trial 16 (0.81 -> 1.03), where the field
+      itself is off by up to 1.5 deg during the motion. Measured after the derivation (BROAD, 8
+      trials, mean total RMSE deg): 2.22 -> 2.17; halves of four (02/11/25/31, 07/16/27/34)
+      1.416 -> 1.366 and 3.025 -> 2.984; translation 0.99 -> 0.88 (VQF 0.82); worse on tapping
+      1.48 -> 1.58 and vibration 6.66 -> 6.72 (a disturbed tilt now reaches the heading through
+      the coupling too). Variants measured and dropped, in the order tried: ``H`` from each
+      sample's own field geometry with an unrestricted bias gain (2.20, halves 1.363 / 3.041: the
+      second half worse), the reference dip with an unrestricted bias gain (2.18, but it tilts
+      through the bias, above), the restricted gain coupled also while recovering (2.18; the
+      heading of a sensor without accelerometer then stayed 21 deg off the field). Simulated
+      rig (4 scenarios, BodyOrientation without / with the elbow constraint, mean segment RMSE
+      deg) better on all four, e.g. wash_self 2.46 -> 2.35 and 1.94 -> 1.89.
     """
 
     gyro_noise: float = 0.01

@@ -340,6 +340,54 @@ def test_output_tilt_correction_removes_the_kalman_lag_from_a_motion_bias_shift(
     assert off == pytest.approx(off_state) and off > 1.1  # without it the output is the state
 
 
+def test_mag_tilt_coupling_takes_back_the_heading_a_tilt_error_caused() -> None:
+    # A motion bias shift tilts the Kalman state about a horizontal axis; the projected field then
+    # reads tan(dip) (~2.4 here) times the part about north as heading. With the coupled
+    # measurement model the later tilt corrections take that heading back (cross-covariance).
+    # Measured when written: heading RMSE 0.11 deg coupled, 0.22 deg uncoupled.
+    data = _translating(amp_mps2=1.0, shift_dps=0.2)
+    gyr, acc, mag, rate, q_true, n0 = data
+
+    def heading_rmse(params: FilterParams) -> float:
+        q = OrientationFilter(params).run(gyr, acc, mag, rate)
+        h = error_angles(q[n0:], np.tile(q_true, (len(q) - n0, 1)))[1]
+        return float(np.degrees(np.sqrt(np.mean(h ** 2))))
+
+    on, off = heading_rmse(FilterParams()), heading_rmse(FilterParams(mag_tilt_coupling=False))
+    assert on < 0.65 * off
+    assert on < 0.15
+
+
+def test_coupled_heading_update_never_tilts_and_keeps_the_covariance_valid() -> None:
+    from edge.orientation.kalman import NO_TILT, _heading_update
+
+    rng = np.random.default_rng(4)
+    a = rng.normal(size=(6, 6))
+    P0 = a @ a.T * 1e-3 + np.eye(6) * 1e-4
+    up = np.array([0.3, -0.2, 0.9])
+    up /= np.linalg.norm(up)
+    P = P0.reshape(-1).tolist()
+    dx = [0.0] * 6
+    _heading_update(P, 0.8, -2.4, 0.05, 1e-3, dx, NO_TILT, tuple(up))
+    Pn = np.array(P).reshape(6, 6)
+    assert dx[0] == 0.0 and dx[1] == 0.0 and dx[2] != 0.0  # no tilt, heading moves
+    db = np.array(dx[3:])
+    assert np.linalg.norm(np.cross(db, up)) < 1e-12 * max(1.0, np.linalg.norm(db))  # bias: up only
+    assert np.allclose(Pn, Pn.T, atol=1e-15)
+    assert np.allclose(Pn[:2, :2], P0[:2, :2])  # the tilt (a consider state) keeps its variance
+    assert np.linalg.eigvalsh(Pn).min() > 0.0
+    assert Pn[2, 2] < P0[2, 2]
+    # the Joseph form for the gain used: (I - K H) P (I - K H)^T + K r K^T
+    H = np.array([0.8, -2.4, 1.0, 0.0, 0.0, 0.0])
+    c = P0 @ H
+    s = H @ c + 1e-3
+    K = np.zeros(6)
+    K[2] = c[2] / s
+    K[3:] = up * (up @ c[3:]) / s
+    ikh = np.eye(6) - np.outer(K, H)
+    assert np.allclose(Pn, ikh @ P0 @ ikh.T + 1e-3 * np.outer(K, K), atol=1e-15)
+
+
 def test_output_tilt_correction_stays_small_under_strong_linear_acceleration() -> None:
     # Its price: two stages of tau/2 reject fast back-and-forth motion less than the Kalman
     # state's longer cascade (measured when written: 0.54 deg vs 0.18 deg at 3 m/s^2, 0.7 Hz).
