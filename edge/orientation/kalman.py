@@ -436,17 +436,28 @@ def _heading_update(P: list[float], h0: float, h1: float, innov: float, r: float
         k3, k4, k5 = ux * kb, uy * kb, uz * kb
     else:
         k3 = k4 = k5 = 0.0
-    dx[2] += kz * y * s
-    dx[3] += k3 * y * s
-    dx[4] += k4 * y * s
-    dx[5] += k5 * y * s
-    K = (0.0, 0.0, kz, k3, k4, k5)
-    c = (c0, c1, c2, c3, c4, c5)
-    for i in range(6):
-        ki, ci = K[i], c[i]
-        o = i * 6
-        for j in range(6):
-            P[o + j] += s * ki * K[j] - ki * c[j] - ci * K[j]
+    ys = y * s
+    dx[2] += kz * ys
+    dx[3] += k3 * ys
+    dx[4] += k4 * ys
+    dx[5] += k5 * ys
+    # P + S K K^T - K c^T - c K^T with K = (0, 0, kz, k3, k4, k5), d = S K - c
+    k2 = kz
+    d0, d1, d2, d3, d4, d5 = -c0, -c1, s * k2 - c2, s * k3 - c3, s * k4 - c4, s * k5 - c5
+    P[:] = [
+        P[0], P[1], P[2] - c0 * k2,
+        P[3] - c0 * k3, P[4] - c0 * k4, P[5] - c0 * k5,
+        P[6], P[7], P[8] - c1 * k2,
+        P[9] - c1 * k3, P[10] - c1 * k4, P[11] - c1 * k5,
+        P[12] + k2 * d0, P[13] + k2 * d1, P[14] + k2 * d2 - c2 * k2,
+        P[15] + k2 * d3 - c2 * k3, P[16] + k2 * d4 - c2 * k4, P[17] + k2 * d5 - c2 * k5,
+        P[18] + k3 * d0, P[19] + k3 * d1, P[20] + k3 * d2 - c3 * k2,
+        P[21] + k3 * d3 - c3 * k3, P[22] + k3 * d4 - c3 * k4, P[23] + k3 * d5 - c3 * k5,
+        P[24] + k4 * d0, P[25] + k4 * d1, P[26] + k4 * d2 - c4 * k2,
+        P[27] + k4 * d3 - c4 * k3, P[28] + k4 * d4 - c4 * k4, P[29] + k4 * d5 - c4 * k5,
+        P[30] + k5 * d0, P[31] + k5 * d1, P[32] + k5 * d2 - c5 * k2,
+        P[33] + k5 * d3 - c5 * k3, P[34] + k5 * d4 - c5 * k4, P[35] + k5 * d5 - c5 * k5,
+    ]
 
 
 def step(params: FilterParams, st: FilterState,
