@@ -6,7 +6,7 @@ to ``serial.serial_for_url``. Query options read here (the rest go back to the p
 
 ``name`` segment / node name (default: the port's file name), ``baud`` (921600), ``node`` expected
 node id (any), ``odr`` Hz, ``acc_fs`` g, ``gyro_fs`` deg/s (0 or absent: the node's default),
-``spf`` samples per SAMPLE frame (3), ``sync`` SYNC period in s (0.25), ``coalesce`` s to wait
+``spf`` samples per SAMPLE frame (3), ``sync`` SYNC period in s (0.5), ``coalesce`` s to wait
 after a read before the next (0: off, the default; e.g. 0.03 handles ~2-3 SAMPLE frames per
 wake-up, at up to that much more host latency). :meth:`SerialNodeDriver.set_demand` gives the
 consumer the choice: coalesce while it does not need newer samples, read at once while it
@@ -77,7 +77,7 @@ class SerialNodeParams:
     acc_fs_g: int = 0
     gyro_fs_dps: int = 0
     samples_per_frame: int = 3
-    sync_period_s: float = 0.25
+    sync_period_s: float = 0.5
     sync_warmup_s: float = 5.0
     sync_warmup_period_s: float = 0.1
     sync_burst: int = 8
@@ -125,7 +125,7 @@ class SerialNodeParams:
         p = cls(port=port, name=name, baud=num("baud", 921600),
                 node_id=num("node", -1) if "node" in own else None, odr_hz=num("odr", 0),
                 acc_fs_g=num("acc_fs", 0), gyro_fs_dps=num("gyro_fs", 0),
-                samples_per_frame=num("spf", 3), sync_period_s=num("sync", 0.25, float),
+                samples_per_frame=num("spf", 3), sync_period_s=num("sync", 0.5, float),
                 coalesce_s=num("coalesce", 0.0, float))
         p.validate(uri)
         return p
