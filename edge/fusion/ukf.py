@@ -36,7 +36,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from edge import quat
 from edge.camera_model import CameraModel
-from edge.skeleton import TRACKED_ROWS, Skeleton
+from edge.skeleton import TRACKED_ROWS, Skeleton, elbow_angles
 from edge.types import SEGMENTS, SubjectMeasurements
 
 F64 = NDArray[np.float64]
@@ -83,6 +83,10 @@ class UkfParams:
     reacquire_frames: int = 8
     reacquire_root_m: float = 0.3
     reacquire_rot_rad: float = 0.3
+    # pseudo-measurement sd of each elbow's flexion angle about the IMUs' own, rad (None: off):
+    # the two arm IMUs measure the angle between them well (IMU-only elbow-angle error ~10 deg
+    # on the rig, the fused one ~20 deg when the upper arm and forearm are corrected apart)
+    elbow_sigma_rad: float | None = None
     alpha: float = 0.3
     beta: float = 2.0
     kappa: float = 0.0
@@ -256,6 +260,7 @@ class PoseUKF:
         self.floor_z = floor_z_m if floor_z_m is not None else float(np.asarray(root0)[2])
         self._obs_rows: NDArray[np.int64] = np.zeros(0, dtype=np.int64)
         self._with_floor = False
+        self._with_elbow = False
         self._diverging = 0
         self.reacquisitions = 0  # how often the covariance was re-inflated (see UkfParams)
         # per part (JOINTS order): the adapted measurement variance, px^2 (covariance matching)
@@ -315,9 +320,12 @@ class PoseUKF:
         joints = self.skeleton.forward(self.orientations(x), x[..., self.nrot:self.nrot + 3])
         uv = self.camera.project(joints[..., self._obs_rows, :])
         uv = uv.reshape(uv.shape[:-2] + (-1,))
+        parts = [uv]
         if self._with_floor:
-            return np.concatenate([uv, x[..., self.nrot + 2:self.nrot + 3]], axis=-1)
-        return np.asarray(uv)
+            parts.append(x[..., self.nrot + 2:self.nrot + 3])
+        if self._with_elbow:
+            parts.append(elbow_angles(joints))
+        return np.concatenate(parts, axis=-1) if len(parts) > 1 else np.asarray(uv)
 
     # --- the two steps --------------------------------------------------------------------------
     def predict(self, dt: float, q_imu: ArrayLike) -> None:
@@ -368,6 +376,7 @@ class PoseUKF:
         from the predicted sigma points (no measurement noise)."""
         self._obs_rows = rows
         self._with_floor = False
+        self._with_elbow = False
         sig = np.atleast_2d(self._hx(self.ukf.sigmas_f))
         zp = self.ukf.Wm @ sig
         dz = sig - zp
@@ -418,6 +427,8 @@ class PoseUKF:
             self.reacquire()
         self._obs_rows = np.array([TRACKED_ROWS[JOINTS.index(j)] for j in names], dtype=np.int64)
         self._with_floor = p.floor_sigma_m is not None
+        # the elbow pseudo-measurement only with some part seen (alone it would just hold)
+        self._with_elbow = p.elbow_sigma_rad is not None and self.nrot > 0 and bool(names)
         if not names and not self._with_floor:
             return UpdateResult((), tuple(rejected), innov)
         z = [observations[j][:2] for j in names]
@@ -428,6 +439,11 @@ class PoseUKF:
             assert p.floor_sigma_m is not None
             zvec = np.concatenate([zvec, [self.floor_z]])
             var = np.concatenate([var, [p.floor_sigma_m**2]])
+        if self._with_elbow:
+            assert p.elbow_sigma_rad is not None
+            zvec = np.concatenate([zvec, elbow_angles(self.skeleton.forward(
+                self.q_imu, np.zeros(3)))])
+            var = np.concatenate([var, np.full(2, p.elbow_sigma_rad**2)])
         self.ukf.update(zvec, R=np.diag(var))
         # keep P symmetric (rounding in P - K S K^T accumulates over thousands of frames)
         self.ukf.P = 0.5 * (self.ukf.P + self.ukf.P.T)

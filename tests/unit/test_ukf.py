@@ -5,7 +5,7 @@ import numpy as np
 from edge import quat
 from edge.fusion import synthetic as syn
 from edge.fusion.ukf import PoseUKF, UkfParams, apply_eq5, rotvec_mean, rotvec_residual
-from edge.skeleton import Skeleton
+from edge.skeleton import Skeleton, elbow_angles
 from edge.types import JOINTS
 
 
@@ -203,3 +203,35 @@ def test_correlated_arm_walk_corrects_the_whole_arm_and_keeps_the_imu_elbow():
     q = f.ukf.Q
     assert np.allclose(np.diag(q[3:6, 6:9]), 0.9 * np.diag(q[3:6, 3:6]))
     assert np.allclose(q[0:3, 3:6], 0.0)  # the torso's walk is its own
+
+
+def test_elbow_pseudo_measurement_keeps_the_imu_elbow_angle():
+    # a hand measured off its prediction: with the elbow-angle pseudo-measurement the fused
+    # flexion stays near the angle the two arm IMUs measure; without it the update bends it
+    m = syn.motion(3, 25.0, seed=6)
+    cam = syn.ceiling_camera(6)
+
+    def flexion_change(sigma):
+        p = UkfParams(elbow_sigma_rad=sigma, rot_init_rad=1e-3, arm_heading_init_rad=1e-3,
+                      accel_mps2=1e-3,
+                      floor_sigma_m=None, root_init_m=1e-3, vel_init_mps=1e-3)
+        f = PoseUKF(syn.SUBJECT, cam, m.root[0], m.q[0], params=p)
+        for _ in range(25):
+            f.predict(0.04, m.q[0])
+        sk = f.skeleton
+        a0 = elbow_angles(sk.forward(m.q[0], np.zeros(3)))[0]
+        pred = f.predicted_pixels()
+        i = JOINTS.index("left_hand")
+        # towards the shoulder: reachable by bending the elbow or by turning the whole arm
+        d = pred[JOINTS.index("left_shoulder")] - pred[i]
+        u, v = pred[i] + 25.0 * d / np.linalg.norm(d)
+        f.update({"left_hand": (u, v, 1.0)})
+        a1 = elbow_angles(f.predicted_joints())[0]
+        return float(np.degrees(abs(a1 - a0))), float(np.linalg.norm(f.predicted_pixels()[i]
+                                                                      - pred[i]))
+
+    bend_e, moved_e = flexion_change(0.02)
+    bend_n, moved_n = flexion_change(None)
+    assert moved_e > 5.0 and moved_n > 5.0  # both still follow the hand (the arm turns)
+    assert bend_n > 1.0
+    assert bend_e < 0.3 * bend_n
