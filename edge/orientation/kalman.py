@@ -1016,6 +1016,13 @@ class OrientationFilter:
     def update(self, gyro_rps: ArrayLike, acc_mps2: ArrayLike, mag_ut: ArrayLike | None,
                dt_s: float) -> F64:
         """One sample in (SI, sensor frame); the new orientation out ((4,), scalar first)."""
+        self.advance(gyro_rps, acc_mps2, mag_ut, dt_s)
+        return np.array(self.state.q_out)
+
+    def advance(self, gyro_rps: ArrayLike, acc_mps2: ArrayLike, mag_ut: ArrayLike | None,
+                dt_s: float) -> None:
+        """:meth:`update` without building the output array (``.state.q_out`` holds it): for
+        callers that step many filters and read the orientations as floats. Same errors."""
         if not dt_s > 0.0:
             raise OrientationError(f"dt_s must be > 0, got {dt_s!r}")
         g = _three(gyro_rps, "gyro_rps")
@@ -1027,7 +1034,6 @@ class OrientationFilter:
             if self.hard_iron is not None:
                 m = self._online_offset(m, dt_s)
         self.state = step(self.params, self.state, g[0], g[1], g[2], a[0], a[1], a[2], m, dt_s)
-        return np.array(self.state.q_out)
 
     def _online_offset(self, m: tuple[float, float, float],
                        dt_s: float) -> tuple[float, float, float]:

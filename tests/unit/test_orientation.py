@@ -187,6 +187,61 @@ def test_elbow_constraint_removes_the_third_dof_and_keeps_flexion() -> None:
     assert abs(math.degrees(2 * math.atan2(rel[2], rel[0])) + 57.3) < 1.0
 
 
+def _constrain_pair_reference(q_p, q_c, joint, var_p, var_c, gain):
+    """The elbow/hinge step in numpy and edge.quat (the formulas BodyOrientation used before it
+    moved to plain floats)."""
+    a = quat.rotate(q_p, np.asarray(joint.parent_axis, float))
+    b = quat.rotate(q_c, np.asarray(joint.child_axis, float))
+    wp = var_p / (var_p + var_c)
+    n = np.cross(b, a) if joint.kind == "elbow" else np.cross(a, b)
+    n = n / np.linalg.norm(n)
+    if joint.kind == "elbow":
+        ang = (math.asin(float(np.clip(a @ b, -1, 1))) - math.asin(joint.dot)) * gain
+    else:
+        ang = math.atan2(float(np.linalg.norm(np.cross(a, b))), float(a @ b)) * gain
+    qp = quat.mul(quat.from_axis_angle(n, wp * ang), q_p)
+    qc = quat.mul(quat.from_axis_angle(n, -(1.0 - wp) * ang), q_c)
+    return quat.normalize(qp), quat.normalize(qc)
+
+
+@pytest.mark.parametrize("kind", ["elbow", "hinge"])
+def test_constrain_pair_on_floats_matches_the_numpy_formulas(kind) -> None:
+    rng = np.random.default_rng(11)
+    j = Joint("p", "c", kind=kind, parent_axis=(0.0, 1.0, 0.0),
+              child_axis=(0.0, 0.0, 1.0) if kind == "elbow" else (0.0, 1.0, 0.0), dot=0.1)
+    for _ in range(200):
+        q_p = quat.normalize(rng.normal(size=4))
+        q_c = quat.normalize(rng.normal(size=4))
+        v_p, v_c, gain = rng.uniform(0.1, 2.0), rng.uniform(0.1, 2.0), rng.uniform(0.0, 1.0)
+        p1, c1 = constrain_pair(q_p, q_c, j, v_p, v_c, gain)
+        p2, c2 = _constrain_pair_reference(q_p, q_c, j, v_p, v_c, gain)
+        # the same formulas; only the 3-term dot products round differently (BLAS uses fused
+        # multiply-add on this machine, plain floats do not)
+        assert np.abs(p1 - p2).max() < 1e-13 and np.abs(c1 - c2).max() < 1e-13
+
+
+def test_body_without_constraint_is_exactly_its_filters_times_the_mountings() -> None:
+    from edge.types import ImuSample
+
+    rng = np.random.default_rng(2)
+    gyr, acc, mag, rate = _static(quat.from_axis_angle([0.2, 0.1, 1.0], 0.8), 300, rate=100.0)
+    gyr = gyr + rng.normal(0, 0.3, gyr.shape)
+    body = BodyOrientation(constrain=False)
+    mounts = {s: quat.normalize(rng.normal(size=4)) for s in body.segments}
+    body.mounting.update(mounts)
+    ref = {s: OrientationFilter(body.filters[s].params) for s in body.segments}
+    t = 1_000_000_000
+    for i in range(300):
+        for s in body.segments:
+            t += 2_000_000
+            smp = ImuSample(s, i, 0, t, t, (0, 0, 0), (0, 0, 0), (0, 0, 0), acc[i], gyr[i],
+                            mag[i])
+            dt = 0.002 * len(body.segments) if i else body.nominal_dt_s
+            q_ref = quat.mul(ref[s].update(gyr[i], acc[i], mag[i], dt), mounts[s])
+            assert np.array_equal(body.update_imu(s, smp), q_ref)
+    assert np.array_equal(body.segment_quat("torso"), quat.mul(ref["torso"].quat, mounts["torso"]))
+
+
 def test_body_orientation_returns_five_segments_in_order() -> None:
     body = BodyOrientation()
     gyr, acc, mag, rate = _static(quat.IDENTITY, 5)
