@@ -2,9 +2,11 @@
 
 Measured in the same run on the same data (a BROAD trial if ../shared/data is present, else a
 synthetic 9-axis recording): ours through the pure step function (what the service calls per
-sample), ours through ``OrientationFilter.update`` (with its numpy in/out), VQF's compiled batch
-update, and VQF called per sample from Python. It also times a numpy version of just the
-prediction step batched over five IMUs, to show whether batching the five nodes in numpy pays.
+sample), ours through ``OrientationFilter.update`` (with its numpy in/out), the five-node
+``BodyOrientation.update_imu`` per node sample (with and without the elbow constraint), VQF's
+compiled batch update, and VQF called per sample from Python. It also times a numpy version of
+just the prediction step batched over five IMUs, to show whether batching the five nodes in numpy
+pays.
 Medians of several repeats of process CPU time; the machine is shared, so ratios matter more
 than absolute numbers.
 """
@@ -22,6 +24,8 @@ from pathlib import Path
 import numpy as np
 
 from edge.orientation import FilterParams, OrientationFilter, initial_state, step
+from edge.orientation.body import BodyOrientation
+from edge.types import SEGMENTS, ImuSample
 
 TARGET_US = 30.0
 
@@ -42,6 +46,20 @@ def _data(n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, float, str]:
     acc = np.tile([0.0, 0.0, 9.81], (n, 1)) + rng.normal(0.0, 0.2, (n, 3))
     mag = np.tile([0.0, 20.0, -40.0], (n, 1)) + rng.normal(0.0, 0.5, (n, 3))
     return gyr, acc, mag, 225.0, "synthetic"
+
+
+def _body_samples(gyr: np.ndarray, acc: np.ndarray, mag: np.ndarray,
+                  dt: float) -> list[tuple[str, ImuSample]]:
+    """The recording as five nodes' interleaved :class:`ImuSample` streams (the same motion on
+    every node: only the cost is measured)."""
+    out = []
+    step_ns = int(round(dt * 1e9))
+    for i in range(gyr.shape[0]):
+        for k, seg in enumerate(SEGMENTS):
+            t = i * step_ns + k * (step_ns // len(SEGMENTS))
+            out.append((seg, ImuSample(seg, i, 0, t, t, (0, 0, 0), (0, 0, 0), (0, 0, 0),
+                                       acc[i], gyr[i], mag[i])))
+    return out
 
 
 def _time(fn, repeats: int) -> float:  # type: ignore[no-untyped-def]
@@ -109,8 +127,20 @@ def main(words: list[str], argv: list[str]) -> int:
         for i in range(n):
             f.update(gyr[i], acc[i], mag[i], dt)
 
+    body_samples = _body_samples(gyr, acc, mag, dt)
+
+    def body(constrain: bool) -> None:
+        b = BodyOrientation(params, constrain=constrain)
+        for seg, smp in body_samples:
+            b.update_imu(seg, smp)
+
     results: dict[str, float] = {}
     results["ours_step"] = _time(ours_step, repeats) / n * 1e6
+    nb_body = len(body_samples)
+    results["body_update_imu_constrained"] = (
+        _time(lambda: body(True), max(1, repeats - 2)) / nb_body * 1e6)
+    results["body_update_imu_unconstrained"] = (
+        _time(lambda: body(False), max(1, repeats - 2)) / nb_body * 1e6)
     results["ours_update"] = _time(ours_update, max(1, repeats - 2)) / n * 1e6
     results["ours_predict_only"] = _time(ours_predict_only, max(1, repeats - 2)) / n * 1e6
     try:
@@ -149,6 +179,14 @@ def main(words: list[str], argv: list[str]) -> int:
         "ratio_ours_to_vqf_batch": results["ours_step"] / results.get("vqf_batch", math.nan),
         "ratio_ours_to_vqf_python_loop": results["ours_step"] / results.get("vqf_python_loop",
                                                                           math.nan),
+        # BodyOrientation.update_imu per node sample (five nodes interleaved, elbow constraint
+        # on as the service runs it): the filter step, the constraint and the segment output
+        "body_us_per_sample": {"ours": results["body_update_imu_constrained"],
+                               "ours_unconstrained": results["body_update_imu_unconstrained"],
+                               "vqf": results.get("vqf_batch", math.nan),
+                               "vqf_python_loop": results.get("vqf_python_loop", math.nan)},
+        "body_five_nodes_225hz_core_fraction":
+            results["body_update_imu_constrained"] * 5 * 225 * 1e-6,
         "target_us": TARGET_US,
         "target_met": results["ours_step"] <= TARGET_US,
         "five_nodes_225hz_core_fraction": results["ours_step"] * 5 * 225 * 1e-6,
@@ -163,6 +201,8 @@ def main(words: list[str], argv: list[str]) -> int:
           f"vs our scalar prediction)")
     print(f"  ours vs target {TARGET_US:.0f} us: {'met' if out['target_met'] else 'NOT met'}; "
           f"five nodes at 225 Hz use {100 * out['five_nodes_225hz_core_fraction']:.1f} % of a core")
+    print(f"  BodyOrientation.update_imu (elbow constraint): five nodes at 225 Hz use "
+          f"{100 * out['body_five_nodes_225hz_core_fraction']:.1f} % of a core")
     args.json.parent.mkdir(parents=True, exist_ok=True)
     args.json.write_text(json.dumps(out, indent=2))
     return 0
