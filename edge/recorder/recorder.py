@@ -51,7 +51,7 @@ from edge.types import DriverEvent, Frame, ImuSample
 RESERVE_NAME = ".kinefuse-reserve"
 
 # Queue item kinds (small ints: the hot path stores (kind, payload) tuples only).
-_IMU, _FRAME, _POSE, _J2D, _EVENT, _LOG, _CLOCK, _DROP, _LATCH, _SYNC = range(10)
+_IMU, _FRAME, _POSE, _J2D, _EVENT, _LOG, _CLOCK, _DROP, _LATCH, _SYNC, _IMUS = range(11)
 
 #: Degradation levels on a full disk and the topic kinds each level still writes.
 LEVEL_NAMES: tuple[str, ...] = ("all", "no_video", "imu_only", "stopped")
@@ -227,6 +227,7 @@ class Recorder:
         self._reopen_after_ns = 0
         self._latched: dict[str, Any] = {}
         self._imu_msgs: dict[str, Any] = {}  # node -> its kinefuse.ImuSample, reused
+        self._imu_topics: dict[str, str] = {}  # node -> /imu/<node> (write_imus batches)
         self._written: dict[str, int] = {}
         self._last_seen: dict[str, int] = {}
         self._silent: set[str] = set()
@@ -343,8 +344,15 @@ class Recorder:
         return self._put(_IMU, sample)
 
     def write_imus(self, samples: Iterable[ImuSample]) -> int:
-        """Queue the samples a driver's ``read()`` returned; returns how many were accepted."""
-        return sum(self._put(_IMU, s) for s in samples)
+        """Queue IMU samples (any nodes, each node's in order) as one queue entry, written in
+        one pass by the writer thread (the same records as :meth:`write_imu` for each, a
+        few us a sample cheaper: one hand-over, per-node lookups once); returns how many
+        were accepted: all, or none when the queue is full or the recorder stopped (then
+        each is counted as dropped)."""
+        batch = list(samples)  # the caller may reuse its list
+        if not batch:
+            return 0
+        return len(batch) if self._put(_IMUS, batch) else 0
 
     def write_frame(self, frame: Frame, jpeg_bytes: bytes | None = None) -> bool:
         """Queue a camera frame. Without ``jpeg_bytes`` (and video_format 'jpeg') the writer
@@ -463,6 +471,10 @@ class Recorder:
         return payload[0], "", 0
 
     def _drop_now(self, kind: int, payload: Any, reason: str) -> None:
+        if kind == _IMUS:
+            for sample in payload:
+                self._drop_now(_IMU, sample, reason)
+            return
         topic, source, t = self._topic_of(kind, payload)
         self._count_drop(topic, source, t, reason)
 
@@ -529,6 +541,9 @@ class Recorder:
             self._unlock()
 
     def _handle_safe(self, kind: int, payload: Any, now: int) -> None:
+        if kind == _IMUS:
+            self._handle_imus(payload, now)  # each sample's failure is its own
+            return
         try:
             self._handle(kind, payload, now)
         except OSError as exc:
@@ -545,6 +560,46 @@ class Recorder:
                 frame, jpeg = payload
                 with self._qbytes_lock:
                     self._qbytes -= len(jpeg) if jpeg is not None else int(frame.image.nbytes)
+
+    def _handle_imus(self, samples: list[ImuSample], now: int) -> None:
+        """Write a :meth:`write_imus` batch: per sample exactly what ``_handle`` does for an
+        ``_IMU`` entry (the same records, drops counted per sample), with the per-node
+        topic, message and channel looked up once per node and one rotation check per 16
+        samples as in the writer loop."""
+        off = self.utc_offset_ns
+        msgs = self._imu_msgs
+        topics = self._imu_topics
+        written = self._written
+        fill = E.fill_imu_message
+        writable = self._writable
+        k = 0
+        for p in samples:
+            k += 1
+            if not k & 15:
+                self._maybe_rotate(now)
+            node = p.node
+            topic = topics.get(node)
+            if topic is None:
+                topic = topics[node] = T.imu_topic(node)
+            try:
+                seg = writable(topic, "imu", node, p.t_recv_ns, now)
+                if seg is None:
+                    continue
+                msg = msgs.get(node)
+                if msg is None:
+                    msg = msgs[node] = E.imu_message(p, off)
+                else:
+                    fill(msg, p, off)
+                seg.add(seg.channel(topic), p.t_recv_ns + off, p.t_sample_ns + off,
+                        msg.SerializeToString(), p.seq)
+                written[topic] = written.get(topic, 0) + 1
+            except OSError as exc:
+                self._count_drop(topic, node, p.t_recv_ns, "disk_full")
+                self._disk_error(exc, now)
+            except Exception as exc:  # a bad sample must never kill the writer thread
+                self._count_drop(topic, node, p.t_recv_ns, "invalid")
+                self._diag(now, "error", "bad_message",
+                           f"dropped a message for {topic}: {type(exc).__name__}: {exc}")
 
     def _writable(self, topic: str, kind_name: str, source: str, t_ns: int,
                   now: int) -> SegmentWriter | None:

@@ -12,6 +12,7 @@ with ENOSPC to simulate a full disk.
 from __future__ import annotations
 
 import io
+import itertools
 import os
 import shutil
 import struct
@@ -179,6 +180,23 @@ class SegmentWriter:
             pass
 
 
+class _FastMessageIndex(MessageIndex):
+    """A chunk's message index that writes its (log time, offset) entries in one struct.pack:
+    the same record bytes as :meth:`mcap.records.MessageIndex.write` (opcode, channel id,
+    entries length, then each entry's two little-endian u64), which packs and writes each
+    u64 on its own (two calls a message, ~2 us a message at the chunk's end here)."""
+
+    def write(self, stream: Any) -> None:
+        from mcap.opcode import Opcode
+
+        recs = self.records
+        stream.start_record(Opcode.MESSAGE_INDEX)
+        stream.write(struct.pack("<HI", self.channel_id, len(recs) * 16))
+        if recs:
+            stream.write(struct.pack(f"<{2 * len(recs)}Q", *itertools.chain.from_iterable(recs)))
+        stream.finish_record()
+
+
 class _FastMessages:
     """The ``mcap`` Writer's add_message for chunked files, in one struct.pack: the same bytes,
     statistics, chunk message indexes and chunk boundaries (a test writes one file each way and
@@ -237,8 +255,8 @@ class _FastMessages:
             cb.message_end_time = log_time
         index = cb.message_indices.get(channel_id)
         if index is None:
-            index = cb.message_indices[channel_id] = MessageIndex(channel_id=channel_id,
-                                                                  records=[])
+            index = cb.message_indices[channel_id] = _FastMessageIndex(channel_id=channel_id,
+                                                                       records=[])
         buf = cb.record_writer._buffer  # replaced by a fresh one at every chunk end
         index.records.append((log_time, buf.tell()))
         cb.num_messages += 1

@@ -519,11 +519,35 @@ class Service:
             self._imu_demand.need(wake)
 
     def _write_released(self, rec: RecorderLike, out: list[tuple[str, Item]]) -> None:
-        """Hand released items to the recorder, counting per source what the recorder took
-        without raising."""
+        """Hand released items to the recorder in their order, counting per source what the
+        recorder took without raising. Runs of IMU samples go as one ``write_imus`` batch
+        when the recorder has it (one queue entry instead of one per sample)."""
         recorded = self._recorded
         write_imu = rec.write_imu
+        write_many: Callable[[list[Item]], Any] | None = getattr(rec, "write_imus", None)
+        run: list[Item] = []
+        run_sources: dict[str, int] = {}
+
+        def flush() -> None:
+            assert write_many is not None
+            try:
+                write_many(run)
+            except Exception as exc:  # noqa: BLE001 - one bad write must not stop recording
+                self._write_failed(write_many, exc)
+            else:
+                for src, n in run_sources.items():
+                    recorded[src] = recorded.get(src, 0) + n
+            run.clear()
+            run_sources.clear()
+
         for source, it in out:
+            is_frame = isinstance(it, Frame)
+            if write_many is not None and not is_frame:
+                run.append(it)
+                run_sources[source] = run_sources.get(source, 0) + 1
+                continue
+            if run:
+                flush()  # the samples before this frame stay before it in the queue
             try:
                 if isinstance(it, Frame):
                     # the camera's own JPEG bytes, when it delivered JPEG: not re-encoded
@@ -534,10 +558,11 @@ class Service:
                 else:
                     write_imu(it)
             except Exception as exc:  # noqa: BLE001 - one bad write must not stop recording
-                self._write_failed(rec.write_frame if isinstance(it, Frame) else write_imu,
-                                   exc)
+                self._write_failed(rec.write_frame if is_frame else write_imu, exc)
             else:
                 recorded[source] = recorded.get(source, 0) + 1
+        if run:
+            flush()
 
     def _write_failed(self, fn: Callable[..., Any], exc: Exception) -> None:
         key = f"{getattr(fn, '__name__', fn)}:{type(exc).__name__}"

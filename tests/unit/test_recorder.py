@@ -494,3 +494,41 @@ def test_concurrent_producers_every_sample_accounted(tmp_path: Path) -> None:
         logged_drops[d.topic] += d.count
     assert all(logged_drops[f"/imu/{n_}"] == st.dropped.get(f"/imu/{n_}", {}).get("queue_full", 0)
                for n_ in SEGMENTS)
+
+
+def test_write_imus_batch_writes_the_records_write_imu_does(tmp_path: Path) -> None:
+    """A write_imus batch gives exactly the messages of write_imu per sample (same topics,
+    times, sequences, bytes, in order), through a segment rotation; a batch after stop is
+    counted as dropped sample by sample."""
+    samples = [imu_sample(SEGMENTS[i % 3], i // 3, 10**9 + i * 1_481_481) for i in range(3000)]
+    got = []
+    for way in ("single", "batch"):
+        d = tmp_path / way
+        d.mkdir()
+        rec = Recorder(_cfg(d, segment_max_bytes=70_000, chunk_size_bytes=8_000))
+        rec.start()
+        rec.utc_offset_ns = 0  # both logs on the same time base
+        for k in range(0, len(samples), 97):
+            chunk = samples[k:k + 97]
+            if way == "single":
+                assert all(rec.write_imu(s) for s in chunk)
+            else:
+                assert rec.write_imus(chunk) == len(chunk)
+                chunk.clear()  # the recorder keeps its own list
+            time.sleep(0.001)
+        rec.stop()
+        assert len(list(d.glob("*.mcap"))) > 2  # rotated inside batches too
+        out = []
+        for f in sorted(d.glob("*.mcap")):
+            with open(f, "rb") as fh:
+                for _s, ch, msg in make_reader(fh).iter_messages():
+                    if ch.topic.startswith("/imu/"):
+                        out.append((ch.topic, msg.log_time, msg.publish_time, msg.sequence,
+                                    msg.data))
+        got.append(out)
+        assert rec.status().written.get("/imu/torso") == 1000
+    assert len(got[0]) == len(samples)
+    assert got[0] == got[1]
+    assert rec.write_imus(samples[:5]) == 0
+    assert rec.status().dropped["/imu/torso"]["recorder_stopped"] == 2
+    assert rec.status().dropped["/imu/left_upper_arm"]["recorder_stopped"] == 2
