@@ -43,7 +43,8 @@ Gyro bias
 
 Output
     What the filter hands out (``FilterState.q_out``) is ``q`` turned about a horizontal axis onto
-    a second, shorter-lag world-frame low-pass of the specific force (two stages of tau/2): the
+    a second, shorter-lag world-frame low-pass of the specific force (a second-order Butterworth of
+    lag tau, ``FilterParams.output_lp_butterworth``; ``out_lp`` holds its rate and value): the
     Kalman tilt lags the low-pass plus its own correction time constant, the output only the
     low-pass (``FilterParams.output_tilt_correction`` gives the derivation and the measurements).
 
@@ -64,6 +65,9 @@ from edge.orientation.calibration import HardIronParams, OnlineHardIron
 from edge.types import GRAVITY_MPS2
 
 F64 = NDArray[np.float64]
+
+
+_SQRT2 = math.sqrt(2.0)
 
 
 class OrientationError(ValueError):
@@ -156,6 +160,21 @@ class FilterParams:
       using the output tilt for the magnetometer's projection helped slow translation and hurt
       fast translation and the rig; compensating the magnetometer's ~10 ms lag behind the gyro
       (measured on BROAD) hurt fast rotation. None of those is in.
+    - ``output_lp_butterworth`` (default on): the output's low-pass is a second-order Butterworth
+      of the same first-order lag tau (``1 / (1 + s tau + s^2 tau^2 / 2)``, corner
+      ``sqrt(2) / tau``) instead of two real stages of tau/2 (``1 / (1 + s tau/2)^2``). Why:
+      among second-order low-passes with lag tau (the ``s`` coefficient, which sets the drift
+      term of the bounded-velocity derivation), the ``s^2`` coefficient sets the attenuation of
+      the linear acceleration above the corner (``~1 / (c2 s^2)``); the largest ``c2`` without a
+      resonance peak is the maximally flat (Butterworth) ``tau^2 / 2``, twice the cascade's
+      ``tau^2 / 4``, so it rejects limb motion 6 dB better at the same lag (VQF filters its
+      inclination with a Butterworth for the same reason, Laidig & Seel 2023). Measured after the
+      derivation: the synthetic 3 m/s^2 back-and-forth case 0.54 -> 0.35 deg inclination, the
+      bias-shift lag unchanged (0.71); BROAD 8 trials 2.175 -> 2.161, halves 1.366 -> 1.354 and
+      2.984 -> 2.967, translation 0.88 -> 0.83 (VQF 0.82; inclination 11: 0.52 -> 0.41, VQF
+      0.42), stationary magnet 1.44 -> 1.47; simulated rig unconstrained BodyOrientation
+      better or equal on all four scenarios (constrained bodies do not use the output); ring
+      unconstrained rigid 6.02 -> 6.00, non-rigid 7.33 -> 7.34, constrained 5.16 -> 5.15, 5.66.
     - ``mag_tilt_coupling`` (default on): the magnetometer update uses the linearised measurement
       model of the heading innovation instead of treating it as a measurement of the heading
       error alone. With ``q_true = exp(dtheta) q`` the projected field is ``m_w - dtheta x m_w``;
@@ -233,6 +252,7 @@ class FilterParams:
     use_mag: bool = True
     output_tilt_correction: bool = True
     mag_tilt_coupling: bool = True
+    output_lp_butterworth: bool = True
 
     def __post_init__(self) -> None:
         for name in ("gyro_noise", "acc_noise", "acc_rest_noise", "mag_noise", "gyro_white",
@@ -274,7 +294,8 @@ class FilterState(NamedTuple):
     acc_used: bool
     mag_used: bool
     at_rest: bool
-    # the output: q with the tilt of the output low-pass (two stages, world frame) removed
+    # the output: q with the tilt of the output low-pass (world frame) removed; out_lp is the
+    # Butterworth's (rate, value), or the two stages of the cascade
     q_out: tuple[float, float, float, float] = (1.0, 0.0, 0.0, 0.0)
     out_lp: tuple[float, float, float, float, float, float] = (0.0,) * 6
 
@@ -499,7 +520,7 @@ def step(params: FilterParams, st: FilterState,
                            0.0, (0.0, 0.0, na0, 0.0, 0.0, na0), mn, mdip,
                            mvalid and not moving0, mn, mdip, 0.0, 0.0, 0.0, 0.0,
                            p.acc_lp_recover_hold_s if moving0 else 0.0, False, False, False,
-                           q0, (0.0, 0.0, na0, 0.0, 0.0, na0))
+                           q0, (0.0, 0.0, 0.0 if p.output_lp_butterworth else na0, 0.0, 0.0, na0))
 
     qw, qx, qy, qz = st.q
     bx, by, bz = st.bias
@@ -655,7 +676,20 @@ def step(params: FilterParams, st: FilterState,
             lwy += gam * (way - lwy)
             lwz += gam * (waz - lwz)
             l1x, l1y, l1z = lwx, lwy, lwz
-        if p.output_tilt_correction:
+        if p.output_tilt_correction and p.output_lp_butterworth:
+            # the output's low-pass: second-order Butterworth of first-order lag tau
+            # (FilterParams.output_lp_butterworth), y'' = wc^2 (x - y) - sqrt(2) wc y' with
+            # wc = sqrt(2) / tau, semi-implicit Euler (wc dt << 1); o1 = y', o2 = y
+            wc = _SQRT2 / tau_a
+            kx_ = wc * wc * dt
+            kd_ = _SQRT2 * wc * dt
+            o1x += kx_ * (wax - o2x) - kd_ * o1x
+            o1y += kx_ * (way - o2y) - kd_ * o1y
+            o1z += kx_ * (waz - o2z) - kd_ * o1z
+            o2x += o1x * dt
+            o2y += o1y * dt
+            o2z += o1z * dt
+        elif p.output_tilt_correction:
             # the output's low-pass: two stages of tau/2 (FilterParams.output_tilt_correction)
             go = dt / (0.5 * tau_a + dt)
             o1x += go * (wax - o1x)
@@ -832,6 +866,8 @@ def step(params: FilterParams, st: FilterState,
         lwx, lwy, lwz = lw_new
         l1x, l1y, l1z = l1_new
         o1x, o1y, o1z = o2x, o2y, o2z = lw_new
+        if p.output_lp_butterworth:
+            o1x = o1y = o1z = 0.0  # at rest on the aligned gravity: no rate of change
         for i in range(3):
             for k in range(3, 6):
                 P[i * 6 + k] = 0.0

@@ -444,11 +444,26 @@ def test_coupled_heading_update_never_tilts_and_keeps_the_covariance_valid() -> 
 
 
 def test_output_tilt_correction_stays_small_under_strong_linear_acceleration() -> None:
-    # Its price: two stages of tau/2 reject fast back-and-forth motion less than the Kalman
-    # state's longer cascade (measured when written: 0.54 deg vs 0.18 deg at 3 m/s^2, 0.7 Hz).
+    # Its price: a low-pass of lag tau rejects fast back-and-forth motion less than the Kalman
+    # state's longer cascade (measured: Butterworth output 0.35 deg, two real stages 0.54 deg,
+    # state 0.18 deg at 3 m/s^2, 0.7 Hz).
     out, state = _incl_rmse_out_and_state(FilterParams(), _translating(3.0, 0.0))
-    assert out < 0.8
+    assert out < 0.5
     assert state < 0.4
+
+
+def test_butterworth_output_rejects_linear_acceleration_better_at_the_same_lag() -> None:
+    # Same first-order lag tau, twice the s^2 coefficient: ~6 dB more attenuation of the linear
+    # acceleration above the corner, the same tilt left by a bias shift (the lag).
+    cascade = FilterParams(output_lp_butterworth=False)
+    shaking = _translating(3.0, 0.0)
+    bw, _ = _incl_rmse_out_and_state(FilterParams(), shaking)
+    two, _ = _incl_rmse_out_and_state(cascade, shaking)
+    assert bw < 0.75 * two
+    shift = _translating(1.0, 0.2)
+    bw_lag, _ = _incl_rmse_out_and_state(FilterParams(), shift)
+    two_lag, _ = _incl_rmse_out_and_state(cascade, shift)
+    assert bw_lag == pytest.approx(two_lag, rel=0.05)
 
 
 def test_body_constraint_moves_the_kalman_state_with_the_output() -> None:
