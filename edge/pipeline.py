@@ -224,6 +224,9 @@ class FusionPipeline:
         self._next_solve_frame = 0  # a refused solve waits dlt.retry_frames before the next
         self._factory = tracker_factory or (
             lambda joint, seed: make_tracker(self.params.tracker, self.params.n_particles, seed))
+        # the built-in IVT/LSST trackers take one float32 grey frame shared by all six (each
+        # would convert the 720x576 BGR frame itself: ~0.5 ms, six times a frame)
+        self._share_grey = tracker_factory is None and self.params.tracker in ("lsst", "ivt")
         self._bg = BackgroundModel()
         self._trackers: dict[str, object] = {}
         self._hist: dict[str, NDArray[np.float32]] = {}
@@ -340,6 +343,11 @@ class FusionPipeline:
         dt = max((int(t_ns) - self._t_prev) * 1e-9, 1e-3)
         self._t_prev = int(t_ns)
         mask = self._mask(image)
+        if self._share_grey:
+            from edge.vision.base import to_gray_float
+
+            # what each tracker's own to_gray_float(image) gives: identical results
+            image = to_gray_float(image)  # type: ignore[assignment]
         if self._ukf is None:
             return self._step_calibrating(image, int(t_ns), q, mask)
         return self._step_fused(image, int(t_ns), q, mask, dt)
