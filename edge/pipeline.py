@@ -224,8 +224,9 @@ class FusionPipeline:
         self._next_solve_frame = 0  # a refused solve waits dlt.retry_frames before the next
         self._factory = tracker_factory or (
             lambda joint, seed: make_tracker(self.params.tracker, self.params.n_particles, seed))
-        # the built-in IVT/LSST trackers take one float32 grey frame shared by all six (each
-        # would convert the 720x576 BGR frame itself: ~0.5 ms, six times a frame)
+        # the built-in IVT/LSST trackers take one float32 grey frame and one mask integral
+        # image shared by all six (each would make its own from the 720x576 frame and mask:
+        # ~0.5 and ~0.6 ms, six times a frame)
         self._share_grey = tracker_factory is None and self.params.tracker in ("lsst", "ivt")
         self._bg = BackgroundModel()
         self._trackers: dict[str, object] = {}
@@ -344,10 +345,12 @@ class FusionPipeline:
         self._t_prev = int(t_ns)
         mask = self._mask(image)
         if self._share_grey:
-            from edge.vision.base import to_gray_float
+            from edge.vision.base import MaskIntegral, to_gray_float
 
-            # what each tracker's own to_gray_float(image) gives: identical results
+            # what each tracker's own to_gray_float(image) and mask integral give: identical
+            # results, made once for the six
             image = to_gray_float(image)  # type: ignore[assignment]
+            mask = MaskIntegral(mask)  # type: ignore[assignment]
         if self._ukf is None:
             return self._step_calibrating(image, int(t_ns), q, mask)
         return self._step_fused(image, int(t_ns), q, mask, dt)

@@ -169,18 +169,42 @@ def box_from_center(cx: float, cy: float, w: float, h: float) -> Box:
     return (cx - w / 2.0, cy - h / 2.0, w, h)
 
 
-def foreground_fraction(mask: NDArray[np.uint8], boxes: NDArray[np.float64]) -> NDArray[np.float64]:
-    """Fraction of foreground pixels (mask > 0) inside each of N boxes ``(x, y, w, h)``.
-
-    Vectorised with one integral image; boxes are clipped to the image (an empty box gives 0).
+class MaskIntegral:
+    """A foreground mask's integral image (pixels with mask > 0 counted), made once per frame
+    and passed wherever a tracker takes ``mask``, so several trackers on one frame share it
+    (each would otherwise build its own: ~0.6 ms for 720x576 here). ``shape`` and ``ndim``
+    are the mask's, as the trackers' checks read them.
 
     Raises:
         VisionInputError: mask not 2-D.
     """
-    if mask.ndim != 2:
-        raise VisionInputError(f"mask must be HxW, got shape {mask.shape}")
+
+    __slots__ = ("ii", "shape")
+    ndim = 2
+
+    def __init__(self, mask: NDArray[np.uint8]) -> None:
+        if mask.ndim != 2:
+            raise VisionInputError(f"mask must be HxW, got shape {mask.shape}")
+        self.shape: tuple[int, int] = (int(mask.shape[0]), int(mask.shape[1]))
+        #: (H + 1, W + 1) float64
+        self.ii: NDArray[np.float64] = cv2.integral(
+            (mask > 0).astype(np.uint8), sdepth=cv2.CV_32S).astype(np.float64)
+
+
+def foreground_fraction(mask: NDArray[np.uint8] | MaskIntegral,
+                        boxes: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Fraction of foreground pixels (mask > 0) inside each of N boxes ``(x, y, w, h)``.
+
+    Vectorised with one integral image (``mask`` may be a :class:`MaskIntegral` made
+    already); boxes are clipped to the image (an empty box gives 0).
+
+    Raises:
+        VisionInputError: mask not 2-D.
+    """
+    if not isinstance(mask, MaskIntegral):
+        mask = MaskIntegral(mask)
     hgt, wid = mask.shape
-    ii = cv2.integral((mask > 0).astype(np.uint8), sdepth=cv2.CV_32S).astype(np.float64)
+    ii = mask.ii
     x0 = np.clip(np.round(boxes[:, 0]), 0, wid).astype(np.intp)
     y0 = np.clip(np.round(boxes[:, 1]), 0, hgt).astype(np.intp)
     x1 = np.clip(np.round(boxes[:, 0] + boxes[:, 2]), 0, wid).astype(np.intp)

@@ -1,12 +1,15 @@
-"""FusionPipeline converts each frame to float grey once for its six IVT/LSST trackers
-(instead of each tracker converting the BGR frame itself): bit-identical results."""
+"""FusionPipeline converts each frame to float grey and its foreground mask to an integral
+image once for its six IVT/LSST trackers (instead of each tracker doing both itself):
+bit-identical results."""
 
 import numpy as np
+import pytest
 
 from edge import quat
 from edge.fusion import synthetic as syn
 from edge.pipeline import FusionPipeline, PipelineParams, boxes_from_points
 from edge.skeleton import Skeleton
+from edge.vision.base import MaskIntegral, VisionInputError, foreground_fraction
 
 
 def test_shared_grey_frame_gives_identical_results() -> None:
@@ -34,3 +37,16 @@ def test_shared_grey_frame_gives_identical_results() -> None:
     pipe = FusionPipeline(syn.SUBJECT, PipelineParams(n_particles=60),
                           tracker_factory=lambda joint, seed: None)
     assert not pipe._share_grey
+
+
+def test_mask_integral_gives_the_fractions_of_the_mask() -> None:
+    rng = np.random.default_rng(2)
+    mask = ((rng.random((57, 71)) > 0.6) * 255).astype(np.uint8)
+    boxes = np.column_stack([rng.uniform(-10, 70, 50), rng.uniform(-10, 60, 50),
+                             rng.uniform(0, 30, 50), rng.uniform(0, 30, 50)])
+    shared = MaskIntegral(mask)
+    assert shared.shape == mask.shape and shared.ndim == 2
+    np.testing.assert_array_equal(foreground_fraction(shared, boxes),
+                                  foreground_fraction(mask, boxes))
+    with pytest.raises(VisionInputError, match="HxW"):
+        MaskIntegral(np.zeros((4, 4, 3), np.uint8))
