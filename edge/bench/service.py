@@ -119,7 +119,7 @@ def _cpu_window(fn_ready: Any, seconds: float, tick: Any = None) -> tuple[float,
     while time.monotonic() - t0 < seconds:
         if tick is not None:
             tick()
-        time.sleep(0.05)
+        time.sleep(0.1)  # as Service.run polls
     wall, cpu, th1 = time.monotonic() - t0, time.process_time() - c0, thread_cpu_s()
     _LAST_BREAKDOWN.clear()
     _LAST_BREAKDOWN.update({k: round(100 * (v - th0.get(k, 0.0)) / wall, 2)
@@ -232,6 +232,12 @@ def run_fuse(cfg: Any, assets: Any, epoch: int, warm_max_s: float, measure_s: fl
                     pct(parts[:, 1] - parts[:, 0], 50) if len(parts) else float("nan"),
                 "fusion step incl. JPEG decode, publish":
                     pct(parts[:, 2] - parts[:, 1], 50) if len(parts) else float("nan")},
+            # the same split at the 99th percentile of each stage (what the tail is made of)
+            "latency_parts_p99_ms": {
+                "bus": pct(parts[:, 0], 99) if len(parts) else float("nan"),
+                "queue": pct(parts[:, 1] - parts[:, 0], 99) if len(parts) else float("nan"),
+                "step": pct(parts[:, 2] - parts[:, 1], 99) if len(parts) else float("nan")},
+            "extrapolated_frames": svc.extrapolated_frames,
             "skipped_frames": c.skipped_frames, "rss_mb": rss / 1e6, "peak_rss_mb": hwm / 1e6,
             "calibrated_before_measure": calibrated, "warm_s": time.monotonic() - t0 - wall,
             "threads": threads}
@@ -348,6 +354,8 @@ def main(words: list[str], argv: list[str]) -> int:
         "fusion_step_p50_ms": fuse["fusion_step_p50_ms"],
         "fusion_step_p99_ms": fuse["fusion_step_p99_ms"],
         "latency_parts_p50_ms": fuse["latency_parts_p50_ms"],
+        "latency_parts_p99_ms": fuse["latency_parts_p99_ms"],
+        "extrapolated_frames": fuse["extrapolated_frames"],
         "calibrated_before_measure": fuse["calibrated_before_measure"],
         "cpu_pump_pct": pump_r["cpu_pct"],
         "ratio_record_vs_pump": (rec_mj["cpu_pct"] / pump_r["cpu_pct"] if pump_r["cpu_pct"]
@@ -377,6 +385,8 @@ def main(words: list[str], argv: list[str]) -> int:
         print(f"{k:24s} {v:8.2f}{tgt}")
     print("latency p50 by stage (ms): " + ", ".join(
         f"{k} {v:.1f}" for k, v in out["latency_parts_p50_ms"].items()))
+    print("latency p99 by stage (ms): " + ", ".join(
+        f"{k} {v:.1f}" for k, v in out["latency_parts_p99_ms"].items()))
     split = ", ".join(f"{k} {v:.1f}" for k, v in sorted(
         out["cpu_record_mjpeg_by_thread_pct"].items(), key=lambda kv: -kv[1]))
     print(f"record-only CPU by thread, MJPEG camera (% of a core): {split}")

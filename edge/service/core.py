@@ -38,7 +38,7 @@ from collections import deque
 from collections.abc import Callable, Mapping
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any, Protocol
+from typing import Any, NamedTuple, Protocol
 
 import numpy as np
 
@@ -141,6 +141,14 @@ def default_open_driver(name: str, uri: str) -> Driver[Any]:
 
 
 # --- the fusion feeder: bounded, frames skipped rather than queued -------------------------------
+class SkippedFrame(NamedTuple):
+    """What is kept of a frame the fusion skipped until it is logged: not the frame (a decoded
+    720x576 frame is 1.2 MB, and a stall skips 25 a second)."""
+
+    seq: int
+    t_sample_ns: int
+
+
 class FusionFeeder:
     """Between the bus and the fusion thread. IMU samples queue (up to ``max_imu``, about 5 s of
     the full rig, so a stuck fusion holds a few MB at most; beyond that the oldest are skipped
@@ -156,7 +164,7 @@ class FusionFeeder:
         self._cond = threading.Condition()
         self.skipped_frames = 0
         self.skipped_imu = 0
-        self._pending_skips: list[Frame] = []
+        self._pending_skips: list[SkippedFrame] = []
         self._pending_imu_skips = 0
 
     def put(self, item: Item) -> None:
@@ -168,7 +176,7 @@ class FusionFeeder:
                             self._items[i] = None  # tombstone keeps the IMU order intact
                             self._frames -= 1
                             self.skipped_frames += 1
-                            self._pending_skips.append(old)
+                            self._pending_skips.append(SkippedFrame(old.seq, old.t_sample_ns))
                             break
                 self._frames += 1
             else:
@@ -178,7 +186,7 @@ class FusionFeeder:
                         if isinstance(old, Frame):
                             self._frames -= 1
                             self.skipped_frames += 1
-                            self._pending_skips.append(old)
+                            self._pending_skips.append(SkippedFrame(old.seq, old.t_sample_ns))
                         elif old is not None:
                             self._imu -= 1
                             self.skipped_imu += 1
@@ -210,9 +218,9 @@ class FusionFeeder:
         """The fusion thread declined ``frame`` (CPU budget): count and record it as skipped."""
         with self._cond:
             self.skipped_frames += 1
-            self._pending_skips.append(frame)
+            self._pending_skips.append(SkippedFrame(frame.seq, frame.t_sample_ns))
 
-    def take_skips(self) -> tuple[list[Frame], int]:
+    def take_skips(self) -> tuple[list[SkippedFrame], int]:
         """Frames and IMU samples skipped since the last call (to record them)."""
         with self._cond:
             frames, self._pending_skips = self._pending_skips, []
@@ -290,7 +298,7 @@ class Service:
             window_ns = max(window_ns, int((imu_coalesce_s + 3 * _BUS_TICK_S) * NS))
         self._bus = ReorderBuffer[tuple[str, Item]](window_ns)
         self._feeder = FusionFeeder()
-        self._skip_frames: list[Frame] = []
+        self._skip_frames: list[SkippedFrame] = []
         self._skip_imu = 0
         self._last_skip_event_ns = 0
         self._received: dict[str, int] = {}

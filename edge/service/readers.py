@@ -24,6 +24,9 @@ from drivers.errors import DriverError
 from edge.types import DriverEvent, EventKind, Frame, ImuSample
 
 Item = ImuSample | Frame
+#: how often the reader of a driver that delivers through a sink looks at it (s): events
+#: (clock fits, status) wait at most this long for the bus; a bare wake-up costs ~50 us here
+_SINK_IDLE_S = 0.25
 
 
 @dataclass(frozen=True, slots=True)
@@ -225,14 +228,18 @@ class DeviceReader:
             if self._coalesce > 0 and callable(set_demand):
                 set_demand(self._demand, self._coalesce)
             set_sink = getattr(driver, "set_sink", None)
-            if callable(set_sink):
+            sinking = callable(set_sink)
+            if set_sink is not None and sinking:
                 # the driver's thread delivers itself: no wake-up of this thread per frame
-                # (which then only waits in read() for a fatal error, and polls events)
+                # (which then only looks for a fatal error, a sink fallback's queue and the
+                # events, _SINK_IDLE_S apart, and stops at once when asked)
                 set_sink(self._sink)
             next_events = 0.0
             coalesce, demand = self._coalesce, self._demand
             while not self._stop.is_set():
-                got = driver.read(self._timeout)
+                if sinking and self._stop.wait(_SINK_IDLE_S):
+                    break
+                got = driver.read(0.0 if sinking else self._timeout)
                 items: list[Item]
                 if got is None:
                     items = []
