@@ -83,6 +83,10 @@ class UkfParams:
     reacquire_frames: int = 8
     reacquire_root_m: float = 0.3
     reacquire_rot_rad: float = 0.3
+    # fewest gated parts that update the filter: fewer are dropped (the floor pseudo-measurement
+    # still applies). One part alone lets its tracker, re-acquired at the estimate and searching
+    # around it, confirm the estimate's own drift, and leaves the root's depth to it
+    min_parts: int = 1
     # pseudo-measurement sd of each elbow's flexion angle about the IMUs' own, rad (None: off):
     # the two arm IMUs measure the angle between them well (IMU-only elbow-angle error ~10 deg
     # on the rig, the fused one ~20 deg when the upper arm and forearm are corrected apart)
@@ -417,6 +421,8 @@ class PoseUKF:
                 else:
                     keep.append(j)
             names = keep
+        if len(names) < p.min_parts:
+            names = []
         self._diverging = self._diverging + 1 if len(rejected) >= 2 else 0
         reacquired = self._diverging >= p.reacquire_frames
         if reacquired:

@@ -235,3 +235,18 @@ def test_elbow_pseudo_measurement_keeps_the_imu_elbow_angle():
     assert moved_e > 5.0 and moved_n > 5.0  # both still follow the hand (the arm turns)
     assert bend_n > 1.0
     assert bend_e < 0.3 * bend_n
+
+
+def test_a_single_gated_part_is_not_fused_with_min_parts_two():
+    m = syn.motion(3, 25.0, seed=2)
+    cam = syn.ceiling_camera(2)
+    out = {}
+    for k in (1, 2):
+        f = PoseUKF(syn.SUBJECT, cam, m.root[0], m.q[0], params=UkfParams(min_parts=k))
+        f.predict(0.04, m.q[0])
+        pred = f.predicted_pixels()
+        i = JOINTS.index("right_shoulder")
+        r = f.update({"right_shoulder": (pred[i, 0] + 20.0, pred[i, 1], 1.0)})
+        out[k] = (r.used, float(np.linalg.norm(f.predicted_pixels()[i] - pred[i])))
+    assert out[1][0] == ("right_shoulder",) and out[1][1] > 3.0
+    assert out[2][0] == () and out[2][1] < 0.5
