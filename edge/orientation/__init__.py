@@ -11,7 +11,10 @@ One IMU
       ``.run(gyr (N,3), acc (N,3), mag (N,3) | None, rate_hz) -> (N,4)``   a recording
       ``.quat``, ``.bias`` (rad/s), ``.state`` (a :class:`FilterState`), ``.reset()``
     What ``update``/``run``/``.quat`` return is ``state.q_out``: the Kalman state ``state.q``
-    turned onto a shorter-lag low-passed gravity (``FilterParams.output_tilt_correction``).
+    turned onto a shorter-lag low-passed gravity (``FilterParams.output_tilt_correction``, a
+    second-order Butterworth of lag tau: ``FilterParams.output_lp_butterworth``).
+    ``.advance(gyro_rps, acc_mps2, mag_ut | None, dt_s) -> None``: ``update`` without the output
+    array (read ``.state.q_out``), for callers stepping many filters.
     ``step(params, state, gx, gy, gz, ax, ay, az, mag_tuple | None, dt) -> FilterState`` is the pure
     step function underneath (plain floats; ``initial_state()`` to begin). ``run(...)`` is a
     module-level shortcut. Parameters are a frozen :class:`FilterParams` whose docstring justifies
@@ -21,7 +24,9 @@ One IMU
     attitude error, gyro bias); gyro propagation; accelerometer tilt update from the specific force
     low-passed in the world frame (time constant from bounded velocity vs gyro drift, shorter while
     the bias is unknown), de-weighted/rejected by vector selection (norm error, direction
-    disagreement with the gyro prediction); magnetometer heading-only update (never tilts), gated by
+    disagreement with the gyro prediction); magnetometer heading-only update (never tilts; its
+    measurement model includes the tan(dip) coupling of the tilt error into the projected heading,
+    ``FilterParams.mag_tilt_coupling``), gated by
     the field's norm and dip against a reference learned online, with a direction gate, a minimum
     clean time, adoption of a new steady field after 20 s, and recovery timeouts so that no gate can
     lock a reference out for good; bias measured directly at rest (rest found on the
@@ -48,6 +53,8 @@ Body (``body.py``)
       ``edge.types.SEGMENTS`` order (any subset of segments per call: nodes are asynchronous)
       ``.calibrate_n_pose(facing_rad=None, torso_forward_axis=(0,0,1))`` at the static N-pose
       ``.segment_quat(name)``, ``.mounting[name]``, ``.filters[name]``
+    Per-sample cost ~23 us per node sample unconstrained, ~36 us with the elbow constraint (plain
+    floats; ``kinefuse bench orientation`` reports ``body_us_per_sample``).
     The elbows are 2-DOF joints (flexion about the upper arm's y, pronation about the forearm's z,
     fixed carrying angle): ``Joint``, ``constrain_pair`` remove the third DOF softly, split by the
     two filters' attitude variances, and feed the result back into both filters.

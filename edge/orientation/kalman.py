@@ -173,7 +173,8 @@ class FilterParams:
       bias-shift lag unchanged (0.71); BROAD 8 trials 2.175 -> 2.161, halves 1.366 -> 1.354 and
       2.984 -> 2.967, translation 0.88 -> 0.83 (VQF 0.82; inclination 11: 0.52 -> 0.41, VQF
       0.42), stationary magnet 1.44 -> 1.47; simulated rig unconstrained BodyOrientation
-      better or equal on all four scenarios (constrained bodies do not use the output); ring
+      better or equal on all four scenarios (constrained bodies do not use the output), per IMU
+      (as for ``mag_tilt_coupling``) 1.47 -> 1.41 deg; ring
       unconstrained rigid 6.02 -> 6.00, non-rigid 7.33 -> 7.34, constrained 5.16 -> 5.15, 5.66.
     - ``mag_tilt_coupling`` (default on): the magnetometer update uses the linearised measurement
       model of the heading innovation instead of treating it as a measurement of the heading
@@ -207,7 +208,9 @@ class FilterParams:
       through the bias, above), the restricted gain coupled also while recovering (2.18; the
       heading of a sensor without accelerometer then stayed 21 deg off the field). Simulated
       rig (4 scenarios, BodyOrientation without / with the elbow constraint, mean segment RMSE
-      deg) better on all four, e.g. wash_self 2.46 -> 2.35 and 1.94 -> 1.89.
+      deg) better on all four, e.g. wash_self 2.46 -> 2.35 and 1.94 -> 1.89; per IMU (15 nodes of
+      wash_self, punch_walking, bend_scoop_lift, 3 s still lead-in, installation magnetometer
+      calibration, one earth offset per node) 1.53 -> 1.47 deg.
     """
 
     gyro_noise: float = 0.01
