@@ -10,9 +10,10 @@ clock-sync accuracy, with peers measured in the same run.
   read through pyserial on the slave and decoded.
 - ``sync_rms_us`` / ``sync_p99_us``: timestamp error of the clock fit (:mod:`edge.clock`) on the
   simulated link of :func:`drivers.sim.node_clock.simulate_sync` with 1 ms mean exponential
-  jitter per direction and 50 ppm skew, over every sample after the initial sync burst (the first
-  5 s included); ``*_steady_*`` after 15 s. Peer: the NTP-style midpoint regression over the
-  lowest-round-trip quarter (``method="midpoint"``) on the same exchanges.
+  jitter per direction and 50 ppm skew, SYNC at the serial driver's default period, over
+  every sample after the initial sync burst (the first 5 s included); ``*_steady_*`` after
+  15 s. Peer: the NTP-style midpoint regression over the lowest-round-trip quarter
+  (``method="midpoint"``) on the same exchanges.
 - ``pty_sync_rms_us``: the same error for real, one virtual node over a pty with 1 ms sync jitter
   and the serial driver, against the node's ground truth.
 
@@ -193,15 +194,21 @@ def bench_pty(seconds: float) -> dict[str, Any]:
 
 
 def bench_sync(duration_s: float, seeds: int) -> dict[str, Any]:
+    from drivers.imu.serial_node import SerialNodeParams
+
+    period = SerialNodeParams(port="", name="").sync_period_s  # the serial driver's default
     res: dict[str, Any] = {"sync_duration_s": duration_s, "sync_seeds": seeds,
+                           "sync_period_s": period,
                            "sync_link": "per-direction delay 0.1 ms + exponential(mean 1 ms); "
-                                        "SYNC every 0.1 s for 5 s then 0.25 s; skew +50 ppm"}
+                                        f"SYNC every 0.1 s for 5 s then {period:g} s (the "
+                                        "serial driver's default); skew +50 ppm"}
     for label, params in (("", ClockFitParams()),
                           ("_midpoint_peer", ClockFitParams(method="midpoint"))):
         errs, steady, skews, t_cpu, n_ex = [], [], [], 0.0, 0
         for seed in range(seeds):
             t = time.process_time()
-            r = simulate_sync(duration_s, skew_ppm=50.0, seed=seed, params=params)
+            r = simulate_sync(duration_s, skew_ppm=50.0, seed=seed, params=params,
+                              period_s=period)
             t_cpu += time.process_time() - t
             n_ex += len(r.exchanges)
             e = r.errors_ns / 1e3
