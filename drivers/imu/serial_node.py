@@ -139,8 +139,8 @@ class SerialNodeParams:
             raise DriverError(f"{w}baud={self.baud} must be positive")
         if self.node_id is not None and not 0 <= self.node_id <= 255:
             raise DriverError(f"{w}node={self.node_id}; accepted 0..255")
-        if not 0.0 <= self.coalesce_s <= 0.2:
-            raise DriverError(f"{w}coalesce={self.coalesce_s}; accepted 0..0.2 s")
+        if not 0.0 <= self.coalesce_s <= 0.5:
+            raise DriverError(f"{w}coalesce={self.coalesce_s}; accepted 0..0.5 s")
         if not 0.01 <= self.sync_period_s <= 60:
             raise DriverError(f"{w}sync={self.sync_period_s}; accepted 0.01..60 s")
         for key, v in (("odr", self.odr_hz), ("acc_fs", self.acc_fs_g),
@@ -298,15 +298,15 @@ class SerialNodeDriver(ImuDriver):
 
     def set_demand(self, demand: Demand, coalesce_s: float) -> None:
         """Coalesce reads (handle several SAMPLE frames per wake-up: the per-wake cost is most
-        of this driver's CPU) for up to ``coalesce_s`` (0..0.2 s) after each read, unless the
+        of this driver's CPU) for up to ``coalesce_s`` (0..0.5 s) after each read, unless the
         consumer needs samples newer than those queued: ``demand.wait(have_ns, timeout_s)``
         returns at once then, or as soon as it does (the service's
         :class:`edge.service.readers.ImuDemand`: while a camera frame waits for the IMUs to
         pass its time). A SYNC answer due is read promptly either way. A ``coalesce`` in the
         URI wins over ``coalesce_s``. Call before or after ``open()``. Raises DriverError on
         a bad value."""
-        if not 0.0 <= coalesce_s <= 0.2:
-            raise DriverError(f"{self.name}: coalesce {coalesce_s} s; accepted 0..0.2 s")
+        if not 0.0 <= coalesce_s <= 0.5:
+            raise DriverError(f"{self.name}: coalesce {coalesce_s} s; accepted 0..0.5 s")
         if "coalesce=" not in self.uri:
             self._coalesce_s = float(coalesce_s)
         self._demand = demand

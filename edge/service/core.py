@@ -251,7 +251,7 @@ class Service:
 
     def __init__(self, cfg: Config, parts: ServiceParts, *, fuse: bool | None = None,
                  inbox_max_imu: int = 50_000, inbox_max_frames: int = 50,
-                 imu_coalesce_s: float = 0.2, fusion_imu_lead_ms: float = 25.0,
+                 imu_coalesce_s: float = 0.25, fusion_imu_lead_ms: float = 25.0,
                  fusion_imu_wait_ms: float = 20.0) -> None:
         self.cfg = cfg
         self.parts = parts

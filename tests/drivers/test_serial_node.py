@@ -376,7 +376,7 @@ def test_demand_coalesces_reads_until_newer_samples_are_needed(
     assert st.samples_lost == 0 and [x.seq for x in got] == list(range(len(got)))
     assert st.fit is not None and st.fit.rtt_min_ns < 20_000_000  # SYNC answers still prompt
     with pytest.raises(DriverError, match="coalesce"):
-        drv.set_demand(demand, 0.5)
+        drv.set_demand(demand, 0.6)  # accepted 0..0.5 s
 
 
 def test_sink_gets_every_sample_from_the_driver_thread(
