@@ -18,7 +18,10 @@ evaluation, as in the paper) or, with a known camera, from the projected IMU pos
 frames' tracked 2D joints and the IMU's 3D pose by DLT. The IMUs do not say where the subject
 stands, so the DLT is the free-root variant (:func:`edge.camera_model.dlt_free_root`), and the
 world origin is the root at the first calibration frame. Until the camera is solved the output is
-the trackers' positions (gated by conditions 1 and 3 only: condition 2 needs a projection).
+the trackers' positions (gated by conditions 1 and 3 only: condition 2 needs a projection), kept
+on their parts by :mod:`edge.fusion.calib_guide` (a weak-perspective camera fitted on the
+accepted calibration points predicts each part from the IMU pose; the trackers search around it
+and a part far from it is left out of the calibration and moved back onto it).
 """
 
 from __future__ import annotations
@@ -69,6 +72,9 @@ class PipelineParams:
     calibrating) and the UKF's covariance is re-inflated. None (default): never; with 25 it
     fired on bend_scoop_lift and v_wash, whose trackers were really lost, and made them worse
     (first 400 frames, ours 143.8 -> 196.5 and 42.7 -> 52.7 px; the other four never fired).
+    ``calib_guide``: the calibration-window guide's parameters (None: off, the trackers then
+    search with no prior until the camera is solved and nothing is left out but the gate's
+    rejections); see :mod:`edge.fusion.calib_guide` for what it changed on the rig.
     ``box_m``: side
     of a part's box in metres at
     the subject when boxes are derived from the pose. ``mog_downscale``: MOG2 runs on the frame

@@ -142,3 +142,64 @@ def test_the_gate_does_not_lock_itself_out_behind_a_wrong_fused_pose(after, lock
     else:
         assert sum(used[-20:]) >= 100 and err < 5.0
     assert pipe.lockout_breaks == (0 if lockout is None else 1)
+
+
+class _DriftTracker(_TruthTracker):
+    """On its part, except the right elbow's, which slides off by 4 px a frame from frame 10
+    (held by the background) until it is moved, and then slides again from where it was put."""
+
+    def __init__(self, joint, truth):
+        super().__init__(joint, truth)
+        self.off = np.zeros(2)
+        self.drifts = joint == "right_elbow"
+
+    def track(self, image, prior=None, mask=None):
+        from edge.vision.base import TrackResult, histogram
+
+        if self.drifts and self.k >= 10:
+            self.off = self.off + [4.0, 0.0]
+        c = self.truth[self.k, self.i] + self.off
+        return TrackResult(box=(c[0] - 10, c[1] - 10, 20, 20), center=(float(c[0]), float(c[1])),
+                           confidence=0.9, template=self.appearance,
+                           histogram=histogram(self.appearance))
+
+    def relocate(self, box):
+        super().relocate(box)
+        self.off = np.array([box[0] + box[2] / 2, box[1] + box[3] / 2]) - self.truth[self.k, self.i]
+
+
+@pytest.mark.parametrize("guide", [True, False])
+def test_calibration_guide_keeps_a_drifting_tracker_out_of_the_camera(guide):
+    # without the guide the drifting elbow's points go into the camera's calibration until the
+    # gate's link condition rejects them (~33 px); with it the part is caught at 12-17 px, left
+    # out and moved back onto its prediction
+    m, cam, q, J, uv = _scene(n=45, seed=4)
+    trackers = {}
+
+    def factory(joint, seed):
+        trackers[joint] = _DriftTracker(joint, uv)
+        return trackers[joint]
+
+    params = PipelineParams() if guide else PipelineParams(calib_guide=None)
+    pipe = FusionPipeline(syn.SUBJECT, params, tracker_factory=factory, with_imu_only=False)
+    img = np.zeros((576, 720, 3), np.uint8)
+    pipe.start(img, 0, m.q[0], boxes_from_points(uv[0], syn.SUBJECT))
+    for k in range(1, 45):
+        for tr in trackers.values():
+            tr.k = k
+        pipe.step(img, int(k * 40e6), m.q[k])
+        if pipe.calibrated:
+            break
+    assert pipe.calibrated
+    X, x, f, _, _ = pipe._acc.points()
+    # each accumulated pixel's distance from the nearest true joint of its frame
+    near = np.min(np.linalg.norm(x[:, None, :] - uv[f], axis=-1), axis=1)
+    flagged = pipe.guide_drifted
+    if guide:
+        assert float(near.max()) < 20.0
+        assert flagged[JOINTS.index("right_elbow")] > 0
+        assert flagged.sum() == flagged[JOINTS.index("right_elbow")]  # no other part
+        assert trackers["right_elbow"].relocations > 0
+    else:
+        assert int((near > 20.0).sum()) >= 5
+        assert flagged.sum() == 0
