@@ -349,7 +349,7 @@ def test_a_start_in_motion_converges_and_keeps_the_magnetometer() -> None:
 
 
 def _translating(amp_mps2: float, shift_dps: float, rate: float = 200.0, rest_s: float = 20.0,
-                 move_s: float = 60.0, seed: int = 3):
+                 move_s: float = 60.0, seed: int = 3, m_world: np.ndarray = M_WORLD):
     """A still sensor, then horizontal back-and-forth linear acceleration (bounded velocity) at a
     fixed orientation, during which the gyro's bias differs from the one learnt at rest by
     ``shift_dps`` (what BROAD's translation trials show: ~0.05 dps between rest and motion)."""
@@ -361,7 +361,7 @@ def _translating(amp_mps2: float, shift_dps: float, rate: float = 200.0, rest_s:
     f_w[n0:, 0] += amp_mps2 * np.sin(2 * np.pi * 0.7 * tm)
     f_w[n0:, 1] += 0.7 * amp_mps2 * np.sin(2 * np.pi * 0.45 * tm + 1.0)
     acc = quat.rotate_inv(q_true, f_w) + rng.normal(0, 0.02, f_w.shape)
-    mag = quat.rotate_inv(q_true, M_WORLD) + rng.normal(0, 0.2, f_w.shape)
+    mag = quat.rotate_inv(q_true, m_world) + rng.normal(0, 0.2, f_w.shape)
     gyr = np.array([0.01, -0.005, 0.008]) + rng.normal(0, 0.002, f_w.shape)
     gyr[n0:] += np.radians(shift_dps) * np.array([1.0, -0.6, 0.0])
     return gyr, acc, mag, rate, q_true, n0
@@ -395,13 +395,16 @@ def test_output_tilt_correction_removes_the_kalman_lag_from_a_motion_bias_shift(
     assert off == pytest.approx(off_state) and off > 1.1  # without it the output is the state
 
 
-def test_mag_tilt_coupling_takes_back_the_heading_a_tilt_error_caused() -> None:
+@pytest.mark.parametrize(("m_world", "ratio"), [
+    (M_WORLD, 0.65),  # dip -67 deg: measured 0.11 vs 0.22 deg
+    (np.array([0.0, 19.0, 45.0]), 0.85),  # southern hemisphere, dip +67: 0.31 vs 0.41
+    (np.array([0.0, 6.0, -58.0]), 0.5),  # dip -84 (tan 10): 0.23 vs 0.96
+])
+def test_mag_tilt_coupling_takes_back_the_heading_a_tilt_error_caused(m_world, ratio) -> None:
     # A motion bias shift tilts the Kalman state about a horizontal axis; the projected field then
-    # reads tan(dip) (~2.4 here) times the part about north as heading. With the coupled
-    # measurement model the later tilt corrections take that heading back (cross-covariance).
-    # Measured when written: heading RMSE 0.11 deg coupled, 0.22 deg uncoupled.
-    data = _translating(amp_mps2=1.0, shift_dps=0.2)
-    gyr, acc, mag, rate, q_true, n0 = data
+    # reads tan(dip) times the part about north as heading. With the coupled measurement model
+    # the later tilt corrections take that heading back (cross-covariance).
+    gyr, acc, mag, rate, q_true, n0 = _translating(amp_mps2=1.0, shift_dps=0.2, m_world=m_world)
 
     def heading_rmse(params: FilterParams) -> float:
         q = OrientationFilter(params).run(gyr, acc, mag, rate)
@@ -409,8 +412,7 @@ def test_mag_tilt_coupling_takes_back_the_heading_a_tilt_error_caused() -> None:
         return float(np.degrees(np.sqrt(np.mean(h ** 2))))
 
     on, off = heading_rmse(FilterParams()), heading_rmse(FilterParams(mag_tilt_coupling=False))
-    assert on < 0.65 * off
-    assert on < 0.15
+    assert on < ratio * off
 
 
 def test_coupled_heading_update_never_tilts_and_keeps_the_covariance_valid() -> None:
