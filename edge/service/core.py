@@ -3,10 +3,19 @@
 Threads::
 
     reader-<device> (one per device, supervised)  --deliver-->  inbox (bounded, dropouts logged)
-    bus       inbox -> ReorderBuffer (t_sample_ns) -> recorder.write_* ; fusion feeder ; health
+    bus       inbox -> ReorderBuffer (t_sample_ns) -> recorder.write_* (time order) ; health
+              inbox -> fusion feeder (arrival order; a frame once the IMUs are near its time)
     fusion    feeder -> engine.on_imu / engine.on_frame -> recorder.write_pose
     monitor   (the caller's thread, :meth:`Service.run`): supervision, health, sd_notify, status
     status    UNIX socket answering ``kinefuse status`` with the latest snapshot (JSON)
+
+Latency and CPU: the fusion gets a frame as soon as every active IMU has delivered samples
+within ``fusion_imu_lead_ms`` of its time (at most ``fusion_imu_wait_ms`` after it arrived),
+not once every IMU has passed it; the engine carries the missing few ms forward by the gyro
+rates (:meth:`edge.service.fusion.LiveFusion.orientations_at`, logged as ``fusion`` INFO
+events). Only such a frame makes the IMU readers read at once (:class:`ImuDemand`); otherwise
+they coalesce up to ``imu_coalesce_s``, and the bus collects on its 50 ms tick: recording alone
+wakes nothing early (its reorder window is widened to cover the coalescing).
 
 The fusion may fall behind: the feeder keeps at most one frame waiting and replaces it by the
 newer one, so a slow or stalled fusion skips frames (each skip is recorded as a ``fusion`` DROPS

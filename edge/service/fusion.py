@@ -16,7 +16,11 @@ Stages, all from the layers below (nothing of the method is re-implemented here)
   it the engine outputs the IMU-only pose (orientations and joints about a fixed root) and says
   so once in the log.
 
-Deterministic for a given input order, so live and replay give the same poses on the same data.
+Deterministic for a given input order: replay (time order) gives the same poses on the same log
+every time. Live, the service hands a frame over before the last few ms of IMU samples measured
+before it have arrived; the engine then carries those nodes forward by their gyro rates
+(:meth:`LiveFusion.orientations_at`), so such a frame's pose differs from replay's by that
+extrapolation (the frames and nodes concerned are logged as ``fusion`` INFO events).
 """
 
 from __future__ import annotations
