@@ -227,11 +227,13 @@ def evaluate_sim(scenario: str, params: FilterParams, lead_in_s: float = 3.0) ->
         body = BodyOrientation(params, constrain=constrain, mag_calibration=mag_cal)
         body.mounting.update(mount)
         est_all = {seg: np.empty((len(per_node[seg]), 4)) for seg in SEGMENTS}
+        sens_all = {seg: np.empty((len(per_node[seg]), 4)) for seg in SEGMENTS}
         ua_all = {side: np.empty((len(per_node[f"{side}_forearm"]), 4))
                   for side in ("left", "right")}
         for _, seg, k in merged:
             body.update_imu(seg, per_node[seg][k])
             est_all[seg][k] = body.segment_quat(seg)
+            sens_all[seg][k] = body.filters[seg].quat
             if seg.endswith("_forearm"):
                 side = seg.split("_")[0]
                 ua_all[side][k] = body.segment_quat(f"{side}_upper_arm")
@@ -250,6 +252,18 @@ def evaluate_sim(scenario: str, params: FilterParams, lead_in_s: float = 3.0) ->
             e = _elbow_flexion(ua_at_fa[side], est[fa]) - _elbow_flexion(ua_true,
                                                                          truth[fa].seg_quat)
             elbow[f"{side}_elbow"] = _rmse_deg(e)
+        if not constrain:
+            # Per IMU: each node's own sensor orientation against the rig's, after one constant
+            # earth offset per node (what a per-IMU filter can be asked for: its heading
+            # reference is the local field, which the sim's north need not match).
+            per_imu = {}
+            for seg in SEGMENTS:
+                q_s = sens_all[seg][n_lead[seg]:]
+                q_t = truth[seg].sensor_quat
+                q_o = average_quaternion(quat.mul(q_t, quat.conj(q_s)))
+                per_imu[seg] = _rmse_deg(quat.angle_between(quat.mul(q_o, q_s), q_t))
+            out["per_imu_rmse_deg"] = per_imu
+            out["mean_per_imu_rmse_deg"] = float(np.mean(list(per_imu.values())))
         out["elbow_constraint" if constrain else "no_constraint"] = {
             "segment_rmse_deg": seg_err,
             "mean_segment_rmse_deg": float(np.mean(list(seg_err.values()))),
@@ -333,6 +347,9 @@ def main(words: list[str], argv: list[str]) -> int:
         sim = results["sim"]
         print(f"\nsimulated rig {args.sim} ({sim['duration_s']:.0f} s, {args.sim_lead_in:g} s "
               "still before it): RMSE deg")
+        per = " ".join(f"{x:5.2f}" for x in sim["per_imu_rmse_deg"].values())
+        print(f"  per IMU (sensor, one earth offset per node) mean "
+              f"{sim['mean_per_imu_rmse_deg']:5.2f} [{per}]")
         for label in ("no_constraint", "elbow_constraint"):
             v = sim[label]
             segs = " ".join(f"{x:5.2f}" for x in v["segment_rmse_deg"].values())

@@ -79,3 +79,20 @@ def test_eval_orientation_rejects_a_missing_folder(tmp_path, capsys) -> None:
 
     rc = eval_orientation.main(["eval", "orientation"], ["--data", str(tmp_path / "missing")])
     assert rc == 2 and "not a folder" in capsys.readouterr().err
+
+
+def test_sim_per_imu_figure_on_the_short_scenario() -> None:
+    # The simulated rig's per-IMU figure of ``kinefuse eval chain --sim``: every node's sensor
+    # orientation after one earth offset per node. A regression bound: 0.69 deg when written.
+    from pathlib import Path
+
+    from edge.commands.eval_chain import evaluate_sim
+    from edge.orientation import FilterParams
+    from edge.types import SEGMENTS
+
+    scen = Path(__file__).resolve().parents[2] / "drivers" / "sim" / "scenarios" / "short_test.toml"
+    r = evaluate_sim(str(scen), FilterParams())
+    assert set(r["per_imu_rmse_deg"]) == set(SEGMENTS)
+    assert r["mean_per_imu_rmse_deg"] < 1.0
+    # the segment figure carries one common earth offset for all nodes on top (here larger)
+    assert r["mean_per_imu_rmse_deg"] < r["no_constraint"]["mean_segment_rmse_deg"]
