@@ -174,7 +174,8 @@ class FilterParams:
       2.984 -> 2.967, translation 0.88 -> 0.83 (VQF 0.82; inclination 11: 0.52 -> 0.41, VQF
       0.42), stationary magnet 1.44 -> 1.47; simulated rig unconstrained BodyOrientation
       better or equal on all four scenarios (constrained bodies do not use the output), per IMU
-      (as for ``mag_tilt_coupling``) 1.47 -> 1.41 deg; ring
+      (as for ``mag_tilt_coupling``) 1.47 -> 1.41 deg (``eval chain --sim``'s figure over the same
+      three: 1.41 -> 1.35; but the 4 s short_test clip 0.63 -> 0.69); ring
       unconstrained rigid 6.02 -> 6.00, non-rigid 7.33 -> 7.34, constrained 5.16 -> 5.15, 5.66.
     - ``mag_tilt_coupling`` (default on): the magnetometer update uses the linearised measurement
       model of the heading innovation instead of treating it as a measurement of the heading
