@@ -532,9 +532,9 @@ class Recorder:
                 if self._stopping and not q:
                     break
                 # Poll rather than signal per message: a condition variable notify per sample
-                # costs more CPU than 20 wake-ups a second, and 50 ms of queue is well inside
-                # the ~1 s a power cut may cost.
-                time.sleep(0.05)
+                # costs more CPU than 10 wake-ups a second, and 0.1 s of queue (a few MB at
+                # most with a raw camera) is well inside the ~1 s a power cut may cost.
+                time.sleep(0.1)
         try:
             self._shutdown()
         finally:

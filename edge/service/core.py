@@ -65,6 +65,8 @@ NS = 1_000_000_000
 #: The bus's longest sleep: IMU samples wait at most this long in the inbox (nothing needs them
 #: sooner; a frame, or a delivery while a frame waits for the IMUs, wakes the bus at once)
 _BUS_TICK_S = 0.05
+#: the same while recording alone (the IMU readers deliver every ~0.25 s then; nothing waits)
+_BUS_TICK_RECORD_S = 0.1
 #: a frame is decoded ahead when the fusion's CPU-budget rest ends within this (s): a frame waits
 #: ~14 ms (median, this rig) in the bus for the IMUs, so such a frame is taken, not skipped
 _DECODE_AHEAD_S = 0.010
@@ -303,8 +305,8 @@ class Service:
             # Recording alone asks no IMU reader for promptness, so each delivers once per
             # coalescing period (imu_coalesce_s) and the bus takes it on its tick: a source
             # is silent for up to about their sum, and a shorter window would count it as
-            # gone and release the others past it (out of order, "late"). Memory: ~0.25 s.
-            window_ns = max(window_ns, int((imu_coalesce_s + 3 * _BUS_TICK_S) * NS))
+            # gone and release the others past it (out of order, "late"). Holds ~0.55 s.
+            window_ns = max(window_ns, int((imu_coalesce_s + 3 * _BUS_TICK_RECORD_S) * NS))
         self._bus = ReorderBuffer[tuple[str, Item]](window_ns)
         self._feeder = FusionFeeder()
         self._skip_frames: list[SkippedFrame] = []
@@ -443,6 +445,7 @@ class Service:
     # -- bus thread --------------------------------------------------------------------------------
     def _bus_loop(self) -> None:
         rec = self.parts.recorder
+        tick = _BUS_TICK_S if self.fuse else _BUS_TICK_RECORD_S
         while True:
             # Only once every reader has stopped: their last deliveries must still be recorded.
             stopping = self._drain.is_set()
@@ -452,8 +455,8 @@ class Service:
                     if self._fusion_pending:  # the latest a pending frame goes to the fusion
                         t = self._fusion_pending[0].t_recv_ns + self._fusion_wait_ns
                         due = t if due is None else min(due, t)
-                    wait = _BUS_TICK_S if due is None else max(
-                        0.0, min(_BUS_TICK_S, (due - self._clock()) / NS))
+                    wait = tick if due is None else max(
+                        0.0, min(tick, (due - self._clock()) / NS))
                     if wait > 0:
                         self._inbox_cond.wait(wait)
                 self._bus_kick = False
