@@ -25,7 +25,14 @@ frames accumulate.
 
 Measured offline on the captured calibration points of ten runs (four shipped scenarios, six
 held-out seeds/camera placements), the same check made causally frame by frame kept points 2.4-
-9.5 px from the truth and dropped points 19-50 px off (all points 6.6-26 px).
+9.5 px from the truth and dropped points 19-50 px off (all points 6.6-26 px); left out only,
+without moving the trackers back, the camera got better on five runs and worse on four (fewer,
+less varied points). In the loop (first 400 frames, ours mean px without / with the guide,
+the UKF of the time): short_test 16.1 / 22.2, wash_self 29.4 / 23.2, bend_scoop_lift
+88.8 / 71.9, punch_walking 27.3 / 27.6, held-out alt_wash_self 142.1 / 45.4, alt_bend_scoop_lift
+86.3 / 104.9, v_wash 30.1 / 31.4, v_punch 116.3 / 25.7, v_wash2 40.6 / 32.1, v_punch2
+22.3 / 22.0 (mean 59.9 / 40.6, IMU-only 56.8 / 39.8): the two catastrophic cameras (centre
+4.2 and 2.5 m off) are gone; single runs are chaotic, so only the mean is claimed.
 """
 
 from __future__ import annotations

@@ -50,21 +50,25 @@ class UkfParams:
     rot_walk_rps: float = 0.1  # error-rotation random walk, rad/sqrt(s) (chosen on training)
     # random walk of the error's tilt components (about the world's horizontal axes), rad/sqrt(s);
     # None: the same as rot_walk_rps. An orientation filter's tilt is pinned by gravity and its
-    # heading is what drifts near iron, so a small value leaves vision to correct the heading
-    rot_walk_tilt_rps: float | None = None
+    # heading is what drifts near iron, so a small value leaves vision to correct the heading.
+    # 0.02 with arm_walk_correlation 0.5 and vel_tau_s 0.4 (chosen together on ten runs, four
+    # shipped scenarios and six held-out variants, two tracker seeds: see the fusion README)
+    rot_walk_tilt_rps: float | None = 0.02
     # the error rotation reverts to the IMU's orientation with this time constant, s (None:
     # a pure random walk, no anchor): a first-order Gauss-Markov error keeps a persistent offset
     # correctable while a fused pose that slid along with a wrong tracker returns to the IMU's
     rot_tau_s: float | None = 5.0
     # correlation of the upper arm's and forearm's error-rotation walks (0: independent): a common
-    # correction of the whole arm keeps the elbow angle the two IMUs measure between them. Off:
-    # each IMU's heading error is its own (hard iron), which 0.9 corrects more slowly (the drift
-    # test's bone error 5.7 deg instead of < 5); on the rig (first 400 frames) 0.9 lowered the
-    # elbow-angle error on 4 of 6 scenarios and the px error on 4 of 6, raised both on the others
-    arm_walk_correlation: float = 0.0
+    # correction of the whole arm keeps the elbow angle the two IMUs measure between them (ours'
+    # elbow-angle error was twice IMU-only's with independent walks). Each IMU's heading error is
+    # its own (hard iron), which a high correlation corrects slowly: with 0.7-0.9 the synthetic
+    # drift test's bone error is 5.4-8.0 deg instead of < 5; 0.5 keeps it
+    arm_walk_correlation: float = 0.5
     rot_init_rad: float = 0.05  # initial error-rotation sd (camera and IMU share one world)
     accel_mps2: float = 1.5  # root acceleration sd (constant-velocity model), m/s^2
-    vel_tau_s: float = 1.0  # velocity decays with this time constant without evidence
+    # the velocity decays with this time constant without evidence, s: a locked-out gate (no
+    # part used) let the root coast away at the last velocity for seconds with 1 s
+    vel_tau_s: float = 0.4
     arm_heading_init_rad: float = 0.5  # initial sd of the arm IMUs' heading errors
     root_init_m: float = 0.10
     vel_init_mps: float = 0.3

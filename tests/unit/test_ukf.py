@@ -212,8 +212,9 @@ def test_elbow_pseudo_measurement_keeps_the_imu_elbow_angle():
     cam = syn.ceiling_camera(6)
 
     def flexion_change(sigma):
+        # independent, isotropic walks: the elbow term alone is what keeps the flexion
         p = UkfParams(elbow_sigma_rad=sigma, rot_init_rad=1e-3, arm_heading_init_rad=1e-3,
-                      accel_mps2=1e-3,
+                      accel_mps2=1e-3, arm_walk_correlation=0.0, rot_walk_tilt_rps=None,
                       floor_sigma_m=None, root_init_m=1e-3, vel_init_mps=1e-3)
         f = PoseUKF(syn.SUBJECT, cam, m.root[0], m.q[0], params=p)
         for _ in range(25):
