@@ -20,6 +20,7 @@ Sections::
     [camera]           uri fps width height deinterlace
     [recorder]         dir segment_max_mb segment_max_s keep_free_mb max_total_mb video jpeg_quality
     [fusion]           enabled tracker appearance_threshold position_threshold distance_threshold
+                       init_file camera_file
     [subject]          shoulder_width_m upper_arm_m forearm_m torso_m
     [service]          watchdog_s status_socket reorder_window_ms
 
@@ -138,6 +139,12 @@ class FusionConfig:
     # rig's truth file. Without it the fusion publishes the IMU-only pose.
     init_file: Path | None = _spec(
         None, "first-frame joints (+ mounting) .npz for the trackers' start; empty: none")
+    # A ceiling camera does not move: once a session has calibrated it (DLT or PnP), the
+    # service keeps it here (JSON, edge.service.camera_store) and starts the trackers of later
+    # sessions automatically from the projected IMU pose (edge.fusion.autostart).
+    camera_file: Path | None = _spec(
+        None, "calibrated camera kept between sessions (JSON); empty: camera.json in systemd's "
+        "StateDirectory ($STATE_DIRECTORY) when set, else none")
 
 
 @dataclass(frozen=True, slots=True)
