@@ -273,6 +273,13 @@ class FusionPipeline:
         self.last_mask = np.asarray(cv2.resize(m, (w, h), interpolation=cv2.INTER_NEAREST))
         return self.last_mask
 
+    def learn_background(self, image: NDArray[np.uint8]) -> NDArray[np.uint8]:
+        """Feed a frame to the background model before :meth:`start` and return its foreground
+        mask (full size, 255 foreground): the automatic start (:mod:`edge.fusion.autostart`)
+        looks for the subject in it, and the model the trackers use has then learnt the
+        background already."""
+        return self._mask(image)
+
     def _appearance_hist(self, joint: str) -> NDArray[np.float32]:
         from edge.vision import histogram
 
