@@ -15,6 +15,10 @@ Stages, all from the layers below (nothing of the method is re-implemented here)
   mounting, which then replaces the N-pose step); the simulated rig's truth file is one. Without
   it the engine outputs the IMU-only pose (orientations and joints about a fixed root) and says
   so once in the log.
+* automatic start (:mod:`edge.service.camera_store`, :mod:`edge.fusion.autostart`): without an
+  init file, a camera saved by an earlier session (``fusion.camera_file``) lets the engine find
+  the subject's root in the foreground and start the trackers from the projected IMU pose; a
+  camera the pipeline calibrates itself is saved there for the next session.
 
 Deterministic for a given input order: replay (time order) gives the same poses on the same log
 every time. Live, the service hands a frame over before the last few ms of IMU samples measured
@@ -65,7 +69,7 @@ class LiveFusion:
                  gate: Any = None, camera_fps: float = 25.0,
                  mount_s: float = 1.0, bootstrap: Bootstrap | None = None,
                  mounting: Any = None, pipeline_params: Any = None,
-                 max_extrapolation_ms: float = 25.0) -> None:
+                 max_extrapolation_ms: float = 25.0, camera_session: Any = None) -> None:
         from edge.fusion.imu_front import ImuFront
         from edge.pipeline import FusionPipeline, PipelineParams
         from edge.skeleton import Skeleton
@@ -82,6 +86,8 @@ class LiveFusion:
         self._mount_buf: list[F64] = []
         self._mounting: Any = mounting  # edge.skeleton.Mounting; None: N-pose at start-up
         self._bootstrap = bootstrap
+        #: edge.service.camera_store.CameraSession: saved camera, automatic start (or None)
+        self.camera_session = camera_session
         self._started = False
         self._warned_no_bootstrap = False
         self.frames_seen = 0
@@ -106,9 +112,16 @@ class LiveFusion:
         mounting = None
         if bootstrap is None and cfg.fusion.init_file is not None:
             bootstrap, mounting = file_bootstrap(cfg.fusion.init_file, cfg.subject.measurements())
+        from edge.service.camera_store import CameraSession, default_path
+        from edge.skeleton import Skeleton
+
+        path = default_path(cfg.fusion.camera_file)
+        session = None if path is None else CameraSession(
+            path, Skeleton(cfg.subject.measurements()),
+            cfg.camera.uri if cfg.camera is not None else "", load=bootstrap is None)
         return cls(cfg.subject.measurements(), tracker=cfg.fusion.tracker, gate=gate,
                    camera_fps=fps, bootstrap=bootstrap,
-                   mounting=mounting)
+                   mounting=mounting, camera_session=session)
 
     # -- FusionEngine --------------------------------------------------------------------------
     def on_imu(self, s: ImuSample) -> None:
@@ -177,8 +190,15 @@ class LiveFusion:
         q = self.orientations_at(t)
         if not self._started:
             boxes = self._bootstrap(frame) if self._bootstrap is not None else None
+            session = self.camera_session
+            if boxes is None and self._bootstrap is None and session is not None:
+                root = session.offer(self.pipeline, frame, q)
+                if root is not None:
+                    self._started = True
+                    return self.pipeline.start(frame.image, frame.t_sample_ns, q, root=root)
             if boxes is None:
-                if self._bootstrap is None and not self._warned_no_bootstrap:
+                if (self._bootstrap is None and not self._warned_no_bootstrap
+                        and (session is None or session.camera is None)):
                     self._warned_no_bootstrap = True
                     log.warning("no first-frame boxes for the trackers on this camera: "
                                 "publishing the IMU-only pose")
@@ -186,7 +206,15 @@ class LiveFusion:
                                      self.skeleton.forward(q, np.zeros(3)))
             self._started = True
             return self.pipeline.start(frame.image, frame.t_sample_ns, q, boxes=boxes)
-        return self.pipeline.step(frame.image, frame.t_sample_ns, q)
+        result = self.pipeline.step(frame.image, frame.t_sample_ns, q)
+        if self.camera_session is not None:
+            self.camera_session.after(self.pipeline, frame)
+        return result
+
+    def drain_events(self) -> list[Any]:
+        """The ``fusion`` DriverEvents queued since the last call (automatic start, saved or
+        refused camera), for the service to write to /events."""
+        return self.camera_session.drain_events() if self.camera_session is not None else []
 
 
 def file_bootstrap(path: Path, subject: SubjectMeasurements) -> tuple[Bootstrap, Any]:
