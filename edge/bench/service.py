@@ -22,6 +22,10 @@ threads: drivers, bus, recorder, fusion):
 * ``latency_p50_ms`` / ``latency_p99_ms``: camera frame reaching the host -> its fused pose
   handed to the recorder, over the frames the fusion took (it skips frames it has no time for;
   ``fused_fps`` says how many it took);
+* ``latency_parts_p50_ms`` / ``latency_parts_p99_ms``: the latency split by stage (the bus
+  until the IMUs are near the frame time, the queue to the fusion thread, the step with its
+  JPEG decode), and ``extrapolated_fraction``: the share of fused frames whose IMU
+  orientations were carried forward over samples that had not yet arrived;
 * ``rss_mb``: resident memory at the end of the record-and-fuse run.
 
 Start-up (the N-pose / mounting, the first frames and the camera's DLT calibration) is excluded:
@@ -205,6 +209,7 @@ def run_fuse(cfg: Any, assets: Any, epoch: int, warm_max_s: float, measure_s: fl
         n_parts0 = len(svc.latency_parts_ns)
         n_step0 = len(engine.step_ns)
         fused0 = svc.counters().fused_frames
+        ext0 = svc.extrapolated_frames
         wall, cpu = _cpu_window(None, measure_s, svc.poll)
         threads = dict(_LAST_BREAKDOWN)
         rss = rss_bytes()
@@ -212,6 +217,7 @@ def run_fuse(cfg: Any, assets: Any, epoch: int, warm_max_s: float, measure_s: fl
         steps = np.asarray(engine.step_ns[n_step0:], dtype=np.float64) / 1e6
         parts = np.asarray(list(svc.latency_parts_ns)[n_parts0:], dtype=np.float64) / 1e6
         fused = svc.counters().fused_frames - fused0
+        extrapolated = svc.extrapolated_frames - ext0  # as logged, once a second
     finally:
         svc.shutdown()
     with open("/proc/self/status") as f:
@@ -237,7 +243,9 @@ def run_fuse(cfg: Any, assets: Any, epoch: int, warm_max_s: float, measure_s: fl
                 "bus": pct(parts[:, 0], 99) if len(parts) else float("nan"),
                 "queue": pct(parts[:, 1] - parts[:, 0], 99) if len(parts) else float("nan"),
                 "step": pct(parts[:, 2] - parts[:, 1], 99) if len(parts) else float("nan")},
-            "extrapolated_frames": svc.extrapolated_frames,
+            # fused frames whose IMU orientations were carried forward over samples that had
+            # not arrived yet (LiveFusion.orientations_at), share of the fused frames
+            "extrapolated_fraction": extrapolated / fused if fused else float("nan"),
             "skipped_frames": c.skipped_frames, "rss_mb": rss / 1e6, "peak_rss_mb": hwm / 1e6,
             "calibrated_before_measure": calibrated, "warm_s": time.monotonic() - t0 - wall,
             "threads": threads}
@@ -355,7 +363,7 @@ def main(words: list[str], argv: list[str]) -> int:
         "fusion_step_p99_ms": fuse["fusion_step_p99_ms"],
         "latency_parts_p50_ms": fuse["latency_parts_p50_ms"],
         "latency_parts_p99_ms": fuse["latency_parts_p99_ms"],
-        "extrapolated_frames": fuse["extrapolated_frames"],
+        "extrapolated_fraction": fuse["extrapolated_fraction"],
         "calibrated_before_measure": fuse["calibrated_before_measure"],
         "cpu_pump_pct": pump_r["cpu_pct"],
         "ratio_record_vs_pump": (rec_mj["cpu_pct"] / pump_r["cpu_pct"] if pump_r["cpu_pct"]
@@ -377,7 +385,8 @@ def main(words: list[str], argv: list[str]) -> int:
     args.json.write_text(json.dumps(out, indent=2, sort_keys=True))
     for k in ("cpu_record_pct", "cpu_record_raw_pct", "cpu_pump_pct", "sim_nodes_cpu_pct",
               "cpu_record_fuse_pct",
-              "latency_p50_ms", "latency_p99_ms", "fusion_step_p50_ms", "fused_fps", "rss_mb",
+              "latency_p50_ms", "latency_p99_ms", "fusion_step_p50_ms", "fused_fps",
+              "extrapolated_fraction", "rss_mb",
               "machine_load"):
         v = out[k]
         tgt = f"  (target < {TARGETS[k]:g}: {'met' if out['targets_met'][k] else 'NOT met'})" \
