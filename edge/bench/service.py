@@ -215,6 +215,7 @@ def run_fuse(cfg: Any, assets: Any, epoch: int, warm_max_s: float, measure_s: fl
         rss = rss_bytes()
         lat = np.asarray(list(svc.latencies_ns)[n_lat0:], dtype=np.float64) / 1e6
         steps = np.asarray(engine.step_ns[n_step0:], dtype=np.float64) / 1e6
+        steps_cpu = np.asarray(engine.step_cpu_ns[n_step0:], dtype=np.float64) / 1e6
         parts = np.asarray(list(svc.latency_parts_ns)[n_parts0:], dtype=np.float64) / 1e6
         fused = svc.counters().fused_frames - fused0
         extrapolated = svc.extrapolated_frames - ext0  # as logged, once a second
@@ -230,6 +231,10 @@ def run_fuse(cfg: Any, assets: Any, epoch: int, warm_max_s: float, measure_s: fl
     return {"cpu_pct": 100 * cpu / wall, "latency_p50_ms": pct(lat, 50),
             "latency_p99_ms": pct(lat, 99), "fusion_step_p50_ms": pct(steps, 50),
             "fusion_step_p99_ms": pct(steps, 99), "fused_fps": fused / wall,
+            # the same steps in the fusion thread's CPU time: wall minus this is waiting
+            # (for the GIL, for a core: the machine is shared, for a JPEG decode in progress)
+            "fusion_step_cpu_p50_ms": pct(steps_cpu, 50),
+            "fusion_step_cpu_p99_ms": pct(steps_cpu, 99),
             # where the latency goes (medians, ms after the frame reached the host)
             "latency_parts_p50_ms": {
                 "bus (waiting for the IMUs to pass the frame time)":
@@ -361,6 +366,8 @@ def main(words: list[str], argv: list[str]) -> int:
         "fused_fps": fuse["fused_fps"],
         "fusion_step_p50_ms": fuse["fusion_step_p50_ms"],
         "fusion_step_p99_ms": fuse["fusion_step_p99_ms"],
+        "fusion_step_cpu_p50_ms": fuse["fusion_step_cpu_p50_ms"],
+        "fusion_step_cpu_p99_ms": fuse["fusion_step_cpu_p99_ms"],
         "latency_parts_p50_ms": fuse["latency_parts_p50_ms"],
         "latency_parts_p99_ms": fuse["latency_parts_p99_ms"],
         "extrapolated_fraction": fuse["extrapolated_fraction"],
@@ -385,7 +392,8 @@ def main(words: list[str], argv: list[str]) -> int:
     args.json.write_text(json.dumps(out, indent=2, sort_keys=True))
     for k in ("cpu_record_pct", "cpu_record_raw_pct", "cpu_pump_pct", "sim_nodes_cpu_pct",
               "cpu_record_fuse_pct",
-              "latency_p50_ms", "latency_p99_ms", "fusion_step_p50_ms", "fused_fps",
+              "latency_p50_ms", "latency_p99_ms", "fusion_step_p50_ms", "fusion_step_p99_ms",
+              "fusion_step_cpu_p50_ms", "fusion_step_cpu_p99_ms", "fused_fps",
               "extrapolated_fraction", "rss_mb",
               "machine_load"):
         v = out[k]

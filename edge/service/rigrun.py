@@ -316,7 +316,8 @@ class StallableEngine:
     def __init__(self, inner: Any) -> None:
         self.inner = inner
         self._stall_s = 0.0
-        self.step_ns: list[int] = []
+        self.step_ns: list[int] = []  # wall time of each on_frame
+        self.step_cpu_ns: list[int] = []  # the fusion thread's CPU time of each on_frame
 
     def stall(self, seconds: float) -> None:
         self._stall_s = seconds
@@ -334,7 +335,9 @@ class StallableEngine:
             s, self._stall_s = self._stall_s, 0.0
             time.sleep(s)
         t0 = time.perf_counter_ns()
+        c0 = time.thread_time_ns()
         out = self.inner.on_frame(frame)
+        self.step_cpu_ns.append(time.thread_time_ns() - c0)
         self.step_ns.append(time.perf_counter_ns() - t0)
         return out
 
