@@ -288,18 +288,23 @@ class FusionPipeline:
 
     # --- start ----------------------------------------------------------------------------------
     def start(self, image: NDArray[np.uint8], t_ns: int, q: F64,
-              boxes: Mapping[str, Box] | None = None, root: F64 | None = None) -> FrameResult:
+              boxes: Mapping[str, Box] | None = None, root: F64 | None = None,
+              e0: F64 | None = None) -> FrameResult:
         """Initialise the trackers on the first frame.
 
         ``boxes`` per joint (x, y, w, h); without them the camera must be known and ``root`` given
-        (boxes from the projected IMU pose). Raises PipelineError otherwise.
+        (boxes from the projected IMU pose). Raises PipelineError otherwise. ``e0`` (5, 3): with
+        a known camera, the UKF's starting world-frame error rotations (the pose is
+        ``exp(e0) q``; the automatic start's heading offsets), zeros when None.
         """
         if boxes is None:
             if self.camera is None or root is None:
                 raise PipelineError(
                     "first-frame boxes are needed until the camera is calibrated (or pass a "
                     "known camera and the root position)")
-            boxes = boxes_from_pose(self.camera, self.skeleton, q, root, self.params.box_m)
+            qb = q if e0 is None else quat.mul(
+                quat.from_rotvec(np.asarray(e0, dtype=np.float64)), q)
+            boxes = boxes_from_pose(self.camera, self.skeleton, qb, root, self.params.box_m)
         missing = [j for j in JOINTS if j not in boxes]
         if missing:
             raise PipelineError(f"first-frame boxes missing for {missing}")
@@ -325,7 +330,8 @@ class FusionPipeline:
         self.guide_drifted[:] = 0
         if self.camera is not None:
             self._start_filter(self.camera, q, root if root is not None else np.zeros(3),
-                               np.zeros(3), floor_z=None)
+                               np.zeros(3), floor_z=None,
+                               e0=None if e0 is None else np.asarray(e0, dtype=np.float64))
         else:
             self._acc.add(0, self._relative(q), centers, None, *self.skeleton.arm_bones(q))
         return FrameResult(0, int(t_ns), self.calibrated, centers.copy(), centers.copy(),
