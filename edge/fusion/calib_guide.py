@@ -31,8 +31,11 @@ less varied points). In the loop (first 400 frames, ours mean px without / with 
 the UKF of the time): short_test 16.1 / 22.2, wash_self 29.4 / 23.2, bend_scoop_lift
 88.8 / 71.9, punch_walking 27.3 / 27.6, held-out alt_wash_self 142.1 / 45.4, alt_bend_scoop_lift
 86.3 / 104.9, v_wash 30.1 / 31.4, v_punch 116.3 / 25.7, v_wash2 40.6 / 32.1, v_punch2
-22.3 / 22.0 (mean 59.9 / 40.6, IMU-only 56.8 / 39.8): the two catastrophic cameras (centre
-4.2 and 2.5 m off) are gone; single runs are chaotic, so only the mean is claimed.
+22.3 / 22.0 (mean 59.9 / 40.6, IMU-only 56.8 / 39.8). Single runs are chaotic, so only the
+mean is claimed, and the camera itself did not get better: its centre error over the ten runs
+went 1.83 -> 2.20 m mean (1.46 -> 1.56 median; better on five, worse on five, and with another
+tracker seed 3.35 m mean, three runs at the 30 deg field-of-view bound 6.9-8.3 m off). What the
+guide buys is trackers that are still on their parts when the fused loop takes over.
 """
 
 from __future__ import annotations
