@@ -192,10 +192,11 @@ class LiveFusion:
             boxes = self._bootstrap(frame) if self._bootstrap is not None else None
             session = self.camera_session
             if boxes is None and self._bootstrap is None and session is not None:
-                root = session.offer(self.pipeline, frame, q)
-                if root is not None:
+                found = session.offer(self.pipeline, frame, q)
+                if found is not None:
                     self._started = True
-                    return self.pipeline.start(frame.image, frame.t_sample_ns, q, root=root)
+                    return self.pipeline.start(frame.image, frame.t_sample_ns, q,
+                                               root=found.root, e0=found.e0)
             if boxes is None:
                 if (self._bootstrap is None and not self._warned_no_bootstrap
                         and (session is None or session.camera is None)):
