@@ -11,17 +11,25 @@ Method (pure maths: arrays in, a :class:`RootSearch` out):
 1. *Candidates.* The root is assumed on the horizontal plane of the calibration root's height
    (``root_z_m``: 0 for a self-calibrated camera, whose world origin is the root of its first
    calibration frame) shifted by ``height_offsets_m`` (+-10 cm: standing; another subject's
-   hip height) and, only when no standing placement is accepted, by ``seated_offsets_m`` (-0.2
-   to -0.5 m: the hip drops by about that when one sits). Standing first because one camera
-   cannot tell a lower, nearer body from a higher, farther one well: with the seated heights
-   searched too, the rig's standing subjects were placed up to 1.1 m too far along the ray
-   (0.5 m with the standing band alone; true camera, first accepted frame). Every grid pixel near the
+   hip height) and by ``seated_offsets_m`` (-0.2 to -0.5 m: the hip drops by about that when
+   one sits), the seated band chosen only when it scores ``seated_margin`` better. Standing is
+   preferred because the silhouette hardly tells a lower, nearer body from a higher, farther
+   one (same pixels, a few % of scale): the depth along the viewing ray rests on the height
+   plane. With one band of both, the rig's standing subjects were placed up to 1.1 m too far
+   along the ray (0.5 m with the standing band alone; true camera, first accepted frame); on
+   the synthetic test, a body at exactly the calibration height is put 0.2 m too far and 7 cm
+   low (4 % smaller), its joints within a few pixels. Every grid pixel near the
    foreground (the mask downscaled by ``coarse_scale``, dilated) is taken as the projection of
    the mid-torso; its viewing ray cut with that plane gives one candidate root per offset.
 2. *Score.* The body the IMUs describe (torso, girdle, arm and forearm capsules, hands, head:
    radii of an adult, in metres, projected at each joint's depth) is drawn as a silhouette S and
-   compared with the foreground F inside a window around it (S's box, widened by
-   ``window_margin``): IoU = |S & F| / |S | (F & window)|. The arm configuration is known from
+   compared with the foreground blobs it touches (F_S: the whole connected components, so a
+   body drawn too small, too far along the viewing ray, cannot leave out what it does not
+   cover; with a window around the body instead, the synthetic test's answer sat 0.23 m too
+   far): IoU = |S & F| / |S | (F_S - L)|, L the region the legs may take (no IMU on them: a
+   vertical capsule under the root, neither explained nor counted against; with it counted,
+   the root was pulled 0.34 m along the ray and 10 cm down, to cover the legs with the
+   trunk). The arm configuration is known from
    the IMUs, so a candidate that puts the arms where the foreground is scores high; foreground
    elsewhere (a window, a lamp) does not look like this body in this pose.
 3. *Refinement.* A pattern search in (x, y, height) from the best coarse candidates on a finer
@@ -49,6 +57,7 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
+from edge import quat
 from edge.camera_model import CameraModel
 from edge.skeleton import JOINT_INDEX, Skeleton
 
@@ -65,16 +74,27 @@ class AutoStartParams:
     """Parameters of the root search (metres, pixels of the full frame unless named).
 
     ``height_offsets_m``: root heights tried, relative to ``root_z_m`` (standing);
-    ``seated_offsets_m``: tried only when no standing placement reaches ``min_score``. ``coarse_scale`` /
+    ``seated_offsets_m``: searched too, chosen only when their best IoU beats the standing
+    band's by ``seated_margin``. ``height_prior_per_m``: IoU given up per metre of root height
+    away from the band's middle (the depth along the viewing ray rests on the height). ``coarse_scale`` /
     ``fine_scale``: mask downscale of the coarse search and of the refinement. ``stride_px``:
     candidate grid step on the coarse mask. ``min_foreground`` / ``max_foreground``: fraction
     of the image that must / may be foreground. ``min_score``: least IoU accepted.
     ``ambiguity_ratio``, ``distinct_widths``: see the module docstring. ``window_margin``:
     window around the silhouette, as a fraction of its box. Body radii ``*_radius_m``.
+    ``leg_length_m``/``leg_radius_m``: the legs have no IMU, so a vertical capsule from the root
+    down by ``leg_length_m`` is left out of the score (neither explained nor counted against).
     """
 
     height_offsets_m: tuple[float, ...] = (0.1, 0.05, 0.0, -0.05, -0.1)
     seated_offsets_m: tuple[float, ...] = (-0.2, -0.3, -0.4, -0.5)
+    seated_margin: float = 0.05
+    height_prior_per_m: float = 0.5
+    yaw_step_deg: float = 15.0
+    yaw_range_deg: float = 45.0
+    search_heading: bool = True
+    arm_yaw_max_deg: float = 45.0
+    refine_starts: int = 3
     coarse_scale: int = 8
     fine_scale: int = 4
     stride_px: int = 2
@@ -93,6 +113,8 @@ class AutoStartParams:
     hand_length_m: float = 0.09
     head_radius_m: float = 0.11
     head_above_neck_m: float = 0.2
+    leg_length_m: float = 0.9
+    leg_radius_m: float = 0.25
 
     def __post_init__(self) -> None:
         if not self.height_offsets_m:
@@ -119,6 +141,17 @@ class RootSearch:
     foreground: float
     candidates: int
     reason: str = ""
+    heading_rad: F64 | None = None
+
+    @property
+    def e0(self) -> F64 | None:
+        """(5, 3) world-frame error rotations (0, 0, yaw) per segment for the UKF's start
+        (:meth:`edge.pipeline.FusionPipeline.start`'s ``e0``), None without headings."""
+        if self.heading_rad is None:
+            return None
+        e = np.zeros((len(self.heading_rad), 3))
+        e[:, 2] = self.heading_rad
+        return e
 
     @property
     def found(self) -> bool:
@@ -128,6 +161,8 @@ class RootSearch:
         return {"root_m": None if self.root is None else [round(float(v), 3) for v in self.root],
                 "score": round(self.score, 3), "runner_up": round(self.runner_up, 3),
                 "foreground": round(self.foreground, 4), "candidates": self.candidates,
+                "heading_deg": None if self.heading_rad is None else
+                [round(float(np.degrees(h)), 1) for h in self.heading_rad],
                 "reason": self.reason}
 
 
@@ -155,6 +190,7 @@ def _body_points(skeleton: Skeleton, q: F64, params: AutoStartParams) -> tuple[F
     pts.append(rel[j["neck"]] + params.head_above_neck_m * up)
     discs.append((len(pts) - 1, params.head_radius_m))
     mid = 0.5 * (rel[j["root"]] + rel[j["neck"]])
+    pts.append(rel[j["root"]] - np.array([0.0, 0.0, params.leg_length_m]))  # the feet
     pts.append(mid)  # the last point: the mid-torso, the candidates' anchor
     return np.asarray(pts), caps, discs
 
@@ -163,37 +199,46 @@ class _Scorer:
     """IoU of the projected body with one (downscaled) mask, for many root placements."""
 
     def __init__(self, camera: CameraModel, pts_rel: F64, caps: list[tuple[int, int, float]],
-                 discs: list[tuple[int, float]], mask: U8, scale: int, margin: float) -> None:
+                 discs: list[tuple[int, float]], mask: U8, scale: int, margin: float,
+                 leg_radius_m: float = 0.25) -> None:
         self.camera = camera
         self.pts_rel = pts_rel
         self.caps = caps
         self.discs = discs
         self.scale = scale
         self.margin = margin
+        self.leg_radius_m = leg_radius_m
+        self.root_i = int(JOINT_INDEX["root"])
+        self.feet_i = pts_rel.shape[0] - 2
         h, w = mask.shape
         self.fg = np.asarray(cv2.resize(mask, (max(1, w // scale), max(1, h // scale)),
                                         interpolation=cv2.INTER_AREA) > 96, dtype=np.uint8)
         self.h, self.w = self.fg.shape
+        _, self.labels, stats, _ = cv2.connectedComponentsWithStats(self.fg, connectivity=8)
+        self.areas = np.asarray(stats[:, cv2.CC_STAT_AREA], dtype=np.int64)
+        self.areas[0] = 0  # label 0 is the background
         self.f_px = float(camera.focal_px)
 
-    def project(self, roots: F64) -> tuple[F64, F64]:
+    def project(self, roots: F64, pts_rel: F64 | None = None) -> tuple[F64, F64]:
         """(N, K, 2) pixels at this scale and (N, K) depths of the body at ``roots`` (N, 3)."""
-        X = roots[:, None, :] + self.pts_rel[None]
+        X = roots[:, None, :] + (self.pts_rel if pts_rel is None else pts_rel)[None]
         uv = self.camera.project(X) / self.scale
         return uv, self.camera.depth(X)
 
-    def scores(self, roots: F64) -> tuple[F64, F64]:
-        """IoU per root (N,) (0 for a body partly behind the camera) and its anchor pixels."""
-        uv, depth = self.project(roots)
+    def scores(self, roots: F64, pts_rel: F64 | None = None) -> tuple[F64, F64]:
+        """IoU per root (N,) (0 for a body partly behind the camera) and its anchor pixels;
+        ``pts_rel``: another pose's body points (the same structure) instead of the scorer's."""
+        uv, depth = self.project(roots, pts_rel)
         out = np.zeros(roots.shape[0])
         canvas = np.zeros((self.h, self.w), np.uint8)
+        legs = np.zeros((self.h, self.w), np.uint8)
         for n in range(roots.shape[0]):
             if np.any(depth[n] < 0.3) or not np.all(np.isfinite(uv[n])):
                 continue
-            out[n] = self._iou(uv[n], self.f_px / depth[n] / self.scale, canvas)
+            out[n] = self._iou(uv[n], self.f_px / depth[n] / self.scale, canvas, legs)
         return out, uv[:, -1, :]
 
-    def _iou(self, uv: F64, ppm: F64, canvas: U8) -> float:
+    def _iou(self, uv: F64, ppm: F64, canvas: U8, legs: U8) -> float:
         r = np.array([c[2] for c in self.caps] + [d[1] for d in self.discs])
         idx = np.array([c[0] for c in self.caps] + [d[0] for d in self.discs])
         rad_px = r * ppm[idx]
@@ -208,6 +253,8 @@ class _Scorer:
         x1, y1 = min(self.w, hi[0] + m[0] + 1), min(self.h, hi[1] + m[1] + 1)
         roi = canvas[y0:y1, x0:x1]
         roi[:] = 0
+        lroi = legs[y0:y1, x0:x1]
+        lroi[:] = 0
         p = np.round((uv - [x0, y0]) * 8).astype(np.int32)  # 3 bits of sub-pixel precision
         for a, b, rad in self.caps:
             t = max(1, int(round(2 * rad * 0.5 * (ppm[a] + ppm[b]))))
@@ -216,10 +263,22 @@ class _Scorer:
         for i, rad in self.discs:
             cv2.circle(roi, (int(p[i, 0]), int(p[i, 1])), max(1, int(round(rad * ppm[i] * 8))),
                        1, -1, cv2.LINE_8, 3)
+        a, b = self.root_i, self.feet_i
+        t = max(1, int(round(2 * self.leg_radius_m * 0.5 * (ppm[a] + ppm[b]))))
+        cv2.line(lroi, (int(p[a, 0]), int(p[a, 1])), (int(p[b, 0]), int(p[b, 1])), 1, t,
+                 cv2.LINE_8, 3)
         f = self.fg[y0:y1, x0:x1]
-        inter = int(np.count_nonzero(roi & f))
-        union = int(np.count_nonzero(roi | f))
-        return inter / union if union else 0.0
+        lab = self.labels[y0:y1, x0:x1]
+        s = roi.astype(bool)
+        touched = np.unique(lab[s & (lab > 0)])
+        if touched.size == 0:
+            return 0.0
+        # the whole of every foreground blob the body touches counts, inside the box or not: a
+        # body drawn too small (too far along the ray) cannot ignore the part it leaves out
+        inter = int(np.count_nonzero(s & (f > 0)))
+        ignored = int(np.count_nonzero((lroi > 0) & ~s & np.isin(lab, touched)))
+        union = int(np.count_nonzero(s)) + int(self.areas[touched].sum()) - ignored - inter
+        return inter / union if union > 0 else 0.0
 
 
 def _ray_plane(camera: CameraModel, uv_full: F64, z: float) -> tuple[F64, F64]:
@@ -268,59 +327,106 @@ def find_root(camera: CameraModel, skeleton: Skeleton, q: F64, mask: U8, root_z_
                           f"{100 * p.max_foreground:.0f}%): the scene changed (lamp, camera "
                           "gain) or the background model is still learning")
     res = _search(camera, skeleton, q, mask, root_z_m, p, p.height_offsets_m, fg_frac)
-    if res.root is None and res.score < p.min_score and p.seated_offsets_m:
+    if p.seated_offsets_m:
         seated = _search(camera, skeleton, q, mask, root_z_m, p, p.seated_offsets_m, fg_frac)
-        if seated.root is not None or seated.score > res.score:
+        if seated.score > res.score + p.seated_margin and (seated.root is not None
+                                                          or res.root is None):
             return seated
     return res
 
 
+def segment_yaws(psi: F64) -> F64:
+    """Per-segment world yaw offsets (5,) from (body, left arm, right arm) offsets (rad): the
+    torso turns by the body's, each arm's two segments by the body's plus their arm's."""
+    b, lft, rgt = (float(v) for v in psi)
+    return np.array([b, b + lft, b + lft, b + rgt, b + rgt])
+
+
+def yawed(q: F64, yaws: F64) -> F64:
+    """``exp(e) q`` with e = (0, 0, yaw) per segment (the UKF's world-frame error form)."""
+    e = np.zeros((len(yaws), 3))
+    e[:, 2] = yaws
+    return np.asarray(quat.mul(quat.from_rotvec(e), q))
+
+
 def _search(camera: CameraModel, skeleton: Skeleton, q: F64, mask: U8, root_z_m: float,
             p: AutoStartParams, offsets: tuple[float, ...], fg_frac: float) -> RootSearch:
-    """Coarse search, refinement and refusal over one band of root heights."""
-    pts, caps, discs = _body_points(skeleton, q, p)
-    coarse = _Scorer(camera, pts, caps, discs, mask, p.coarse_scale, p.window_margin)
+    """Coarse search (root on the height planes x body yaw), refinement (root, body and arm
+    yaws) and refusal over one band of root heights."""
+    pts0, caps, discs = _body_points(skeleton, q, p)
+    coarse = _Scorer(camera, pts0, caps, discs, mask, p.coarse_scale, p.window_margin,
+                     p.leg_radius_m)
     # grid pixels near the foreground: the mid-torso may itself be background (the background
     # model learnt the still trunk), so the foreground is widened by about a torso width
     k = 2 * max(1, int(round(12 / p.coarse_scale * 4))) + 1
     near = cv2.dilate(coarse.fg, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (k, k)))
     ys, xs = np.nonzero(near[::p.stride_px, ::p.stride_px])
     pix = (np.column_stack([xs, ys]) * p.stride_px + 0.5) * p.coarse_scale
-    roots_l = []
-    mid = pts[-1]
-    for off in offsets:
-        X, ok = _ray_plane(camera, pix, root_z_m + off + float(mid[2]))
-        roots_l.append(X[ok] - mid)
-    roots = np.concatenate(roots_l) if roots_l else np.zeros((0, 3))
-    if roots.shape[0] > p.max_candidates:
-        roots = roots[np.linspace(0, roots.shape[0] - 1, p.max_candidates).astype(int)]
-    n_cand = int(roots.shape[0])
-    if n_cand == 0:
+    yaws = np.zeros(1)
+    if p.search_heading and p.yaw_step_deg > 0 and p.yaw_range_deg > 0:
+        half = np.arange(p.yaw_step_deg, p.yaw_range_deg + 1e-9, p.yaw_step_deg)
+        yaws = np.radians(np.concatenate([[0.0], half, -half]))
+    all_r, all_s, all_a, all_y = [], [], [], []
+    per_yaw = max(1, p.max_candidates // len(yaws))
+    for yw in yaws:
+        pts = _body_points(skeleton, yawed(q, np.full(5, yw)), p)[0]
+        mid = pts[-1]
+        rl = []
+        for off in offsets:
+            X, ok = _ray_plane(camera, pix, root_z_m + off + float(mid[2]))
+            rl.append(X[ok] - mid)
+        roots = np.concatenate(rl) if rl else np.zeros((0, 3))
+        if roots.shape[0] > per_yaw:
+            roots = roots[np.linspace(0, roots.shape[0] - 1, per_yaw).astype(int)]
+        if roots.shape[0] == 0:
+            continue
+        sc, anchor = coarse.scores(roots, pts)
+        all_r.append(roots)
+        all_s.append(sc)
+        all_a.append(anchor)
+        all_y.append(np.full(roots.shape[0], yw))
+    if not all_r:
         return RootSearch(None, 0.0, 0.0, fg_frac, 0,
                           "no foreground pixel's viewing ray meets the root's height plane in "
                           "front of the camera")
-    s, anchor = coarse.scores(roots)
-    order = np.argsort(-s)
+    roots, s = np.concatenate(all_r), np.concatenate(all_s)
+    anchor, cand_yaw = np.concatenate(all_a), np.concatenate(all_y)
+    n_cand = int(roots.shape[0])
+    # the height prior: the depth along the viewing ray rests on the plane (module docstring)
+    z_ref = root_z_m + float(np.mean(offsets))
+    w = p.height_prior_per_m
+    order = np.argsort(-(s - w * np.abs(roots[:, 2] - z_ref)))
     best = int(order[0])
     # projected shoulder width at the best placement (coarse pixels): what "distinct" means
     uvb, _ = coarse.project(roots[best:best + 1])
     jl, jr = JOINT_INDEX["left_shoulder"], JOINT_INDEX["right_shoulder"]
     width = max(float(np.linalg.norm(uvb[0, jl] - uvb[0, jr])), 2.0)
-    # a placement with the body elsewhere; seen from this camera, the torso's 3D size also
-    # separates a near from a far placement along the same ray
+    # a placement with the body elsewhere in the image (any heading)
     far = np.linalg.norm(anchor - anchor[best], axis=1) > p.distinct_widths * width
     runner = float(s[far].max()) if np.any(far) else 0.0
-    fine = _Scorer(camera, pts, caps, discs, mask, p.fine_scale, p.window_margin)
-    tops = [best] + [int(i) for i in order[1:8]
-                     if np.linalg.norm(roots[i] - roots[best]) > 0.15][:2]
+    fine = _Scorer(camera, pts0, caps, discs, mask, p.fine_scale, p.window_margin,
+                   p.leg_radius_m)
+    tops = [best]
+    for i in order[1:40]:
+        i = int(i)
+        if len(tops) >= p.refine_starts:
+            break
+        if all(np.linalg.norm(roots[i] - roots[t]) > 0.15 or abs(cand_yaw[i] - cand_yaw[t]) > 0.1
+               for t in tops):
+            tops.append(i)
     z_lo = root_z_m + min(offsets) - 0.05
     z_hi = root_z_m + max(offsets) + 0.05
-    best_root, best_s = roots[best], -1.0
+    best_x = np.concatenate([roots[best], [cand_yaw[best], 0.0, 0.0]])
+    best_s, best_obj = -1.0, -np.inf
     for i in tops:
-        r, sc = _refine(fine, roots[i], z_lo, z_hi)
-        if sc > best_s:
-            best_root, best_s = r, sc
+        x0 = np.concatenate([roots[i], [cand_yaw[i], 0.0, 0.0]])
+        x, sc = _refine(fine, skeleton, q, p, x0, z_lo, z_hi, z_ref)
+        obj = sc - w * abs(float(x[2]) - z_ref)
+        if obj > best_obj:
+            best_x, best_s, best_obj = x, sc, obj
     coarse_best = float(s[best])
+    heading = segment_yaws(best_x[3:])
+    heading = np.angle(np.exp(1j * heading))
     if best_s < p.min_score:
         return RootSearch(None, best_s, runner, fg_frac, n_cand,
                           f"no person-shaped foreground: the best placement of the IMU pose "
@@ -330,26 +436,53 @@ def _search(camera: CameraModel, skeleton: Skeleton, q: F64, mask: U8, root_z_m:
                           f"ambiguous: a distinct placement scores {runner:.2f} against the "
                           f"best {coarse_best:.2f} (ratio {runner / coarse_best:.2f} >= "
                           f"{p.ambiguity_ratio:.2f})")
-    return RootSearch(np.asarray(best_root, dtype=np.float64), best_s, runner, fg_frac, n_cand)
+    return RootSearch(np.asarray(best_x[:3], dtype=np.float64), best_s, runner, fg_frac, n_cand,
+                      heading_rad=heading)
 
 
-def _refine(scorer: _Scorer, root: F64, z_lo: float, z_hi: float) -> tuple[F64, float]:
-    """Pattern search on (x, y, z) of the root, steps 8 cm to 1 cm (the IoU is piecewise
-    constant, so no gradient)."""
-    cur = np.asarray(root, dtype=np.float64).copy()
-    cur_s = float(scorer.scores(cur[None])[0][0])
-    dirs = np.array([[1, 0, 0], [-1, 0, 0], [0, 1, 0], [0, -1, 0], [0, 0, 1], [0, 0, -1],
-                     [1, 1, 0], [1, -1, 0], [-1, 1, 0], [-1, -1, 0]], dtype=np.float64)
+def _refine(scorer: _Scorer, skeleton: Skeleton, q: F64, p: AutoStartParams, x0: F64,
+            z_lo: float, z_hi: float, z_ref: float) -> tuple[F64, float]:
+    """Pattern search on x = (root x, y, z m, body, left arm, right arm yaw rad) maximising
+    IoU - w |z - z_ref|: position steps 8 cm to 1 cm, yaw steps 16 to 2 deg (the IoU is
+    piecewise constant, so no gradient). Arm yaws are kept within ``arm_yaw_max_deg``.
+    Returns x and its IoU."""
+    w = p.height_prior_per_m
+    arm_max = np.radians(p.arm_yaw_max_deg)
+    n_yaw = 3 if p.search_heading else 0
+    unit = np.array([1.0, 1.0, 1.0, *([np.radians(16.0) / 0.08] * 3)])
+    dirs = [np.eye(6)[i] * sgn for i in range(3 + n_yaw) for sgn in (1.0, -1.0)]
+    dirs += [np.array([a, b, 0, 0, 0, 0], dtype=np.float64) for a in (1, -1) for b in (1, -1)]
+    body_max = np.radians(p.yaw_range_deg + p.yaw_step_deg)
+    cache: dict[tuple[float, float, float], F64] = {}
+
+    def pts_for(x: F64) -> F64:
+        key = (round(float(x[3]), 6), round(float(x[4]), 6), round(float(x[5]), 6))
+        if key not in cache:
+            cache[key] = _body_points(skeleton, yawed(q, segment_yaws(x[3:])), p)[0]
+        return cache[key]
+
+    def evaluate(x: F64) -> tuple[float, float]:
+        iou = float(scorer.scores(x[None, :3], pts_for(x))[0][0])
+        return iou - w * abs(float(x[2]) - z_ref), iou
+
+    cur = np.asarray(x0, dtype=np.float64).copy()
+    cur_s, cur_iou = evaluate(cur)
     for step in (0.08, 0.04, 0.02, 0.01):
         for _ in range(12):
-            cand = cur + step * dirs
-            cand[:, 2] = np.clip(cand[:, 2], z_lo, z_hi)
-            sc, _ = scorer.scores(cand)
-            k = int(np.argmax(sc))
-            if sc[k] <= cur_s:
+            improved = False
+            best_c, best_cs, best_ci = cur, cur_s, cur_iou
+            for d in dirs:
+                c = cur + step * unit * d
+                c[2] = min(max(c[2], z_lo), z_hi)
+                c[3] = min(max(c[3], -body_max), body_max)
+                c[4:] = np.clip(c[4:], -arm_max, arm_max)
+                cs, ci = evaluate(c)
+                if cs > best_cs:
+                    best_c, best_cs, best_ci, improved = c, cs, ci, True
+            if not improved:
                 break
-            cur, cur_s = cand[k], float(sc[k])
-    return cur, cur_s
+            cur, cur_s, cur_iou = best_c, best_cs, best_ci
+    return cur, cur_iou
 
 
 @dataclass
@@ -367,7 +500,7 @@ class AutoStarter:
     root_z_m: float = 0.0
     params: AutoStartParams = field(default_factory=AutoStartParams)
     min_frames: int = 12
-    every_frames: int = 3
+    every_frames: int = 5
     accumulate_frames: int = 8
     confirm: int = 2
     agree_m: float = 0.2

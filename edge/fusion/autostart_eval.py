@@ -56,7 +56,8 @@ def load(name: str) -> Any:
     return scn.load(f"drivers/sim/scenarios/{name}.toml")
 
 
-def self_calibrated(sc: Any, max_frames: int = 400) -> tuple[Any, dict[str, Any]]:
+def self_calibrated(sc: Any, max_frames: int = 400, mag_calibration: bool = False
+                    ) -> tuple[Any, dict[str, Any]]:
     """The pipeline's own camera from another run of the room (ground-truth first boxes)."""
     from drivers.sim.rig import Rig
     from edge.fusion import evaluate as ev
@@ -64,7 +65,7 @@ def self_calibrated(sc: Any, max_frames: int = 400) -> tuple[Any, dict[str, Any]
 
     other = shifted(sc, sc.seed + 100, 0.6, -0.4, 40.0)
     rig = Rig.from_scenario(other)
-    inp = ev.scenario_inputs(rig, max_frames)
+    inp = ev.scenario_inputs(rig, max_frames, mag_calibration=mag_calibration)
     pipe = FusionPipeline(rig.subject, with_imu_only=False)
     for k, t, img, q in ev.rig_frames(rig, inp["q"], inp["n"]):
         if k == 0:
@@ -77,16 +78,19 @@ def self_calibrated(sc: Any, max_frames: int = 400) -> tuple[Any, dict[str, Any]
 
 
 def run_auto(rig: Any, inp: dict[str, Any], camera: Any, root_z: float, n: int,
-             max_wait: int) -> dict[str, Any]:
-    """Automatic start then fusion up to frame ``n``; per-frame fused and IMU-only pixels."""
-    from edge.fusion.autostart import AutoStarter
+             max_wait: int, at: tuple[int, Any] | None = None,
+             params: Any = None) -> dict[str, Any]:
+    """Automatic start then fusion up to frame ``n``; per-frame fused and IMU-only pixels.
+    ``at`` (frame, root): start there from that root instead (the control: the true root)."""
+    from edge.fusion.autostart import AutoStarter, RootSearch, yawed
     from edge.fusion import evaluate as ev
     from edge.pipeline import FusionPipeline, boxes_from_pose
     from edge.skeleton import Skeleton
 
     sk = Skeleton(rig.subject)
     pipe = FusionPipeline(rig.subject, camera=camera)
-    st = AutoStarter(camera, sk, root_z)
+    st = AutoStarter(camera, sk, root_z) if params is None else AutoStarter(camera, sk, root_z,
+                                                                            params)
     fused = np.full((n, len(JOINTS), 2), np.nan)
     imu = np.full_like(fused, np.nan)
     out: dict[str, Any] = {"started_at": None}
@@ -97,12 +101,16 @@ def run_auto(rig: Any, inp: dict[str, Any], camera: Any, root_z: float, n: int,
                 break
             t0 = time.perf_counter()
             mask = pipe.learn_background(img)
-            res = st.offer(mask, q)
+            if at is None:
+                res = st.offer(mask, q)
+            else:
+                res = None if k < at[0] else RootSearch(np.asarray(at[1]), 1.0, 0.0, 0.0, 0)
             t_search += time.perf_counter() - t0
             if res is None:
                 continue
             assert res.root is not None
-            boxes = boxes_from_pose(camera, sk, q, res.root)
+            qb = q if res.heading_rad is None else yawed(q, res.heading_rad)
+            boxes = boxes_from_pose(camera, sk, qb, res.root)
             c = np.array([[b[0] + b[2] / 2, b[1] + b[3] / 2] for b in (boxes[j] for j in JOINTS)])
             err = np.linalg.norm(c - inp["truth_px"][k], axis=1)
             out.update(started_at=k, tries=st.tries, score=res.score, runner_up=res.runner_up,
@@ -110,7 +118,9 @@ def run_auto(rig: Any, inp: dict[str, Any], camera: Any, root_z: float, n: int,
                        box_err_mean_px=float(err.mean()), root=res.root.tolist(),
                        root_err_m=float(np.linalg.norm(res.root - inp["truth_3d"][k, 0])),
                        search_ms_per_try=1000 * t_search / max(1, st.tries))
-            r = pipe.start(img, t, q, root=res.root)
+            out["heading_deg"] = (None if res.heading_rad is None
+                                  else np.degrees(res.heading_rad).round(1).tolist())
+            r = pipe.start(img, t, q, root=res.root, e0=res.e0)
         else:
             r = pipe.step(img, t, q)
         fused[k] = r.fused_px
@@ -141,14 +151,16 @@ def err_stats(px: Any, truth: Any, k0: int) -> dict[str, Any]:
             "frames": int(e.shape[0])}
 
 
-def evaluate(name: str, n: int, max_wait: int) -> dict[str, Any]:
+def evaluate(name: str, n: int, max_wait: int, mag_calibration: bool = False,
+             params: Any = None) -> dict[str, Any]:
     from drivers.sim.rig import Rig
     from edge.camera_model import CameraModel
     from edge.fusion import evaluate as ev
 
     sc = load(name)
     rig = Rig.from_scenario(sc)
-    inp = ev.scenario_inputs(rig, n)
+    inp = ev.scenario_inputs(rig, n, mag_calibration=mag_calibration)
+    n = int(inp["n"])  # a short scenario has fewer frames
     truth = inp["truth_px"]
     cams = {"true": (CameraModel(P=np.asarray(rig.camera.P, dtype=np.float64), method="true",
                                  K=np.asarray(rig.camera.K), dist=np.asarray(rig.camera.dist),
@@ -156,13 +168,13 @@ def evaluate(name: str, n: int, max_wait: int) -> dict[str, Any]:
                                                                        dtype=np.float64)),
                      float(inp["truth_3d"][0, 0, 2]), {})}
     t0 = time.perf_counter()
-    cam_s, info = self_calibrated(sc)
+    cam_s, info = self_calibrated(sc, mag_calibration=mag_calibration)
     cams["selfcal"] = (cam_s, 0.0, {"rms_px": info.get("rms_px"),
                                     "at_frame": info.get("at_frame")})
     gt_px, gt_from = run_gt(rig, inp, n)
     out: dict[str, Any] = {"n_frames": n, "gt_calibrated_from": gt_from}
     for cname, (cam, rz, cinfo) in cams.items():
-        a = run_auto(rig, inp, cam, rz, n, max_wait)
+        a = run_auto(rig, inp, cam, rz, n, max_wait, params=params)
         k0 = a["started_at"]
         d = {k: v for k, v in a.items() if k not in ("fused_px", "imu_px")}
         d["camera"] = cinfo
@@ -174,6 +186,11 @@ def evaluate(name: str, n: int, max_wait: int) -> dict[str, Any]:
             d["auto_same_frames"] = err_stats(a["fused_px"], truth, k_cmp)
             d["gt_same_frames"] = err_stats(gt_px, truth, k_cmp)
         out[cname] = d
+        if cname == "true" and k0 is not None:
+            # control: the same start frame and camera, from the true root
+            c = run_auto(rig, inp, cam, rz, n, max_wait, at=(k0, inp["truth_3d"][k0, 0]))
+            out["true_root"] = {"started_at": k0, "box_err_mean_px": c["box_err_mean_px"],
+                                "auto": err_stats(c["fused_px"], truth, k0)}
     out["wall_s"] = time.perf_counter() - t0
     return out
 
@@ -193,13 +210,20 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--max-wait", type=int, default=150,
                     help="give the automatic start up to this many frames")
     ap.add_argument("--json", help="write the results here")
+    ap.add_argument("--mag-calibration", action="store_true",
+                    help="the nodes' magnetometers calibrated (an installation figure-of-eight)")
+    ap.add_argument("--no-heading", action="store_true",
+                    help="search the root only (no body/arm heading offsets)")
     a = ap.parse_args(argv)
     from edge.vision import single_thread
 
     single_thread()
     res = {}
     for name in a.scenarios:
-        r = evaluate(name, a.frames, a.max_wait)
+        from edge.fusion.autostart import AutoStartParams
+
+        params = AutoStartParams(search_heading=not a.no_heading)
+        r = evaluate(name, a.frames, a.max_wait, a.mag_calibration, params)
         res[name] = r
         for c in ("true", "selfcal"):
             d = r[c]
@@ -211,6 +235,11 @@ def main(argv: list[str] | None = None) -> int:
                   f"auto {d['auto']['mean_px']:5.1f} imu-only {d['imu_only']['mean_px']:5.1f} | "
                   f"from {d['compare_from']}: auto {d['auto_same_frames']['mean_px']:5.1f} "
                   f"gt {d['gt_same_frames']['mean_px']:5.1f} px", flush=True)
+        if "true_root" in r:
+            d = r["true_root"]
+            print(f"{name:16s} control  start@{d['started_at']:3d} boxes "
+                  f"{d['box_err_mean_px']:5.1f} px from the true root | fused "
+                  f"{d['auto']['mean_px']:5.1f} px", flush=True)
     if a.json:
         with open(a.json, "w") as f:
             json.dump(res, f, indent=1, default=float)

@@ -301,9 +301,10 @@ class CameraSession:
         out, self.events = self.events, []
         return out
 
-    def offer(self, pipeline: Any, frame: Any, q: F64) -> F64 | None:
-        """One frame before the start; the root (3,) to start from, or None (not yet / no
-        camera). Never raises for bad input from the camera file or the frame."""
+    def offer(self, pipeline: Any, frame: Any, q: F64) -> Any:
+        """One frame before the start: the confirmed :class:`edge.fusion.autostart.RootSearch`
+        to start from (``root``, ``e0``), or None (not yet / no camera). Never raises for bad
+        input from the camera file or the frame."""
         from edge.fusion.autostart import AutoStarter, AutoStartParams
 
         if self.stored is None:
@@ -345,12 +346,14 @@ class CameraSession:
                              "tries": self.starter.tries, **found.as_dict()}
         self.status = {"state": "started", **self.started_from}
         r = found.root
+        heading = ("" if found.heading_rad is None else ", heading offsets " + "/".join(
+            f"{np.degrees(h):.0f}" for h in found.heading_rad) + " deg")
         self._event(EventKind.INFO,
                     f"trackers started automatically at frame {frame.seq} from the saved camera: "
-                    f"root ({r[0]:.2f}, {r[1]:.2f}, {r[2]:.2f}) m, IoU {found.score:.2f} "
-                    f"(next distinct placement {found.runner_up:.2f}), after "
+                    f"root ({r[0]:.2f}, {r[1]:.2f}, {r[2]:.2f}) m{heading}, IoU "
+                    f"{found.score:.2f} (next distinct placement {found.runner_up:.2f}), after "
                     f"{self.starter.frames} frames", self.started_from)
-        return np.asarray(found.root, dtype=np.float64)
+        return found
 
     def after(self, pipeline: Any, frame: Any) -> None:
         """After a frame: save the camera the pipeline calibrated itself, once."""
