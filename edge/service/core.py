@@ -262,7 +262,7 @@ class Service:
 
     def __init__(self, cfg: Config, parts: ServiceParts, *, fuse: bool | None = None,
                  inbox_max_imu: int = 50_000, inbox_max_frames: int = 50,
-                 imu_coalesce_s: float = 0.25, fusion_imu_lead_ms: float = 25.0,
+                 imu_coalesce_s: float = 0.25, fusion_imu_lead_ms: float = 15.0,
                  fusion_imu_wait_ms: float = 20.0) -> None:
         self.cfg = cfg
         self.parts = parts
@@ -283,6 +283,10 @@ class Service:
                                f"{fusion_imu_wait_ms} must be >= 0")
         #: a frame goes to the fusion once every active IMU has delivered samples within this
         #: of its time (the engine extrapolates the rest: LiveFusion.orientations_at), or ...
+        #: The default, 15 ms, is one 3-sample SAMPLE frame at 225 Hz (13.3 ms) and the link:
+        #: what a node's newest arrived sample can lag a frame by without anything missing
+        #: beyond the frame in flight (25 ms measured the same wait here, p50 3 ms, with the
+        #: worst node carried up to 22 ms at p99 instead of <= 15)
         self._fusion_lead_ns = int(round(fusion_imu_lead_ms * 1e6))
         #: ... at the latest this long after it reached the host
         self._fusion_wait_ns = int(round(fusion_imu_wait_ms * 1e6))
