@@ -73,38 +73,48 @@ class AutoStartError(ValueError):
 class AutoStartParams:
     """Parameters of the root search (metres, pixels of the full frame unless named).
 
-    ``height_offsets_m``: root heights tried, relative to ``root_z_m`` (standing);
-    ``seated_offsets_m``: searched too, chosen only when their best IoU beats the standing
-    band's by ``seated_margin``. ``height_prior_per_m``: IoU given up per metre of root height
-    away from the band's middle (the depth along the viewing ray rests on the height). ``coarse_scale`` /
-    ``fine_scale``: mask downscale of the coarse search and of the refinement. ``stride_px``:
-    candidate grid step on the coarse mask. ``min_foreground`` / ``max_foreground``: fraction
-    of the image that must / may be foreground. ``min_score``: least IoU accepted.
-    ``ambiguity_ratio``, ``distinct_widths``: see the module docstring. ``window_margin``:
-    window around the silhouette, as a fraction of its box. Body radii ``*_radius_m``.
-    ``leg_length_m``/``leg_radius_m``: the legs have no IMU, so a vertical capsule from the root
-    down by ``leg_length_m`` is left out of the score (neither explained nor counted against).
+    ``height_offsets_m``: root heights of the coarse search relative to ``root_z_m`` (standing;
+    the refinement moves within them +- 5 cm); ``seated_offsets_m``: searched too, chosen only
+    when their best IoU beats the standing band's by ``seated_margin``.
+    ``height_prior_per_m``: IoU given up per metre of root height away from the band's middle
+    (the depth along the viewing ray rests on the height). ``coarse_scale``/``fine_scale``:
+    mask downscale of the coarse search and of the refinement; ``stride_px``: candidate grid
+    step on the coarse mask; ``max_candidates``: per band (subsampled evenly beyond).
+    ``search_heading``: also search a body heading offset (coarse: 0, +-``yaw_step_deg`` ...
+    +-``yaw_range_deg``) and, in the refinement, one per arm (within +-``arm_yaw_max_deg``);
+    ``refine_starts``: distinct coarse placements refined; ``body_yaw_prior_per_rad`` /
+    ``arm_yaw_prior_per_rad``: IoU given up per radian of heading offset (an arm's heading is
+    weakly seen when the arm points along the viewing ray: without a prior it wandered to the
+    bound on the synthetic test). ``min_foreground`` /
+    ``max_foreground``: fraction of the image that must / may be foreground; ``min_score``:
+    least IoU accepted; ``max_distance_m``: farthest root from the camera (horizontally; a
+    tiny far body fits any speck of noise); ``ambiguity_ratio``, ``distinct_widths``: see the module docstring.
+    Body radii ``*_radius_m`` (an adult's). ``leg_length_m``/``leg_radius_m``: the legs have
+    no IMU, so a vertical capsule from the root down by ``leg_length_m`` is left out of the
+    score (neither explained nor counted against).
     """
 
-    height_offsets_m: tuple[float, ...] = (0.1, 0.05, 0.0, -0.05, -0.1)
-    seated_offsets_m: tuple[float, ...] = (-0.2, -0.3, -0.4, -0.5)
+    height_offsets_m: tuple[float, ...] = (0.1, 0.0, -0.1)
+    seated_offsets_m: tuple[float, ...] = (-0.25, -0.4)
     seated_margin: float = 0.05
     height_prior_per_m: float = 0.5
-    yaw_step_deg: float = 15.0
+    yaw_step_deg: float = 22.5
     yaw_range_deg: float = 45.0
     search_heading: bool = True
     arm_yaw_max_deg: float = 45.0
     refine_starts: int = 3
+    body_yaw_prior_per_rad: float = 0.03
+    arm_yaw_prior_per_rad: float = 0.06
     coarse_scale: int = 8
     fine_scale: int = 4
     stride_px: int = 2
     min_foreground: float = 0.002
     max_foreground: float = 0.3
-    min_score: float = 0.25
+    min_score: float = 0.35
+    max_distance_m: float = 10.0
     ambiguity_ratio: float = 0.9
     distinct_widths: float = 1.5
-    window_margin: float = 0.25
-    max_candidates: int = 4000
+    max_candidates: int = 1500
     torso_radius_m: float = 0.15
     girdle_radius_m: float = 0.07
     upper_arm_radius_m: float = 0.055
@@ -199,14 +209,13 @@ class _Scorer:
     """IoU of the projected body with one (downscaled) mask, for many root placements."""
 
     def __init__(self, camera: CameraModel, pts_rel: F64, caps: list[tuple[int, int, float]],
-                 discs: list[tuple[int, float]], mask: U8, scale: int, margin: float,
+                 discs: list[tuple[int, float]], mask: U8, scale: int,
                  leg_radius_m: float = 0.25) -> None:
         self.camera = camera
         self.pts_rel = pts_rel
         self.caps = caps
         self.discs = discs
         self.scale = scale
-        self.margin = margin
         self.leg_radius_m = leg_radius_m
         self.root_i = int(JOINT_INDEX["root"])
         self.feet_i = pts_rel.shape[0] - 2
@@ -217,6 +226,13 @@ class _Scorer:
         _, self.labels, stats, _ = cv2.connectedComponentsWithStats(self.fg, connectivity=8)
         self.areas = np.asarray(stats[:, cv2.CC_STAT_AREA], dtype=np.int64)
         self.areas[0] = 0  # label 0 is the background
+        self._sel = np.zeros(self.areas.shape[0], dtype=bool)
+        self._rad = np.array([c[2] for c in caps] + [d[1] for d in discs])
+        self._rad_idx = np.array([c[0] for c in caps] + [d[0] for d in discs])
+        self._cap_ab = [(c[0], c[1]) for c in caps]
+        self._cap_a = np.array([c[0] for c in caps])
+        self._cap_b = np.array([c[1] for c in caps])
+        self._cap_r = np.array([c[2] for c in caps])  # thickness = 2 r x mean pixels per metre
         self.f_px = float(camera.focal_px)
 
     def project(self, roots: F64, pts_rel: F64 | None = None) -> tuple[F64, F64]:
@@ -239,34 +255,27 @@ class _Scorer:
         return out, uv[:, -1, :]
 
     def _iou(self, uv: F64, ppm: F64, canvas: U8, legs: U8) -> float:
-        r = np.array([c[2] for c in self.caps] + [d[1] for d in self.discs])
-        idx = np.array([c[0] for c in self.caps] + [d[0] for d in self.discs])
-        rad_px = r * ppm[idx]
-        lo = np.floor(uv.min(axis=0) - rad_px.max()).astype(int)
-        hi = np.ceil(uv.max(axis=0) + rad_px.max()).astype(int)
-        size = hi - lo
-        if size[0] <= 0 or size[1] <= 0 or hi[0] < 0 or hi[1] < 0 or lo[0] >= self.w \
-                or lo[1] >= self.h:
+        rad_px = self._rad * ppm[self._rad_idx]
+        r_max = float(rad_px.max())
+        lo = np.floor(uv.min(axis=0) - r_max).astype(int)
+        hi = np.ceil(uv.max(axis=0) + r_max).astype(int)
+        if hi[0] < 0 or hi[1] < 0 or lo[0] >= self.w or lo[1] >= self.h:
             return 0.0
-        m = (self.margin * size).astype(int)
-        x0, y0 = max(0, lo[0] - m[0]), max(0, lo[1] - m[1])
-        x1, y1 = min(self.w, hi[0] + m[0] + 1), min(self.h, hi[1] + m[1] + 1)
+        x0, y0 = max(0, int(lo[0])), max(0, int(lo[1]))
+        x1, y1 = min(self.w, int(hi[0]) + 1), min(self.h, int(hi[1]) + 1)
         roi = canvas[y0:y1, x0:x1]
         roi[:] = 0
         lroi = legs[y0:y1, x0:x1]
         lroi[:] = 0
-        p = np.round((uv - [x0, y0]) * 8).astype(np.int32)  # 3 bits of sub-pixel precision
-        for a, b, rad in self.caps:
-            t = max(1, int(round(2 * rad * 0.5 * (ppm[a] + ppm[b]))))
-            cv2.line(roi, (int(p[a, 0]), int(p[a, 1])), (int(p[b, 0]), int(p[b, 1])), 1, t,
-                     cv2.LINE_8, 3)
+        p = np.round((uv - [x0, y0]) * 8).astype(np.int32).tolist()  # 3 bits of sub-pixel
+        thick = np.maximum(1, np.round(self._cap_r * (ppm[self._cap_a] + ppm[self._cap_b])))
+        for (a, b), t in zip(self._cap_ab, thick.astype(int).tolist(), strict=True):
+            cv2.line(roi, p[a], p[b], 1, t, cv2.LINE_8, 3)
         for i, rad in self.discs:
-            cv2.circle(roi, (int(p[i, 0]), int(p[i, 1])), max(1, int(round(rad * ppm[i] * 8))),
-                       1, -1, cv2.LINE_8, 3)
+            cv2.circle(roi, p[i], max(1, int(rad * ppm[i] * 8 + 0.5)), 1, -1, cv2.LINE_8, 3)
         a, b = self.root_i, self.feet_i
-        t = max(1, int(round(2 * self.leg_radius_m * 0.5 * (ppm[a] + ppm[b]))))
-        cv2.line(lroi, (int(p[a, 0]), int(p[a, 1])), (int(p[b, 0]), int(p[b, 1])), 1, t,
-                 cv2.LINE_8, 3)
+        t = max(1, int(self.leg_radius_m * (ppm[a] + ppm[b]) + 0.5))
+        cv2.line(lroi, p[a], p[b], 1, t, cv2.LINE_8, 3)
         f = self.fg[y0:y1, x0:x1]
         lab = self.labels[y0:y1, x0:x1]
         s = roi.astype(bool)
@@ -275,8 +284,11 @@ class _Scorer:
             return 0.0
         # the whole of every foreground blob the body touches counts, inside the box or not: a
         # body drawn too small (too far along the ray) cannot ignore the part it leaves out
+        sel = self._sel
+        sel[:] = False
+        sel[touched] = True
         inter = int(np.count_nonzero(s & (f > 0)))
-        ignored = int(np.count_nonzero((lroi > 0) & ~s & np.isin(lab, touched)))
+        ignored = int(np.count_nonzero((lroi > 0) & ~s & sel[lab]))
         union = int(np.count_nonzero(s)) + int(self.areas[touched].sum()) - ignored - inter
         return inter / union if union > 0 else 0.0
 
@@ -354,7 +366,7 @@ def _search(camera: CameraModel, skeleton: Skeleton, q: F64, mask: U8, root_z_m:
     """Coarse search (root on the height planes x body yaw), refinement (root, body and arm
     yaws) and refusal over one band of root heights."""
     pts0, caps, discs = _body_points(skeleton, q, p)
-    coarse = _Scorer(camera, pts0, caps, discs, mask, p.coarse_scale, p.window_margin,
+    coarse = _Scorer(camera, pts0, caps, discs, mask, p.coarse_scale,
                      p.leg_radius_m)
     # grid pixels near the foreground: the mid-torso may itself be background (the background
     # model learnt the still trunk), so the foreground is widened by about a torso width
@@ -374,6 +386,7 @@ def _search(camera: CameraModel, skeleton: Skeleton, q: F64, mask: U8, root_z_m:
         rl = []
         for off in offsets:
             X, ok = _ray_plane(camera, pix, root_z_m + off + float(mid[2]))
+            ok &= np.linalg.norm(X[:, :2] - camera.centre[:2], axis=1) <= p.max_distance_m
             rl.append(X[ok] - mid)
         roots = np.concatenate(rl) if rl else np.zeros((0, 3))
         if roots.shape[0] > per_yaw:
@@ -395,7 +408,8 @@ def _search(camera: CameraModel, skeleton: Skeleton, q: F64, mask: U8, root_z_m:
     # the height prior: the depth along the viewing ray rests on the plane (module docstring)
     z_ref = root_z_m + float(np.mean(offsets))
     w = p.height_prior_per_m
-    order = np.argsort(-(s - w * np.abs(roots[:, 2] - z_ref)))
+    order = np.argsort(-(s - w * np.abs(roots[:, 2] - z_ref)
+                         - p.body_yaw_prior_per_rad * np.abs(cand_yaw)))
     best = int(order[0])
     # projected shoulder width at the best placement (coarse pixels): what "distinct" means
     uvb, _ = coarse.project(roots[best:best + 1])
@@ -404,7 +418,7 @@ def _search(camera: CameraModel, skeleton: Skeleton, q: F64, mask: U8, root_z_m:
     # a placement with the body elsewhere in the image (any heading)
     far = np.linalg.norm(anchor - anchor[best], axis=1) > p.distinct_widths * width
     runner = float(s[far].max()) if np.any(far) else 0.0
-    fine = _Scorer(camera, pts0, caps, discs, mask, p.fine_scale, p.window_margin,
+    fine = _Scorer(camera, pts0, caps, discs, mask, p.fine_scale,
                    p.leg_radius_m)
     tops = [best]
     for i in order[1:40]:
@@ -421,7 +435,7 @@ def _search(camera: CameraModel, skeleton: Skeleton, q: F64, mask: U8, root_z_m:
     for i in tops:
         x0 = np.concatenate([roots[i], [cand_yaw[i], 0.0, 0.0]])
         x, sc = _refine(fine, skeleton, q, p, x0, z_lo, z_hi, z_ref)
-        obj = sc - w * abs(float(x[2]) - z_ref)
+        obj = sc - _penalty(p, x, z_ref)
         if obj > best_obj:
             best_x, best_s, best_obj = x, sc, obj
     coarse_best = float(s[best])
@@ -440,13 +454,19 @@ def _search(camera: CameraModel, skeleton: Skeleton, q: F64, mask: U8, root_z_m:
                       heading_rad=heading)
 
 
+def _penalty(p: AutoStartParams, x: F64, z_ref: float) -> float:
+    """The priors on x = (root x, y, z, body, left arm, right arm yaw), in IoU units."""
+    return float(p.height_prior_per_m * abs(float(x[2]) - z_ref)
+                 + p.body_yaw_prior_per_rad * abs(float(x[3]))
+                 + p.arm_yaw_prior_per_rad * (abs(float(x[4])) + abs(float(x[5]))))
+
+
 def _refine(scorer: _Scorer, skeleton: Skeleton, q: F64, p: AutoStartParams, x0: F64,
             z_lo: float, z_hi: float, z_ref: float) -> tuple[F64, float]:
     """Pattern search on x = (root x, y, z m, body, left arm, right arm yaw rad) maximising
     IoU - w |z - z_ref|: position steps 8 cm to 1 cm, yaw steps 16 to 2 deg (the IoU is
     piecewise constant, so no gradient). Arm yaws are kept within ``arm_yaw_max_deg``.
     Returns x and its IoU."""
-    w = p.height_prior_per_m
     arm_max = np.radians(p.arm_yaw_max_deg)
     n_yaw = 3 if p.search_heading else 0
     unit = np.array([1.0, 1.0, 1.0, *([np.radians(16.0) / 0.08] * 3)])
@@ -463,7 +483,7 @@ def _refine(scorer: _Scorer, skeleton: Skeleton, q: F64, p: AutoStartParams, x0:
 
     def evaluate(x: F64) -> tuple[float, float]:
         iou = float(scorer.scores(x[None, :3], pts_for(x))[0][0])
-        return iou - w * abs(float(x[2]) - z_ref), iou
+        return iou - _penalty(p, x, z_ref), iou
 
     cur = np.asarray(x0, dtype=np.float64).copy()
     cur_s, cur_iou = evaluate(cur)
