@@ -88,10 +88,10 @@ class AutoStartParams:
     bound on the synthetic test). ``min_foreground`` /
     ``max_foreground``: fraction of the image that must / may be foreground; ``min_score``:
     least IoU accepted; ``max_distance_m``: farthest root from the camera (horizontally; a
-    tiny far body fits any speck of noise); ``ambiguity_ratio``, ``distinct_widths``: see the module docstring.
-    Body radii ``*_radius_m`` (an adult's). ``leg_length_m``/``leg_radius_m``: the legs have
-    no IMU, so a vertical capsule from the root down by ``leg_length_m`` is left out of the
-    score (neither explained nor counted against).
+    tiny far body fits any speck of noise); ``ambiguity_ratio``, ``distinct_widths``: see the
+    module docstring. Body radii ``*_radius_m`` (an adult's). ``leg_length_m`` /
+    ``leg_radius_m``: the legs have no IMU, so a vertical capsule from the root down by
+    ``leg_length_m`` is left out of the score (neither explained nor counted against).
     """
 
     height_offsets_m: tuple[float, ...] = (0.1, 0.0, -0.1)
@@ -293,7 +293,7 @@ class _Scorer:
         return inter / union if union > 0 else 0.0
 
 
-def _ray_plane(camera: CameraModel, uv_full: F64, z: float) -> tuple[F64, F64]:
+def _ray_plane(camera: CameraModel, uv_full: F64, z: float) -> tuple[F64, NDArray[np.bool_]]:
     """World points (N, 3) where the viewing rays of pixels ``uv_full`` (N, 2) meet the plane at
     height ``z``, and a mask (N,) of the valid ones (in front of the camera). Lens distortion is
     ignored here: the refinement uses the full projection."""
@@ -373,7 +373,8 @@ def _search(camera: CameraModel, skeleton: Skeleton, q: F64, mask: U8, root_z_m:
     k = 2 * max(1, int(round(12 / p.coarse_scale * 4))) + 1
     near = cv2.dilate(coarse.fg, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (k, k)))
     ys, xs = np.nonzero(near[::p.stride_px, ::p.stride_px])
-    pix = (np.column_stack([xs, ys]) * p.stride_px + 0.5) * p.coarse_scale
+    pix = np.asarray((np.column_stack([xs, ys]) * p.stride_px + 0.5) * p.coarse_scale,
+                     dtype=np.float64)
     yaws = np.zeros(1)
     if p.search_heading and p.yaw_step_deg > 0 and p.yaw_range_deg > 0:
         half = np.arange(p.yaw_step_deg, p.yaw_range_deg + 1e-9, p.yaw_step_deg)
@@ -431,13 +432,13 @@ def _search(camera: CameraModel, skeleton: Skeleton, q: F64, mask: U8, root_z_m:
     z_lo = root_z_m + min(offsets) - 0.05
     z_hi = root_z_m + max(offsets) + 0.05
     best_x = np.concatenate([roots[best], [cand_yaw[best], 0.0, 0.0]])
-    best_s, best_obj = -1.0, -np.inf
+    best_s, best_obj = -1.0, float("-inf")
     for i in tops:
         x0 = np.concatenate([roots[i], [cand_yaw[i], 0.0, 0.0]])
-        x, sc = _refine(fine, skeleton, q, p, x0, z_lo, z_hi, z_ref)
-        obj = sc - _penalty(p, x, z_ref)
+        x, iou_i = _refine(fine, skeleton, q, p, x0, z_lo, z_hi, z_ref)
+        obj = iou_i - _penalty(p, x, z_ref)
         if obj > best_obj:
-            best_x, best_s, best_obj = x, sc, obj
+            best_x, best_s, best_obj = x, iou_i, obj
     coarse_best = float(s[best])
     heading = segment_yaws(best_x[3:])
     heading = np.angle(np.exp(1j * heading))

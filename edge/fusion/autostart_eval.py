@@ -82,8 +82,8 @@ def run_auto(rig: Any, inp: dict[str, Any], camera: Any, root_z: float, n: int,
              params: Any = None) -> dict[str, Any]:
     """Automatic start then fusion up to frame ``n``; per-frame fused and IMU-only pixels.
     ``at`` (frame, root): start there from that root instead (the control: the true root)."""
-    from edge.fusion.autostart import AutoStarter, RootSearch, yawed
     from edge.fusion import evaluate as ev
+    from edge.fusion.autostart import AutoStarter, RootSearch, yawed
     from edge.pipeline import FusionPipeline, boxes_from_pose
     from edge.skeleton import Skeleton
 
@@ -162,11 +162,12 @@ def evaluate(name: str, n: int, max_wait: int, mag_calibration: bool = False,
     inp = ev.scenario_inputs(rig, n, mag_calibration=mag_calibration)
     n = int(inp["n"])  # a short scenario has fewer frames
     truth = inp["truth_px"]
-    cams = {"true": (CameraModel(P=np.asarray(rig.camera.P, dtype=np.float64), method="true",
-                                 K=np.asarray(rig.camera.K), dist=np.asarray(rig.camera.dist),
-                                 R=_rot(rig.camera.rvec), t=np.asarray(rig.camera.tvec,
-                                                                       dtype=np.float64)),
-                     float(inp["truth_3d"][0, 0, 2]), {})}
+    rc = rig.camera
+    true_cam = CameraModel(P=np.asarray(rc.P, dtype=np.float64), method="true",
+                           K=np.asarray(rc.K), dist=np.asarray(rc.dist), R=_rot(rc.rvec),
+                           t=np.asarray(rc.tvec, dtype=np.float64))
+    cams: dict[str, tuple[Any, float, dict[str, Any]]] = {
+        "true": (true_cam, float(inp["truth_3d"][0, 0, 2]), {})}
     t0 = time.perf_counter()
     cam_s, info = self_calibrated(sc, mag_calibration=mag_calibration)
     cams["selfcal"] = (cam_s, 0.0, {"rms_px": info.get("rms_px"),
