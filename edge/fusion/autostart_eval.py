@@ -127,7 +127,8 @@ def run_auto(rig: Any, inp: dict[str, Any], camera: Any, root_z: float, n: int,
         if r.imu_only_px is not None:
             imu[k] = r.imu_only_px
     if out["started_at"] is None:
-        out["reason"] = st.last.reason if st.last is not None else "no try"
+        out["reason"] = ("no try" if st.last is None else st.last.reason
+                         or "the last try found the subject but was not confirmed")
     out["fused_px"] = fused
     out["imu_px"] = imu
     return out
