@@ -237,7 +237,7 @@ def run_fuse(cfg: Any, assets: Any, epoch: int, warm_max_s: float, measure_s: fl
             "fusion_step_cpu_p99_ms": pct(steps_cpu, 99),
             # where the latency goes (medians, ms after the frame reached the host)
             "latency_parts_p50_ms": {
-                "bus (waiting for the IMUs to pass the frame time)":
+                "bus (until every IMU is within the lead of the frame time)":
                     pct(parts[:, 0], 50) if len(parts) else float("nan"),
                 "queued for the fusion thread":
                     pct(parts[:, 1] - parts[:, 0], 50) if len(parts) else float("nan"),
