@@ -28,8 +28,10 @@ threads: drivers, bus, recorder, fusion):
   orientations were carried forward over samples that had not yet arrived;
 * ``rss_mb``: resident memory at the end of the record-and-fuse run.
 
-Start-up (the N-pose / mounting, the first frames and the camera's DLT calibration) is excluded:
-measurement starts once the pipeline is calibrated (or after a timeout, then it is included and
+Start-up is excluded: the record-only runs (and the pump peer) measure after the serial
+driver's SYNC warm-up (5.5 s: an exchange every 0.1 s for 5 s after a connect, then every 0.5 s);
+the fused run (the N-pose / mounting, the first frames and the camera's DLT calibration) once
+the pipeline is calibrated (or after a timeout, then it is included and
 ``calibrated_before_measure`` says false).
 
 Peers in the same run: ``cpu_pump_pct``, the recorder's own one-thread-per-device pump
@@ -335,16 +337,22 @@ def main(words: list[str], argv: list[str]) -> int:
         cfg_fuse = R.rig_config(work / "fuse", uris, assets.camera_uri, fuse=True,
                                 init_file=assets.init_file)
         m = 10.0 if q else 30.0
+        # steady state: past the serial driver's SYNC warm-up (an exchange every 0.1 s for
+        # the first 5 s after a connect, then every 0.5 s), as the fused run starts measuring
+        # after its start-up
+        from drivers.imu.serial_node import SerialNodeParams
+
+        warm = SerialNodeParams(port="", name="").sync_warmup_s + 0.5
         m2 = 6.0 if q else 30.0
         print(f"record only, MJPEG camera, {m:.0f} s ...", file=sys.stderr, flush=True)
         sim0 = _proc_cpu_s(child.pid)
-        rec_mj = run_record(cfg_rec, assets, epoch, 3.0, m, "mjpeg")
+        rec_mj = run_record(cfg_rec, assets, epoch, warm, m, "mjpeg")
         sim_pct = 100 * (_proc_cpu_s(child.pid) - sim0) / rec_mj["elapsed_s"]
         print(f"record only, raw YUYV camera, {m2:.0f} s ...", file=sys.stderr, flush=True)
-        rec = run_record(cfg_rec, assets, epoch, 2.0, m2, "raw")
+        rec = run_record(cfg_rec, assets, epoch, warm, m2, "raw")
         print(f"peer: recorder pump, MJPEG camera, {m2:.0f} s ...", file=sys.stderr,
               flush=True)
-        pump_r = run_pump(cfg_rec, assets, epoch, 2.0, m2, "mjpeg")
+        pump_r = run_pump(cfg_rec, assets, epoch, warm, m2, "mjpeg")
         mf = 15.0 if q else 60.0
         print(f"record and fuse, {mf:.0f} s after start-up ...", file=sys.stderr, flush=True)
         fuse = run_fuse(cfg_fuse, assets, epoch, 12.0 if q else 60.0, mf)
