@@ -45,7 +45,17 @@ the room when the session starts), so the early masks show only what moved: most
 (pixel-wise maximum), tries every ``every_frames`` frames once ``min_frames`` have been seen, and
 accepts only when ``confirm`` successive tries agree within ``agree_m``.
 
-Measured on the simulated rig: see edge/fusion/README.md, "Automatic start".
+Measured on the simulated rig (``python -m edge.fusion.autostart_eval``, four shipped scenarios
+and two held-out variants, the true camera and one self-calibrated on another run of the room,
+raw and calibrated magnetometers; the table is in edge/fusion/README.md, "Automatic start"):
+started in 45 of 48 runs, after 16-76 frames (two never started: a lamp switching keeps the
+foreground over 30 %; one never confirmed), one false start (boxes 155 px off); boxes 6-38 px
+off per joint otherwise (means 19-41 px per setting). The root is 0.15-0.8 m off, mostly along the
+viewing ray. The fusion started this way was 1.5-3 times the ground-truth start's error over
+the first 200 frames, but so was a start from the TRUE root with the true camera: a known
+camera keeps the IMU world's heading error that the self-calibrated DLT absorbs. With the
+heading search the boxes were better in three of the four settings (raw magnetometers, true
+camera: 19.0 against 27.8 px), at 3x the CPU (300-600 ms a try here, 100-160 without).
 """
 
 from __future__ import annotations
