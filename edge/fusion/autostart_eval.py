@@ -79,16 +79,18 @@ def self_calibrated(sc: Any, max_frames: int = 400, mag_calibration: bool = Fals
 
 def run_auto(rig: Any, inp: dict[str, Any], camera: Any, root_z: float, n: int,
              max_wait: int, at: tuple[int, Any] | None = None,
-             params: Any = None) -> dict[str, Any]:
+             params: Any = None, self_calibrate: bool = False) -> dict[str, Any]:
     """Automatic start then fusion up to frame ``n``; per-frame fused and IMU-only pixels.
-    ``at`` (frame, root): start there from that root instead (the control: the true root)."""
+    ``at`` (frame, root): start there from that root instead (the control: the true root).
+    ``self_calibrate``: the known camera only finds the start; the pipeline then calibrates its
+    own camera from the automatic boxes (DLT), as from ground-truth boxes."""
     from edge.fusion import evaluate as ev
     from edge.fusion.autostart import AutoStarter, RootSearch, yawed
     from edge.pipeline import FusionPipeline, boxes_from_pose
     from edge.skeleton import Skeleton
 
     sk = Skeleton(rig.subject)
-    pipe = FusionPipeline(rig.subject, camera=camera)
+    pipe = FusionPipeline(rig.subject, camera=None if self_calibrate else camera)
     st = AutoStarter(camera, sk, root_z) if params is None else AutoStarter(camera, sk, root_z,
                                                                             params)
     fused = np.full((n, len(JOINTS), 2), np.nan)
@@ -120,7 +122,10 @@ def run_auto(rig: Any, inp: dict[str, Any], camera: Any, root_z: float, n: int,
                        search_ms_per_try=1000 * t_search / max(1, st.tries))
             out["heading_deg"] = (None if res.heading_rad is None
                                   else np.degrees(res.heading_rad).round(1).tolist())
-            r = pipe.start(img, t, q, root=res.root, e0=res.e0)
+            if self_calibrate:
+                r = pipe.start(img, t, q, boxes=boxes)
+            else:
+                r = pipe.start(img, t, q, root=res.root, e0=res.e0)
         else:
             r = pipe.step(img, t, q)
         fused[k] = r.fused_px
@@ -153,7 +158,7 @@ def err_stats(px: Any, truth: Any, k0: int) -> dict[str, Any]:
 
 
 def evaluate(name: str, n: int, max_wait: int, mag_calibration: bool = False,
-             params: Any = None) -> dict[str, Any]:
+             params: Any = None, selfcal_too: bool = False) -> dict[str, Any]:
     from drivers.sim.rig import Rig
     from edge.camera_model import CameraModel
     from edge.fusion import evaluate as ev
@@ -188,6 +193,10 @@ def evaluate(name: str, n: int, max_wait: int, mag_calibration: bool = False,
             d["auto_same_frames"] = err_stats(a["fused_px"], truth, k_cmp)
             d["gt_same_frames"] = err_stats(gt_px, truth, k_cmp)
         out[cname] = d
+        if k0 is not None and selfcal_too:
+            s2 = run_auto(rig, inp, cam, rz, n, max_wait, params=params, self_calibrate=True)
+            if s2["started_at"] is not None:
+                d["auto_then_dlt"] = err_stats(s2["fused_px"], truth, max(k0, gt_from))
         if cname == "true" and k0 is not None:
             # control: the same start frame and camera, from the true root
             c = run_auto(rig, inp, cam, rz, n, max_wait, at=(k0, inp["truth_3d"][k0, 0]))
@@ -214,6 +223,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--json", help="write the results here")
     ap.add_argument("--mag-calibration", action="store_true",
                     help="the nodes' magnetometers calibrated (an installation figure-of-eight)")
+    ap.add_argument("--then-dlt", action="store_true",
+                    help="also: the automatic boxes start a self-calibrating pipeline")
     ap.add_argument("--no-heading", action="store_true",
                     help="search the root only (no body/arm heading offsets)")
     a = ap.parse_args(argv)
@@ -225,7 +236,7 @@ def main(argv: list[str] | None = None) -> int:
         from edge.fusion.autostart import AutoStartParams
 
         params = AutoStartParams(search_heading=not a.no_heading)
-        r = evaluate(name, a.frames, a.max_wait, a.mag_calibration, params)
+        r = evaluate(name, a.frames, a.max_wait, a.mag_calibration, params, a.then_dlt)
         res[name] = r
         for c in ("true", "selfcal"):
             d = r[c]
@@ -236,7 +247,9 @@ def main(argv: list[str] | None = None) -> int:
                   f"{d['box_err_mean_px']:5.1f} px root {d['root_err_m']:.2f} m | fused "
                   f"auto {d['auto']['mean_px']:5.1f} imu-only {d['imu_only']['mean_px']:5.1f} | "
                   f"from {d['compare_from']}: auto {d['auto_same_frames']['mean_px']:5.1f} "
-                  f"gt {d['gt_same_frames']['mean_px']:5.1f} px", flush=True)
+                  f"gt {d['gt_same_frames']['mean_px']:5.1f} px"
+                  + (f" | auto boxes + DLT {d['auto_then_dlt']['mean_px']:5.1f} px"
+                     if "auto_then_dlt" in d else ""), flush=True)
         if "true_root" in r:
             d = r["true_root"]
             print(f"{name:16s} control  start@{d['started_at']:3d} boxes "
