@@ -336,14 +336,14 @@ def main(words: list[str], argv: list[str]) -> int:
         cfg_rec = R.rig_config(work / "rec", uris, assets.camera_uri, fuse=False, init_file=None)
         cfg_fuse = R.rig_config(work / "fuse", uris, assets.camera_uri, fuse=True,
                                 init_file=assets.init_file)
-        m = 10.0 if q else 30.0
+        m = 8.0 if q else 30.0
         # steady state: past the serial driver's SYNC warm-up (an exchange every 0.1 s for
         # the first 5 s after a connect, then every 0.5 s), as the fused run starts measuring
         # after its start-up
         from drivers.imu.serial_node import SerialNodeParams
 
         warm = SerialNodeParams(port="", name="").sync_warmup_s + 0.5
-        m2 = 6.0 if q else 30.0
+        m2 = 3.0 if q else 30.0
         print(f"record only, MJPEG camera, {m:.0f} s ...", file=sys.stderr, flush=True)
         sim0 = _proc_cpu_s(child.pid)
         rec_mj = run_record(cfg_rec, assets, epoch, warm, m, "mjpeg")
@@ -353,7 +353,7 @@ def main(words: list[str], argv: list[str]) -> int:
         print(f"peer: recorder pump, MJPEG camera, {m2:.0f} s ...", file=sys.stderr,
               flush=True)
         pump_r = run_pump(cfg_rec, assets, epoch, warm, m2, "mjpeg")
-        mf = 15.0 if q else 60.0
+        mf = 12.0 if q else 60.0
         print(f"record and fuse, {mf:.0f} s after start-up ...", file=sys.stderr, flush=True)
         fuse = run_fuse(cfg_fuse, assets, epoch, 12.0 if q else 60.0, mf)
     finally:
