@@ -118,6 +118,8 @@ def run_auto(rig: Any, inp: dict[str, Any], camera: Any, root_z: float, n: int,
             out.update(started_at=k, tries=st.tries, score=res.score, runner_up=res.runner_up,
                        box_err_px={j: float(err[i]) for i, j in enumerate(JOINTS)},
                        box_err_mean_px=float(err.mean()), root=res.root.tolist(),
+                       # (meaningful for the true camera only: a self-calibrated world is
+                       # anchored at another run's root)
                        root_err_m=float(np.linalg.norm(res.root - inp["truth_3d"][k, 0])),
                        search_ms_per_try=1000 * t_search / max(1, st.tries))
             out["heading_deg"] = (None if res.heading_rad is None
@@ -244,7 +246,9 @@ def main(argv: list[str] | None = None) -> int:
                 print(f"{name:16s} {c:8s} no start in {a.max_wait} frames: {d.get('reason')}")
                 continue
             print(f"{name:16s} {c:8s} start@{d['started_at']:3d} boxes "
-                  f"{d['box_err_mean_px']:5.1f} px root {d['root_err_m']:.2f} m | fused "
+                  f"{d['box_err_mean_px']:5.1f} px root "
+                  + (f"{d['root_err_m']:.2f} m" if c == "true" else "  n/a ")  # another world
+                  + " | fused "
                   f"auto {d['auto']['mean_px']:5.1f} imu-only {d['imu_only']['mean_px']:5.1f} | "
                   f"from {d['compare_from']}: auto {d['auto_same_frames']['mean_px']:5.1f} "
                   f"gt {d['gt_same_frames']['mean_px']:5.1f} px"
