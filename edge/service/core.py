@@ -668,6 +668,11 @@ class Service:
                         result = engine.on_frame(item)
                     finally:
                         self._fusion_busy = False
+                        # the engine's own decisions (automatic start, a saved or refused
+                        # camera) go to /events even when the step failed
+                        drain = getattr(engine, "drain_events", None)
+                        for ev in drain() if drain is not None else ():
+                            self._safe(self.parts.recorder.write_event, ev)
                     if result is not None and publish is not None:
                         publish(self.parts.recorder, item, result)
                     done = self._clock()

@@ -731,3 +731,47 @@ def test_fusion_deadline_releases_a_frame_a_silent_imu_holds(tmp_path: Path) -> 
     assert sorted(parts_ms)[len(parts_ms) // 2] < 9.0
     with pytest.raises(Exception, match="must be >= 0"):
         Service(cfg, parts, fuse=True, fusion_imu_wait_ms=-1.0)
+
+
+class EventEngine(FakeEngine):
+    """An engine with its own decisions to log (as LiveFusion's automatic start): one event
+    queued per frame, and every third frame's step fails after queueing it."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.queued: list[DriverEvent] = []
+        self.n = 0
+
+    def on_frame(self, f: Frame) -> Any:
+        self.n += 1
+        self.queued.append(DriverEvent("fusion", EventKind.INFO, f.t_sample_ns,
+                                       f"engine decision {self.n}"))
+        if self.n % 3 == 0:
+            raise RuntimeError("a failing step")
+        return super().on_frame(f)
+
+    def drain_events(self) -> list[DriverEvent]:
+        out, self.queued = self.queued, []
+        return out
+
+
+def test_the_engines_own_events_are_logged_even_when_its_step_fails(tmp_path: Path) -> None:
+    """Events an engine queues (drain_events: automatic start, saved or refused camera) reach
+    /events once each, including those of a step that raised."""
+    from edge.service.assemble import make_recorder
+
+    FakeImu.plan = {}
+    cfg = make_config(tmp_path, fuse=True)
+    engine = EventEngine()
+    parts = ServiceParts(recorder=make_recorder(cfg), open_driver=open_fake, engine=engine,
+                         publish=lambda rec, f, r: None, notifier=Notifier(env={}))
+    svc = Service(cfg, parts, fuse=True)
+    run_for(svc, 1.2)
+    a = audit_dir(tmp_path / "logs")
+    assert a.valid
+    logged = [m for src, kind, m in a.events
+              if src == "fusion" and kind == "info" and m.startswith("engine decision")]
+    assert engine.n >= 6
+    assert sorted(logged, key=lambda m: int(m.split()[-1])) == [
+        f"engine decision {i}" for i in range(1, engine.n + 1)]
+    assert engine.queued == []
