@@ -238,6 +238,14 @@ def main(words: list[str], argv: list[str]) -> int:
     rec.start()
     try:
         cap = _capture(rig, n, rec, args.quiet)
+        # the nodes and the camera are closed now and the log stays open for the fusion's
+        # results: their silence is the plan, not a fault (no topic_silent warnings)
+        from edge import topics as T
+        from edge.types import SEGMENTS
+
+        rec.sources_ended([T.imu_topic(s) for s in SEGMENTS]
+                          + ["/camera/image", "/camera/image_raw", "/camera/frame_info"],
+                          "capture finished; the fusion runs over the captured session")
         mounting = Mounting(np.asarray(tru["mount_quat"], dtype=np.float64))
         results: list[tuple[int, Any]] = []
         keep = set(np.linspace(0, n - 1, 12).round().astype(int).tolist())

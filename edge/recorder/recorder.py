@@ -231,6 +231,10 @@ class Recorder:
         self._written: dict[str, int] = {}
         self._last_seen: dict[str, int] = {}
         self._silent: set[str] = set()
+        # topics whose sources were ended on purpose (sources_ended): never "silent"
+        self._ended_lock = threading.Lock()
+        self._ended_pending: list[tuple[tuple[str, ...], str, int]] = []
+        self._ended: set[str] = set()
         # drops: (topic, reason) -> [count, t_first, t_last, source]; producers and writer
         self._drops_lock = threading.Lock()
         self._drops_pending: dict[tuple[str, str], list[Any]] = {}
@@ -394,6 +398,17 @@ class Recorder:
     def write_event(self, event: DriverEvent) -> bool:
         """Queue a driver event for ``/events``."""
         return self._put(_EVENT, event)
+
+    def sources_ended(self, topics: Iterable[str], why: str) -> None:
+        """Say that ``topics`` go quiet on purpose from now until the recorder stops (a
+        capture that ended while the log stays open for results, a device closed by the
+        operator): their silence is not a ``topic_silent`` warning, and the log gets one
+        ``sources_ended`` info line naming them and ``why``. Messages still queued for them
+        are written as usual. Raises ValueError for an empty ``why``."""
+        if not why.strip():
+            raise ValueError("sources_ended needs a reason (it goes into /diagnostics)")
+        with self._ended_lock:
+            self._ended_pending.append((tuple(topics), why, self._clock()))
 
     def write_clock_fit(self, source: str, t_ns: int, offset_ns: int, drift_ppm: float,
                         residual_ns: float, n_points: int, ok: bool = True) -> bool:
@@ -788,8 +803,18 @@ class Recorder:
 
     def _watch_topics(self, now: int) -> None:
         """A topic with an expected rate that goes quiet (a dead reader thread, an unplugged
-        node) gets a warning; its return gets an info line."""
+        node) gets a warning; its return gets an info line. Topics named to
+        :meth:`sources_ended` are left out (one info line says so)."""
+        with self._ended_lock:
+            ended, self._ended_pending = self._ended_pending, []
+        for topics, why, t_ns in ended:
+            self._ended.update(topics)
+            self._diag(t_ns, "info", "sources_ended",
+                       f"{', '.join(topics) or 'no topics'}: {why} (their silence from now "
+                       "on is expected)")
         for topic, last in list(self._last_seen.items()):
+            if topic in self._ended:
+                continue
             try:
                 spec = T.lookup(topic)
             except KeyError:

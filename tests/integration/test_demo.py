@@ -45,3 +45,14 @@ def test_short_demo_writes_every_artefact(tmp_path, capsys):
     assert "/fusion/pose" in topics
     # and the clock sync, raw exchanges included, so a reviewer can refit the clocks offline
     assert {"/clock/sync", "/clock/fit"} <= topics
+    # the capture's end is said once, not reported as six silent topics
+    from mcap_protobuf.decoder import DecoderFactory
+
+    diags = []
+    for path in logs:
+        with open(path, "rb") as f:
+            reader = make_reader(f, decoder_factories=[DecoderFactory()])
+            for _, _, _, msg in reader.iter_decoded_messages(topics=["/diagnostics"]):
+                diags.append(msg.message)
+    assert not any("[topic_silent]" in m for m in diags), diags
+    assert sum("[sources_ended]" in m for m in diags) == 1

@@ -532,3 +532,30 @@ def test_write_imus_batch_writes_the_records_write_imu_does(tmp_path: Path) -> N
     assert rec.write_imus(samples[:5]) == 0
     assert rec.status().dropped["/imu/torso"]["recorder_stopped"] == 2
     assert rec.status().dropped["/imu/left_upper_arm"]["recorder_stopped"] == 2
+
+
+def test_sources_ended_on_purpose_are_not_silent(tmp_path: Path) -> None:
+    """A capture that ends while the log stays open (the demo's fusion phase): the topics named
+    to sources_ended get one info line instead of topic_silent warnings; another topic that
+    stops without notice still gets its warning; the queued samples are all written."""
+    rec = Recorder(_cfg(tmp_path, silence_s=0.3))
+    rec.start()
+    for k in range(20):
+        t = time.monotonic_ns()
+        rec.write_imu(imu_sample("torso", k, t))
+        rec.write_imu(imu_sample("left_forearm", k, t))
+        time.sleep(0.005)
+    rec.sources_ended(["/imu/torso"], "capture finished")
+    with pytest.raises(ValueError, match="reason"):
+        rec.sources_ended(["/imu/torso"], " ")
+    time.sleep(2.3)  # two of the writer's once-a-second silence checks
+    st = rec.stop()
+    assert st.written["/imu/torso"] == 20 and st.written["/imu/left_forearm"] == 20
+    diags = rec.poll_diagnostics()
+    silent = [d.message for d in diags if d.code == "topic_silent"]
+    assert any("/imu/left_forearm" in m for m in silent)
+    assert not any("/imu/torso" in m for m in silent)
+    ended = [d.message for d in diags if d.code == "sources_ended"]
+    assert len(ended) == 1 and "/imu/torso" in ended[0] and "capture finished" in ended[0]
+    got = _read_dir(tmp_path)
+    assert any("[sources_ended]" in d.message for _, _, d in got["/diagnostics"])
