@@ -93,6 +93,12 @@ class ImuFront:
     def ready(self) -> bool:
         return all(self._last[s] for s in SEGMENTS)
 
+    def gyro_bias(self, node: str) -> F64 | None:
+        """The node filter's current gyro bias estimate (rad/s, sensor frame), or None when
+        this stage offers none (BodyOrientation) or the node is unknown."""
+        f = self._filters.get(node) if self._body is None else None
+        return None if f is None else np.asarray(f.bias, dtype=np.float64)
+
     def sensor_orientations_at(self, t_ns: int) -> F64:
         out = np.empty((len(SEGMENTS), 4))
         for i, s in enumerate(SEGMENTS):

@@ -165,12 +165,8 @@ class LiveFusion:
     def _gyro_bias(self, seg: str) -> F64:
         """The node filter's current gyro bias estimate (rad/s), zeros when the front's stage
         has none to offer (BodyOrientation)."""
-        # (the front keeps its filters to itself; read, never written)
-        if getattr(self.front, "_body", None) is not None:
-            return np.zeros(3)
-        filt = getattr(self.front, "_filters", {}).get(seg)
-        bias = getattr(filt, "bias", None)
-        return np.zeros(3) if bias is None else np.asarray(bias, dtype=np.float64)
+        bias = self.front.gyro_bias(seg)
+        return np.zeros(3) if bias is None else bias
 
     def on_frame(self, frame: Frame) -> Any:
         """The pipeline's FrameResult, an :class:`ImuOnlyResult`, or None while calibrating."""
