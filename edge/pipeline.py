@@ -343,8 +343,19 @@ class FusionPipeline:
     def _start_filter(self, camera: CameraModel, q: F64, root: F64, vel: F64,
                       floor_z: float | None, e0: F64 | None = None) -> None:
         self.camera = camera
+        heading0 = None
+        if e0 is not None and self.params.ukf.heading_learn_tau_s is not None:
+            # a starting heading offset (the camera solve's arm headings, the automatic start's
+            # torso and arm headings) is a persistent one: with the two-timescale error model it
+            # seeds the slow offsets, which do not revert to the IMU, and only the tilt part (none
+            # today) starts the fast error
+            e0 = np.asarray(e0, dtype=np.float64).reshape(len(SEGMENTS), 3).copy()
+            heading0 = e0[:, 2].copy()
+            e0[:, 2] = 0.0
+        # the IMU-only baseline gets neither: it is the IMU orientations without vision's
+        # correction (the same root model and camera, see edge.fusion.evaluate)
         self._ukf = PoseUKF(self.subject, camera, root, q, self.params.ukf, floor_z_m=floor_z,
-                            vel0=vel, e0=e0)
+                            vel0=vel, e0=e0, heading0=heading0)
         if self._with_imu_only:
             self._imu_only = PoseUKF(self.subject, camera, root, q,
                                      replace(self.params.ukf, correct_orientation=False),
@@ -462,7 +473,8 @@ class FusionPipeline:
                     1e-3, 0.04 * min(5, len(roots) - 1)) if len(roots) > 1 else np.zeros(3)
                 e0 = np.zeros((len(SEGMENTS), 3))
                 if sol.heading_rad is not None and self.params.seed_headings:
-                    # each arm IMU's heading offset to the torso's, wrapped to +-pi
+                    # each arm IMU's heading offset to the torso's, wrapped to +-pi (into the
+                    # slow heading offsets when the UKF learns them, see _start_filter)
                     e0[1:, 2] = np.angle(np.exp(1j * sol.heading_rad))
                 self._start_filter(sol.camera, q, roots[-1], vel, floor_z=0.0, e0=e0)
                 self.calibration_info = {

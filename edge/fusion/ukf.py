@@ -58,6 +58,19 @@ class UkfParams:
     # a pure random walk, no anchor): a first-order Gauss-Markov error keeps a persistent offset
     # correctable while a fused pose that slid along with a wrong tracker returns to the IMU's
     rot_tau_s: float | None = 5.0
+    # the slow part of the two-timescale error model (None: off, the error is the fast
+    # Gauss-Markov part alone): each segment's persistent heading offset about the world
+    # vertical (hard iron, furniture) is learnt as a random-walk bias b_s with no reversion,
+    # q_s = exp(e_s) exp(b_s z) q_imu_s. After each update the heading (twist about z) of the
+    # posterior fast error moves into the bias at this time constant, s, and out of e, so the
+    # fused pose is unchanged by the transfer and the anchor e reverts to is the learnt one.
+    # Guards against learning from a wrong part: a segment learns only on frames where at least
+    # heading_learn_min_parts parts passed the gate and the innovation check, its own parts among
+    # them (torso: both shoulders; an arm's two segments: its elbow and hand), at most
+    # heading_learn_max_rps
+    heading_learn_tau_s: float | None = None
+    heading_learn_min_parts: int = 3
+    heading_learn_max_rps: float = 0.1  # rad/s (~6 deg/s): a 40 deg offset takes >= 7 s
     # correlation of the upper arm's and forearm's error-rotation walks (0: independent): a common
     # correction of the whole arm keeps the elbow angle the two IMUs measure between them (ours'
     # elbow-angle error was twice IMU-only's with independent walks). Each IMU's heading error is
@@ -237,7 +250,8 @@ class PoseUKF:
 
     def __init__(self, subject: SubjectMeasurements, camera: CameraModel, root0: ArrayLike,
                  q_imu0: ArrayLike, params: UkfParams | None = None, floor_z_m: float | None = None,
-                 vel0: ArrayLike | None = None, e0: ArrayLike | None = None) -> None:
+                 vel0: ArrayLike | None = None, e0: ArrayLike | None = None,
+                 heading0: ArrayLike | None = None) -> None:
         self.params = p = params or UkfParams()
         self.skeleton = Skeleton(subject)
         self.camera = camera
@@ -264,12 +278,20 @@ class PoseUKF:
             rot.reshape(NSEG, 3)[1:, 2] = p.arm_heading_init_rad**2
         diag = np.concatenate([rot, np.full(3, p.root_init_m**2), np.full(3, p.vel_init_mps**2)])
         self.ukf.P = np.diag(diag)
-        self.q_imu = quat.normalize(np.asarray(q_imu0, dtype=np.float64))
+        # the slow heading offsets b (5,), rad (UkfParams.heading_learn_tau_s): the nominal
+        # orientation the fast error e is relative to is exp(b z) q_imu. heading0 seeds them (the
+        # camera solve's arm heading offsets); kept at zero when orientation is not corrected
+        self.heading_bias = np.zeros(NSEG)
+        if heading0 is not None and self.nrot:
+            self.heading_bias[:] = np.angle(np.exp(1j * np.asarray(heading0, dtype=np.float64)))
+        self.q_imu_raw = quat.normalize(np.asarray(q_imu0, dtype=np.float64))
+        self.q_imu = self._anchored(self.q_imu_raw)
         self.floor_z = floor_z_m if floor_z_m is not None else float(np.asarray(root0)[2])
         self._obs_rows: NDArray[np.int64] = np.zeros(0, dtype=np.int64)
         self._with_floor = False
         self._with_elbow = False
         self._diverging = 0
+        self._dt = 0.04  # the last predict's step, s (the heading offsets learn per frame)
         self.reacquisitions = 0  # how often the covariance was re-inflated (see UkfParams)
         # per part (JOINTS order): the adapted measurement variance, px^2 (covariance matching)
         self.r_adapt_px2 = np.full(len(TRACKED_ROWS), p.sigma_px_min**2)
@@ -335,6 +357,47 @@ class PoseUKF:
             parts.append(elbow_angles(joints))
         return np.concatenate(parts, axis=-1) if len(parts) > 1 else np.asarray(uv)
 
+    # --- the slow heading offsets (two-timescale orientation error) ------------------------------
+    def _anchored(self, q_imu: F64) -> F64:
+        """``exp(b z) q_imu`` per segment: the IMU orientations re-anchored by the learnt offsets."""
+        if not np.any(self.heading_bias):
+            return q_imu
+        return quat.mul(quat.from_axis_angle([0.0, 0.0, 1.0], self.heading_bias), q_imu)
+
+    def heading_offsets(self) -> F64:
+        """The learnt slow heading offsets b (5,), rad, wrapped to +-pi (zeros when off)."""
+        return np.asarray(self.heading_bias.copy())
+
+    def _learn_headings(self, used: tuple[str, ...], dt: float) -> None:
+        """Move the heading of the posterior fast error into the slow offsets (see UkfParams).
+
+        ``e' = log(exp(e) exp(-d z))`` and ``b' = b + d``: ``exp(e') exp(b' z) = exp(e) exp(b z)``
+        (rotations about one axis commute), so the fused orientation is unchanged."""
+        p = self.params
+        tau = p.heading_learn_tau_s
+        if tau is None or self.nrot == 0 or len(used) < p.heading_learn_min_parts:
+            return
+        seen = set(used)
+        need = ({"left_shoulder", "right_shoulder"}, {"left_elbow", "left_hand"},
+                {"left_elbow", "left_hand"}, {"right_elbow", "right_hand"},
+                {"right_elbow", "right_hand"})  # SEGMENTS order
+        learn = np.array([n <= seen for n in need])
+        if not learn.any():
+            return
+        e = self.ukf.x[: self.nrot].reshape(NSEG, 3)
+        qe = quat.from_rotvec(e)
+        # heading of the error: its twist about the world vertical (swing-twist decomposition)
+        twist = 2.0 * np.arctan2(qe[:, 3], qe[:, 0])
+        twist = np.angle(np.exp(1j * twist))
+        cap = p.heading_learn_max_rps * dt
+        d = np.where(learn, np.clip(twist * min(1.0, dt / tau), -cap, cap), 0.0)
+        if not np.any(d):
+            return
+        rz = quat.from_axis_angle([0.0, 0.0, 1.0], -d)
+        self.ukf.x[: self.nrot] = quat.to_rotvec(quat.mul(qe, rz)).reshape(-1)
+        self.heading_bias = np.angle(np.exp(1j * (self.heading_bias + d)))
+        self.q_imu = self._anchored(self.q_imu_raw)
+
     # --- the two steps --------------------------------------------------------------------------
     def predict(self, dt: float, q_imu: ArrayLike) -> None:
         """Advance by ``dt`` s; ``q_imu`` (5, 4) the IMU's segment orientations at the new time."""
@@ -360,7 +423,9 @@ class PoseUKF:
             q[i, i], q[i, j], q[j, i], q[j, j] = g[0, 0], g[0, 1], g[1, 0], g[1, 1]
         self.ukf.Q = q
         self.ukf.predict(dt=dt)
-        self.q_imu = quat.normalize(np.asarray(q_imu, dtype=np.float64))
+        self.q_imu_raw = quat.normalize(np.asarray(q_imu, dtype=np.float64))
+        self.q_imu = self._anchored(self.q_imu_raw)
+        self._dt = dt
 
     def predicted_joints(self) -> F64:
         """Model joints (8, 3) of the current state estimate."""
@@ -452,7 +517,7 @@ class PoseUKF:
         if self._with_elbow:
             assert p.elbow_sigma_rad is not None
             zvec = np.concatenate([zvec, elbow_angles(self.skeleton.forward(
-                self.q_imu, np.zeros(3)))])
+                self.q_imu_raw, np.zeros(3)))])
             var = np.concatenate([var, np.full(2, p.elbow_sigma_rad**2)])
         self.ukf.update(zvec, R=np.diag(var))
         # keep P symmetric (rounding in P - K S K^T accumulates over thousands of frames)
@@ -471,6 +536,8 @@ class PoseUKF:
                 sample = min(sample, 4.0 * sd**2)
                 self.r_adapt_px2[i] = max(p.sigma_px_min**2,
                                           (1.0 - a) * self.r_adapt_px2[i] + a * sample)
+        if not reacquired:
+            self._learn_headings(tuple(names), self._dt)
         return UpdateResult(tuple(names), tuple(rejected), innov)
 
     def reacquire(self) -> None:

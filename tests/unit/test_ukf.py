@@ -251,3 +251,92 @@ def test_a_single_gated_part_is_not_fused_with_min_parts_two():
         out[k] = (r.used, float(np.linalg.norm(f.predicted_pixels()[i] - pred[i])))
     assert out[1][0] == ("right_shoulder",) and out[1][1] > 3.0
     assert out[2][0] == () and out[2][1] < 0.5
+
+
+def _offset_run(params, offsets_deg, n_seen, n_gap, seed=3, parts=JOINTS, shift_px=None):
+    """IMU orientations with constant per-segment heading offsets; the parts in ``parts`` are
+    measured (2 px noise, plus ``shift_px`` {joint: (du, dv)}) for ``n_seen`` frames, then
+    nothing for ``n_gap`` frames. Returns the fused-minus-true heading per frame (deg) and f."""
+    n = n_seen + n_gap
+    m = syn.motion(n, 25.0, seed=seed)
+    cam = syn.ceiling_camera(seed)
+    uv = cam.project(Skeleton(syn.SUBJECT).tracked(m.q, m.root))
+    rng = np.random.default_rng(seed)
+    qo = quat.from_axis_angle([0, 0, 1], np.radians(offsets_deg))
+    q_imu = quat.mul(qo[None], m.q)
+    f = PoseUKF(syn.SUBJECT, cam, m.root[0], q_imu[0], params=params)
+    shift = shift_px or {}
+    out = []
+    for k in range(1, n):
+        f.predict(0.04, q_imu[k])
+        obs = {}
+        if k < n_seen:
+            for i, j in enumerate(JOINTS):
+                if j in parts:
+                    du, dv = shift.get(j, (0.0, 0.0))
+                    u, v = uv[k, i] + rng.normal(0, 2.0, 2)
+                    obs[j] = (u + du, v + dv, 0.9)
+        f.update(obs)
+        out.append(np.degrees(quat.yaw(quat.mul(f.orientations(), quat.conj(m.q[k])))))
+    return np.array(out), f
+
+
+def test_two_timescale_model_learns_a_constant_arm_heading_offset_and_keeps_it():
+    # a 30 deg hard-iron heading offset on both left-arm IMUs: 8 s seen by the camera, then 5 s
+    # without any part (an occlusion). The Gauss-Markov error alone pulls the pose back to the
+    # IMU's offset (1 - exp(-1) of it); the learnt slow offset keeps it
+    offs = [0.0, 30.0, 30.0, 0.0, 0.0]
+    base = dict(sigma_px_min=2.5, sigma_px_max=20.0)
+    old, f_old = _offset_run(UkfParams(**base), offs, 200, 125)
+    new, f_new = _offset_run(UkfParams(**base, heading_learn_tau_s=2.0), offs, 200, 125)
+    assert np.abs(old[-1, 1:3]).min() > 15.0  # the old model reverted
+    assert np.abs(new[-1, 1:3]).max() < 3.0  # the learnt offset persists
+    np.testing.assert_allclose(np.degrees(f_new.heading_offsets())[1:3], -30.0, atol=3.0)
+    assert np.abs(np.degrees(f_new.heading_offsets())[[0, 3, 4]]).max() < 2.0
+    assert not np.any(f_old.heading_offsets())
+    # learnt within seconds: within 3 deg after the 8 s seen (above), two thirds of it by 5 s
+    mid, f_mid = _offset_run(UkfParams(**base, heading_learn_tau_s=2.0), offs, 125, 0)
+    assert np.degrees(f_mid.heading_offsets())[1:3].max() < -20.0
+
+
+def test_a_single_wrong_part_teaches_no_heading_offset():
+    # the IMUs are right and the left hand's tracker alone is 30 px off for 10 s: the fused pose
+    # follows it (the fast error), but one part never teaches a persistent offset (the
+    # heading_learn_min_parts guard), so nothing is left once it stops
+    p = UkfParams(sigma_px_min=2.5, sigma_px_max=20.0, heading_learn_tau_s=2.0)
+    _, f = _offset_run(p, [0.0] * 5, 250, 0, parts=("left_hand",),
+                       shift_px={"left_hand": (30.0, 0.0)})
+    assert np.abs(np.degrees(f.heading_offsets())).max() < 0.5
+    # the guard, not a lack of signal: with min_parts 1 and its arm's elbow seen too, the
+    # same wrong hand is learnt as a forearm offset
+    p1 = UkfParams(sigma_px_min=2.5, sigma_px_max=20.0, heading_learn_tau_s=2.0,
+                   heading_learn_min_parts=1)
+    _, g = _offset_run(p1, [0.0] * 5, 250, 0, parts=("left_elbow", "left_hand"),
+                       shift_px={"left_hand": (30.0, 0.0)})
+    assert abs(np.degrees(g.heading_offsets())[2]) > 10.0
+    _, h = _offset_run(p, [0.0] * 5, 250, 0, parts=("left_elbow", "left_hand"),
+                       shift_px={"left_hand": (30.0, 0.0)})
+    assert np.abs(np.degrees(h.heading_offsets())).max() < 0.5
+
+
+def test_heading_transfer_leaves_the_fused_pose_unchanged_and_seeds_are_kept():
+    m = syn.motion(3, 25.0, seed=4)
+    cam = syn.ceiling_camera(4)
+    e0 = np.zeros((5, 3))
+    e0[1] = [0.05, -0.02, 0.6]
+    p = UkfParams(heading_learn_tau_s=0.5, heading_learn_max_rps=10.0, floor_sigma_m=None)
+    f = PoseUKF(syn.SUBJECT, cam, m.root[0], m.q[0], params=p, e0=e0,
+                heading0=[0.0, 0.0, 0.0, 0.4, 0.0])
+    f.predict(0.04, m.q[1])
+    before = f.orientations()
+    f._learn_headings(tuple(JOINTS), 0.04)
+    np.testing.assert_allclose(quat.angle_between(before, f.orientations()), 0.0, atol=1e-9)
+    b = f.heading_offsets()
+    assert b[1] > 0.0 and abs(b[3] - 0.4) < 1e-12  # moved towards e's heading; seed kept
+    assert f.error_rotations()[1, 2] < 0.6
+    # without measurements the seed does not revert (the fast error's reversion does)
+    for _ in range(50):
+        f.predict(0.04, m.q[1])
+    assert abs(f.heading_offsets()[3] - 0.4) < 1e-12
+    yaw = quat.yaw(quat.mul(f.orientations(), quat.conj(m.q[1])))
+    assert abs(yaw[3] - 0.4) < 1e-6
