@@ -331,7 +331,8 @@ class FusionPipeline:
         if self.camera is not None:
             self._start_filter(self.camera, q, root if root is not None else np.zeros(3),
                                np.zeros(3), floor_z=None,
-                               e0=None if e0 is None else np.asarray(e0, dtype=np.float64))
+                               e0=None if e0 is None else np.asarray(e0, dtype=np.float64),
+                               known_camera=True)
         else:
             self._acc.add(0, self._relative(q), centers, None, *self.skeleton.arm_bones(q))
         return FrameResult(0, int(t_ns), self.calibrated, centers.copy(), centers.copy(),
@@ -341,8 +342,14 @@ class FusionPipeline:
         return self.skeleton.relative(q)[list(TRACKED_ROWS)]
 
     def _start_filter(self, camera: CameraModel, q: F64, root: F64, vel: F64,
-                      floor_z: float | None, e0: F64 | None = None) -> None:
+                      floor_z: float | None, e0: F64 | None = None,
+                      known_camera: bool = False) -> None:
         self.camera = camera
+        up = self.params.ukf
+        if up.heading_learn_torso is None:
+            # the torso learns a heading offset only against a known camera: a self-calibrated
+            # one has absorbed the torso IMU's offset into its rotation (see UkfParams)
+            up = replace(up, heading_learn_torso=known_camera)
         heading0 = None
         if e0 is not None and self.params.ukf.heading_learn_tau_s is not None:
             # a starting heading offset (the camera solve's arm headings, the automatic start's
@@ -354,7 +361,7 @@ class FusionPipeline:
             e0[:, 2] = 0.0
         # the IMU-only baseline gets neither: it is the IMU orientations without vision's
         # correction (the same root model and camera, see edge.fusion.evaluate)
-        self._ukf = PoseUKF(self.subject, camera, root, q, self.params.ukf, floor_z_m=floor_z,
+        self._ukf = PoseUKF(self.subject, camera, root, q, up, floor_z_m=floor_z,
                             vel0=vel, e0=e0, heading0=heading0)
         if self._with_imu_only:
             self._imu_only = PoseUKF(self.subject, camera, root, q,

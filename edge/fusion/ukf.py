@@ -15,6 +15,20 @@ nominal orientation the state is relative to. The mean and residual of the rotat
 quaternion-aware (:func:`rotvec_mean`, :func:`rotvec_residual`): rotation vectors are not a vector
 space, and errors reach tens of degrees when a magnetometer is disturbed.
 
+The orientation error has two timescales. The fast part, ``e``, is a first-order Gauss-Markov
+process (``UkfParams.rot_tau_s``): it reverts to its anchor, so a fused pose that slid along
+with a wrong tracker returns to the IMU's. The slow part (``UkfParams.heading_learn_tau_s``; off
+when None) is a per-segment heading offset ``b_s`` about the world vertical, a random walk with
+no reversion, ``q_s = exp(e_s) exp(b_s z) q_imu_s``: a magnetometer's hard-iron or furniture
+heading error is mostly constant over a run (10-50 deg per arm IMU on the rig), which the fast
+part alone cannot hold. ``b`` is not a filter state (no extra sigma points): after each update
+the heading (twist about z) of the posterior ``e`` is moved into ``b`` at rate ``dt / tau``
+(bounded by ``heading_learn_max_rps``), and out of ``e`` so that the fused orientation is
+unchanged; the anchor ``e`` reverts to is then the learnt one. Tilt is pinned by gravity in the
+orientation filter and is not learnt. A segment learns only on frames where at least
+``heading_learn_min_parts`` parts passed the gate and the innovation check, its own parts among
+them (torso: both shoulders; an arm's segments: its elbow and hand), and not on a re-acquisition.
+
 The root (base of the spine): IMUs measure no position and the subject walks freely, so the root
 translation is estimated here from the image, with a constant-velocity model, from the same 2D
 measurements (mostly the shoulders, whose position depends on the torso orientation and the root
@@ -54,6 +68,9 @@ class UkfParams:
     # 0.02 with arm_walk_correlation 0.5 and vel_tau_s 0.4 (chosen together on ten runs, four
     # shipped scenarios and six held-out variants, two tracker seeds: see the fusion README)
     rot_walk_tilt_rps: float | None = 0.02
+    # random walk of the torso's heading error, rad/sqrt(s); None: rot_walk_rps. Only the two
+    # shoulders see it, and they trade it against the root's position
+    torso_heading_walk_rps: float | None = None
     # the error rotation reverts to the IMU's orientation with this time constant, s (None:
     # a pure random walk, no anchor): a first-order Gauss-Markov error keeps a persistent offset
     # correctable while a fused pose that slid along with a wrong tracker returns to the IMU's
@@ -71,6 +88,12 @@ class UkfParams:
     heading_learn_tau_s: float | None = None
     heading_learn_min_parts: int = 3
     heading_learn_max_rps: float = 0.1  # rad/s (~6 deg/s): a 40 deg offset takes >= 7 s
+    # whether the torso learns its offset too (None: False here; FusionPipeline makes it True
+    # with a known camera only). A self-calibrated camera absorbs the torso IMU's heading offset
+    # into its own rotation, so there the torso's apparent offset is the camera's and the root's
+    # error (learning it turned wash_self's fused torso 60-100 deg away from the IMU's); a known
+    # camera (the automatic start from a saved one) keeps the torso's offset
+    heading_learn_torso: bool | None = None
     # correlation of the upper arm's and forearm's error-rotation walks (0: independent): a common
     # correction of the whole arm keeps the elbow angle the two IMUs measure between them (ours'
     # elbow-angle error was twice IMU-only's with independent walks). Each IMU's heading error is
@@ -382,6 +405,7 @@ class PoseUKF:
                 {"left_elbow", "left_hand"}, {"right_elbow", "right_hand"},
                 {"right_elbow", "right_hand"})  # SEGMENTS order
         learn = np.array([n <= seen for n in need])
+        learn[0] &= bool(p.heading_learn_torso)
         if not learn.any():
             return
         e = self.ukf.x[: self.nrot].reshape(NSEG, 3)
@@ -408,6 +432,8 @@ class PoseUKF:
             walk = np.full((NSEG, 3), p.rot_walk_rps**2)
             if p.rot_walk_tilt_rps is not None:
                 walk[:, :2] = p.rot_walk_tilt_rps**2
+            if p.torso_heading_walk_rps is not None:
+                walk[0, 2] = p.torso_heading_walk_rps**2
             qr = np.diag(walk.reshape(-1)) * dt
             rho = float(np.clip(p.arm_walk_correlation, 0.0, 0.999))
             if rho > 0.0:

@@ -203,3 +203,30 @@ def test_calibration_guide_keeps_a_drifting_tracker_out_of_the_camera(guide):
     else:
         assert int((near > 20.0).sum()) >= 5
         assert flagged.sum() == 0
+
+
+def test_a_known_camera_start_seeds_the_slow_heading_offsets_torso_included():
+    # the automatic start's heading offsets (torso and arms) are persistent ones: with the
+    # two-timescale error model they seed the slow offsets (which do not revert) and the torso
+    # learns too, against a known camera; without it they start the fast error as before
+    from edge.fusion.ukf import UkfParams
+
+    m, cam, q_imu, J, uv = _scene(n=3)
+    img = syn.render(cam, J[0], syn.background(seed=1), np.random.default_rng(0))
+    e0 = np.zeros((5, 3))
+    e0[:, 2] = np.radians([20.0, -30.0, 10.0, 15.0, -5.0])
+    slow = PipelineParams(n_particles=20, ukf=UkfParams(heading_learn_tau_s=2.0))
+    pipe = FusionPipeline(syn.SUBJECT, slow, camera=cam)
+    pipe.start(img, 0, q_imu[0], root=m.root[0], e0=e0)
+    assert pipe.ukf is not None
+    np.testing.assert_allclose(pipe.ukf.heading_offsets(), e0[:, 2], atol=1e-12)
+    assert np.allclose(pipe.ukf.error_rotations(), 0.0)
+    assert pipe.ukf.params.heading_learn_torso is True
+    old = FusionPipeline(syn.SUBJECT, PipelineParams(n_particles=20), camera=cam)
+    old.start(img, 0, q_imu[0], root=m.root[0], e0=e0)
+    assert old.ukf is not None
+    np.testing.assert_allclose(old.ukf.error_rotations(), e0, atol=1e-12)
+    assert not np.any(old.ukf.heading_offsets())
+    # the same orientation either way
+    np.testing.assert_allclose(np.abs(np.sum(pipe.ukf.orientations() * old.ukf.orientations(),
+                                             axis=-1)), 1.0, atol=1e-9)
