@@ -340,3 +340,13 @@ def test_heading_transfer_leaves_the_fused_pose_unchanged_and_seeds_are_kept():
     assert abs(f.heading_offsets()[3] - 0.4) < 1e-12
     yaw = quat.yaw(quat.mul(f.orientations(), quat.conj(m.q[1])))
     assert abs(yaw[3] - 0.4) < 1e-6
+
+
+def test_torso_heading_walk_sets_only_the_torso_heading_noise():
+    m = syn.motion(3, 25.0, seed=4)
+    f = PoseUKF(syn.SUBJECT, syn.ceiling_camera(4), m.root[0], m.q[0],
+                params=UkfParams(torso_heading_walk_rps=0.02))
+    f.predict(0.04, m.q[1])
+    q = np.diag(f.ukf.Q)[:15].reshape(5, 3)
+    assert np.isclose(q[0, 2], 0.02**2 * 0.04)
+    assert np.allclose(q[1:, 2], 0.1**2 * 0.04) and np.allclose(q[:, :2], 0.02**2 * 0.04)
