@@ -382,7 +382,7 @@ class PoseUKF:
 
     # --- the slow heading offsets (two-timescale orientation error) ------------------------------
     def _anchored(self, q_imu: F64) -> F64:
-        """``exp(b z) q_imu`` per segment: the IMU orientations re-anchored by the learnt offsets."""
+        """``exp(b z) q_imu`` per segment: the IMU orientations re-anchored by the offsets."""
         if not np.any(self.heading_bias):
             return q_imu
         return quat.mul(quat.from_axis_angle([0.0, 0.0, 1.0], self.heading_bias), q_imu)
