@@ -79,7 +79,10 @@ class PipelineParams:
     of a part's box in metres at
     the subject when boxes are derived from the pose. ``mog_downscale``: MOG2 runs on the frame
     shrunk by this factor (1: full size). ``seed_headings``: start the UKF's arm error rotations
-    from the heading offsets the calibration estimated (else from zero).
+    from the heading offsets the calibration estimated (else from zero); with the two-timescale
+    error model (``UkfParams.heading_learn_tau_s``) they seed its slow offsets instead, as does a
+    known-camera start's ``e0``. Off: re-measured with offsets that persist it was worse (mean px
+    over ten runs, elbow-angle error doubled; edge/fusion/README.md).
     """
 
     tracker: str = "lsst"
