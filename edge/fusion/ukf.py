@@ -84,15 +84,18 @@ class UkfParams:
     # Guards against learning from a wrong part: a segment learns only on frames where at least
     # heading_learn_min_parts parts passed the gate and the innovation check, its own parts among
     # them (torso: both shoulders; an arm's two segments: its elbow and hand), at most
-    # heading_learn_max_rps
-    heading_learn_tau_s: float | None = None
-    heading_learn_min_parts: int = 3
-    heading_learn_max_rps: float = 0.1  # rad/s (~6 deg/s): a 40 deg offset takes >= 7 s
+    # heading_learn_max_rps. Defaults 20 s, 4 parts, 0.05 rad/s: chosen on ten runs, two
+    # tracker seeds, confirmed on a third (ours mean px 40.5 / 29.7 / 29.9 -> 28.0 / 27.2 /
+    # 26.6; faster learning, 2-5 s with 3 parts, was worse on one seed or the other: see the
+    # fusion README)
+    heading_learn_tau_s: float | None = 20.0
+    heading_learn_min_parts: int = 4
+    heading_learn_max_rps: float = 0.05  # rad/s (~3 deg/s): a 40 deg offset takes >= 14 s
     # whether the torso learns its offset too (None: False here; FusionPipeline makes it True
     # with a known camera only). A self-calibrated camera absorbs the torso IMU's heading offset
     # into its own rotation, so there the torso's apparent offset is the camera's and the root's
-    # error (learning it turned wash_self's fused torso 60-100 deg away from the IMU's); a known
-    # camera (the automatic start from a saved one) keeps the torso's offset
+    # error (wash_self's torso learnt -42 deg where its IMU drifted -20 deg after calibration);
+    # a known camera (the automatic start from a saved one) keeps the torso's offset
     heading_learn_torso: bool | None = None
     # correlation of the upper arm's and forearm's error-rotation walks (0: independent): a common
     # correction of the whole arm keeps the elbow angle the two IMUs measure between them (ours'

@@ -222,7 +222,8 @@ def test_a_known_camera_start_seeds_the_slow_heading_offsets_torso_included():
     np.testing.assert_allclose(pipe.ukf.heading_offsets(), e0[:, 2], atol=1e-12)
     assert np.allclose(pipe.ukf.error_rotations(), 0.0)
     assert pipe.ukf.params.heading_learn_torso is True
-    old = FusionPipeline(syn.SUBJECT, PipelineParams(n_particles=20), camera=cam)
+    old = FusionPipeline(syn.SUBJECT, PipelineParams(
+        n_particles=20, ukf=UkfParams(heading_learn_tau_s=None)), camera=cam)
     old.start(img, 0, q_imu[0], root=m.root[0], e0=e0)
     assert old.ukf is not None
     np.testing.assert_allclose(old.ukf.error_rotations(), e0, atol=1e-12)

@@ -253,6 +253,10 @@ def test_a_single_gated_part_is_not_fused_with_min_parts_two():
     assert out[2][0] == () and out[2][1] < 0.5
 
 
+# a faster learning than the default, so that the synthetic runs stay short
+FAST_LEARN = dict(heading_learn_tau_s=2.0, heading_learn_max_rps=0.1, heading_learn_min_parts=3)
+
+
 def _offset_run(params, offsets_deg, n_seen, n_gap, seed=3, parts=JOINTS, shift_px=None):
     """IMU orientations with constant per-segment heading offsets; the parts in ``parts`` are
     measured (2 px noise, plus ``shift_px`` {joint: (du, dv)}) for ``n_seen`` frames, then
@@ -287,15 +291,15 @@ def test_two_timescale_model_learns_a_constant_arm_heading_offset_and_keeps_it()
     # IMU's offset (1 - exp(-1) of it); the learnt slow offset keeps it
     offs = [0.0, 30.0, 30.0, 0.0, 0.0]
     base = dict(sigma_px_min=2.5, sigma_px_max=20.0)
-    old, f_old = _offset_run(UkfParams(**base), offs, 200, 125)
-    new, f_new = _offset_run(UkfParams(**base, heading_learn_tau_s=2.0), offs, 200, 125)
+    old, f_old = _offset_run(UkfParams(**base, heading_learn_tau_s=None), offs, 200, 125)
+    new, f_new = _offset_run(UkfParams(**base, **FAST_LEARN), offs, 200, 125)
     assert np.abs(old[-1, 1:3]).min() > 15.0  # the old model reverted
     assert np.abs(new[-1, 1:3]).max() < 3.0  # the learnt offset persists
     np.testing.assert_allclose(np.degrees(f_new.heading_offsets())[1:3], -30.0, atol=3.0)
     assert np.abs(np.degrees(f_new.heading_offsets())[[0, 3, 4]]).max() < 2.0
     assert not np.any(f_old.heading_offsets())
     # learnt within seconds: within 3 deg after the 8 s seen (above), two thirds of it by 5 s
-    mid, f_mid = _offset_run(UkfParams(**base, heading_learn_tau_s=2.0), offs, 125, 0)
+    mid, f_mid = _offset_run(UkfParams(**base, **FAST_LEARN), offs, 125, 0)
     assert np.degrees(f_mid.heading_offsets())[1:3].max() < -20.0
 
 
@@ -303,14 +307,14 @@ def test_a_single_wrong_part_teaches_no_heading_offset():
     # the IMUs are right and the left hand's tracker alone is 30 px off for 10 s: the fused pose
     # follows it (the fast error), but one part never teaches a persistent offset (the
     # heading_learn_min_parts guard), so nothing is left once it stops
-    p = UkfParams(sigma_px_min=2.5, sigma_px_max=20.0, heading_learn_tau_s=2.0)
+    p = UkfParams(sigma_px_min=2.5, sigma_px_max=20.0, **FAST_LEARN)
     _, f = _offset_run(p, [0.0] * 5, 250, 0, parts=("left_hand",),
                        shift_px={"left_hand": (30.0, 0.0)})
     assert np.abs(np.degrees(f.heading_offsets())).max() < 0.5
     # the guard, not a lack of signal: with min_parts 1 and its arm's elbow seen too, the
     # same wrong hand is learnt as a forearm offset
-    p1 = UkfParams(sigma_px_min=2.5, sigma_px_max=20.0, heading_learn_tau_s=2.0,
-                   heading_learn_min_parts=1)
+    p1 = UkfParams(sigma_px_min=2.5, sigma_px_max=20.0,
+                   **{**FAST_LEARN, "heading_learn_min_parts": 1})
     _, g = _offset_run(p1, [0.0] * 5, 250, 0, parts=("left_elbow", "left_hand"),
                        shift_px={"left_hand": (30.0, 0.0)})
     assert abs(np.degrees(g.heading_offsets())[2]) > 10.0
