@@ -39,6 +39,7 @@ from edge.camera_model import CameraModel, CameraModelError, DltAccumulator, Dlt
 from edge.fusion import gating
 from edge.fusion.calib_guide import CalibrationGuide, GuideParams
 from edge.fusion.gating import GateDecision, GateParams
+from edge.fusion.ground import GroundParams, find_feet, standing_root_height_m
 from edge.fusion.ukf import PoseUKF, UkfParams
 from edge.skeleton import TRACKED_ROWS, Skeleton
 from edge.types import JOINTS, SEGMENTS, SubjectMeasurements
@@ -75,6 +76,10 @@ class PipelineParams:
     ``calib_guide``: the calibration-window guide's parameters (None: off, the trackers then
     search with no prior until the camera is solved and nothing is left out but the gate's
     rejections); see :mod:`edge.fusion.calib_guide` for what it changed on the rig.
+    ``ground``: the ground cue (:mod:`edge.fusion.ground`: the image of the feet, the lowest
+    foreground under the body, measures the root's floor position; None: off). It feeds the
+    fused filter and the IMU-only baseline's root filter alike, each searching around its own
+    predicted root.
     ``box_m``: side
     of a part's box in metres at
     the subject when boxes are derived from the pose. ``mog_downscale``: MOG2 runs on the frame
@@ -96,6 +101,7 @@ class PipelineParams:
     relocate_after_frames: int = 0
     lockout_frames: int | None = None
     calib_guide: GuideParams | None = field(default_factory=GuideParams)
+    ground: GroundParams | None = None
 
 
 @dataclass(frozen=True)
@@ -251,6 +257,7 @@ class FusionPipeline:
         self._frame_index = 0
         self.calibration_info: dict[str, object] = {}
         self.last_mask: NDArray[np.uint8] | None = None
+        self.feet_found = 0  # frames x filters with a ground cue (diagnostics)
 
     # --- helpers --------------------------------------------------------------------------------
     @property
@@ -343,12 +350,20 @@ class FusionPipeline:
     def _start_filter(self, camera: CameraModel, q: F64, root: F64, vel: F64,
                       floor_z: float | None, e0: F64 | None = None) -> None:
         self.camera = camera
+        feet_z = None
+        if self.params.ground is not None:
+            # the floor is a standing root's height below the calibration root (anthropometry;
+            # the filters refine it as a state)
+            z0 = float(np.asarray(root)[2]) if floor_z is None else float(floor_z)
+            feet_z = z0 - standing_root_height_m(self.subject)
         self._ukf = PoseUKF(self.subject, camera, root, q, self.params.ukf, floor_z_m=floor_z,
-                            vel0=vel, e0=e0)
+                            vel0=vel, e0=e0, feet_z_m=feet_z)
         if self._with_imu_only:
+            # the baseline's root filter gets the same root model (height prior, ground cue):
+            # the comparison isolates the vision correction of the orientations
             self._imu_only = PoseUKF(self.subject, camera, root, q,
                                      replace(self.params.ukf, correct_orientation=False),
-                                     floor_z_m=floor_z, vel0=vel)
+                                     floor_z_m=floor_z, vel0=vel, feet_z_m=feet_z)
         self._prev_proj = self._ukf.predicted_pixels()
 
     # --- per frame ------------------------------------------------------------------------------
@@ -510,7 +525,7 @@ class FusionPipeline:
             if gates[i].accepted:
                 self._learn(image, j, results[i])
                 obs[j] = (float(centers[i, 0]), float(centers[i, 1]), float(conf[i]))
-        upd = ukf.update(obs)
+        upd = ukf.update(obs, feet=self._feet_cue(ukf))
         fused3 = ukf.predicted_joints()
         fused = self.camera.project(fused3[list(TRACKED_ROWS)])
         # parts not used fall back to the (now corrected) IMU-predicted position in the output;
@@ -531,7 +546,8 @@ class FusionPipeline:
         io_px = io_3d = None
         if self._imu_only is not None:
             self._imu_only.predict(dt, q)
-            self._imu_only.update({j: obs[j] for j in upd.used if j in obs})
+            self._imu_only.update({j: obs[j] for j in upd.used if j in obs},
+                                  feet=self._feet_cue(self._imu_only))
             io_3d = self._imu_only.predicted_joints()
             io_px = self.camera.project(io_3d[list(TRACKED_ROWS)])
         self._prev_px = fused.copy()
@@ -543,6 +559,18 @@ class FusionPipeline:
                            fused_3d=fused3, predicted_px=pred, imu_only_px=io_px,
                            imu_only_3d=io_3d, orientations=ukf.orientations(),
                            used=upd.used, innovation_rejected=upd.rejected_innovation)
+
+
+    def _feet_cue(self, f: PoseUKF) -> tuple[float, float, float] | None:
+        """The ground cue around filter ``f``'s predicted root: (u, v, sd_px) or None."""
+        g = self.params.ground
+        if g is None or self.last_mask is None or f.feet_z is None or self.camera is None:
+            return None
+        cue = find_feet(self.last_mask, self.camera, f.root, f.feet_z, f.root_sd_m(), g)
+        self.feet_found += int(cue.found)
+        if cue.uv is None:
+            return None
+        return float(cue.uv[0]), float(cue.uv[1]), cue.sd_px
 
 
 def _slide(acc: DltAccumulator) -> DltAccumulator:

@@ -73,6 +73,15 @@ class UkfParams:
     root_init_m: float = 0.10
     vel_init_mps: float = 0.3
     floor_sigma_m: float | None = 0.05  # root height pseudo-measurement sd (None: off)
+    # the root height pseudo-measurement's sd on frames whose feet measurement (the ground
+    # cue, edge.fusion.ground) is used, m (None: floor_sigma_m): the feet pin the floor position
+    # and depth, so the height may give way to the shoulders (squats, bending)
+    floor_sigma_feet_m: float | None = None
+    # the floor's height below the calibration root: its prior sd about the anthropometric
+    # standing root height (edge.fusion.ground.standing_root_height_m), m, and the random walk
+    # of that state, m/sqrt(s) (the floor does not move; a small walk keeps it adaptable)
+    feet_floor_sd_m: float = 0.25
+    feet_floor_walk_mps: float = 0.002
     sigma_px_min: float = 6.0  # measurement sd of a fully confident part
     sigma_px_max: float = 30.0  # ... of a part with confidence 0
     max_innovation_sigma: float | None = 4.0  # drop a part whose innovation exceeds this many sd
@@ -225,6 +234,7 @@ class UpdateResult:
     used: tuple[str, ...]
     rejected_innovation: tuple[str, ...]
     innovation_px: dict[str, float]
+    feet_used: bool = False  # the ground cue's feet measurement was fused
 
 
 class PoseUKF:
@@ -237,12 +247,15 @@ class PoseUKF:
 
     def __init__(self, subject: SubjectMeasurements, camera: CameraModel, root0: ArrayLike,
                  q_imu0: ArrayLike, params: UkfParams | None = None, floor_z_m: float | None = None,
-                 vel0: ArrayLike | None = None, e0: ArrayLike | None = None) -> None:
+                 vel0: ArrayLike | None = None, e0: ArrayLike | None = None,
+                 feet_z_m: float | None = None) -> None:
         self.params = p = params or UkfParams()
         self.skeleton = Skeleton(subject)
         self.camera = camera
         self.nrot = 3 * NSEG if p.correct_orientation else 0
-        self.dim = self.nrot + 6
+        # the floor's height is a state when the feet are measured (feet_z_m: its prior mean)
+        self.nfeet = 0 if feet_z_m is None else 1
+        self.dim = self.nrot + 6 + self.nfeet
         # sigma points are exp(U_k) * exp(x): the same left composition as state_add/residual_x
         points = _BatchSigmaPoints(self.dim, alpha=p.alpha, beta=p.beta, kappa=p.kappa,
                                    add=self._add_x)
@@ -253,7 +266,7 @@ class PoseUKF:
         x = np.zeros(self.dim)
         x[self.nrot:self.nrot + 3] = np.asarray(root0, dtype=np.float64)
         if vel0 is not None:
-            x[self.nrot + 3:] = np.asarray(vel0, dtype=np.float64)
+            x[self.nrot + 3:self.nrot + 6] = np.asarray(vel0, dtype=np.float64)
         if e0 is not None and self.nrot:
             x[: self.nrot] = np.asarray(e0, dtype=np.float64).reshape(-1)
         self.ukf.x = x
@@ -262,13 +275,17 @@ class PoseUKF:
             # the arm IMUs' headings are weakly seen while calibrating (a hanging arm turns about
             # the vertical without moving a joint), so they start uncertain
             rot.reshape(NSEG, 3)[1:, 2] = p.arm_heading_init_rad**2
-        diag = np.concatenate([rot, np.full(3, p.root_init_m**2), np.full(3, p.vel_init_mps**2)])
+        if feet_z_m is not None:
+            x[self.nrot + 6] = float(feet_z_m)
+        diag = np.concatenate([rot, np.full(3, p.root_init_m**2), np.full(3, p.vel_init_mps**2),
+                               np.full(self.nfeet, p.feet_floor_sd_m**2)])
         self.ukf.P = np.diag(diag)
         self.q_imu = quat.normalize(np.asarray(q_imu0, dtype=np.float64))
         self.floor_z = floor_z_m if floor_z_m is not None else float(np.asarray(root0)[2])
         self._obs_rows: NDArray[np.int64] = np.zeros(0, dtype=np.int64)
         self._with_floor = False
         self._with_elbow = False
+        self._with_feet = False
         self._diverging = 0
         self.reacquisitions = 0  # how often the covariance was re-inflated (see UkfParams)
         # per part (JOINTS order): the adapted measurement variance, px^2 (covariance matching)
@@ -309,10 +326,11 @@ class PoseUKF:
         if self.nrot and self.params.rot_tau_s is not None:
             # Gauss-Markov error: the rotation vector shrinks along its geodesic to the identity
             out[..., : self.nrot] *= np.exp(-dt / self.params.rot_tau_s)
-        out[..., self.nrot:self.nrot + 3] += dt * out[..., self.nrot + 3:]
+        r = self.nrot
+        out[..., r:r + 3] += dt * out[..., r + 3:r + 6]
         # a walking person does not coast for ever: without measurements the velocity decays
         # (first-order Gauss-Markov), so a frame run without accepted parts cannot fling the root
-        out[..., self.nrot + 3:] *= np.exp(-dt / self.params.vel_tau_s)
+        out[..., r + 3:r + 6] *= np.exp(-dt / self.params.vel_tau_s)
         return out
 
     def orientations(self, x: F64 | None = None) -> F64:
@@ -329,6 +347,11 @@ class PoseUKF:
         uv = self.camera.project(joints[..., self._obs_rows, :])
         uv = uv.reshape(uv.shape[:-2] + (-1,))
         parts = [uv]
+        if self._with_feet:
+            # the floor point under the root (ground cue): horizontal position and depth, not height
+            r = self.nrot
+            fp = np.concatenate([x[..., r:r + 2], x[..., r + 6:r + 7]], axis=-1)
+            parts.append(self.camera.project(fp))
         if self._with_floor:
             parts.append(x[..., self.nrot + 2:self.nrot + 3])
         if self._with_elbow:
@@ -358,6 +381,8 @@ class PoseUKF:
         for k in range(3):
             i, j = self.nrot + k, self.nrot + 3 + k
             q[i, i], q[i, j], q[j, i], q[j, j] = g[0, 0], g[0, 1], g[1, 0], g[1, 1]
+        if self.nfeet:
+            q[self.nrot + 6, self.nrot + 6] = p.feet_floor_walk_mps**2 * dt
         self.ukf.Q = q
         self.ukf.predict(dt=dt)
         self.q_imu = quat.normalize(np.asarray(q_imu, dtype=np.float64))
@@ -385,17 +410,36 @@ class PoseUKF:
         self._obs_rows = rows
         self._with_floor = False
         self._with_elbow = False
+        self._with_feet = False
         sig = np.atleast_2d(self._hx(self.ukf.sigmas_f))
         zp = self.ukf.Wm @ sig
         dz = sig - zp
         return np.asarray(zp), np.asarray((dz * self.ukf.Wc[:, None]).T @ dz)
 
-    def update(self, observations: dict[str, tuple[float, float, float]]) -> UpdateResult:
+    def _feet_innovation_ok(self, feet: tuple[float, float, float]) -> bool:
+        """Whether the feet pixel ``(u, v, sd_px)`` passes the innovation check (as a part)."""
+        r = self.nrot
+        sig = self.ukf.sigmas_f
+        fp = np.concatenate([sig[:, r:r + 2], sig[:, r + 6:r + 7]], axis=-1)
+        uv = self.camera.project(fp)
+        zp = self.ukf.Wm @ uv
+        dz = uv - zp
+        s_mat = (dz * self.ukf.Wc[:, None]).T @ dz + np.eye(2) * float(feet[2]) ** 2
+        y = np.array(feet[:2], dtype=np.float64) - zp
+        d2 = float(y @ np.linalg.solve(s_mat, y))
+        lim = self.params.max_innovation_sigma
+        return bool(np.isfinite(d2) and (lim is None or d2 <= lim**2))
+
+    def update(self, observations: dict[str, tuple[float, float, float]],
+               feet: tuple[float, float, float] | None = None) -> UpdateResult:
         """Fuse the accepted parts ``{joint: (u_px, v_px, confidence)}``; others are skipped.
 
         Each part's innovation is tested against its predicted spread plus its measurement
         noise (Mahalanobis distance in the image, ``max_innovation_sigma``); parts that pass are
         fused, and their innovations update the adapted measurement noise (``adapt_r_rate``).
+        ``feet`` ``(u_px, v_px, sd_px)``: the ground cue (:func:`edge.fusion.ground.find_feet`),
+        the image of the floor point under the root; used only by a filter made with
+        ``feet_z_m`` and only when it passes the same innovation check.
         """
         from edge.types import JOINTS
 
@@ -439,16 +483,26 @@ class PoseUKF:
         self._with_floor = p.floor_sigma_m is not None
         # the elbow pseudo-measurement only with some part seen (alone it would just hold)
         self._with_elbow = p.elbow_sigma_rad is not None and self.nrot > 0 and bool(names)
-        if not names and not self._with_floor:
+        self._with_feet = bool(self.nfeet and feet is not None
+                               and np.all(np.isfinite(np.asarray(feet, dtype=np.float64)))
+                               and self._feet_innovation_ok(feet))
+        if not names and not self._with_floor and not self._with_feet:
             return UpdateResult((), tuple(rejected), innov)
         z = [observations[j][:2] for j in names]
         zvec = np.array(z, dtype=np.float64).reshape(-1)
         sds = [self.measurement_sd_px(JOINTS.index(j), observations[j][2]) for j in names]
         var = np.repeat(np.square(sds), 2)
+        if self._with_feet:
+            assert feet is not None
+            zvec = np.concatenate([zvec, np.asarray(feet[:2], dtype=np.float64)])
+            var = np.concatenate([var, np.full(2, float(feet[2]) ** 2)])
         if self._with_floor:
             assert p.floor_sigma_m is not None
+            sd_floor = p.floor_sigma_m
+            if self._with_feet and p.floor_sigma_feet_m is not None:
+                sd_floor = p.floor_sigma_feet_m
             zvec = np.concatenate([zvec, [self.floor_z]])
-            var = np.concatenate([var, [p.floor_sigma_m**2]])
+            var = np.concatenate([var, [sd_floor**2]])
         if self._with_elbow:
             assert p.elbow_sigma_rad is not None
             zvec = np.concatenate([zvec, elbow_angles(self.skeleton.forward(
@@ -471,7 +525,7 @@ class PoseUKF:
                 sample = min(sample, 4.0 * sd**2)
                 self.r_adapt_px2[i] = max(p.sigma_px_min**2,
                                           (1.0 - a) * self.r_adapt_px2[i] + a * sample)
-        return UpdateResult(tuple(names), tuple(rejected), innov)
+        return UpdateResult(tuple(names), tuple(rejected), innov, feet_used=self._with_feet)
 
     def reacquire(self) -> None:
         """Re-inflate the root and rotation covariances (``reacquire_root_m``/``_rot_rad``) after
@@ -480,7 +534,7 @@ class PoseUKF:
         self.reacquisitions += 1
         r = self.nrot
         self.ukf.P[r:r + 3, r:r + 3] += np.eye(3) * p.reacquire_root_m**2
-        self.ukf.P[r + 3:, r + 3:] += np.eye(3) * (0.5 * p.reacquire_root_m) ** 2
+        self.ukf.P[r + 3:r + 6, r + 3:r + 6] += np.eye(3) * (0.5 * p.reacquire_root_m) ** 2
         if r:
             self.ukf.P[:r, :r] += np.eye(r) * p.reacquire_rot_rad**2
         # the update's gain comes from the sigma points: redraw them from the inflated P
@@ -500,7 +554,17 @@ class PoseUKF:
 
     @property
     def velocity(self) -> F64:
-        return np.asarray(self.ukf.x[self.nrot + 3:].copy())
+        return np.asarray(self.ukf.x[self.nrot + 3:self.nrot + 6].copy())
+
+    @property
+    def feet_z(self) -> float | None:
+        """The floor's estimated height in the camera's world (m), None without the feet state."""
+        return float(self.ukf.x[self.nrot + 6]) if self.nfeet else None
+
+    def root_sd_m(self) -> float:
+        """The root's horizontal position sd (m, the larger axis)."""
+        r = self.nrot
+        return float(np.sqrt(max(np.linalg.eigvalsh(self.ukf.P[r:r + 2, r:r + 2]).max(), 0.0)))
 
     def error_rotations(self) -> F64:
         """Current error rotation vectors (5, 3), rad (zeros when orientation is not corrected)."""
