@@ -83,6 +83,11 @@ class GroundParams:
     max_window_share: float = 0.5
     foot_band_m: float = 0.15  # the feet's column from the lowest 15 cm of foreground
     max_feet_spread_m: float = 0.8
+    # farthest the feet may be from the predicted feet, m at the feet (None: no limit). The cue
+    # follows the subject from a roughly right estimate; it cannot re-acquire one far off:
+    # another person walking in front of the subject has the lowest feet under the body
+    # (punch_walking's nurse: 0.7 m lower in the image, and the fused pose followed her)
+    max_offset_m: float | None = 0.5
     # the lowest foreground is the near edge of the feet and their contact shadow, not the floor
     # point under the root: about half a foot's length nearer (foot 0.15 x stature, Winter)
     near_edge_m: float = 0.1
@@ -171,6 +176,9 @@ def find_feet(mask: U8, camera: CameraModel, root: F64, feet_z_m: float,
                        "foreground (a large object or a scene change)")
     rows = np.nonzero(win.any(axis=1))[0]
     bottom = int(rows[-1])
+    if bottom >= win.shape[0] - 1:
+        return FeetCue(None, 0.0, frac, "the foreground goes on below the window (someone "
+                       "nearer the camera, or the feet are out of the image)")
     band = max(1, int(round(p.foot_band_m * ppm)))
     cols = np.nonzero(win[max(0, bottom - band + 1):bottom + 1])[1]
     if (cols.max() - cols.min() + 1) / ppm > p.max_feet_spread_m:
@@ -179,4 +187,8 @@ def find_feet(mask: U8, camera: CameraModel, root: F64, feet_z_m: float,
     u = (x0 + float(np.median(cols)) + 0.5) * s - 0.5
     # the lower edge of the lowest foreground row, moved up by the near edge's offset
     v = (y0 + bottom + 1.0) * s - 0.5 - p.near_edge_m * ppm_feet
+    if (p.max_offset_m is not None
+            and np.hypot(u - s * uv_feet[0], v - s * uv_feet[1]) > p.max_offset_m * ppm_feet):
+        return FeetCue(None, 0.0, frac, "the lowest foreground is far from the predicted feet "
+                       "(someone in front of the subject, or the estimate is off)")
     return FeetCue(np.array([u, v]), float(p.sd_m * ppm_feet), frac)

@@ -73,6 +73,26 @@ def test_refuses_masks_that_do_not_show_the_feet():
     _person(two, ROOT + 0.9 * side)
     r = find_feet(two, CAM, ROOT + 0.45 * side, 0.0, root_sd_m=0.4)
     assert not r.found and "two separate" in r.reason
+    # someone walking in front of the subject (nearer the camera) hides the subject's feet:
+    # hers are the lowest foreground under the body, far below the predicted feet
+    front = np.zeros((576, 720), np.uint8)
+    _person(front, ROOT)
+    toward = CAM.centre - ROOT
+    toward[2] = 0.0
+    toward /= np.linalg.norm(toward)
+    _person(front, ROOT + 0.9 * toward)
+    r = find_feet(front, CAM, ROOT, 0.0)
+    assert not r.found and "goes on below the window" in r.reason
+    # within the window, but farther than max_offset_m from the predicted feet
+    far = ROOT - 1.0 * toward
+    front = np.zeros((576, 720), np.uint8)
+    _person(front, far)
+    uf, _ = _person(front, far + 1.4 * toward)
+    assert uf[1] < 570
+    r = find_feet(front, CAM, far, 0.0, params=GroundParams(below_m=1.0))
+    assert not r.found and "far from the predicted feet" in r.reason
+    assert find_feet(front, CAM, far, 0.0,
+                     params=GroundParams(below_m=1.0, max_offset_m=None)).found
     # a large object (a trolley) fills the window under the body
     box = np.zeros((576, 720), np.uint8)
     uf = CAM.project(np.array([ROOT[0], ROOT[1], 0.0]))

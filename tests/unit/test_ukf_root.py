@@ -1,0 +1,94 @@
+"""The root model: the ground cue's feet measurement and the height prior that gives way."""
+
+import numpy as np
+
+from edge.fusion import synthetic as syn
+from edge.fusion.ukf import PoseUKF, UkfParams
+from edge.skeleton import Skeleton
+from edge.types import JOINTS
+
+BASE = UkfParams(sigma_px_min=2.5, sigma_px_max=20.0)
+
+
+def _feet_px(cam, root):
+    return cam.project(np.array([root[0], root[1], 0.0]))
+
+
+def _squat(params, with_feet, seed=4, n=100):
+    """Root 1.0 m -> 0.55 m -> 1.0 m (a squat) in place; all six joints seen with 1 px noise."""
+    m = syn.motion(n, 25.0, seed=seed, walk_mps=0.0, amplitude=0.3)
+    depth = 0.45 * np.sin(np.pi * np.arange(n) / (n - 1)) ** 2
+    root = m.root.copy()
+    root[:, 2] = 1.0 - depth
+    cam = syn.ceiling_camera(seed)
+    sk = Skeleton(syn.SUBJECT)
+    uv = cam.project(sk.tracked(m.q, root))
+    rng = np.random.default_rng(seed)
+    f = PoseUKF(syn.SUBJECT, cam, root[0], m.q[0], params=params, floor_z_m=1.0,
+                feet_z_m=0.0 if with_feet else None)
+    err = []
+    for k in range(1, n):
+        f.predict(0.04, m.q[k])
+        obs = {j: (*(uv[k, i] + rng.normal(0, 1.0, 2)), 0.9) for i, j in enumerate(JOINTS)}
+        feet = (*(_feet_px(cam, root[k]) + rng.normal(0, 2.0, 2)), 8.0) if with_feet else None
+        f.update(obs, feet=feet)
+        err.append(np.linalg.norm(f.root - root[k]))
+    return np.array(err), f
+
+
+def test_a_squat_is_followed_with_the_feet_and_a_height_prior_that_gives_way():
+    # the old model: the height held at the calibration root by the 5 cm pseudo-measurement,
+    # so a squat is explained by moving the root along the viewing ray (a 3D error of decimetres)
+    old, _ = _squat(BASE, with_feet=False)
+    new, f = _squat(UkfParams(sigma_px_min=2.5, sigma_px_max=20.0, floor_sigma_feet_m=0.3),
+                    with_feet=True)
+    mid = slice(40, 60)  # the bottom of the squat
+    assert old[mid].mean() > 0.2
+    assert new[mid].mean() < 0.12
+    assert abs(f.feet_z) < 0.1  # the floor state stays on the floor
+
+
+def test_the_root_stays_with_the_subject_when_the_gate_rejects_every_part():
+    # a subject walking at 0.6 m/s; from frame 40 no tracked part is accepted (a gate lock-out)
+    # but the feet are still seen: the root follows them instead of stopping where it was
+    n = 120
+    m = syn.motion(n, 25.0, seed=6, walk_mps=0.0)
+    root = m.root.copy()
+    root[:, 0] += 0.6 * np.arange(n) / 25.0
+    cam = syn.ceiling_camera(6)
+    sk = Skeleton(syn.SUBJECT)
+    uv = cam.project(sk.tracked(m.q, root))
+
+    def run(with_feet):
+        f = PoseUKF(syn.SUBJECT, cam, root[0], m.q[0], params=BASE, floor_z_m=1.0,
+                    feet_z_m=0.0 if with_feet else None)
+        used = 0
+        for k in range(1, n):
+            f.predict(0.04, m.q[k])
+            obs = {j: (*uv[k, i], 0.9) for i, j in enumerate(JOINTS)} if k < 40 else {}
+            r = f.update(obs, feet=(*_feet_px(cam, root[k]), 8.0))
+            used += r.feet_used
+        return np.linalg.norm(f.root - root[-1]), used
+
+    err_old, used_old = run(False)
+    err_new, used_new = run(True)
+    assert used_old == 0  # a filter made without the floor state ignores the cue
+    assert used_new > 100
+    assert err_old > 1.0  # 3.2 s at 0.6 m/s, the velocity decayed within 0.4 s
+    assert err_new < 0.15
+
+
+def test_a_wild_feet_measurement_is_dropped_by_the_innovation_check():
+    m = syn.motion(10, 25.0, seed=7, walk_mps=0.0)
+    cam = syn.ceiling_camera(7)
+    f = PoseUKF(syn.SUBJECT, cam, m.root[0], m.q[0], params=BASE, floor_z_m=1.0, feet_z_m=0.0)
+    f.predict(0.04, m.q[1])
+    uf = _feet_px(cam, m.root[1])
+    r = f.update({}, feet=(uf[0] + 250.0, uf[1], 8.0))
+    assert not r.feet_used
+    before = f.root.copy()
+    f.predict(0.04, m.q[2])
+    r = f.update({}, feet=(uf[0] + 3.0, uf[1], 8.0))
+    assert r.feet_used
+    assert np.linalg.norm(f.root - before) < 0.05
+    assert f.dim == PoseUKF(syn.SUBJECT, cam, m.root[0], m.q[0], params=BASE).dim + 1
