@@ -88,6 +88,9 @@ class GroundParams:
     # another person walking in front of the subject has the lowest feet under the body
     # (punch_walking's nurse: 0.7 m lower in the image, and the fused pose followed her)
     max_offset_m: float | None = 0.5
+    # ... widened by this many sd of the root's horizontal position (0: a fixed limit): after a
+    # lock-out the estimate is uncertain and the feet are the way back
+    offset_sd_factor: float = 0.0
     # the lowest foreground is the near edge of the feet and their contact shadow, not the floor
     # point under the root: about half a foot's length nearer (foot 0.15 x stature, Winter)
     near_edge_m: float = 0.1
@@ -188,7 +191,8 @@ def find_feet(mask: U8, camera: CameraModel, root: F64, feet_z_m: float,
     # the lower edge of the lowest foreground row, moved up by the near edge's offset
     v = (y0 + bottom + 1.0) * s - 0.5 - p.near_edge_m * ppm_feet
     if (p.max_offset_m is not None
-            and np.hypot(u - s * uv_feet[0], v - s * uv_feet[1]) > p.max_offset_m * ppm_feet):
+            and np.hypot(u - s * uv_feet[0], v - s * uv_feet[1])
+            > (p.max_offset_m + p.offset_sd_factor * max(root_sd_m, 0.0)) * ppm_feet):
         return FeetCue(None, 0.0, frac, "the lowest foreground is far from the predicted feet "
                        "(someone in front of the subject, or the estimate is off)")
     return FeetCue(np.array([u, v]), float(p.sd_m * ppm_feet), frac)
