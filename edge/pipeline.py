@@ -39,7 +39,7 @@ from edge.camera_model import CameraModel, CameraModelError, DltAccumulator, Dlt
 from edge.fusion import gating
 from edge.fusion.calib_guide import CalibrationGuide, GuideParams
 from edge.fusion.gating import GateDecision, GateParams
-from edge.fusion.ground import GroundParams, find_feet, standing_root_height_m
+from edge.fusion.ground import GroundParams, MotionMask, find_feet, standing_root_height_m
 from edge.fusion.ukf import PoseUKF, UkfParams
 from edge.skeleton import TRACKED_ROWS, Skeleton
 from edge.types import JOINTS, SEGMENTS, SubjectMeasurements
@@ -258,6 +258,8 @@ class FusionPipeline:
         self.calibration_info: dict[str, object] = {}
         self.last_mask: NDArray[np.uint8] | None = None
         self.feet_found = 0  # frames x filters with a ground cue (diagnostics)
+        self._motion = MotionMask(self.params.ground) if self.params.ground is not None else None
+        self._motion_mask: NDArray[np.uint8] | None = None
 
     # --- helpers --------------------------------------------------------------------------------
     @property
@@ -498,6 +500,10 @@ class FusionPipeline:
         assert self._prev_track is not None
         assert self.camera is not None
         p = self.params
+        if self._motion is not None:
+            # the ground cue's fallback mask (what moved), for frames whose MOG2 mask is saturated
+            self._motion.push(image)
+            self._motion_mask = None
         ukf.predict(dt, q)
         joints = ukf.predicted_joints()
         pred = self.camera.project(joints[list(TRACKED_ROWS)])
@@ -567,6 +573,12 @@ class FusionPipeline:
         if g is None or self.last_mask is None or f.feet_z is None or self.camera is None:
             return None
         cue = find_feet(self.last_mask, self.camera, f.root, f.feet_z, f.root_sd_m(), g)
+        if not cue.found and cue.foreground > g.max_foreground and self._motion is not None:
+            if self._motion_mask is None:
+                self._motion_mask = self._motion.mask()
+            if self._motion_mask is not None:
+                cue = find_feet(self._motion_mask, self.camera, f.root, f.feet_z,
+                                f.root_sd_m(), g)
         self.feet_found += int(cue.found)
         if cue.uv is None:
             return None

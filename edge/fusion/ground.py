@@ -34,6 +34,7 @@ is dropped there when it is far from the prediction.
 
 from __future__ import annotations
 
+from collections import deque
 from dataclasses import dataclass
 
 import cv2
@@ -95,12 +96,22 @@ class GroundParams:
     # point under the root: about half a foot's length nearer (foot 0.15 x stature, Winter)
     near_edge_m: float = 0.1
     sd_m: float = 0.2  # measurement sd of the feet point, m at the feet (a foot ahead, a shadow)
+    # when the background model's mask is saturated (over max_foreground: after a lamp switch
+    # or a gain change MOG2 marks most of the image for seconds), search instead the mask of
+    # what moved between frames ``motion_gap`` apart (each frame's brightness divided by its
+    # mean, so a gain change does not show): a walking subject's legs and feet move
+    # (:class:`MotionMask`; 0: no fallback). ``motion_threshold``: least change, as a fraction
+    # of the mean brightness (set, not tuned: one value tried)
+    motion_gap: int = 3
+    motion_threshold: float = 0.12
 
     def __post_init__(self) -> None:
         if self.scale < 1:
             raise GroundError("scale must be >= 1")
         if not 0.0 <= self.min_foreground < self.max_foreground <= 1.0:
             raise GroundError("need 0 <= min_foreground < max_foreground <= 1")
+        if self.motion_gap < 0 or self.motion_threshold <= 0.0:
+            raise GroundError("motion_gap must be >= 0 and motion_threshold positive")
         if self.sd_m <= 0.0 or self.band_m <= 0.0:
             raise GroundError("sd_m and band_m must be positive")
 
@@ -196,3 +207,42 @@ def find_feet(mask: U8, camera: CameraModel, root: F64, feet_z_m: float,
         return FeetCue(None, 0.0, frac, "the lowest foreground is far from the predicted feet "
                        "(someone in front of the subject, or the estimate is off)")
     return FeetCue(np.array([u, v]), float(p.sd_m * ppm_feet), frac)
+
+
+class MotionMask:
+    """What moved over the last ``params.motion_gap`` frames, at 1/``params.scale`` size.
+
+    :meth:`push` one frame (BGR uint8 or grey, full size) per camera frame; :meth:`mask` is
+    then the full-size uint8 mask (255 = moved) of the newest frame against the one
+    ``motion_gap`` frames before, each divided by its mean brightness (a camera's gain change
+    scales the whole frame), or None until enough frames were seen.
+    """
+
+    def __init__(self, params: GroundParams | None = None) -> None:
+        self.params = p = params or GroundParams()
+        self._frames: deque[NDArray[np.float32]] = deque(maxlen=max(1, p.motion_gap) + 1)
+        self._size: tuple[int, int] = (0, 0)
+
+    def push(self, image: NDArray[np.generic]) -> None:
+        """Add the newest frame (H, W, 3) BGR or (H, W) grey, any numeric type."""
+        img = np.asarray(image)
+        if img.ndim == 3:
+            img = cv2.cvtColor(img.astype(np.uint8, copy=False), cv2.COLOR_BGR2GRAY)
+        h, w = img.shape[:2]
+        s = self.params.scale
+        if (w, h) != self._size:
+            self._frames.clear()
+            self._size = (w, h)
+        g = np.asarray(cv2.resize(img.astype(np.float32, copy=False),
+                                  (max(1, w // s), max(1, h // s)),
+                                  interpolation=cv2.INTER_AREA), dtype=np.float32)
+        g /= max(float(g.mean()), 1e-3)
+        self._frames.append(g)
+
+    def mask(self) -> U8 | None:
+        """The full-size motion mask of the newest frame, None before enough frames."""
+        if self.params.motion_gap < 1 or len(self._frames) < (self._frames.maxlen or 0):
+            return None
+        d = np.abs(self._frames[-1] - self._frames[0]) > self.params.motion_threshold
+        small = np.asarray(d, dtype=np.uint8) * np.uint8(255)
+        return np.asarray(cv2.resize(small, self._size, interpolation=cv2.INTER_NEAREST))
