@@ -118,3 +118,25 @@ def test_standing_root_height_from_the_arms():
     h = standing_root_height_m(syn.SUBJECT)
     assert h == pytest.approx(0.530 * (0.30 + 0.27) / 0.332, rel=1e-9)
     assert 0.8 < h < 1.0
+
+
+def test_motion_mask_shows_what_moved_and_not_a_gain_change():
+    from edge.fusion.ground import MotionMask
+
+    mm = MotionMask(GroundParams(motion_gap=2))
+    rng = np.random.default_rng(0)
+    base = rng.integers(60, 200, (576, 720)).astype(np.uint8)
+    base = cv2.GaussianBlur(base, (0, 0), 3)
+    for k in range(3):
+        img = (base.astype(np.float32) * (1.0 + 0.15 * k)).clip(0, 255).astype(np.uint8)
+        if k == 2:
+            cv2.rectangle(img, (300, 200), (340, 400), 255, -1)  # something moved in
+        assert mm.mask() is None or k == 2
+        mm.push(cv2.cvtColor(img, cv2.COLOR_GRAY2BGR))
+    m = mm.mask()
+    assert m is not None and m.shape == (576, 720) and m.dtype == np.uint8
+    assert m[250:350, 305:335].mean() > 200  # the moved object
+    # a 15% per frame gain change alone does not show (the frames are divided by their mean)
+    outside = np.ones(m.shape, bool)
+    outside[190:410, 290:350] = False
+    assert (m[outside] > 0).mean() < 0.01
