@@ -13,23 +13,35 @@ and depth and leaves its height free (a squat moves the root down, not the feet)
 
 :func:`find_feet` (pure: mask, camera, predicted root in, :class:`FeetCue` out):
 
-1. the mask at ``scale`` (the pipeline's MOG2 runs at 1/4 size), its foreground share checked:
+1. the mask at 1/``scale`` size (the pipeline's MOG2 runs at 1/4), its foreground share checked:
    refused when under ``min_foreground`` (nobody moved) or over ``max_foreground`` (a lamp
-   switching or the camera's gain jumping turns most of the image foreground for seconds);
-2. the connected blobs touching a disc around the predicted mid-torso (radius
-   ``search_radius_m`` plus two sd of the root's horizontal position: a root that slid off is
-   what the cue is for), at least ``min_area_m2`` (at the torso's image scale);
-3. refused when two distinct blobs of similar size are there (another person, a pushed
-   trolley: ``second_blob_ratio``, ``distinct_m``), or when the body's blob is not body-like:
-   shorter than ``min_height_m`` or taller than ``max_height_m``, wider than ``max_width_m``,
-   or ending less than ``min_below_root_m`` under the predicted root (a subject who stood still
-   is learnt into the background from the legs up: only the moving arms remain, and their
-   lowest point is not the feet);
-4. the feet: the blob's lowest row, at the median column of its lowest ``foot_band_m``.
+   switching or the camera's gain changing turns most of the image foreground for seconds; the
+   pipeline then searches a brightness-normalised frame-difference mask instead,
+   :class:`MotionMask`: a walking subject's legs and feet move);
+2. a window around the predicted feet (the floor point under the predicted root): ``band_m``
+   either side (plus two sd of the root's horizontal position), from ``above_m`` above to
+   ``below_m`` below; blobs under ``min_area_m2`` there are speckle;
+3. refused when nothing is left (a subject who stood still is learnt into the background from
+   the legs up: only the arms move), when over ``max_window_share`` of the window is foreground
+   (a trolley, a scene change), when the foreground goes on below the window (someone nearer
+   the camera), when the lowest 15 cm of foreground spread wider than ``max_feet_spread_m`` (two
+   people's feet), or when the answer is farther than ``max_offset_m`` from the predicted feet
+   (on ``punch_walking`` a nurse walking in front of the subject had the lowest feet under the
+   body, 0.7 m lower in the image, and without this limit the fused pose followed her);
+4. the feet: the lowest foreground row, at the median column of the lowest ``foot_band_m``,
+   moved up by ``near_edge_m`` (the lowest point is the near edge of the feet and their contact
+   shadow, not the point under the root).
 
-The answer's ``sd_px`` is ``sd_m`` at the feet's image scale. The filter still checks the
-innovation (a shadow, a chair leg touching the blob), so a wrong cue that passed these checks
-is dropped there when it is far from the prediction.
+The answer's ``sd_px`` is ``sd_m`` at the feet's image scale; the filter still checks the
+innovation. Measured against the rig's truth (true camera, true root as the prediction, first
+400 frames, before the last two refusals were added; error of the answer in metres at the feet,
+5/50/95th percentiles, horizontal and
+vertical in the image): ``punch_walking`` cue on 254 frames of 400 (111 refused as saturated),
+u -0.25/0.02/0.15, v -0.10/0.10/0.66; ``bend_scoop_lift`` 153 (198 saturated), u -0.28/0.16/0.49,
+v -0.64/0.20/0.67; ``wash_self`` 165 (the legs of a subject standing still are mostly background:
+v -0.64/-0.19/-0.08); held-out ``v_punch`` 191, u -0.23/0.09/0.21, v -0.16/0.27/0.66. On
+``v_punch2``, whose mask is saturated on 150 of 300 frames, the motion-mask fallback answered on
+140 of them (u -0.32/-0.14/0.14, v -0.34/0.16/0.23).
 """
 
 from __future__ import annotations

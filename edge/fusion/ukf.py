@@ -3,7 +3,7 @@
 State (filterpy ``UnscentedKalmanFilter`` with ``MerweScaledSigmaPoints``)::
 
     x = [e_torso, e_left_upper_arm, e_left_forearm, e_right_upper_arm, e_right_forearm,  (5 x 3)
-         root_position (3), root_velocity (3)]
+         root_position (3), root_velocity (3), (floor height (1), with the ground cue only)]
 
 ``e_s`` is the rotation vector of segment s's error rotation relative to the IMU orientation:
 ``q_s = exp(e_s) * q_imu_s`` (a world-frame error, the form heading drift takes). The paper's
@@ -16,10 +16,18 @@ quaternion-aware (:func:`rotvec_mean`, :func:`rotvec_residual`): rotation vector
 space, and errors reach tens of degrees when a magnetometer is disturbed.
 
 The root (base of the spine): IMUs measure no position and the subject walks freely, so the root
-translation is estimated here from the image, with a constant-velocity model, from the same 2D
-measurements (mostly the shoulders, whose position depends on the torso orientation and the root
-only). A soft pseudo-measurement keeps the root at the floor height found at calibration (the
-subject walks on a flat floor), which removes the depth-along-the-ray ambiguity of a single camera.
+translation is estimated here from the image, with a constant-velocity model whose velocity
+decays without evidence (``vel_tau_s``), from the same 2D measurements (mostly the shoulders,
+whose position depends on the torso orientation and the root only). A soft pseudo-measurement
+keeps the root at the height found at calibration (``floor_sigma_m``; the subject walks on a flat
+floor), which removes the depth-along-the-ray ambiguity of a single camera but cannot follow a
+squat. Optional (``feet_z_m`` given; off by default in the pipeline, see the fusion README): the
+ground cue of :mod:`edge.fusion.ground`, the image of the floor point under the root
+``(x, y, feet_z)``, as a 2D measurement through the same camera (``update(..., feet=)``, innovation-
+checked like a part). It fixes the horizontal position and depth and leaves the height free, so
+the height prior may give way while the feet are seen (``floor_sigma_feet_m``); the floor's height
+``feet_z`` is then one more state (prior: a standing root's height below the calibration root, from
+anthropometry, sd ``feet_floor_sd_m``; a slow walk), since the cue says nothing without it.
 
 Measurement (Eqs. 4, 6): the accepted joints' pixels ``perspectiveProj(P (q V q^-1))`` through the
 skeleton, ``R`` per part from the tracker confidence. Only gated parts update.

@@ -3,8 +3,7 @@ import numpy as np
 import pytest
 
 from edge.fusion import synthetic as syn
-from edge.fusion.ground import (GroundError, GroundParams, find_feet,
-                                standing_root_height_m)
+from edge.fusion.ground import GroundError, GroundParams, find_feet, standing_root_height_m
 
 CAM = syn.ceiling_camera(3)
 ROOT = np.array([0.2, -0.1, 1.0])
