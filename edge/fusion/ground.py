@@ -36,11 +36,12 @@ The answer's ``sd_px`` is ``sd_m`` at the feet's image scale; the filter still c
 innovation. Measured against the rig's truth (true camera, true root as the prediction, first
 400 frames, before the last two refusals were added; error of the answer in metres at the feet,
 5/50/95th percentiles, horizontal and vertical in the image): ``punch_walking`` cue on 254
-frames of 400 (111 refused as saturated), u -0.25/0.02/0.15, v -0.10/0.10/0.66; ``bend_scoop_lift`` 153 (198 saturated), u -0.28/0.16/0.49,
-v -0.64/0.20/0.67; ``wash_self`` 165 (the legs of a subject standing still are mostly background:
-v -0.64/-0.19/-0.08); held-out ``v_punch`` 191, u -0.23/0.09/0.21, v -0.16/0.27/0.66. On
-``v_punch2``, whose mask is saturated on 150 of 300 frames, the motion-mask fallback answered on
-140 of them (u -0.32/-0.14/0.14, v -0.34/0.16/0.23).
+frames of 400 (111 refused as saturated), u -0.25/0.02/0.15, v -0.10/0.10/0.66;
+``bend_scoop_lift`` 153 (198 saturated), u -0.28/0.16/0.49, v -0.64/0.20/0.67; ``wash_self``
+165 (the legs of a subject standing still are mostly background: v -0.64/-0.19/-0.08);
+held-out ``v_punch`` 191, u -0.23/0.09/0.21, v -0.16/0.27/0.66. On ``v_punch2``, whose mask is
+saturated on 150 of 300 frames, the motion-mask fallback answered on 140 of them
+(u -0.32/-0.14/0.14, v -0.34/0.16/0.23).
 """
 
 from __future__ import annotations
