@@ -487,6 +487,15 @@ def search_headings(P: ArrayLike, X: F64, x: F64, frame_ids: ArrayLike, bones: F
 HFOV_RANGE_DEG: tuple[float, float] = (30.0, 120.0)
 
 
+def focal_bounds_px(width_px: int, hfov_range_deg: tuple[float, float] = HFOV_RANGE_DEG
+                    ) -> tuple[float, float]:
+    """(lowest, highest) focal length in pixels of the self-calibration for an image
+    ``width_px`` wide: the widest and the narrowest horizontal field of view."""
+    lo = 0.5 * width_px / np.tan(0.5 * np.radians(hfov_range_deg[1]))
+    hi = 0.5 * width_px / np.tan(0.5 * np.radians(hfov_range_deg[0]))
+    return float(lo), float(hi)
+
+
 @dataclass(frozen=True)
 class CameraPrior:
     """What is known of an installed room camera without a checkerboard: the soft priors and the
@@ -909,8 +918,7 @@ def refine_pinhole(sol: FreeRootSolution, X: F64, x: F64, fid: NDArray[np.int64]
     rv0, _ = cv2.Rodrigues(r0)
     nh = 4 if bones is not None else 0
     h0 = sol.heading_rad if (nh and sol.heading_rad is not None) else np.zeros(nh)
-    f_lo = 0.5 * w / np.tan(0.5 * np.radians(hfov_range_deg[1]))
-    f_hi = 0.5 * w / np.tan(0.5 * np.radians(hfov_range_deg[0]))
+    f_lo, f_hi = focal_bounds_px(w, hfov_range_deg)
     f0 = float(np.clip(np.sqrt(abs(k0[0, 0] * k0[1, 1])), f_lo * 1.0001, f_hi * 0.9999))
     z0 = np.concatenate([[np.log(f0)], rv0.ravel(), t0, roots_init[1:].ravel(), h0])
     nr = 3 * (nf - 1)
@@ -1165,6 +1173,14 @@ class DltParams:
     (a solve costs 1-8 s of CPU on this machine; trying on every frame starved the live fusion);
     ``prior``: the :class:`CameraPrior` of the self-calibration (and of the known-K pose: the
     height, roll and above-subject terms).
+    ``solve_frames``: at most this many of the accumulated frames go into a solve (None: all),
+    chosen by ``select``: "spread" (evenly over the window) or "variety" (farthest-point
+    sampling of the root-relative poses, :func:`select_frames`); the first frame is always
+    kept (it anchors the world). A solve costs about linearly in its frames, so a longer
+    window (``min_frames`` > ``solve_frames``) sees more pose variety at the same cost.
+    ``refuse_at_bound``: a self-calibrated focal length that ends on a field-of-view bound
+    (:data:`HFOV_RANGE_DEG`, within 1%) is refused like a degenerate solve (the frames did not
+    determine it: on the rig such cameras were 1.9-8.3 m off) and accumulation goes on.
     """
 
     min_frames: int = 30
@@ -1176,6 +1192,46 @@ class DltParams:
     refine: bool = True
     floor_sigma_m: float | None = 0.05
     prior: CameraPrior = field(default_factory=CameraPrior)
+    solve_frames: int | None = None
+    select: str = "spread"
+    refuse_at_bound: bool = False
+
+    def __post_init__(self) -> None:
+        if self.select not in ("spread", "variety"):
+            raise ValueError(f"select must be 'spread' or 'variety', got {self.select!r}")
+        if self.solve_frames is not None and self.solve_frames < 3:
+            raise ValueError(f"solve_frames must be >= 3 or None, got {self.solve_frames}")
+
+
+def select_frames(poses: Sequence[F64], n: int, how: str = "spread") -> NDArray[np.int64]:
+    """Indices (sorted) of ``n`` of the frames whose root-relative joint sets are ``poses``
+    (each (J_f, 3) m; J_f may differ), always with index 0 (the world's anchor).
+
+    "spread": evenly spaced in the sequence. "variety": greedy farthest-point sampling on the
+    poses centred on their own means (what a free per-frame root leaves of them; frames with
+    other joint counts are compared on a per-joint RMS after zero-padding to 6 joints), so
+    that the chosen frames are as unlike each other as possible (arm poses far apart).
+    Raises ValueError for n < 1.
+    """
+    m = len(poses)
+    if n < 1:
+        raise ValueError(f"n must be >= 1, got {n}")
+    if n >= m:
+        return np.arange(m, dtype=np.int64)
+    if how == "spread":
+        return np.unique(np.round(np.linspace(0, m - 1, n)).astype(np.int64))
+    width = max(p.shape[0] for p in poses)
+    v = np.zeros((m, width * 3))
+    for i, p in enumerate(poses):
+        c = np.asarray(p, dtype=np.float64) - np.mean(p, axis=0)
+        v[i, : c.size] = c.ravel()
+    chosen = [0]
+    d = np.linalg.norm(v - v[0], axis=1)
+    for _ in range(n - 1):
+        k = int(np.argmax(d))
+        chosen.append(k)
+        d = np.minimum(d, np.linalg.norm(v - v[k], axis=1))
+    return np.asarray(sorted(set(chosen)), dtype=np.int64)
 
 
 class DltAccumulator:
@@ -1251,11 +1307,14 @@ class DltAccumulator:
         if self.n_frames < p.min_frames:
             raise CameraModelError(
                 f"only {self.n_frames} calibration frames, need {p.min_frames}")
-        X = np.concatenate(self._X)
-        x = np.concatenate(self._x)
-        f = np.concatenate(self._f)
-        B = np.concatenate(self._b) if len(self._b) == len(self._X) and self._b else None
-        S = np.concatenate(self._bs) if B is not None else None
+        use = (np.arange(self.n_frames) if p.solve_frames is None
+               else select_frames(self._X, p.solve_frames, p.select))
+        X = np.concatenate([self._X[i] for i in use])
+        x = np.concatenate([self._x[i] for i in use])
+        f = np.concatenate([self._f[i] for i in use])
+        with_b = len(self._b) == len(self._X) and bool(self._b)
+        B = np.concatenate([self._b[i] for i in use]) if with_b else None
+        S = np.concatenate([self._bs[i] for i in use]) if with_b else None
         if self.image_size is not None:
             sol = pinhole_free_root(X, x, f, self.image_size, B, S, floor_sigma_m=p.floor_sigma_m,
                                     min_spread=p.min_spread, outlier_px=p.outlier_px,
@@ -1288,6 +1347,15 @@ class DltAccumulator:
                     sel = err < max(p.outlier_px, 2.0 * robust)
                     if sel.sum() < X.shape[0] // 2:
                         sel = err <= np.median(err)
+        if p.refuse_at_bound and self.image_size is not None and self.K is None:
+            lo, hi = focal_bounds_px(self.image_size[0])
+            f_est = sol.camera.focal_px
+            if f_est <= lo * 1.01 or f_est >= hi / 1.01:
+                raise CameraModelError(
+                    f"the focal length came out at a field-of-view bound ({f_est:.0f} px, "
+                    f"bounds {lo:.0f}-{hi:.0f} px for {HFOV_RANGE_DEG[1]:.0f}-"
+                    f"{HFOV_RANGE_DEG[0]:.0f} deg): these frames do not determine it; keep "
+                    "collecting while the subject moves")
         if not sol.camera.rms_px <= p.max_rms_px:
             raise CameraModelError(
                 f"calibration reprojection RMS {sol.camera.rms_px:.1f} px exceeds "

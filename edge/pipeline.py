@@ -39,6 +39,7 @@ from edge.camera_model import CameraModel, CameraModelError, DltAccumulator, Dlt
 from edge.fusion import gating
 from edge.fusion.calib_guide import CalibrationGuide, GuideParams
 from edge.fusion.gating import GateDecision, GateParams
+from edge.fusion.recalib import Recalibrator, ResolveDecision, ResolveParams, root_for_pixels
 from edge.fusion.ukf import PoseUKF, UkfParams
 from edge.skeleton import TRACKED_ROWS, Skeleton
 from edge.types import JOINTS, SEGMENTS, SubjectMeasurements
@@ -75,6 +76,8 @@ class PipelineParams:
     ``calib_guide``: the calibration-window guide's parameters (None: off, the trackers then
     search with no prior until the camera is solved and nothing is left out but the gate's
     rejections); see :mod:`edge.fusion.calib_guide` for what it changed on the rig.
+    ``resolve``: a later re-solve of the self-calibrated camera over a longer window, adopted
+    only when held-out frames say it is better (:mod:`edge.fusion.recalib`; None: off).
     ``box_m``: side
     of a part's box in metres at
     the subject when boxes are derived from the pose. ``mog_downscale``: MOG2 runs on the frame
@@ -96,6 +99,7 @@ class PipelineParams:
     relocate_after_frames: int = 0
     lockout_frames: int | None = None
     calib_guide: GuideParams | None = field(default_factory=GuideParams)
+    resolve: ResolveParams | None = None
 
 
 @dataclass(frozen=True)
@@ -250,6 +254,8 @@ class FusionPipeline:
         self._t_prev: int | None = None
         self._frame_index = 0
         self.calibration_info: dict[str, object] = {}
+        self._recal: Recalibrator | None = None
+        self.resolve_log: list[dict[str, object]] = []  # the re-solves' decisions
         self.last_mask: NDArray[np.uint8] | None = None
 
     # --- helpers --------------------------------------------------------------------------------
@@ -465,6 +471,9 @@ class FusionPipeline:
                     # each arm IMU's heading offset to the torso's, wrapped to +-pi
                     e0[1:, 2] = np.angle(np.exp(1j * sol.heading_rad))
                 self._start_filter(sol.camera, q, roots[-1], vel, floor_z=0.0, e0=e0)
+                if self.params.resolve is not None and self._acc.K is None:
+                    self._recal = Recalibrator(self.params.resolve, self._acc, sol,
+                                               self._frame_index)
                 self.calibration_info = {
                     "status": "calibrated", "method": sol.camera.method,
                     "rms_px": sol.camera.rms_px, "frames": len(sol.frames),
@@ -534,6 +543,10 @@ class FusionPipeline:
             self._imu_only.update({j: obs[j] for j in upd.used if j in obs})
             io_3d = self._imu_only.predicted_joints()
             io_px = self.camera.project(io_3d[list(TRACKED_ROWS)])
+        if self._recal is not None:
+            self._resolve_hook(q, centers, used, fused3, fused, io_3d, io_px)
+            ukf = self._ukf
+            assert ukf is not None
         self._prev_px = fused.copy()
         self._prev_proj = fused.copy()
         # the trackers' own previous estimates: where each tracker now stands (relocated ones
@@ -543,6 +556,64 @@ class FusionPipeline:
                            fused_3d=fused3, predicted_px=pred, imu_only_px=io_px,
                            imu_only_3d=io_3d, orientations=ukf.orientations(),
                            used=upd.used, innovation_rejected=upd.rejected_innovation)
+
+
+    def _resolve_hook(self, q: F64, centers: F64, used: NDArray[np.bool_], fused3: F64,
+                      fused: F64, io_3d: F64 | None, io_px: F64 | None) -> None:
+        """Record this fused frame for the later re-solve and, when it is due, decide and
+        possibly adopt the new camera (:mod:`edge.fusion.recalib`)."""
+        rc = self._recal
+        assert rc is not None and self._ukf is not None
+        if not rc.done:
+            bones, seg = self.skeleton.arm_bones(q)
+            rc.record(self._frame_index, self._relative(q), centers, used, bones, seg)
+            if rc.due(self._frame_index):
+                rc.start(self._frame_index)
+        dec = rc.result(self._frame_index)
+        if dec is None:
+            return
+        self._recal = None
+        entry: dict[str, object] = {"frame": self._frame_index, "adopted": dec.adopted,
+                                    "cpu_s": rc.cpu_s,
+                                    "reason": dec.reason, "old_score": dec.old_score,
+                                    "new_score": dec.new_score, "fit_frames": dec.n_fit_frames,
+                                    "held_out_frames": dec.n_held_out_frames}
+        if dec.adopted and dec.solution is not None:
+            try:
+                self._adopt_camera(dec, q, fused3, fused, io_3d, io_px)
+            except CameraModelError as exc:
+                entry["adopted"] = False
+                entry["reason"] = f"{dec.reason}; not adopted: {exc}"
+        if entry["adopted"] and dec.solution is not None:
+            entry["focal_px"] = dec.solution.camera.focal_px
+        self.resolve_log.append(entry)
+
+    def _adopt_camera(self, dec: ResolveDecision, q: F64, fused3: F64, fused: F64,
+                      io_3d: F64 | None, io_px: F64 | None) -> None:
+        """Switch to the re-solved camera. Both cameras share the IMU world's rotation and its
+        origin (the first calibration frame's root), so each filter's root is re-placed where
+        its current pose projects through the new camera as it did through the old one, and its
+        error rotations are kept. IMU-only gets the same treatment from its own pose, so the
+        comparison still isolates the vision correction of the orientations."""
+        assert dec.solution is not None and self._ukf is not None
+        cam = dec.solution.camera
+        rows = list(TRACKED_ROWS)
+        ukf = self._ukf
+        root = root_for_pixels(cam, fused3[rows] - ukf.root, fused)
+        e0 = ukf.error_rotations()
+        r_adapt = ukf.r_adapt_px2.copy()
+        io_root = None
+        if self._imu_only is not None and io_3d is not None and io_px is not None:
+            io_root = root_for_pixels(cam, io_3d[rows] - self._imu_only.root, io_px)
+        self._start_filter(cam, q, root, np.zeros(3), floor_z=0.0, e0=e0)
+        self._ukf.r_adapt_px2[:] = r_adapt  # type: ignore[union-attr]
+        if io_root is not None:
+            self._imu_only = PoseUKF(self.subject, cam, io_root, q,
+                                     replace(self.params.ukf, correct_orientation=False),
+                                     floor_z_m=0.0, vel0=np.zeros(3))
+        self.calibration_info = {**self.calibration_info, "resolved_at": self._frame_index,
+                                 "resolved_focal_px": cam.focal_px,
+                                 "resolved_rms_px": cam.rms_px}
 
 
 def _slide(acc: DltAccumulator) -> DltAccumulator:
