@@ -25,6 +25,14 @@ from edge.fusion import synthetic as syn
 from edge.skeleton import Skeleton
 
 
+@pytest.fixture(autouse=True, scope="module")
+def _one_blas_thread():
+    # the solves' SVDs are small: a multi-threaded BLAS only spins on them (4x slower here)
+    from edge.pipeline import single_thread_blas
+
+    single_thread_blas()
+
+
 def _cloud(n=40, seed=0):
     rng = np.random.default_rng(seed)
     return rng.uniform([-1, -1, 0], [1, 1, 2], (n, 3))
@@ -280,3 +288,46 @@ def test_known_intrinsics_rms_leaves_out_a_slipped_tracker():
     # the RMS the pipeline compares with max_rms_px is over the inliers (as self-calibrated)
     assert sol.camera.rms_px < 2.0
     assert np.median(sol.per_point_error_px[2::6][25:]) > 30.0  # the slipped points stay out
+
+
+def test_select_frames_spread_and_variety_keep_the_anchor():
+    from edge.camera_model import select_frames
+
+    rng = np.random.default_rng(0)
+    # 20 frames of one pose (small jitter) and 5 of another: variety picks both poses
+    a = rng.normal(size=(6, 3))
+    b = a + np.array([0.0, 0.0, 0.8]) * np.arange(6)[:, None] / 6
+    poses = [a + rng.normal(0, 0.01, (6, 3)) for _ in range(20)]
+    poses += [b + rng.normal(0, 0.01, (6, 3)) for _ in range(5)]
+    sp = select_frames(poses, 5, "spread")
+    assert sp.tolist() == [0, 6, 12, 18, 24]
+    va = select_frames(poses, 4, "variety")
+    assert va[0] == 0 and len(va) == 4
+    assert np.sum(va >= 20) >= 1 and np.sum(va < 20) >= 1
+    assert select_frames(poses, 40, "spread").tolist() == list(range(25))
+    with pytest.raises(ValueError):
+        select_frames(poses, 0)
+    with pytest.raises(ValueError):
+        DltParams(select="random")
+
+
+def test_solve_frames_bounds_the_solve_and_refuse_at_bound_refuses_a_telephoto():
+    # a 20 deg lens 9 m away: beyond the 30 deg bound, the self-calibration ends at the bound
+    eye = np.array([7.0, -5.5, 3.0])
+    cam = syn.look_at(eye, np.array([0.0, 0.0, 1.1]), focal_px=0.5 * 720 / np.tan(np.radians(10)))
+    m, _, rel, uv = _synthetic_calibration(2, n=40, noise_px=0.5, cam=cam)
+    sk = Skeleton(syn.SUBJECT)
+    bones, seg = sk.arm_bones(m.q)
+
+    def acc_for(**kw):
+        acc = DltAccumulator(DltParams(**kw), image_size=(720, 576))
+        for f in range(len(rel)):
+            acc.add(f, rel[f], uv[f], None, bones[f], seg)
+        return acc
+
+    sol = acc_for(solve_frames=20).solve()
+    assert len(sol.frames) == 20 and sol.frames[0] == 0  # the anchor frame is kept
+    f_hi = 360.0 / np.tan(np.radians(15.0))
+    assert sol.camera.focal_px == pytest.approx(f_hi, rel=0.01)
+    with pytest.raises(CameraModelError, match="field-of-view bound"):
+        acc_for(solve_frames=20, refuse_at_bound=True).solve()
