@@ -49,7 +49,9 @@ class ResolveParams:
     calibration frame kept); ``adopt_ratio``: the new camera's held-out score must be below
     this fraction of the old one's; ``cap_px``: the score's per-point cap (a lost tracker
     counts at most this much); ``floor_score``: held-out roots on the calibration floor
-    (:func:`floor_roots`) rather than free in 3-D; ``lag_frames``: the decision is taken
+    (:func:`floor_roots`) rather than free in 3-D; ``headings_on``: where each camera's arm
+    heading offsets are searched before scoring, "held_out" or "fit" (the fit half plus the
+    calibration frames); ``lag_frames``: the decision is taken
     this many frames after the recording stops (the solve runs meanwhile, in a background
     thread when ``background``, so the loop does not stall for the 1-5 s it costs here; the
     pipeline waits for it at that frame if it is not done, which keeps offline runs
@@ -63,6 +65,7 @@ class ResolveParams:
     adopt_ratio: float = 0.9
     cap_px: float = 20.0
     floor_score: bool = True
+    headings_on: str = "held_out"
     lag_frames: int = 50
     background: bool = True
     dlt: cm.DltParams = field(default_factory=lambda: cm.DltParams(floor_sigma_m=0.25))
@@ -72,6 +75,8 @@ class ResolveParams:
             raise ValueError("after_frames, record_every must be >= 1 and solve_frames >= 3")
         if not 0.0 < self.adopt_ratio <= 1.0:
             raise ValueError(f"adopt_ratio must be in (0, 1], got {self.adopt_ratio}")
+        if self.headings_on not in ("held_out", "fit"):
+            raise ValueError(f"headings_on must be 'held_out' or 'fit', got {self.headings_on!r}")
         if self.lag_frames < 0:
             raise ValueError(f"lag_frames must be >= 0, got {self.lag_frames}")
         if self.min_parts < 3:
@@ -266,12 +271,13 @@ class Recalibrator:
             return ResolveDecision(None, float("nan"), float("nan"), False,
                                    f"re-solve refused: {exc}", acc.n_frames, len(held))
         held_pts = _cat(held)
+        h_pts = held_pts if p.headings_on == "held_out" else _cat(self._calib + fit)
         scores = []
         for P in (self.old.camera.P, new.camera.P):
-            # each camera with the arm headings that suit it best on the held-out frames (a
-            # nuisance of 4 angles, profiled out the same way for both; the camera itself is
-            # not fitted there)
-            h = cm.search_headings(P, *held_pts)
+            # each camera with the arm headings that suit it best (on the held-out frames by
+            # default: a nuisance of 4 angles, profiled out the same way for both; the camera
+            # itself is not fitted there)
+            h = cm.search_headings(P, *h_pts)
             scores.append(held_out_score(P, held_pts, h, p.cap_px,
                                          0.0 if p.floor_score else None))
         adopt = bool(scores[1] < p.adopt_ratio * scores[0])
