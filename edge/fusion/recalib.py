@@ -26,7 +26,15 @@ origin at the root of the first calibration frame, so only where the current roo
 It is chosen so that the current fused pose projects through the new camera where it did
 through the old one (:func:`root_for_pixels`), so the output does not jump at the switch.
 
-Pure maths plus a small frame buffer; no I/O.
+Measured on the rig (ten 400-frame runs, tracker seeds 0 / 1, ours px; edge/fusion/README.md,
+"Conditioning of the self-calibrated camera"): baseline 40.5 / 29.7; with this default
+(``ResolveParams()``) 38.1 / 29.7, one adoption in twenty runs (alt_bend_scoop_lift 98.6 ->
+74.5). The held-out frames' pixels are the trackers' (12-18 px RMS after calibration), so the
+criterion is dominated by them more than by the camera; off by default
+(``PipelineParams.resolve`` None). The decision costs 1-3 s of CPU here, run in a background
+thread over ``lag_frames``.
+
+Pure maths plus a small frame buffer and the worker thread; no I/O.
 """
 
 from __future__ import annotations
