@@ -21,7 +21,9 @@ world origin is the root at the first calibration frame. Until the camera is sol
 the trackers' positions (gated by conditions 1 and 3 only: condition 2 needs a projection), kept
 on their parts by :mod:`edge.fusion.calib_guide` (a weak-perspective camera fitted on the
 accepted calibration points predicts each part from the IMU pose; the trackers search around it
-and a part far from it is left out of the calibration and moved back onto it).
+and a part far from it is left out of the calibration and moved back onto it). Optionally
+(``PipelineParams.resolve``, off) the camera is solved again over a longer window once the fused
+loop runs and adopted only when held-out frames say it is better (:mod:`edge.fusion.recalib`).
 """
 
 from __future__ import annotations
