@@ -604,15 +604,17 @@ class FusionPipeline:
         root = root_for_pixels(cam, fused3[rows] - ukf.root, fused)
         e0 = ukf.error_rotations()
         r_adapt = ukf.r_adapt_px2.copy()
-        io_root = None
+        io_root = io_r_adapt = None
         if self._imu_only is not None and io_3d is not None and io_px is not None:
             io_root = root_for_pixels(cam, io_3d[rows] - self._imu_only.root, io_px)
+            io_r_adapt = self._imu_only.r_adapt_px2.copy()
         self._start_filter(cam, q, root, np.zeros(3), floor_z=0.0, e0=e0)
         self._ukf.r_adapt_px2[:] = r_adapt  # type: ignore[union-attr]
-        if io_root is not None:
+        if io_root is not None and io_r_adapt is not None:
             self._imu_only = PoseUKF(self.subject, cam, io_root, q,
                                      replace(self.params.ukf, correct_orientation=False),
                                      floor_z_m=0.0, vel0=np.zeros(3))
+            self._imu_only.r_adapt_px2[:] = io_r_adapt
         self.calibration_info = {**self.calibration_info, "resolved_at": self._frame_index,
                                  "resolved_focal_px": cam.focal_px,
                                  "resolved_rms_px": cam.rms_px}
