@@ -45,6 +45,7 @@ from edge.fusion.ground import GroundParams, MotionMask, find_feet, standing_roo
 from edge.fusion.recalib import Recalibrator, ResolveDecision, ResolveParams, root_for_pixels
 from edge.fusion.ukf import PoseUKF, UkfParams
 from edge.skeleton import TRACKED_ROWS, Skeleton
+from edge.vision.background import BackgroundParams
 from edge.types import JOINTS, SEGMENTS, SubjectMeasurements
 
 F64 = NDArray[np.float64]
@@ -83,6 +84,8 @@ class PipelineParams:
     foreground under the body, measures the root's floor position; None: off). It feeds the
     fused filter and the IMU-only baseline's root filter alike, each searching around its own
     predicted root.
+    ``background``: the MOG2 background model's parameters (its camera-gain compensation:
+    :mod:`edge.vision.background`).
     ``resolve``: a later re-solve of the self-calibrated camera over a longer window, adopted
     only when held-out frames say it is better (:mod:`edge.fusion.recalib`; None: off).
     ``box_m``: side
@@ -111,6 +114,7 @@ class PipelineParams:
     calib_guide: GuideParams | None = field(default_factory=GuideParams)
     ground: GroundParams | None = None
     resolve: ResolveParams | None = None
+    background: BackgroundParams = field(default_factory=BackgroundParams)
 
 
 @dataclass(frozen=True)
@@ -249,7 +253,7 @@ class FusionPipeline:
         # image shared by all six (each would make its own from the 720x576 frame and mask:
         # ~0.5 and ~0.6 ms, six times a frame)
         self._share_grey = tracker_factory is None and self.params.tracker in ("lsst", "ivt")
-        self._bg = BackgroundModel()
+        self._bg = BackgroundModel(self.params.background)
         self._trackers: dict[str, object] = {}
         self._hist: dict[str, NDArray[np.float32]] = {}
         self._ukf: PoseUKF | None = None

@@ -4,6 +4,26 @@ van der Heijden, Pattern Recogn. Lett. 27(7), 2006), through OpenCV's MOG2.
 A low learning rate keeps a slowly moving or briefly still person in the foreground (the paper:
 "a low learning rate ... to capture slow movements"). The first ``warmup_frames`` frames learn at
 ``1 / (k + 1)`` so the model starts as the running mean of the opening frames.
+
+Camera gain (``gain_compensation``; off, see below): a ward camera's automatic gain and exposure drift (the
+simulated rig's AGC drifts by up to 20% over a run and re-adapts after a lamp switch) and MOG2,
+with its slow learning rate, then calls most of the picture foreground for hundreds of frames
+(punch_walking: more than 30% of the image on 96 of 386 frames, up to 89%; v_punch2 105 of 386).
+Each frame is therefore scaled by one gain before the model sees it: the median, over the pixels
+the previous mask called background, of a running background image (updated at 5% a frame on
+those pixels) divided by the frame. The subject is left out (the previous mask), the median
+ignores the rest of what moved, and a scene whose brightness changes evenly gives a ratio of one
+everywhere. Measured (whole runs, frames with more than 30% foreground, without / with):
+punch_walking 96 / 0, v_punch2 105 / 0, bend_scoop_lift 153 / 103 (its lamp lights the room
+unevenly, which one gain cannot undo); over the ten 400-frame fusion runs of edge/fusion/README.md
+(four shipped scenarios, six held-out) the frames with more than 30% foreground went from 0-202
+per run to 0 on eight runs and 110 on the two lamp-switch runs. It is off because the fused
+error did not follow: ten-run mean px ours / IMU-only without / with, tracker seed 0
+28.0 / 27.1 against 30.4 / 30.4, seed 1 27.2 / 27.3 against 29.8 / 29.3 (better on
+bend_scoop_lift 52 -> 34 and punch_walking 35 -> 26 on seed 1, worse on alt_bend_scoop_lift
+29 -> 66 and 29 -> 56; the held-out dribble no longer calibrated on seed 0 and went 275 -> 77 px
+on seed 1): a cleaner mask changes which trackers lock on where, and over these runs not for
+the better on average.
 """
 
 from __future__ import annotations
@@ -36,6 +56,7 @@ class BackgroundParams:
     downscale: int = 2
     open_px: int = 3
     warmup_frames: int = 0
+    gain_compensation: bool = False
 
     def __post_init__(self) -> None:
         if not 0 <= self.learning_rate <= 1:
@@ -56,6 +77,34 @@ class BackgroundModel:
         self._kernel = (cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (p.open_px, p.open_px))
                         if p.open_px > 1 else None)
         self._count = 0
+        self._ref: NDArray[np.float32] | None = None  # running background image (grey)
+        self._prev_bg: NDArray[np.bool_] | None = None  # previous mask's background pixels
+        self.gain = 1.0  # the last frame's gain estimate (diagnostics)
+
+    # a gain is estimated only from this many background pixels or more (a nearly all-foreground
+    # previous mask keeps the last gain), from pixels brighter than _DARK (a ratio of near-black
+    # pixels is noise), and kept within _GAIN_RANGE (a camera's AGC moves a few stops at most)
+    _MIN_PIXELS = 200
+    _DARK = 8.0
+    _GAIN_RANGE = (0.25, 4.0)
+    _REF_RATE = 0.05
+
+    def _compensate(self, small: NDArray[np.uint8]) -> NDArray[np.uint8]:
+        grey = (small.astype(np.float32).mean(axis=2) if small.ndim == 3
+                else small.astype(np.float32))
+        if self._ref is None or self._ref.shape != grey.shape:
+            self._ref = grey
+            self.gain = 1.0
+            return small
+        sel = self._prev_bg if self._prev_bg is not None else np.ones(grey.shape, bool)
+        sel = sel & (grey > self._DARK)
+        if int(sel.sum()) >= self._MIN_PIXELS:
+            self.gain = float(np.clip(np.median(self._ref[sel] / grey[sel]), *self._GAIN_RANGE))
+        g = self.gain
+        self._ref[sel] += self._REF_RATE * (grey[sel] * g - self._ref[sel])
+        if g == 1.0:
+            return small
+        return np.asarray(np.clip(small.astype(np.float32) * g, 0, 255), np.uint8)
 
     def apply(self, frame: NDArray[np.uint8]) -> NDArray[np.uint8]:
         """Update the model with ``frame`` (HxW or HxWx3 uint8) and return its foreground mask.
@@ -74,10 +123,14 @@ class BackgroundModel:
         if p.downscale > 1:
             size = (max(1, frame.shape[1] // p.downscale), max(1, frame.shape[0] // p.downscale))
             small = np.asarray(cv2.resize(frame, size, interpolation=cv2.INTER_AREA), np.uint8)
+        if p.gain_compensation:
+            small = self._compensate(small)
         raw = self._mog.apply(small, learningRate=rate)
         mask = np.where(raw == 255, np.uint8(255), np.uint8(0))
         if self._kernel is not None:
             mask = cv2.morphologyEx(mask, cv2.MORPH_OPEN, self._kernel)
+        if p.gain_compensation:
+            self._prev_bg = mask == 0
         if p.downscale > 1:
             mask = cv2.resize(mask, (frame.shape[1], frame.shape[0]),
                               interpolation=cv2.INTER_NEAREST)
