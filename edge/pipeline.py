@@ -45,8 +45,8 @@ from edge.fusion.ground import GroundParams, MotionMask, find_feet, standing_roo
 from edge.fusion.recalib import Recalibrator, ResolveDecision, ResolveParams, root_for_pixels
 from edge.fusion.ukf import PoseUKF, UkfParams
 from edge.skeleton import TRACKED_ROWS, Skeleton
-from edge.vision.background import BackgroundParams
 from edge.types import JOINTS, SEGMENTS, SubjectMeasurements
+from edge.vision.background import BackgroundParams
 
 F64 = NDArray[np.float64]
 Box = tuple[float, float, float, float]

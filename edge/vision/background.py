@@ -5,25 +5,23 @@ A low learning rate keeps a slowly moving or briefly still person in the foregro
 "a low learning rate ... to capture slow movements"). The first ``warmup_frames`` frames learn at
 ``1 / (k + 1)`` so the model starts as the running mean of the opening frames.
 
-Camera gain (``gain_compensation``; off, see below): a ward camera's automatic gain and exposure drift (the
-simulated rig's AGC drifts by up to 20% over a run and re-adapts after a lamp switch) and MOG2,
-with its slow learning rate, then calls most of the picture foreground for hundreds of frames
-(punch_walking: more than 30% of the image on 96 of 386 frames, up to 89%; v_punch2 105 of 386).
-Each frame is therefore scaled by one gain before the model sees it: the median, over the pixels
-the previous mask called background, of a running background image (updated at 5% a frame on
-those pixels) divided by the frame. The subject is left out (the previous mask), the median
-ignores the rest of what moved, and a scene whose brightness changes evenly gives a ratio of one
-everywhere. Measured (whole runs, frames with more than 30% foreground, without / with):
-punch_walking 96 / 0, v_punch2 105 / 0, bend_scoop_lift 153 / 103 (its lamp lights the room
-unevenly, which one gain cannot undo); over the ten 400-frame fusion runs of edge/fusion/README.md
-(four shipped scenarios, six held-out) the frames with more than 30% foreground went from 0-202
-per run to 0 on eight runs and 110 on the two lamp-switch runs. It is off because the fused
-error did not follow: ten-run mean px ours / IMU-only without / with, tracker seed 0
-28.0 / 27.1 against 30.4 / 30.4, seed 1 27.2 / 27.3 against 29.8 / 29.3 (better on
-bend_scoop_lift 52 -> 34 and punch_walking 35 -> 26 on seed 1, worse on alt_bend_scoop_lift
-29 -> 66 and 29 -> 56; the held-out dribble no longer calibrated on seed 0 and went 275 -> 77 px
-on seed 1): a cleaner mask changes which trackers lock on where, and over these runs not for
-the better on average.
+Camera gain (``gain_compensation``; off, see below): a ward camera's automatic gain and
+exposure drift (the simulated rig's AGC drifts by up to 20% over a run and re-adapts after a lamp
+switch) and MOG2, with its slow learning rate, then calls most of the picture foreground for
+hundreds of frames. Each frame is therefore scaled by one gain before the model sees it: the
+median, over the pixels the previous mask called background, of a running background image
+(updated at 5% a frame on those pixels) divided by the frame. The subject is left out (the
+previous mask), the median ignores the rest of what moved, and a scene whose brightness changes
+evenly gives a ratio of one everywhere. Measured as the pipeline runs it (1/4-size frames; whole
+runs; frames with more than 30% foreground without / with): punch_walking 103 / 0 of 386,
+v_punch2 107 / 0, wash_self 18 / 0, and 0 on six more of the ten fusion runs of
+edge/fusion/README.md; bend_scoop_lift 202 / 110 and alt_bend_scoop_lift 160 / 110 (their lamp
+lights the room unevenly, which one gain cannot undo). It is off because the fused error did not
+follow: ten-run mean px ours / IMU-only without / with, tracker seed 0 28.0 / 27.1 against
+30.4 / 30.4, seed 1 27.2 / 27.3 against 29.8 / 29.3 (better on bend_scoop_lift, 52 -> 34 on seed
+0, and punch_walking, 35 -> 26 on seed 1; worse on alt_bend_scoop_lift, 29 -> 66 and 29 -> 56; the
+held-out dribble no longer calibrated on seed 0 and went 275 -> 77 px on seed 1): a cleaner mask
+changes which trackers lock on where, and over these runs not for the better on average.
 """
 
 from __future__ import annotations
