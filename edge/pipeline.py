@@ -46,6 +46,7 @@ from edge.fusion.recalib import Recalibrator, ResolveDecision, ResolveParams, ro
 from edge.fusion.ukf import PoseUKF, UkfParams
 from edge.skeleton import TRACKED_ROWS, Skeleton
 from edge.vision.background import BackgroundParams
+from edge.vision.drift import DriftCorrector, DriftParams, track_corrected
 from edge.types import JOINTS, SEGMENTS, SubjectMeasurements
 
 F64 = NDArray[np.float64]
@@ -88,6 +89,12 @@ class PipelineParams:
     :mod:`edge.vision.background`).
     ``resolve``: a later re-solve of the self-calibrated camera over a longer window, adopted
     only when held-out frames say it is better (:mod:`edge.fusion.recalib`; None: off).
+    ``drift``: drift correction of the IVT/LSST trackers against their first-frame templates
+    (:mod:`edge.vision.drift`, Matthews et al. 2004): after each search the first template is
+    re-aligned around the answer; when the two agree the corrected position is the part's
+    measurement and the appearance learns there, otherwise the appearance is not updated (and,
+    with ``DriftParams.reject_disagree``, the part is not used). None: off. The trackers alone of
+    the evaluation never use it.
     ``box_m``: side
     of a part's box in metres at
     the subject when boxes are derived from the pose. ``mog_downscale``: MOG2 runs on the frame
@@ -115,6 +122,7 @@ class PipelineParams:
     ground: GroundParams | None = None
     resolve: ResolveParams | None = None
     background: BackgroundParams = field(default_factory=BackgroundParams)
+    drift: DriftParams | None = None
 
 
 @dataclass(frozen=True)
@@ -263,6 +271,11 @@ class FusionPipeline:
         self._prev_track: F64 | None = None  # the trackers' previous positions (gate input)
         self._prev_proj: F64 | None = None  # previous projected pose
         self._unused_run = np.zeros(len(JOINTS), dtype=np.int64)  # frames in a row not used
+        self._drift: dict[str, DriftCorrector] = {}  # per part, with PipelineParams.drift
+        self._drift_ok = np.ones(len(JOINTS), dtype=bool)  # this frame's check agreed (or none)
+        #: drift checks made / agreed per part since start (PipelineParams.drift)
+        self.drift_checked = np.zeros(len(JOINTS), dtype=np.int64)
+        self.drift_agreed = np.zeros(len(JOINTS), dtype=np.int64)
         self._prev_raw: F64 | None = None  # the trackers' raw answers on the previous frame
         self._lock_run = 0  # frames in a row with fewer than two parts used
         self.lockout_breaks = 0  # how often the gate lock-out was broken (diagnostics)
@@ -335,11 +348,23 @@ class FusionPipeline:
         self._mask(image)
         if self._acc.image_size is None:
             self._acc.image_size = (int(image.shape[1]), int(image.shape[0]))
+        self._drift = {}
         for i, j in enumerate(JOINTS):
             tr = self._factory(j, self.params.seed + 17 * i)
             tr.init(image, tuple(float(v) for v in boxes[j]))  # type: ignore[attr-defined]
             self._trackers[j] = tr
             self._hist[j] = self._appearance_hist(j)
+            if self.params.drift is not None and hasattr(tr, "shift_to"):
+                from edge.vision.base import to_gray_float
+                from edge.vision.particles import state_from_box
+
+                t = int(tr.params.template)  # type: ignore[attr-defined]
+                dc = DriftCorrector(self.params.drift)
+                dc.start(to_gray_float(image), state_from_box(boxes[j], t), t)
+                self._drift[j] = dc
+        self._drift_ok[:] = True
+        self.drift_agreed[:] = 0
+        self.drift_checked[:] = 0
         centers = np.array([[b[0] + b[2] / 2, b[1] + b[3] / 2] for b in (boxes[j] for j in JOINTS)])
         self._prev_px = centers
         self._prev_track = centers.copy()
@@ -436,7 +461,17 @@ class FusionPipeline:
             prior = None
             if pred is not None and sigma is not None and np.all(np.isfinite(pred[i])):
                 prior = Prior((float(pred[i, 0]), float(pred[i, 1])), float(sigma[i]))
-            r = tr.track(image, prior=prior, mask=mask)  # type: ignore[attr-defined]
+            dc = self._drift.get(j)
+            if dc is None:
+                r = tr.track(image, prior=prior, mask=mask)  # type: ignore[attr-defined]
+                self._drift_ok[i] = True
+            else:
+                # Matthews et al.'s strategy 3: re-align the first template from the answer;
+                # agreement -> the corrected position (and learning there), else no update
+                r, chk = track_corrected(tr, dc, image, prior, mask)
+                self._drift_ok[i] = chk.agreed
+                self.drift_checked[i] += 1
+                self.drift_agreed[i] += int(chk.agreed)
             results.append(r)
             centers[i] = r.center
             conf[i] = r.confidence
@@ -444,6 +479,9 @@ class FusionPipeline:
         return results, centers, conf, app
 
     def _learn(self, image: NDArray[np.uint8], joint: str, result: object) -> None:
+        if not self._drift_ok[JOINTS.index(joint)]:
+            # the first template disagreed with this answer: keep the old appearance
+            return
         self._trackers[joint].learn(image, result)  # type: ignore[attr-defined]
         # the existing dictionary template of Eq. 2 is the last template that was kept: the
         # trackers' PCA mean is a blurred average whose histogram is narrower than any real
@@ -474,6 +512,8 @@ class FusionPipeline:
         gates = gating.evaluate(self.params.gate, centers, self._prev_px, self._prev_px,
                                 centers, app, body_scale_px=scale)
         ok = np.array([d.accepted for d in gates])
+        if p.drift is not None and p.drift.reject_disagree:
+            ok &= self._drift_ok
         out = np.where(np.isfinite(centers), centers, self._prev_px)
         chk = g.check(rel, centers, bones, seg) if g is not None else None
         if chk is not None:
@@ -563,8 +603,9 @@ class FusionPipeline:
             gates = gating.evaluate(p.gate, centers, self._prev_track, self._prev_proj, pred,
                                     app, body_scale_px=scale)
         obs: dict[str, tuple[float, float, float]] = {}
+        rej = p.drift is not None and p.drift.reject_disagree
         for i, j in enumerate(JOINTS):
-            if gates[i].accepted:
+            if gates[i].accepted and not (rej and not self._drift_ok[i]):
                 self._learn(image, j, results[i])
                 obs[j] = (float(centers[i, 0]), float(centers[i, 1]), float(conf[i]))
         upd = ukf.update(obs, feet=self._feet_cue(ukf))

@@ -226,6 +226,41 @@ class AffineParticleTracker(ABC):
             template=template, histogram=histogram(template), occlusion=occlusion,
             state=tuple(float(v) for v in state), sample=sample, tracker=self.name)
 
+    def shift_to(self, frame: NDArray[np.uint8], result: TrackResult,
+                 center: tuple[float, float]) -> TrackResult:
+        """Move the last ``track``'s answer to ``center`` (image px; a drift correction,
+        :mod:`edge.vision.drift`): the whole particle set is translated by the same shift, and
+        the result is re-made at the moved state (template, histogram, confidence and the
+        sample ``learn`` would add, with the current appearance model). The appearance is
+        untouched.
+
+        Raises:
+            TrackerStateError: before ``init`` or with another tracker's result.
+            VisionInputError: a non-finite centre.
+        """
+        self._require()
+        assert self._states is not None and self._model is not None
+        if result.tracker != self.name or len(result.state) != 6:
+            raise TrackerStateError(f"{self.name}.shift_to() needs a result of its own track()")
+        if not (np.isfinite(center[0]) and np.isfinite(center[1])):
+            raise VisionInputError(f"shift_to centre must be finite, got {center}")
+        p = self.params
+        state = np.asarray(result.state, dtype=np.float64).copy()
+        d = np.array([float(center[0]) - state[0], float(center[1]) - state[1]])
+        self._states = self._states.copy()
+        self._states[:, 0:2] += d
+        state[0:2] += d
+        gray = to_gray_float(frame)
+        obs = warp_batch(gray, state[None, :], p.template, self._grid)
+        _, aux = self._distance(obs, self._model)
+        mse_equiv, occlusion, sample = self._finish(0, obs, aux, self._model)
+        template = obs[0].reshape(p.template, p.template)
+        return TrackResult(
+            box=box_from_state(state, p.template), center=(float(state[0]), float(state[1])),
+            confidence=float(np.exp(-mse_equiv / p.confidence_mse)), template=template,
+            histogram=histogram(template), occlusion=occlusion,
+            state=tuple(float(v) for v in state), sample=sample, tracker=self.name)
+
     def learn(self, frame: NDArray[np.uint8], result: TrackResult) -> None:
         """Queue the result's sample; every ``batch_size`` samples update the subspace."""
         self._require()
