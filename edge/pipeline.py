@@ -45,9 +45,9 @@ from edge.fusion.ground import GroundParams, MotionMask, find_feet, standing_roo
 from edge.fusion.recalib import Recalibrator, ResolveDecision, ResolveParams, root_for_pixels
 from edge.fusion.ukf import PoseUKF, UkfParams
 from edge.skeleton import TRACKED_ROWS, Skeleton
+from edge.types import JOINTS, SEGMENTS, SubjectMeasurements
 from edge.vision.background import BackgroundParams
 from edge.vision.drift import DriftCorrector, DriftParams, track_corrected
-from edge.types import JOINTS, SEGMENTS, SubjectMeasurements
 
 F64 = NDArray[np.float64]
 Box = tuple[float, float, float, float]

@@ -43,6 +43,13 @@ the model changes on every 5th accepted ``learn``; LSST itself also skips sample
 occluded. OpenCV MIL learns inside its own search: its ``learn`` is a no-op, it ignores
 ``prior`` and ``mask``, and ``relocate`` raises (it is the comparison peer, not the product).
 
+Drift correction (:mod:`edge.vision.drift`, Matthews, Ishikawa & Baker, TPAMI 2004): a
+``DriftCorrector(DriftParams())`` keeps a part's first template; ``track_corrected(tracker,
+corrector, frame, prior, mask) -> (result, check)`` re-aligns it (NCC at the tracker's warp)
+around the IVT/LSST answer and, when ``check.agreed``, moves the answer there
+(``AffineParticleTracker.shift_to``); the caller learns only agreed results. The fusion loop
+uses it (``PipelineParams.drift``); the trackers alone stay the published methods.
+
 Determinism: a tracker's random generator is reset from its ``seed`` by ``init``; the same seed,
 frames and calls give bit-identical results. For speed call
 :func:`edge.vision.threads.single_thread` once per process (multi-threaded BLAS is 5x slower
@@ -66,6 +73,7 @@ from edge.vision.base import (
     compare_histograms,
     histogram,
 )
+from edge.vision.drift import DriftCheck, DriftCorrector, DriftParams, track_corrected
 from edge.vision.ivt import IvtTracker, ivt
 from edge.vision.lsst import LsstParams, LsstTracker, lsst
 from edge.vision.mil import MilTracker
@@ -73,8 +81,9 @@ from edge.vision.particles import ParticleParams
 from edge.vision.threads import single_thread
 
 __all__ = [
-    "HIST_BINS", "BackgroundModel", "BackgroundParams", "Box", "IvtTracker", "LsstParams",
+    "HIST_BINS", "BackgroundModel", "BackgroundParams", "Box", "DriftCheck", "DriftCorrector",
+    "DriftParams", "IvtTracker", "LsstParams",
     "LsstTracker", "MilTracker", "ParticleParams", "Prior", "TrackResult", "Tracker",
     "TrackerStateError", "VisionError", "VisionInputError", "appearance_change",
-    "compare_histograms", "histogram", "ivt", "lsst", "single_thread",
+    "compare_histograms", "histogram", "ivt", "lsst", "single_thread", "track_corrected",
 ]

@@ -126,7 +126,7 @@ class DriftCorrector:
             return DriftCheck(c, 0.0, 0.0, -1.0, False)
         res = cv2.matchTemplate(win, first, cv2.TM_CCOEFF_NORMED)
         _, score, _, (jx, iy) = cv2.minMaxLoc(res)
-        dy, dx = _subpixel(res, iy, jx)
+        dy, dx = _subpixel(np.asarray(res, np.float32), iy, jx)
         d = np.array([jx + dx - r, iy + dy - r])
         a = affine_matrices(st[None, :])[0]
         shift = a @ d
