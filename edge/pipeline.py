@@ -462,6 +462,8 @@ class FusionPipeline:
             if pred is not None and sigma is not None and np.all(np.isfinite(pred[i])):
                 prior = Prior((float(pred[i, 0]), float(pred[i, 1])), float(sigma[i]))
             dc = self._drift.get(j)
+            if dc is not None and self._ukf is None and not dc.params.in_calibration:
+                dc = None  # DriftParams.in_calibration off: plain tracking until calibrated
             if dc is None:
                 r = tr.track(image, prior=prior, mask=mask)  # type: ignore[attr-defined]
                 self._drift_ok[i] = True

@@ -44,16 +44,21 @@ class DriftParams:
     pixels wide; 8 of 32 = a quarter box either way). eps_tpx: the largest shift taken as an
     agreement (Matthews et al.'s epsilon), template pixels. min_score: the least NCC peak that
     counts as the first template being found. reject_disagree: a disagreeing part is also left
-    out of the fusion's measurement (not only of the appearance update)."""
+    out of the fusion's measurement (not only of the appearance update). core: the side of the
+    first template kept, as a fraction of the template (its centre; 1 = the whole box: the box
+    around a joint holds much static background, which a smaller core holds less of).
+    in_calibration: the fusion loop corrects also while the camera is being calibrated."""
 
     search_tpx: int = 8
     eps_tpx: float = 4.0
     min_score: float = 0.5
     reject_disagree: bool = False
+    core: float = 1.0
+    in_calibration: bool = True
 
     def __post_init__(self) -> None:
         if not (self.search_tpx >= 1 and 0 < self.eps_tpx <= self.search_tpx
-                and -1.0 <= self.min_score < 1.0):
+                and -1.0 <= self.min_score < 1.0 and 0.2 <= self.core <= 1.0):
             raise VisionInputError(f"bad drift-correction parameters {self}")
 
 
@@ -106,11 +111,12 @@ class DriftCorrector:
             VisionInputError: a template too flat to correlate (constant patch).
         """
         s = np.asarray(state, dtype=np.float64)[None, :]
-        patch = warp_batch(gray, s, template)[0].reshape(template, template)
+        tc = max(4, int(round(self.params.core * template)))
+        patch = warp_batch(gray, s, tc)[0].reshape(tc, tc)
         if float(patch.std()) < 1e-4:
             raise VisionInputError("the first template is flat: nothing to align")
         self._first = np.ascontiguousarray(patch, dtype=np.float32)
-        self._t = template
+        self._t = tc
 
     def correct(self, gray: F32, state: tuple[float, ...] | F64) -> DriftCheck:
         """Align the first template around the tracker's answer ``state`` in float grey ``gray``."""

@@ -1,12 +1,11 @@
-"""The fusion loop's drift correction (PipelineParams.drift): a part whose patch no longer looks
-like its first template (its blocks shuffled: nearly the same histogram, so the gate's
+"""The fusion loop's drift correction (PipelineParams.drift): a part whose patch no longer
+looks like its first template (its blocks shuffled: nearly the same histogram, so the gate's
 appearance test passes it) keeps its old appearance, while the agreeing parts learn; the trackers are
 checked on every frame; off, the scrambled part would have been learnt."""
 
 import numpy as np
 import pytest
 
-from edge import quat
 from edge.fusion import synthetic as syn
 from edge.pipeline import FusionPipeline, PipelineParams, boxes_from_points
 from edge.skeleton import Skeleton
@@ -25,7 +24,7 @@ def _frames():
     return f0, m.q, uv
 
 
-@pytest.mark.parametrize("drift", [None, DriftParams()])
+@pytest.mark.parametrize("drift", [None, DriftParams(), DriftParams(in_calibration=False)])
 def test_a_disagreeing_part_keeps_its_old_appearance(drift):
     f0, q, uv = _frames()
     boxes = boxes_from_points(uv[0], syn.SUBJECT)
@@ -48,7 +47,8 @@ def test_a_disagreeing_part_keeps_its_old_appearance(drift):
     learnt = np.array([len(pipe._trackers[j]._batch) for j in JOINTS])
     accepted = np.array([g.accepted for g in res.gates])
     assert accepted[hand]  # the gate alone passes the scrambled hand (same histogram)
-    if drift is None:
+    if drift is None or not drift.in_calibration:
+        # off, or not while calibrating (this frame is in the calibration window)
         assert learnt[hand] == 1
         assert pipe.drift_checked.sum() == 0
     else:

@@ -35,11 +35,12 @@ def _corrector(gray: np.ndarray, box: tuple, params: DriftParams | None = None) 
     return dc
 
 
-@pytest.mark.parametrize("side", [32.0, 48.0])
-def test_finds_a_known_shift_at_the_trackers_scale(side):
+@pytest.mark.parametrize(("side", "core"), [(32.0, 1.0), (48.0, 1.0), (48.0, 0.5)])
+def test_finds_a_known_shift_at_the_trackers_scale(side, core):
     gray = to_gray_float(_frame())
     cx, cy = 120.0, 80.0
-    dc = _corrector(gray, (cx - side / 2, cy - side / 2, side, side))
+    dc = _corrector(gray, (cx - side / 2, cy - side / 2, side, side), DriftParams(core=core))
+    assert dc.first.shape == (round(32 * core),) * 2
     # the tracker answers 3 px right and 2 px up of the truth (sub-template-pixel at 48 px)
     st = state_from_box((cx + 3 - side / 2, cy - 2 - side / 2, side, side), 32)
     chk = dc.correct(gray, st)
