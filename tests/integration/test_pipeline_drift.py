@@ -1,7 +1,7 @@
 """The fusion loop's drift correction (PipelineParams.drift): a part whose patch no longer
 looks like its first template (its blocks shuffled: nearly the same histogram, so the gate's
-appearance test passes it) keeps its old appearance, while the agreeing parts learn; the trackers are
-checked on every frame; off, the scrambled part would have been learnt."""
+appearance test passes it) keeps its old appearance, while the agreeing parts learn; the
+trackers are checked on every frame; off, the scrambled part would have been learnt."""
 
 import numpy as np
 import pytest
