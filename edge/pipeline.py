@@ -6,7 +6,9 @@ camera frame (:meth:`FusionPipeline.step`):
 1. background mask (MOG2, on a downscaled copy of the frame for speed; the trackers' mask
    weighting only needs the foreground share of each particle's box);
 2. the UKF predicts with the IMU's new orientations (Eqs. 3, 5) and gives the predicted 2D joints;
-3. each part's tracker searches around that prediction (``Prior``);
+3. each part's tracker searches around that prediction (``Prior``); optionally
+   (``PipelineParams.drift``, off) its answer is re-aligned with the part's first-frame template
+   and only an agreeing answer is corrected and learnt (:mod:`edge.vision.drift`);
 4. the gate (three conditions, :mod:`edge.fusion.gating`) decides per part whether the new
    appearance is learnt and its position measured; rejected parts keep their old template and
    fall back to the IMU-predicted position (their tracker is moved there);
