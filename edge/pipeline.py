@@ -274,7 +274,8 @@ class FusionPipeline:
         self._prev_proj: F64 | None = None  # previous projected pose
         self._unused_run = np.zeros(len(JOINTS), dtype=np.int64)  # frames in a row not used
         self._drift: dict[str, DriftCorrector] = {}  # per part, with PipelineParams.drift
-        self._drift_ok = np.ones(len(JOINTS), dtype=bool)  # this frame's check agreed (or none)
+        self._drift_ok = np.ones(len(JOINTS), dtype=bool)  # this frame's answer may be learnt
+        self._drift_agree = np.ones(len(JOINTS), dtype=bool)  # its check agreed (or none made)
         #: drift checks made / agreed per part since start (PipelineParams.drift)
         self.drift_checked = np.zeros(len(JOINTS), dtype=np.int64)
         self.drift_agreed = np.zeros(len(JOINTS), dtype=np.int64)
@@ -365,6 +366,7 @@ class FusionPipeline:
                 dc.start(to_gray_float(image), state_from_box(boxes[j], t), t)
                 self._drift[j] = dc
         self._drift_ok[:] = True
+        self._drift_agree[:] = True
         self.drift_agreed[:] = 0
         self.drift_checked[:] = 0
         centers = np.array([[b[0] + b[2] / 2, b[1] + b[3] / 2] for b in (boxes[j] for j in JOINTS)])
@@ -468,12 +470,13 @@ class FusionPipeline:
                 dc = None  # DriftParams.in_calibration off: plain tracking until calibrated
             if dc is None:
                 r = tr.track(image, prior=prior, mask=mask)  # type: ignore[attr-defined]
-                self._drift_ok[i] = True
+                self._drift_ok[i] = self._drift_agree[i] = True
             else:
                 # Matthews et al.'s strategy 3: re-align the first template from the answer;
                 # agreement -> the corrected position (and learning there), else no update
                 r, chk = track_corrected(tr, dc, image, prior, mask)
-                self._drift_ok[i] = chk.agreed
+                self._drift_agree[i] = chk.agreed
+                self._drift_ok[i] = chk.agreed or not dc.params.hold_on_disagree
                 self.drift_checked[i] += 1
                 self.drift_agreed[i] += int(chk.agreed)
             results.append(r)
@@ -517,7 +520,7 @@ class FusionPipeline:
                                 centers, app, body_scale_px=scale)
         ok = np.array([d.accepted for d in gates])
         if p.drift is not None and p.drift.reject_disagree:
-            ok &= self._drift_ok
+            ok &= self._drift_agree
         out = np.where(np.isfinite(centers), centers, self._prev_px)
         chk = g.check(rel, centers, bones, seg) if g is not None else None
         if chk is not None:
@@ -609,7 +612,7 @@ class FusionPipeline:
         obs: dict[str, tuple[float, float, float]] = {}
         rej = p.drift is not None and p.drift.reject_disagree
         for i, j in enumerate(JOINTS):
-            if gates[i].accepted and not (rej and not self._drift_ok[i]):
+            if gates[i].accepted and not (rej and not self._drift_agree[i]):
                 self._learn(image, j, results[i])
                 obs[j] = (float(centers[i, 0]), float(centers[i, 1]), float(conf[i]))
         upd = ukf.update(obs, feet=self._feet_cue(ukf))

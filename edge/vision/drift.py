@@ -47,7 +47,10 @@ class DriftParams:
     out of the fusion's measurement (not only of the appearance update). core: the side of the
     first template kept, as a fraction of the template (its centre; 1 = the whole box: the box
     around a joint holds much static background, which a smaller core holds less of).
-    in_calibration: the fusion loop corrects also while the camera is being calibrated."""
+    in_calibration: the fusion loop corrects also while the camera is being calibrated.
+    hold_on_disagree: a disagreement keeps the old appearance (Matthews et al.); False: the
+    answer is learnt anyway (only the correction is conditional; a limb that turns away from
+    its first view then keeps adapting)."""
 
     search_tpx: int = 8
     eps_tpx: float = 4.0
@@ -55,6 +58,7 @@ class DriftParams:
     reject_disagree: bool = False
     core: float = 1.0
     in_calibration: bool = True
+    hold_on_disagree: bool = True
 
     def __post_init__(self) -> None:
         if not (self.search_tpx >= 1 and 0 < self.eps_tpx <= self.search_tpx

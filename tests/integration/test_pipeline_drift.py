@@ -24,7 +24,8 @@ def _frames():
     return f0, m.q, uv
 
 
-@pytest.mark.parametrize("drift", [None, DriftParams(), DriftParams(in_calibration=False)])
+@pytest.mark.parametrize("drift", [None, DriftParams(), DriftParams(in_calibration=False),
+                                   DriftParams(hold_on_disagree=False)])
 def test_a_disagreeing_part_keeps_its_old_appearance(drift):
     f0, q, uv = _frames()
     boxes = boxes_from_points(uv[0], syn.SUBJECT)
@@ -50,6 +51,10 @@ def test_a_disagreeing_part_keeps_its_old_appearance(drift):
     if drift is None or not drift.in_calibration:
         # off, or not while calibrating (this frame is in the calibration window)
         assert learnt[hand] == 1
+    elif not drift.hold_on_disagree:
+        # checked and refused, but learnt anyway
+        assert learnt[hand] == 1 and pipe.drift_agreed[hand] == 0
+        assert np.all(pipe.drift_checked == 1)
         assert pipe.drift_checked.sum() == 0
     else:
         assert learnt[hand] == 0
