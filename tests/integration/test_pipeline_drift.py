@@ -51,11 +51,11 @@ def test_a_disagreeing_part_keeps_its_old_appearance(drift):
     if drift is None or not drift.in_calibration:
         # off, or not while calibrating (this frame is in the calibration window)
         assert learnt[hand] == 1
+        assert pipe.drift_checked.sum() == 0
     elif not drift.hold_on_disagree:
         # checked and refused, but learnt anyway
         assert learnt[hand] == 1 and pipe.drift_agreed[hand] == 0
         assert np.all(pipe.drift_checked == 1)
-        assert pipe.drift_checked.sum() == 0
     else:
         assert learnt[hand] == 0
         others = [i for i in range(len(JOINTS)) if i != hand and accepted[i]]
