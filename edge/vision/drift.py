@@ -20,7 +20,9 @@ the box), so one set serves every box size.
 ``correct(gray, state, t) -> DriftCheck``. The particle trackers apply an agreed correction with
 :meth:`edge.vision.particles.AffineParticleTracker.shift_to`. The fusion loop
 (:mod:`edge.pipeline`, ``PipelineParams.drift``) wires it; the trackers "alone" of the
-evaluation never use it (they are the published methods).
+evaluation never use it (they are the published methods). On the rig it lowers the trackers'
+own error on most runs but did not improve the fused ten-run means on both tracker seeds, so
+it is off (every variant's numbers: edge/fusion/README.md, "Drift correction of the trackers").
 """
 
 from __future__ import annotations
