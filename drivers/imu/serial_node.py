@@ -202,8 +202,22 @@ class SerialNodeStats:
     fit: ClockFit | None
 
 
-#: wake this long after the covering SAMPLE frame's last sample time (_wait_for_covering_frame)
+#: the least (and first) wake-up margin after the covering frame's last sample (see below), ns
 _COVER_MARGIN_NS = 1_000_000
+#: the covering-frame margin adapts (see :func:`next_cover_margin_ns`) up to this, ns
+_COVER_MARGIN_MAX_NS = 5_000_000
+
+
+def next_cover_margin_ns(margin_ns: int, covered: bool) -> int:
+    """The wake-up margin after a frame's last sample (:meth:`SerialNodeDriver.
+    _wait_for_covering_frame`) after one try: a wake-up that did not find the needed samples was
+    early (the frame's way over the link took longer than the margin: a busy host, a node whose
+    writes lag its samples), so the margin grows by 1 ms, up to 5 ms; a wake-up that found them
+    shrinks it by 0.1 ms, down to 1 ms. A fixed 1 ms margin read twice per need on a run where
+    frames came 1-2 ms late (test_serial_node's coalescing test, once in a clean-clone CI run)."""
+    if covered:
+        return max(_COVER_MARGIN_NS, margin_ns - 100_000)
+    return min(_COVER_MARGIN_MAX_NS, margin_ns + 1_000_000)
 
 
 class Demand(Protocol):
@@ -248,6 +262,8 @@ class SerialNodeDriver(ImuDriver):
         self._sink: Callable[[list[ImuSample]], None] | None = None  # see set_sink
         self._sink_failed = False
         self._have_ns = -(1 << 62)  # t_sample_ns of the newest sample queued
+        self._cover_margin_ns = _COVER_MARGIN_NS  # see next_cover_margin_ns
+        self._cover_until: int | None = None  # the samples a covering-frame sleep waited for
         self._thread: threading.Thread | None = None
         self._fatal: DriverError | None = None
         self._info: NodeInfo | None = None
@@ -795,7 +811,12 @@ class SerialNodeDriver(ImuDriver):
         # wait for bytes until the next SYNC_REQ is due (at most 50 ms: close() stays prompt)
         wait = min(0.05, (self._next_sync - time.monotonic_ns()) / 1e9)
         coalesce = self._coalesce_s
-        if self._pump(wait) and coalesce > 0 and time.monotonic_ns() >= \
+        got = self._pump(wait)
+        if self._cover_until is not None:  # the read after a covering-frame sleep
+            self._cover_margin_ns = next_cover_margin_ns(self._cover_margin_ns,
+                                                         self._have_ns >= self._cover_until)
+            self._cover_until = None
+        if got and coalesce > 0 and time.monotonic_ns() >= \
                 self._sync_prompt_until and not self._need_config:
             wait = min(coalesce, max(0.0, (self._next_sync - now) / 1e9))
             if self._demand is not None:  # ends early when newer samples are needed
@@ -810,9 +831,10 @@ class SerialNodeDriver(ImuDriver):
         meanwhile (instead of one read for those now and another for it). A frame cannot
         arrive before its last sample is measured: with ``spf`` samples at ``odr`` after the
         newest sample handed on, that is a whole number of frame periods later; the wake-up is
-        1 ms after it (the frame's way over the link; a wake-up before it would read only the
-        buffered frames, select() returning at once for them), never more than a frame period
-        away, and not while a SYNC answer is due. At most that 1 ms is added to the samples'
+        a margin after it (the frame's way over the link, 1-5 ms, adapted by
+        :func:`next_cover_margin_ns`; a wake-up before it would read only the buffered frames,
+        select() returning at once for them), never more than a frame period plus the margin
+        away, and not while a SYNC answer is due. At most the margin is added to the samples'
         delivery when the link is faster."""
         info = self._info
         if info is None or info.odr_hz <= 0 or info.samples_per_frame < 1:
@@ -823,11 +845,13 @@ class SerialNodeDriver(ImuDriver):
             return
         last_ns = self._have_ns + math.ceil(ahead / frame_ns) * frame_ns
         now = time.monotonic_ns()
-        delay_ns = last_ns + _COVER_MARGIN_NS - now
-        if 0 < delay_ns <= frame_ns + _COVER_MARGIN_NS and now >= self._sync_prompt_until:
-            # a plain sleep: at most a frame period (+1 ms), so close() stays prompt, and a
-            # third cheaper in CPU than Event.wait (no lock made, taken and released)
+        margin = self._cover_margin_ns
+        delay_ns = last_ns + margin - now
+        if 0 < delay_ns <= frame_ns + margin and now >= self._sync_prompt_until:
+            # a plain sleep: at most a frame period plus the margin, so close() stays prompt,
+            # and a third cheaper in CPU than Event.wait (no lock made, taken and released)
             time.sleep(delay_ns / 1e9)
+            self._cover_until = until_ns
 
 
 def _info_dict(info: NodeInfo) -> dict[str, Any]:

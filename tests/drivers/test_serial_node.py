@@ -450,3 +450,22 @@ def test_batched_frames_give_the_scalar_values() -> None:
         assert s.temp_c == it[10] * info.temp_scale + info.temp_offset
     drops = [e for e in drv.poll_events() if e.kind is EventKind.DROPS]
     assert [e.data["samples_lost"] for e in drops] == [1]
+
+
+def test_cover_margin_grows_after_an_early_wake_up_and_shrinks_back() -> None:
+    """A covering-frame wake-up that missed its frame widens the margin by 1 ms (to 5 ms at
+    most); each one that found it narrows it by 0.1 ms, back to the 1 ms floor."""
+    from drivers.imu.serial_node import next_cover_margin_ns
+
+    m = 1_000_000
+    m = next_cover_margin_ns(m, covered=False)
+    assert m == 2_000_000
+    for _ in range(10):
+        m = next_cover_margin_ns(m, covered=False)
+    assert m == 5_000_000
+    for _ in range(5):
+        m = next_cover_margin_ns(m, covered=True)
+    assert m == 4_500_000
+    for _ in range(100):
+        m = next_cover_margin_ns(m, covered=True)
+    assert m == 1_000_000
