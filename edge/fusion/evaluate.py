@@ -27,7 +27,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable, Iterable, Iterator
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import numpy as np
@@ -157,7 +157,8 @@ def run(name: str, frames: FrameSource, subject: SubjectMeasurements, truth_px: 
         baselines: Iterable[str] = TRACKER_METHODS,
         progress: Callable[[int, int], None] | None = None,
         on_result: Callable[[int, NDArray[np.uint8], FrameResult], None] | None = None,
-        K: F64 | None = None, dist: F64 | None = None) -> RunResult:
+        K: F64 | None = None, dist: F64 | None = None,
+        imu_only_trackers: str = "shared") -> RunResult:
     """Run ours (+ IMU-only) and the tracker baselines over ``frames``; truth arrays (F, ...).
 
     ``K``/``dist``: known intrinsics (a checkerboard calibration) for the pipeline's camera.
@@ -168,7 +169,13 @@ def run(name: str, frames: FrameSource, subject: SubjectMeasurements, truth_px: 
     px = {m: np.full((n, len(JOINTS), 2), np.nan) for m in ("ours", "imu_only", *base)}
     est3 = {m: np.full((n, 8, 3), np.nan) for m in ("ours", "imu_only")}
     gate_acc = np.full((n, len(JOINTS)), np.nan)
-    pipe = FusionPipeline(subject, params, K=K, dist=dist)
+    own = imu_only_trackers == "own"
+    pipe = FusionPipeline(subject, params, K=K, dist=dist, with_imu_only=not own)
+    pipe_io = None
+    if own:
+        pipe_io = FusionPipeline(subject, replace(params, ukf=replace(
+            params.ukf, correct_orientation=False, heading_learn_tau_s=None)), K=K, dist=dist,
+            with_imu_only=False)
     trackers: dict[str, list[Any]] = {}
     calibrated_from = n
     gates: list[list[dict[str, object]]] = []
@@ -182,6 +189,7 @@ def run(name: str, frames: FrameSource, subject: SubjectMeasurements, truth_px: 
             t0 = time.perf_counter()
             res = pipe.start(image, t_ns, q, boxes)
             fusion_s += time.perf_counter() - t0
+            res_io = pipe_io.start(image, t_ns, q, boxes) if pipe_io is not None else None
             for m in base:
                 trackers[m] = []
                 for i, j in enumerate(JOINTS):
@@ -193,6 +201,7 @@ def run(name: str, frames: FrameSource, subject: SubjectMeasurements, truth_px: 
             t0 = time.perf_counter()
             res = pipe.step(image, t_ns, q)
             fusion_s += time.perf_counter() - t0
+            res_io = pipe_io.step(image, t_ns, q) if pipe_io is not None else None
             mask = pipe.last_mask
             for m in base:
                 for i, tr in enumerate(trackers[m]):
@@ -200,11 +209,16 @@ def run(name: str, frames: FrameSource, subject: SubjectMeasurements, truth_px: 
         px["ours"][k] = res.fused_px
         if res.calibrated and calibrated_from == n:
             calibrated_from = k
-        if res.imu_only_px is not None:
+        if res_io is not None:
+            if res_io.calibrated and res.calibrated:
+                px["imu_only"][k] = res_io.fused_px
+                if res_io.fused_3d is not None:
+                    est3["imu_only"][k] = res_io.fused_3d
+        elif res.imu_only_px is not None:
             px["imu_only"][k] = res.imu_only_px
         if res.fused_3d is not None:
             est3["ours"][k] = res.fused_3d
-        if res.imu_only_3d is not None:
+        if res_io is None and res.imu_only_3d is not None:
             est3["imu_only"][k] = res.imu_only_3d
         if res.calibrated and res.gates:
             gate_acc[k] = [1.0 if (g.accepted and g.joint in res.used) else 0.0 for g in res.gates]
