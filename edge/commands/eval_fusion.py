@@ -196,13 +196,16 @@ def check_targets(runs: list[RunResult]) -> list[str]:
 
 def run_rig_scenario(path: str, seed: int | None, stop: int | None, quiet: bool,
                      on_result: Any = None, intrinsics: tuple[Any, Any] | str | None = None,
-                     body: bool = False, mag_calibration: bool = False) -> RunResult:
+                     body: bool = False, mag_calibration: bool = False,
+                     imu_only_trackers: str = "own") -> RunResult:
     """One scenario, every method. ``intrinsics``: (K, dist) known intrinsics for ours' camera,
     or "rig" for the simulated camera's own K and distortion (standing in for an installer's
     checkerboard calibration; the extrinsics are still self-calibrated). ``body``: the IMU stage
     is BodyOrientation (elbow constraint) instead of five independent filters (ours and
     IMU-only both). ``mag_calibration``: the nodes' magnetometers corrected by the rig's hard and
-    soft iron (standing in for an installation calibration)."""
+    soft iron (standing in for an installation calibration). ``imu_only_trackers``: "own" (the
+    IMU-only baseline runs as a second pipeline with its own trackers) or "shared" (it takes
+    ours' gated parts), see :func:`edge.fusion.evaluate.run`."""
     from drivers.sim.rig import Rig
     from edge.fusion import evaluate as ev
     from edge.vision import single_thread
@@ -223,7 +226,7 @@ def run_rig_scenario(path: str, seed: int | None, stop: int | None, quiet: bool,
         k, d = (np.asarray(v, dtype=np.float64) for v in intrinsics)
     res = ev.run(name, ev.rig_frames(rig, inp["q"], inp["n"]), rig.subject, inp["truth_px"],
                  inp["truth_3d"], inp["visible"], progress=progress, on_result=on_result,
-                 K=k, dist=d)
+                 K=k, dist=d, imu_only_trackers=imu_only_trackers)
     if not quiet:
         print(file=sys.stderr)
     return res
@@ -245,6 +248,11 @@ def main(words: list[str], argv: list[str]) -> int:
                    help="correct each node's magnetometer by the rig's hidden hard and soft iron, "
                         "standing in for an installation figure-of-eight calibration (ours and "
                         "IMU-only)")
+    p.add_argument("--imu-only-trackers", choices=("own", "shared"), default="own",
+                   help="own (default): the IMU-only baseline is the same pipeline with the "
+                        "orientation correction off, with its own six trackers searching around "
+                        "its own prediction; shared: its root filter takes ours' gated parts "
+                        "(tracked around ours' corrected prediction, as until session 5)")
     g = p.add_mutually_exclusive_group()
     g.add_argument("--intrinsics", type=Path, default=None,
                    help="known camera intrinsics (JSON written by `kinefuse calibrate camera`): "
@@ -275,7 +283,8 @@ def main(words: list[str], argv: list[str]) -> int:
         try:
             r = run_rig_scenario(sc, args.seed, args.frames, args.quiet, intrinsics=intr,
                                  body=args.body_orientation,
-                                 mag_calibration=args.rig_mag_calibration)
+                                 mag_calibration=args.rig_mag_calibration,
+                                 imu_only_trackers=args.imu_only_trackers)
         except Exception as exc:  # the scenario layer's own errors carry the reason
             if type(exc).__name__ in ("ScenarioError", "CameraModelError", "PipelineError"):
                 print(f"kinefuse eval fusion: {sc}: {exc}", file=sys.stderr)

@@ -7,9 +7,17 @@ Methods (paper Table I, plus the IMU-only projection):
 * ``lsst``, ``ivt``, ``mil``: six trackers of that kind, each alone (no prior, no gate), started
   from the same first-frame boxes and given the same foreground mask;
 * ``imu_only``: the orientation filter's segment orientations without any vision correction,
-  placed at a root estimated from the same gated 2D parts (a root-only filter) and projected
-  through the same camera. IMUs give no position, so some root is needed; this one isolates what
-  correcting the orientations buys.
+  placed at a root estimated by vision and projected through the same camera. IMUs give no
+  position, so some root is needed. By default (``imu_only_trackers="own"``, from session 5) it
+  is the whole pipeline run a second time with the orientation correction switched off (a
+  root-only UKF, no heading offsets): its own six trackers, searching around its own
+  prediction, its own gate, the same camera solve (the calibration window does not involve the
+  UKF, so both pipelines calibrate identically). That is the ablation of the orientation
+  correction. ``"shared"`` is the older baseline: a root-only filter inside ours' pipeline fed
+  ours' gated parts; those parts were tracked around ours' vision-corrected prediction and gated
+  against it, so the baseline got part of the correction it is meant to leave out (ten
+  400-frame runs, two tracker seeds, ours / IMU-only mean px: shared 28.0 / 27.1 and
+  27.2 / 27.3, own 28.0 / 33.7 and 27.2 / 34.2; ours is the same in both).
 
 The camera is found by the pipeline's own DLT (nothing of the true camera is used). Errors are
 counted over the frames after the camera is calibrated, the same frames for every method.
@@ -158,11 +166,17 @@ def run(name: str, frames: FrameSource, subject: SubjectMeasurements, truth_px: 
         progress: Callable[[int, int], None] | None = None,
         on_result: Callable[[int, NDArray[np.uint8], FrameResult], None] | None = None,
         K: F64 | None = None, dist: F64 | None = None,
-        imu_only_trackers: str = "shared") -> RunResult:
+        imu_only_trackers: str = "own") -> RunResult:
     """Run ours (+ IMU-only) and the tracker baselines over ``frames``; truth arrays (F, ...).
 
     ``K``/``dist``: known intrinsics (a checkerboard calibration) for the pipeline's camera.
+    ``imu_only_trackers``: "own" or "shared", how the IMU-only baseline is run (module doc).
+
+    Raises:
+        ValueError: an unknown ``imu_only_trackers``.
     """
+    if imu_only_trackers not in ("own", "shared"):
+        raise ValueError(f"imu_only_trackers must be 'own' or 'shared', got {imu_only_trackers!r}")
     params = params or PipelineParams()
     n = truth_px.shape[0]
     base = list(baselines)
@@ -170,7 +184,9 @@ def run(name: str, frames: FrameSource, subject: SubjectMeasurements, truth_px: 
     est3 = {m: np.full((n, 8, 3), np.nan) for m in ("ours", "imu_only")}
     gate_acc = np.full((n, len(JOINTS)), np.nan)
     own = imu_only_trackers == "own"
-    pipe = FusionPipeline(subject, params, K=K, dist=dist, with_imu_only=not own)
+    # ours keeps its in-loop root-only filter either way: its FrameResult.imu_only_px is what
+    # the live service logs (the demo's MCAP log); the table's IMU-only comes from pipe_io
+    pipe = FusionPipeline(subject, params, K=K, dist=dist)
     pipe_io = None
     if own:
         pipe_io = FusionPipeline(subject, replace(params, ukf=replace(
