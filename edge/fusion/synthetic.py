@@ -132,3 +132,22 @@ def render(camera: CameraModel, joints: F64, bg: NDArray[np.uint8], rng: np.rand
         cv2.circle(img, p, max(1, r // 2), (240, 240, 240), -1, cv2.LINE_AA)
     noisy = img.astype(np.int16) + rng.normal(0, noise, img.shape).astype(np.int16)
     return np.clip(noisy, 0, 255).astype(np.uint8)
+
+
+def drifting_scene(n: int = 90, seed: int = 3, walk_mps: float = 0.2,
+                   drift_dps: tuple[float, ...] = (0.5, 10.0, -10.0, 10.0, -10.0)
+                   ) -> tuple[SyntheticMotion, CameraModel, F64, F64, F64]:
+    """A test scene: ``n`` frames at 25 Hz of :func:`motion`, the :func:`ceiling_camera`, and IMU
+    orientations whose headings drift at ``drift_dps`` deg/s per segment (SEGMENTS order).
+
+    Returns (motion, camera, q_imu (n, 5, 4), joints (n, 8, 3), the tracked joints' pixels
+    (n, 6, 2)).
+    """
+    from edge.skeleton import Skeleton
+
+    m = motion(n, 25.0, seed=seed, walk_mps=walk_mps)
+    cam = ceiling_camera(seed)
+    drift = np.radians(np.asarray(drift_dps, dtype=np.float64))
+    q_imu = quat.mul(quat.from_axis_angle([0, 0, 1], drift[None] * m.t_s[:, None]), m.q)
+    J = Skeleton(SUBJECT).forward(m.q, m.root)
+    return m, cam, q_imu, J, cam.project(J[:, 2:])

@@ -11,7 +11,6 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from edge import quat
 from edge.fusion import evaluate as ev
 from edge.fusion import synthetic as syn
 from edge.fusion.ukf import UkfParams
@@ -20,16 +19,11 @@ from edge.skeleton import Skeleton
 
 
 def _scene(n=75, seed=3):
-    m = syn.motion(n, 25.0, seed=seed, walk_mps=0.2)
-    cam = syn.ceiling_camera(seed)
-    sk = Skeleton(syn.SUBJECT)
-    drift = np.radians([0.5, 10.0, -10.0, 10.0, -10.0])
-    q_imu = quat.mul(quat.from_axis_angle([0, 0, 1], drift[None] * m.t_s[:, None]), m.q)
-    J = sk.forward(m.q, m.root)
+    _, cam, q_imu, J, uv = syn.drifting_scene(n, seed)
     rng = np.random.default_rng(0)
     bg = syn.background(seed=1)
     images = [syn.render(cam, J[k], bg, rng) for k in range(n)]
-    return q_imu, J, cam.project(J[:, 2:]), images
+    return q_imu, J, uv, images
 
 
 @pytest.fixture(scope="module")

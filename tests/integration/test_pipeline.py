@@ -11,18 +11,11 @@ import pytest
 from edge import quat
 from edge.fusion import synthetic as syn
 from edge.pipeline import FusionPipeline, PipelineError, PipelineParams, boxes_from_points
-from edge.skeleton import Skeleton
 from edge.types import JOINTS
 
 
 def _scene(n=90, seed=3):
-    m = syn.motion(n, 25.0, seed=seed, walk_mps=0.2)
-    cam = syn.ceiling_camera(seed)
-    sk = Skeleton(syn.SUBJECT)
-    drift = np.radians([0.5, 10.0, -10.0, 10.0, -10.0])
-    q_imu = quat.mul(quat.from_axis_angle([0, 0, 1], drift[None] * m.t_s[:, None]), m.q)
-    J = sk.forward(m.q, m.root)
-    return m, cam, q_imu, J, cam.project(J[:, 2:])
+    return syn.drifting_scene(n, seed)
 
 
 @pytest.fixture(scope="module")
