@@ -1,4 +1,4 @@
-"""The evaluation's IMU-only baseline: its own pipeline ("own") against ours' gated parts ("shared").
+"""The evaluation's IMU-only baseline: its own pipeline ("own") or ours' gated parts ("shared").
 
 The synthetic rendered body of test_pipeline (drifting IMU headings, a walking root, the
 pipeline's own camera solve). "own" must be an ablation of the orientation correction: nothing
