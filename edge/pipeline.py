@@ -39,7 +39,13 @@ import numpy as np
 from numpy.typing import NDArray
 
 from edge import quat
-from edge.camera_model import CameraModel, CameraModelError, DltAccumulator, DltParams
+from edge.camera_model import (
+    CameraModel,
+    CameraModelError,
+    DltAccumulator,
+    DltParams,
+    FreeRootSolution,
+)
 from edge.fusion import gating
 from edge.fusion.calib_guide import CalibrationGuide, GuideParams
 from edge.fusion.gating import GateDecision, GateParams
@@ -238,6 +244,8 @@ class FusionPipeline:
     ``q`` (5, 4) are the segment orientations (after sensor-to-segment calibration) at the frame's
     capture time. ``camera``: a known camera (skips the DLT); ``K``/``dist``: known intrinsics
     (the DLT becomes a PnP). ``tracker_factory(joint, seed)`` overrides the tracker choice.
+    ``solver(accumulator)``: solves the camera instead of ``accumulator.solve()`` (same result,
+    raising CameraModelError alike; the evaluation shares one solve between two pipelines).
     Constructing one limits the process's BLAS and OpenCV to one thread
     (:func:`single_thread_blas`).
     """
@@ -245,7 +253,8 @@ class FusionPipeline:
     def __init__(self, subject: SubjectMeasurements, params: PipelineParams | None = None,
                  camera: CameraModel | None = None, K: F64 | None = None,
                  dist: F64 | None = None, tracker_factory: TrackerFactory | None = None,
-                 with_imu_only: bool = True) -> None:
+                 with_imu_only: bool = True,
+                 solver: Callable[[DltAccumulator], FreeRootSolution] | None = None) -> None:
         from edge.vision import BackgroundModel
 
         single_thread_blas()
@@ -257,6 +266,9 @@ class FusionPipeline:
         self._guide: CalibrationGuide | None = None
         self.guide_drifted = np.zeros(len(JOINTS), dtype=np.int64)  # parts judged drifted
         self._next_solve_frame = 0  # a refused solve waits dlt.retry_frames before the next
+        # the camera solve (DltAccumulator.solve unless given: the evaluation's two pipelines
+        # on the same frames share one, edge.fusion.evaluate)
+        self._solver = solver
         self._factory = tracker_factory or (
             lambda joint, seed: make_tracker(self.params.tracker, self.params.n_particles, seed))
         # the built-in IVT/LSST trackers take one float32 grey frame and one mask integral
@@ -545,7 +557,7 @@ class FusionPipeline:
         if (self._acc.n_frames >= self.params.dlt.min_frames and self._acc.ready()
                 and self._frame_index >= self._next_solve_frame):
             try:
-                sol = self._acc.solve()
+                sol = self._acc.solve() if self._solver is None else self._solver(self._acc)
             except CameraModelError as exc:
                 self.calibration_info = {"status": "retrying", "reason": str(exc),
                                          "frames": self._acc.n_frames}

@@ -33,6 +33,7 @@ description (``truth["mount_quat"]``); the IMU-only baseline uses the same ones.
 
 from __future__ import annotations
 
+import hashlib
 import time
 from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, field, replace
@@ -41,6 +42,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from edge.camera_model import CameraModelError, DltAccumulator
 from edge.pipeline import (
     FrameResult,
     FusionPipeline,
@@ -156,6 +158,42 @@ def align_yaw_translation(est: F64, truth: F64) -> F64:
     return np.asarray((est - ca) @ r.T + cb)
 
 
+class _SharedSolves:
+    """A camera solver for two pipelines on the same frames: the calibration window does not
+    involve the UKF, so ours and the IMU-only pipeline accumulate identical points and would
+    solve the same camera twice (0.3-1.1 s each here: back to back they stalled the demo's
+    fusion output for over 2 s). Each accumulator's content (points, parameters, intrinsics,
+    image size) is hashed; a repeated one gets the same solution, or the same CameraModelError,
+    without solving again."""
+
+    def __init__(self) -> None:
+        self._done: dict[str, tuple[Any, CameraModelError | None]] = {}
+
+    @staticmethod
+    def _key(acc: DltAccumulator) -> str:
+        h = hashlib.sha1()
+        for a in acc.points():
+            if a is not None:
+                h.update(np.ascontiguousarray(a).tobytes())
+        for a in (acc.K, acc.dist):
+            if a is not None:
+                h.update(np.ascontiguousarray(a, dtype=np.float64).tobytes())
+        h.update(repr((acc.params, acc.image_size)).encode())
+        return h.hexdigest()
+
+    def __call__(self, acc: DltAccumulator) -> Any:
+        key = self._key(acc)
+        if key not in self._done:
+            try:
+                self._done[key] = (acc.solve(), None)
+            except CameraModelError as exc:
+                self._done[key] = (None, exc)
+        sol, err = self._done[key]
+        if err is not None:
+            raise err
+        return sol
+
+
 FrameSource = Iterable[tuple[int, int, NDArray[np.uint8], F64]]
 """(index, t_ns, image, segment orientations (5, 4)) per frame, in order."""
 
@@ -184,14 +222,15 @@ def run(name: str, frames: FrameSource, subject: SubjectMeasurements, truth_px: 
     est3 = {m: np.full((n, 8, 3), np.nan) for m in ("ours", "imu_only")}
     gate_acc = np.full((n, len(JOINTS)), np.nan)
     own = imu_only_trackers == "own"
+    solves = _SharedSolves()
     # ours keeps its in-loop root-only filter either way: its FrameResult.imu_only_px is what
     # the live service logs (the demo's MCAP log); the table's IMU-only comes from pipe_io
-    pipe = FusionPipeline(subject, params, K=K, dist=dist)
+    pipe = FusionPipeline(subject, params, K=K, dist=dist, solver=solves)
     pipe_io = None
     if own:
         pipe_io = FusionPipeline(subject, replace(params, ukf=replace(
             params.ukf, correct_orientation=False, heading_learn_tau_s=None)), K=K, dist=dist,
-            with_imu_only=False)
+            with_imu_only=False, solver=solves)
     trackers: dict[str, list[Any]] = {}
     calibrated_from = n
     gates: list[list[dict[str, object]]] = []

@@ -1,10 +1,13 @@
-"""Evaluation tables when the camera never calibrates (no evaluated frames) and when it does."""
+"""Evaluation tables when the camera never calibrates (no evaluated frames) and when it does;
+the camera solve shared by the evaluation's two pipelines."""
 
 import json
 
 import numpy as np
+import pytest
 
 from edge.commands import eval_fusion as ef
+from edge.fusion import evaluate as ev
 from edge.fusion.evaluate import RunResult
 from edge.types import JOINTS
 
@@ -56,3 +59,41 @@ def test_calibrated_run_still_measures_and_skips_unevaluated_scenarios_in_summar
     assert abs(doc["summary"]["ours"]["mean_px"] - 3.0 * np.sqrt(2)) < 1e-9
     assert doc["summary"]["ours"]["mean_mm"] < 1e-6
     assert ef.check_targets([good]) == []
+
+
+class _FakeAccumulator:
+    """Stands in for DltAccumulator: points(), K/dist/params/image_size, a counted solve()."""
+
+    def __init__(self, shift=0.0, fail=False):
+        self.X = np.arange(12.0).reshape(4, 3) + shift
+        self.K = self.dist = None
+        self.params = "dlt-params"
+        self.image_size = (720, 576)
+        self.fail = fail
+        self.solves = 0
+
+    def points(self):
+        return self.X, self.X[:, :2] * 10.0, np.arange(4), None, None
+
+    def solve(self):
+        self.solves += 1
+        if self.fail:
+            from edge.camera_model import CameraModelError
+
+            raise CameraModelError("degenerate")
+        return ("solution", float(self.X.sum()))
+
+
+def test_shared_solves_solve_identical_content_once():
+    from edge.camera_model import CameraModelError
+
+    shared = ev._SharedSolves()
+    a, b, c = _FakeAccumulator(), _FakeAccumulator(), _FakeAccumulator(shift=1.0)
+    assert shared(a) == shared(b) == ("solution", 66.0)
+    assert (a.solves, b.solves) == (1, 0)  # the second pipeline's identical points: no solve
+    assert shared(c) == ("solution", 78.0) and c.solves == 1  # other points: solved
+    bad1, bad2 = _FakeAccumulator(shift=2.0, fail=True), _FakeAccumulator(shift=2.0, fail=True)
+    for acc in (bad1, bad2):
+        with pytest.raises(CameraModelError, match="degenerate"):
+            shared(acc)
+    assert (bad1.solves, bad2.solves) == (1, 0)
