@@ -312,6 +312,12 @@ def main(words: list[str], argv: list[str]) -> int:
     doc = summarise(runs)
     misses = check_targets(runs)
     doc["target_misses"] = misses
+    doc["imu_only_trackers"] = args.imu_only_trackers
+    if args.imu_only_trackers == "own":
+        print("IMU-only: the same pipeline without the orientation correction, with its own "
+              "trackers (--imu-only-trackers own)")
+    else:
+        print("IMU-only: a root-only filter fed ours' gated parts (--imu-only-trackers shared)")
     print("summary (mean px over joints and scenarios; mm for ours/imu-only):")
     if not doc["summary"]:
         print("  n/a: no scenario had evaluated frames")
