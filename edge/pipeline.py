@@ -51,10 +51,12 @@ from edge.fusion.calib_guide import CalibrationGuide, GuideParams
 from edge.fusion.gating import GateDecision, GateParams
 from edge.fusion.ground import GroundParams, MotionMask, find_feet, standing_root_height_m
 from edge.fusion.recalib import Recalibrator, ResolveDecision, ResolveParams, root_for_pixels
+from edge.fusion.silhouette import SilhouetteParams, check_root
 from edge.fusion.ukf import PoseUKF, UkfParams
 from edge.skeleton import TRACKED_ROWS, Skeleton
 from edge.types import JOINTS, SEGMENTS, SubjectMeasurements
 from edge.vision.background import BackgroundParams
+from edge.vision.colour import ColourModel, ColourParams
 from edge.vision.drift import DriftCorrector, DriftParams, track_corrected
 
 F64 = NDArray[np.float64]
@@ -103,6 +105,15 @@ class PipelineParams:
     measurement and the appearance learns there, otherwise the appearance is not updated (and,
     with ``DriftParams.reject_disagree``, the part is not used). None: off. The trackers alone of
     the evaluation never use it.
+    ``silhouette``: re-acquisition of a locked-out body from its silhouette
+    (:mod:`edge.fusion.silhouette`; on by default since session 6, None: off): after a run of
+    frames with fewer than two parts used, the root is moved to where the silhouette search puts
+    the IMU pose when that is more than a shoulder width away, for the fused and the IMU-only
+    filters alike. ``colour``: the subject's colour model (:mod:`edge.vision.colour`; on by
+    default, None: off; not made for grey frames), learnt on the first frame's boxes; it gives
+    the silhouette check its mask (else the MOG2 mask) and, with
+    ``ColourParams.combine`` "or" / "replace", the trackers' foreground prior too (measured
+    worse: it pulls the part boxes into the shirt).
     ``box_m``: side
     of a part's box in metres at
     the subject when boxes are derived from the pose. ``mog_downscale``: MOG2 runs on the frame
@@ -131,6 +142,8 @@ class PipelineParams:
     resolve: ResolveParams | None = None
     background: BackgroundParams = field(default_factory=BackgroundParams)
     drift: DriftParams | None = None
+    colour: ColourParams | None = field(default_factory=ColourParams)
+    silhouette: SilhouetteParams | None = field(default_factory=SilhouetteParams)
 
 
 @dataclass(frozen=True)
@@ -303,6 +316,11 @@ class FusionPipeline:
         self.feet_found = 0  # frames x filters with a ground cue (diagnostics)
         self._motion = MotionMask(self.params.ground) if self.params.ground is not None else None
         self._motion_mask: NDArray[np.uint8] | None = None
+        self._colour = ColourModel(self.params.colour) if self.params.colour is not None else None
+        self._frame_bgr: NDArray[np.uint8] | None = None  # this frame in colour (the check)
+        self._sil_last = -(10**9)  # frame of the last silhouette check (PipelineParams.silhouette)
+        #: the silhouette checks' decisions (SilhouetteDecision.as_dict plus the filter name)
+        self.silhouette_log: list[dict[str, object]] = []
 
     # --- helpers --------------------------------------------------------------------------------
     @property
@@ -361,6 +379,9 @@ class FusionPipeline:
         if missing:
             raise PipelineError(f"first-frame boxes missing for {missing}")
         self._mask(image)
+        if self._colour is not None and image.ndim == 3:
+            c0 = np.array([[b[0] + b[2] / 2, b[1] + b[3] / 2] for b in (boxes[j] for j in JOINTS)])
+            self._colour.learn(image, c0)
         if self._acc.image_size is None:
             self._acc.image_size = (int(image.shape[1]), int(image.shape[0]))
         self._drift = {}
@@ -453,6 +474,14 @@ class FusionPipeline:
         dt = max((int(t_ns) - self._t_prev) * 1e-9, 1e-3)
         self._t_prev = int(t_ns)
         mask = self._mask(image)
+        self._frame_bgr = image if image.ndim == 3 else None
+        if self._colour is not None and self._colour.ready and self._frame_bgr is not None:
+            cp = self._colour.params
+            if cp.relearn_every and self._frame_index % cp.relearn_every == 0:
+                self._colour.relearn(image, self._prev_px)
+            if cp.combine != "none":
+                cmask = self._colour.mask(image)
+                mask = cmask if cp.combine == "replace" else np.maximum(mask, cmask)
         if self._share_grey:
             from edge.vision.base import MaskIntegral, to_gray_float
 
@@ -646,10 +675,29 @@ class FusionPipeline:
                 self._unused_run[i] = 0
                 moved[i] = True
         io_px = io_3d = None
+        check = (p.silhouette is not None
+                 and (self._lock_run >= p.silhouette.after_frames
+                      or not p.silhouette.lockout_only)
+                 and self._frame_index - self._sil_last >= p.silhouette.every_frames
+                 and self.last_mask is not None)
+        if check:
+            self._sil_last = self._frame_index
+            if self._silhouette(ukf, "ours"):
+                fused3 = ukf.predicted_joints()
+                fused = self.camera.project(fused3[list(TRACKED_ROWS)])
+                for i, j in enumerate(JOINTS):
+                    tr = self._trackers[j]
+                    b = results[i].box  # type: ignore[attr-defined]
+                    tr.relocate(box_around(fused[i], max(b[2], b[3])))  # type: ignore[attr-defined]
+                moved[:] = True
+                self._unused_run[:] = 0
+                self._lock_run = 0
         if self._imu_only is not None:
             self._imu_only.predict(dt, q)
             self._imu_only.update({j: obs[j] for j in upd.used if j in obs},
                                   feet=self._feet_cue(self._imu_only))
+            if check:
+                self._silhouette(self._imu_only, "imu_only")
             io_3d = self._imu_only.predicted_joints()
             io_px = self.camera.project(io_3d[list(TRACKED_ROWS)])
         if self._recal is not None:
@@ -666,6 +714,26 @@ class FusionPipeline:
                            imu_only_3d=io_3d, orientations=ukf.orientations(),
                            used=upd.used, innovation_rejected=upd.rejected_innovation)
 
+
+    def _silhouette(self, f: PoseUKF, name: str) -> bool:
+        """Ask the silhouette where filter ``f``'s pose stands; move its root there when the
+        answer is far from it (:mod:`edge.fusion.silhouette`). True when it was moved."""
+        sp = self.params.silhouette
+        assert sp is not None and self.last_mask is not None and self.camera is not None
+        # the subject's colours when the colour model is on (made only for a check: ~1 ms),
+        # else the MOG2 mask (session 5: mid-session it no longer shows the subject)
+        m = (self._colour.mask(self._frame_bgr)
+             if self._colour is not None and self._colour.ready and self._frame_bgr is not None
+             else self.last_mask)
+        dec = check_root(self._frame_index, self.camera, self.skeleton, f.orientations(),
+                         f.root, m, f.floor_z, sp)
+        entry = dec.as_dict()
+        entry["filter"] = name
+        self.silhouette_log.append(entry)
+        if dec.place and dec.root is not None:
+            f.place_root(dec.root, sp.root_sd_m)
+            return True
+        return False
 
     def _feet_cue(self, f: PoseUKF) -> tuple[float, float, float] | None:
         """The ground cue around filter ``f``'s predicted root: (u, v, sd_px) or None."""

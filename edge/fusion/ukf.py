@@ -643,6 +643,33 @@ class PoseUKF:
         # the update's gain comes from the sigma points: redraw them from the inflated P
         self.ukf.sigmas_f = self.ukf.points_fn.sigma_points(self.ukf.x, self.ukf.P)
 
+    def place_root(self, root: ArrayLike, sd_m: float) -> None:
+        """Move the root to ``root`` (world m) with velocity zero and an isotropic root sd
+        ``sd_m`` (and velocity sd ``vel_init_mps``), uncorrelated with the rest of the state: a
+        re-acquisition from a measurement that does not rest on the trackers (the silhouette,
+        :mod:`edge.fusion.silhouette`). The orientation block is left as it is.
+
+        Raises:
+            ValueError: ``root`` not 3 finite numbers or ``sd_m`` not positive.
+        """
+        r = np.asarray(root, dtype=np.float64).reshape(-1)
+        if r.shape != (3,) or not np.all(np.isfinite(r)):
+            raise ValueError(f"root must be 3 finite numbers, got {root!r}")
+        if not (np.isfinite(sd_m) and sd_m > 0):
+            raise ValueError(f"sd_m must be positive, got {sd_m}")
+        k = self.nrot
+        x = self.ukf.x.copy()
+        x[k:k + 3] = r
+        x[k + 3:k + 6] = 0.0
+        self.ukf.x = x
+        P = self.ukf.P.copy()
+        P[k:k + 6, :] = 0.0
+        P[:, k:k + 6] = 0.0
+        P[k:k + 3, k:k + 3] = np.eye(3) * sd_m**2
+        P[k + 3:k + 6, k + 3:k + 6] = np.eye(3) * self.params.vel_init_mps**2
+        self.ukf.P = P
+        self.ukf.sigmas_f = self.ukf.points_fn.sigma_points(self.ukf.x, self.ukf.P)
+
     def _prior_px_sd(self, joint_row: int, joints: F64) -> float:
         """Rough pixel sd of a joint under the current covariance (a few metres-to-px terms)."""
         pos_var = float(np.trace(self.ukf.P[self.nrot:self.nrot + 3, self.nrot:self.nrot + 3]))
