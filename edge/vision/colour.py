@@ -57,7 +57,9 @@ class ColourParams:
     subject's, the downscale the model runs at, the drawn body (link width and torso length in
     projected shoulder widths), the margin (shoulder widths) kept clear of the body when the
     background is learnt, and how often (frames) and how fast the background is re-learnt.
-    ``combine``: "or" (MOG2 mask or colour) or "replace" (colour alone) for the trackers."""
+    ``combine``: what the trackers get as their foreground prior: "none" (the MOG2 mask, the
+    default; the colour mask is then made only for a silhouette check), "or" (MOG2 or colour)
+    or "replace" (colour alone)."""
 
     bins_h: int = 30
     bins_s: int = 32
