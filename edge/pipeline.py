@@ -11,8 +11,12 @@ camera frame (:meth:`FusionPipeline.step`):
    and only an agreeing answer is corrected and learnt (:mod:`edge.vision.drift`);
 4. the gate (three conditions, :mod:`edge.fusion.gating`) decides per part whether the new
    appearance is learnt and its position measured; rejected parts keep their old template and
-   fall back to the IMU-predicted position (their tracker is moved there);
-5. the UKF updates with the accepted parts (Eqs. 4, 6) and outputs the fused 3D pose and 2D joints.
+   fall back to the IMU-predicted position (their tracker is moved there); an accepted part whose
+   answer is off the subject's colours (:mod:`edge.vision.colour`, learnt on the first frame) is
+   treated as rejected too (``FrameResult.off_body_rejected``);
+5. the UKF updates with the accepted parts (Eqs. 4, 6) and outputs the fused 3D pose and 2D joints;
+6. during a gate lock-out the silhouette check (:mod:`edge.fusion.silhouette`) places the IMU
+   pose on the subject's colours and moves a root that is more than a shoulder width off.
 
 Start-up. Tracking is initialised from first-frame boxes (given, from ground truth in an
 evaluation, as in the paper) or, with a known camera, from the projected IMU pose
@@ -111,7 +115,8 @@ class PipelineParams:
     the IMU pose when that is more than a shoulder width away, for the fused and the IMU-only
     filters alike. ``colour``: the subject's colour model (:mod:`edge.vision.colour`; on by
     default, None: off; not made for grey frames), learnt on the first frame's boxes; it gives
-    the silhouette check its mask (else the MOG2 mask) and, with
+    the silhouette check its mask (else the MOG2 mask), refuses accepted parts off the subject
+    (``ColourParams.on_body_widths``) and, with
     ``ColourParams.combine`` "or" / "replace", the trackers' foreground prior too (measured
     worse: it pulls the part boxes into the shirt).
     ``box_m``: side
@@ -154,7 +159,10 @@ class FrameResult:
     calibrating); ``tracked_px`` the trackers' raw answers; ``predicted_px`` the IMU prediction
     before the update (None while calibrating); ``imu_only_px``/``imu_only_3d``: the IMU
     orientations without vision correction, placed at a root estimated from the same gated parts
-    (the baseline); ``gates`` one decision per part; ``orientations`` fused (5, 4).
+    (the baseline); ``gates`` one decision per part (the paper's three conditions);
+    ``orientations`` fused (5, 4); ``used`` the parts the UKF took; ``innovation_rejected`` and
+    ``off_body_rejected`` the parts the gate accepted but the UKF's innovation check or the
+    subject colour check (``ColourParams.on_body_widths``) refused.
     """
 
     seq: int
@@ -171,6 +179,7 @@ class FrameResult:
     orientations: F64 | None = None
     used: tuple[str, ...] = ()
     innovation_rejected: tuple[str, ...] = ()
+    off_body_rejected: tuple[str, ...] = ()
 
 
 TrackerFactory = Callable[[str, int], object]
@@ -318,6 +327,10 @@ class FusionPipeline:
         self._motion_mask: NDArray[np.uint8] | None = None
         self._colour = ColourModel(self.params.colour) if self.params.colour is not None else None
         self._frame_bgr: NDArray[np.uint8] | None = None  # this frame in colour (the check)
+        self.off_body_rejected = 0  # parts refused as off the body since start (diagnostics)
+        #: the parts the subject colour check applies to (ColourParams.on_body_widths): those
+        #: on the subject's colours on the first frame
+        self.on_body_parts = np.ones(len(JOINTS), dtype=bool)
         self._sil_last = -(10**9)  # frame of the last silhouette check (PipelineParams.silhouette)
         #: the silhouette checks' decisions (SilhouetteDecision.as_dict plus the filter name)
         self.silhouette_log: list[dict[str, object]] = []
@@ -382,6 +395,13 @@ class FusionPipeline:
         if self._colour is not None and image.ndim == 3:
             c0 = np.array([[b[0] + b[2] / 2, b[1] + b[3] / 2] for b in (boxes[j] for j in JOINTS)])
             self._colour.learn(image, c0)
+            cp = self._colour.params
+            if cp.on_body_widths is not None:
+                # a part the first frame does not show on the subject's colours is not checked
+                width = float(np.linalg.norm(c0[JOINTS.index("left_shoulder")]
+                                             - c0[JOINTS.index("right_shoulder")]))
+                tol = cp.on_body_widths * max(width, 1.0)
+                self.on_body_parts = self._colour.off_body_px(image, c0, tol) <= tol
         if self._acc.image_size is None:
             self._acc.image_size = (int(image.shape[1]), int(image.shape[0]))
         self._drift = {}
@@ -652,8 +672,17 @@ class FusionPipeline:
                                     app, body_scale_px=scale)
         obs: dict[str, tuple[float, float, float]] = {}
         rej = p.drift is not None and p.drift.reject_disagree
+        off_ok = np.ones(len(JOINTS), dtype=bool)
+        cp = p.colour
+        if (cp is not None and cp.on_body_widths is not None and self._colour is not None
+                and self._colour.ready and self._frame_bgr is not None):
+            tol = cp.on_body_widths * scale
+            off_ok = ((self._colour.off_body_px(self._frame_bgr, centers, tol) <= tol)
+                      | ~self.on_body_parts)
+        off_body = tuple(j for i, j in enumerate(JOINTS) if gates[i].accepted and not off_ok[i])
+        self.off_body_rejected += len(off_body)
         for i, j in enumerate(JOINTS):
-            if gates[i].accepted and not (rej and not self._drift_agree[i]):
+            if gates[i].accepted and off_ok[i] and not (rej and not self._drift_agree[i]):
                 self._learn(image, j, results[i])
                 obs[j] = (float(centers[i, 0]), float(centers[i, 1]), float(conf[i]))
         upd = ukf.update(obs, feet=self._feet_cue(ukf))
@@ -712,7 +741,8 @@ class FusionPipeline:
         return FrameResult(self._frame_index, t_ns, True, fused, centers, conf, tuple(gates),
                            fused_3d=fused3, predicted_px=pred, imu_only_px=io_px,
                            imu_only_3d=io_3d, orientations=ukf.orientations(),
-                           used=upd.used, innovation_rejected=upd.rejected_innovation)
+                           used=upd.used, innovation_rejected=upd.rejected_innovation,
+                           off_body_rejected=off_body)
 
 
     def _silhouette(self, f: PoseUKF, name: str) -> bool:

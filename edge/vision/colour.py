@@ -17,7 +17,10 @@ the brightness of both.
 On the simulated rig (first frame from the truth, the mask looked at on ``bend_scoop_lift``,
 its held-out variant and ``punch_walking``, frames 0-380): the shirt, sleeves and trousers on
 every frame, not the passing nurse (another shirt), the lamp's changes or the furniture (a few
-speckles on a window). Its use is :mod:`edge.fusion.silhouette` (re-finding a locked-out body).
+speckles on a window). Two uses: :mod:`edge.fusion.silhouette` (re-finding a locked-out body)
+and the check of accepted parts (``on_body_widths``, :meth:`ColourModel.off_body_px`): a tracker
+answer the paper's gate accepted is still not used when no pixel of the subject's colours lies
+within 0.15 projected shoulder widths of it (a tracker that slid onto the floor or a wall).
 Handing it to the trackers as their foreground prior (``combine`` "or" / "replace") was worse
 (ten runs, seeds 0 / 1, ours px 36.9 / 34.2 against 28.0 / 27.2): a part box inside the shirt
 gets a higher foreground share than one on the shoulder's edge, so the boxes were pulled inwards.
@@ -28,8 +31,9 @@ the room the subject's colours (the frames above needed none).
 
 ``ColourModel(params).learn(image, points)`` on the first frame (``points`` (6, 2): the part
 centres), ``.relearn(image, points)``, ``.mask(image) -> uint8`` (full size, 255 = the subject's
-colours), ``.probability(image)`` (downscaled). Raises :class:`ColourError` for bad parameters
-or input. Cost here: ~1.2 ms a mask at 720x576 (run at half size).
+colours), ``.probability(image)`` (downscaled), ``.off_body_px(image, points, max_px)``.
+Raises :class:`ColourError` for bad parameters or input. Cost here: ~1.2 ms a mask at 720x576
+(run at half size), ~0.1 ms for six ``off_body_px`` windows.
 """
 
 from __future__ import annotations
@@ -57,6 +61,10 @@ class ColourParams:
     subject's, the downscale the model runs at, the drawn body (link width and torso length in
     projected shoulder widths), the margin (shoulder widths) kept clear of the body when the
     background is learnt, and how often (frames) and how fast the background is re-learnt.
+    ``on_body_widths``: refuse a part the gate accepted when its tracker's answer is farther
+    than this many projected shoulder widths from the nearest pixel of the subject's colours
+    (None: off). A part that is not on those colours on the first frame itself (bare forearms
+    in a room of skin-like walls: the hand) is never checked (``FusionPipeline.on_body_parts``).
     ``combine``: what the trackers get as their foreground prior: "none" (the MOG2 mask, the
     default; the colour mask is then made only for a silhouette check), "or" (MOG2 or colour)
     or "replace" (colour alone)."""
@@ -71,6 +79,7 @@ class ColourParams:
     relearn_every: int = 0
     relearn_rate: float = 0.3
     combine: str = "none"
+    on_body_widths: float | None = 0.15
 
     def __post_init__(self) -> None:
         if self.bins_h < 2 or self.bins_s < 2:
@@ -83,6 +92,10 @@ class ColourParams:
             raise ColourError("relearn_every must be >= 0 (0: never)")
         if not 0.0 <= self.relearn_rate <= 1.0:
             raise ColourError(f"relearn_rate must be in [0, 1], got {self.relearn_rate}")
+        if self.on_body_widths is not None and not (self.on_body_widths > 0
+                                                     and np.isfinite(self.on_body_widths)):
+            raise ColourError(f"on_body_widths must be positive or None, got "
+                              f"{self.on_body_widths}")
         if self.combine not in ("or", "replace", "none"):
             raise ColourError(f"combine must be 'or', 'replace' or 'none', got {self.combine!r}")
 
@@ -187,6 +200,39 @@ class ColourModel:
         back = cv2.calcBackProject([self._hsv(image)], [0, 1], self._lut255, [0, 180, 0, 256],
                                    1.0)
         return np.asarray(back, np.float32) / np.float32(255.0)
+
+    def off_body_px(self, image: U8, points: F64, max_px: float) -> F64:
+        """Distance (full-frame px) from each of ``points`` (n, 2) to the nearest pixel of the
+        subject's colours on ``image``, looked for within ``max_px`` only (inf beyond, and for
+        a point outside the frame or a non-finite one). Only a window around each point is
+        converted (at the model's downscale, as :meth:`mask` sees it): ~0.1 ms for six."""
+        if self._lut is None:
+            raise ColourError("off_body_px() before learn()")
+        img = np.asarray(image)
+        if img.ndim != 3 or img.shape[2] != 3 or img.dtype != np.uint8:
+            raise ColourError(f"the colour model needs a BGR uint8 frame, got {img.dtype} "
+                              f"{img.shape}")
+        k = self.params.downscale
+        r = max(int(np.ceil(max_px / k)), 1)  # window half-size, model pixels
+        h, w = img.shape[0] // k, img.shape[1] // k
+        pts = np.asarray(points, dtype=np.float64).reshape(-1, 2)
+        out = np.full(len(pts), np.inf)
+        for i, (u, v) in enumerate(pts / k):
+            if not (np.isfinite(u) and np.isfinite(v) and 0 <= u < w and 0 <= v < h):
+                continue
+            x0, y0 = max(int(u) - r, 0), max(int(v) - r, 0)
+            x1, y1 = min(int(u) + r + 1, w), min(int(v) + r + 1, h)
+            crop = img[y0 * k:y1 * k, x0 * k:x1 * k]
+            if k > 1:
+                crop = cv2.resize(crop, (x1 - x0, y1 - y0), interpolation=cv2.INTER_AREA)
+            hsv = cv2.cvtColor(np.ascontiguousarray(crop), cv2.COLOR_BGR2HSV)
+            back = cv2.calcBackProject([hsv], [0, 1], self._lut255, [0, 180, 0, 256], 1.0)
+            ys, xs = np.nonzero(back > self._thr255)
+            if len(xs):
+                d = float(np.min(np.hypot(xs + x0 - int(u), ys + y0 - int(v)))) * k
+                if d <= max_px:
+                    out[i] = d
+        return out
 
     def mask(self, image: U8) -> U8:
         """The subject's colours on ``image`` (full size, uint8, 255 = body)."""

@@ -75,3 +75,22 @@ def test_bad_input_is_refused() -> None:
         model.learn(np.zeros((H, W), np.uint8), _points(0.0))
     with pytest.raises(ColourError, match="six finite"):
         model.learn(np.zeros((H, W, 3), np.uint8), np.full((6, 2), np.nan))
+
+
+def test_distance_to_the_subject() -> None:
+    rng = np.random.default_rng(2)
+    model = ColourModel(ColourParams(downscale=2))
+    img = _subject(_room(rng), 0.0)
+    model.learn(img, _points(0.0))
+    p = _points(0.0)
+    # on the body (the right shoulder), 40 px right of the right elbow's sleeve, outside the frame
+    far = p[4] + [40.0, 0.0]
+    d = model.off_body_px(img, np.array([p[3], far, [-5.0, 10.0], [np.nan, 1.0]]), 60.0)
+    assert d[0] <= 2.0
+    sleeve_edge = 148 + ColourParams().link_width * 40.0 / 2  # the drawn sleeve's half width
+    assert abs(d[1] - (far[0] - sleeve_edge)) < 5.0
+    assert np.isinf(d[2]) and np.isinf(d[3])
+    assert np.all(np.isinf(model.off_body_px(_room(rng), p, 60.0)))  # nobody there
+    assert np.isinf(model.off_body_px(img, far[None], 10.0)[0])  # not looked for that far
+    with pytest.raises(ColourError, match="on_body_widths"):
+        ColourParams(on_body_widths=0.0)
