@@ -49,7 +49,7 @@ SKELETON_LINKS: tuple[tuple[str, str], ...] = (
 LOG_LEVELS: dict[str, int] = {"debug": 1, "info": 2, "warning": 3, "error": 4, "fatal": 5}
 GATE_KEYS: tuple[str, ...] = (
     "accepted", "appearance_ok", "position_ok", "distances_ok",
-    "appearance_change", "position_diff_px", "distances_change_px",
+    "appearance_change", "position_diff_px", "distances_change_px", "used", "refused_by",
 )
 
 
@@ -217,6 +217,8 @@ def _gate(msg: Any, joint: str, g: Mapping[str, Any]) -> None:
     msg.appearance_change = float(g.get("appearance_change", math.nan))
     msg.position_diff_px = float(g.get("position_diff_px", math.nan))
     msg.distances_change_px = float(g.get("distances_change_px", math.nan))
+    msg.used = bool(g.get("used", msg.accepted))  # (a caller that does not say: as accepted)
+    msg.refused_by = str(g.get("refused_by", ""))
 
 
 def pose_messages(t_ns: int, segments: Mapping[str, Sequence[float]],
@@ -274,8 +276,9 @@ def joints2d_messages(t_ns: int, camera: str, joints2d: Mapping[str, Sequence[fl
                       utc_offset_ns: int) -> tuple[Any, Any]:
     """(/camera/annotations ImageAnnotations, /vision/joints2d Joints2D) for one frame.
 
-    Tracked points are green when their gate accepted the update, red when it did not (grey when
-    no gate decision was given); IMU predictions are blue.
+    Tracked points are green when their gate accepted the update, red when it did not, orange
+    when it did but the part was refused after it (``refused_by``), grey when no gate decision
+    was given; IMU predictions are blue.
     """
     utc = t_ns + utc_offset_ns
     conf = confidence or {}
@@ -299,8 +302,10 @@ def joints2d_messages(t_ns: int, camera: str, joints2d: Mapping[str, Sequence[fl
         c = tracked.outline_colors.add(a=1.0)
         if j not in gts:
             c.r = c.g = c.b = 0.7
-        elif gts[j].get("accepted", False):
+        elif gts[j].get("accepted", False) and gts[j].get("used", True):
             c.g = 1.0
+        elif gts[j].get("accepted", False):
+            c.r, c.g = 1.0, 0.6  # accepted by the gate, refused after it (refused_by): orange
         else:
             c.r = 1.0
     if pred:

@@ -116,6 +116,10 @@ MESSAGES: tuple[Message, ...] = (
         Field("appearance_change", "double", 6, "Eq. 2 histogram distance"),
         Field("position_diff_px", "double", 7, "|positionChange - 3dPositionChange|, pixels"),
         Field("distances_change_px", "double", 8, "largest change of a linked-part distance, px"),
+        Field("used", "bool", 9, "the UKF measured the part (false although accepted: refused_by)"),
+        Field("refused_by", "string", 10,
+              "after the gate: 'innovation' (UKF innovation check) or 'off_body' (not on the "
+              "subject's colours); empty otherwise"),
     )),
     Message("FusedPose", "The fused upper-body pose at one camera frame.", (
         Field("timestamp", _TS, 1, "pose time, UTC"),

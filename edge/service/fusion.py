@@ -245,12 +245,17 @@ def file_bootstrap(path: Path, subject: SubjectMeasurements) -> tuple[Bootstrap,
     return boot, (Mounting(mount) if mount is not None else None)
 
 
-def _gate_dict(g: Any) -> dict[str, Any]:
+def _gate_dict(g: Any, result: Any) -> dict[str, Any]:
+    refused = ("innovation" if g.joint in getattr(result, "innovation_rejected", ()) else
+               "off_body" if g.joint in getattr(result, "off_body_rejected", ()) else "")
+    # while calibrating there is no UKF: an accepted part goes to the camera's points
+    used = (g.joint in result.used) if result.calibrated else bool(g.accepted)
     return {"accepted": bool(g.accepted), "appearance_ok": bool(g.appearance_ok),
             "position_ok": bool(g.position_ok), "distances_ok": bool(g.distance_ok),
             "appearance_change": float(g.appearance_change),
             "position_diff_px": float(abs(g.position_change - g.imu_position_change)),
-            "distances_change_px": float(g.distance_change)}
+            "distances_change_px": float(g.distance_change), "used": used,
+            "refused_by": refused}
 
 
 def publish_result(rec: Any, frame: Frame, result: Any) -> None:
@@ -264,7 +269,7 @@ def publish_result(rec: Any, frame: Frame, result: Any) -> None:
                 if result.orientations is not None else {})
     joints3d = ({j: result.fused_3d[i] for i, j in enumerate(MODEL_JOINTS)}
                 if result.fused_3d is not None else {})
-    gates = {g.joint: _gate_dict(g) for g in result.gates}
+    gates = {g.joint: _gate_dict(g, result) for g in result.gates}
     joints2d = {j: result.fused_px[i] for i, j in enumerate(JOINTS)}
     conf = {j: float(result.confidence[i]) for i, j in enumerate(JOINTS)}
     pred = ({j: result.predicted_px[i] for i, j in enumerate(JOINTS)}

@@ -89,3 +89,31 @@ def test_negative_bound_refused() -> None:
 
     with pytest.raises(ValueError, match="max_extrapolation_ms"):
         LiveFusion(SubjectMeasurements(0.36, 0.3, 0.27, 0.5), max_extrapolation_ms=-1.0)
+
+
+def test_gate_log_says_which_accepted_parts_were_used() -> None:
+    # a calibrated frame: left hand accepted but refused by the colour check, left elbow by the
+    # innovation check, right hand used, right elbow rejected by the gate
+    import numpy as np
+
+    from edge.fusion.gating import GateDecision
+    from edge.pipeline import FrameResult
+    from edge.service.fusion import _gate_dict
+
+    def gate(joint: str, ok: bool) -> GateDecision:
+        return GateDecision(joint, 0.1, 1.0, 1.0, 1.0, True, ok, True, 10.0, 10.0)
+
+    gates = (gate("left_hand", True), gate("left_elbow", True), gate("right_hand", True),
+             gate("right_elbow", False))
+    r = FrameResult(40, 0, True, np.zeros((6, 2)), np.zeros((6, 2)), np.ones(6), gates,
+                    used=("right_hand",), innovation_rejected=("left_elbow",),
+                    off_body_rejected=("left_hand",))
+    d = {g.joint: _gate_dict(g, r) for g in gates}
+    assert d["left_hand"]["accepted"] and not d["left_hand"]["used"]
+    assert d["left_hand"]["refused_by"] == "off_body"
+    assert d["left_elbow"]["refused_by"] == "innovation" and not d["left_elbow"]["used"]
+    assert d["right_hand"]["used"] and d["right_hand"]["refused_by"] == ""
+    assert not d["right_elbow"]["accepted"] and not d["right_elbow"]["used"]
+    # while calibrating (no UKF) an accepted part counts as used (it goes to the camera)
+    cal = FrameResult(5, 0, False, np.zeros((6, 2)), np.zeros((6, 2)), np.ones(6), gates)
+    assert _gate_dict(gates[0], cal)["used"] and not _gate_dict(gates[3], cal)["used"]

@@ -89,6 +89,18 @@ def test_pose_and_joint_messages() -> None:
     assert ann.points[0].outline_colors[0].r == 1.0  # rejected update drawn red
     with pytest.raises(ValueError, match="unknown gate keys"):
         E.pose_messages(0, q, j, {"x": {"acepted": True}}, 0)
+    # a part the gate accepted but the colour check refused: logged as such, drawn orange
+    refused = {"left_elbow": {"accepted": True, "used": False, "refused_by": "off_body"},
+               "left_hand": {"accepted": True}}
+    _, _, fused = E.pose_messages(10, q, j, refused, 100)
+    g = {x.joint: x for x in fused.gates}
+    assert g["left_elbow"].accepted and not g["left_elbow"].used
+    assert g["left_elbow"].refused_by == "off_body"
+    assert g["left_hand"].used and g["left_hand"].refused_by == ""  # not said: as accepted
+    ann, _ = E.joints2d_messages(10, "cam", {"left_elbow": (100, 200), "left_hand": (90, 260)},
+                                 None, None, refused, 0)
+    cols = ann.points[0].outline_colors
+    assert (cols[0].r, cols[0].g) == (1.0, 0.6) and (cols[1].r, cols[1].g) == (0.0, 1.0)
 
 
 def test_event_and_log_encoders() -> None:
