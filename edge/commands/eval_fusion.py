@@ -142,7 +142,8 @@ def summarise(runs: list[RunResult]) -> dict[str, Any]:
                               "frames": r.n_frames, "calibration": r.calibration,
                               "evaluated": r.evaluated, "status": r.status(),
                               "gate_accept_rate": {j: nan_mean(r.gate_accept[:, i])
-                                                   for i, j in enumerate(JOINTS)}}
+                                                   for i, j in enumerate(JOINTS)},
+                              "recovery": r.recovery}
         extra[r.name] = ex
         if not r.evaluated:
             continue  # a scenario without evaluated frames does not enter the summary
@@ -297,6 +298,12 @@ def main(words: list[str], argv: list[str]) -> int:
         print(f"camera: {cal.get('method', 'not calibrated')} from {cal.get('frames', '?')} "
               f"frames, reprojection RMS {cal.get('rms_px', float('nan')):.2f} px; {r.status()}; "
               f"fusion {r.fusion_s / max(1, r.n_frames) * 1e3:.1f} ms/frame")
+        if r.recovery:
+            print("recovery: " + "; ".join(
+                f"{'IMU-only' if m == 'imu_only' else 'ours'} {v['checks']} silhouette "
+                f"checks in lock-outs ({v['reacquired']} moved the root), "
+                f"{v['off_body_refused']} gate-accepted parts refused off the subject's colours"
+                for m, v in r.recovery.items()))
         if intr == "rig":
             print("note: ours used the rig camera's true intrinsics (K, distortion), standing in "
                   "for a checkerboard calibration; its pose was self-calibrated")

@@ -76,6 +76,10 @@ class RunResult:
     wall_s: float = 0.0
     fusion_s: float = 0.0
     frames_seen: list[int] = field(default_factory=list)
+    #: per filter ("ours", "imu_only"): lock-out re-acquisitions from the silhouette
+    #: ("reacquired"), silhouette checks made ("checks") and gate-accepted parts refused off the
+    #: subject's colours ("off_body_refused")
+    recovery: dict[str, dict[str, int]] = field(default_factory=dict)
 
     @property
     def evaluated(self) -> bool:
@@ -284,7 +288,21 @@ def run(name: str, frames: FrameSource, subject: SubjectMeasurements, truth_px: 
             progress(k, n)
     return RunResult(name, n, px, truth_px, visible, truth_3d, est3, calibrated_from,
                      dict(pipe.calibration_info), gate_acc, gates,
-                     time.perf_counter() - t_start, fusion_s, seen)
+                     time.perf_counter() - t_start, fusion_s, seen,
+                     _recovery(pipe, pipe_io))
+
+
+def _recovery(pipe: FusionPipeline, pipe_io: FusionPipeline | None) -> dict[str, dict[str, int]]:
+    """What the two recovery mechanisms did in a run, per filter (see RunResult.recovery)."""
+    def count(p: FusionPipeline, filt: str) -> dict[str, int]:
+        log = [d for d in p.silhouette_log if d["filter"] == filt]
+        return {"checks": len(log), "reacquired": sum(bool(d["place"]) for d in log),
+                "off_body_refused": int(p.off_body_rejected)}
+    out = {"ours": count(pipe, "ours")}
+    # the own baseline's filter is its pipeline's "ours"; the shared one is ours' second filter
+    # (fed ours' parts: the same refusals)
+    out["imu_only"] = count(pipe_io, "ours") if pipe_io is not None else count(pipe, "imu_only")
+    return out
 
 
 def rig_frames(rig: Any, q_frames: F64, stop: int | None = None

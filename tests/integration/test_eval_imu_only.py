@@ -55,6 +55,11 @@ def test_own_baseline_is_independent_of_ours_and_uncorrected(scene):
     est = a.est_3d["imu_only"][k0:]
     rel = sk.forward(q_imu[k0:], np.zeros((len(est), 3)))
     np.testing.assert_allclose(est - est[:, :1], rel - rel[:, :1], atol=1e-9)
+    # the run says what its recovery mechanisms did, per filter
+    assert set(a.recovery) == {"ours", "imu_only"}
+    for v in a.recovery.values():
+        assert set(v) == {"checks", "reacquired", "off_body_refused"}
+        assert 0 <= v["reacquired"] <= v["checks"] and v["off_body_refused"] >= 0
 
 
 def test_shared_baseline_moves_with_ours(scene):
@@ -65,6 +70,9 @@ def test_shared_baseline_moves_with_ours(scene):
     # ours is the same whichever baseline runs beside it
     own = _run(scene, "own", 0.1)
     np.testing.assert_array_equal(a.px["ours"], own.px["ours"])
+    # the shared baseline is fed ours' parts: the same refusals
+    assert a.recovery["imu_only"]["off_body_refused"] == a.recovery["ours"]["off_body_refused"]
+    assert a.recovery["ours"] == own.recovery["ours"]
 
 
 def test_unknown_mode_is_refused(scene):
