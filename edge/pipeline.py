@@ -35,6 +35,7 @@ loop runs and adopted only when held-out frames say it is better (:mod:`edge.fus
 from __future__ import annotations
 
 import math
+from collections import deque
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field, replace
 
@@ -332,8 +333,12 @@ class FusionPipeline:
         #: on the subject's colours on the first frame
         self.on_body_parts = np.ones(len(JOINTS), dtype=bool)
         self._sil_last = -(10**9)  # frame of the last silhouette check (PipelineParams.silhouette)
-        #: the silhouette checks' decisions (SilhouetteDecision.as_dict plus the filter name)
-        self.silhouette_log: list[dict[str, object]] = []
+        #: the last silhouette checks' decisions (SilhouetteDecision.as_dict plus the filter
+        #: name), bounded for a long session; the counts below are not
+        self.silhouette_log: deque[dict[str, object]] = deque(maxlen=1000)
+        #: per filter ("ours", "imu_only"): [checks made, roots moved] since start
+        self.silhouette_counts: dict[str, list[int]] = {"ours": [0, 0], "imu_only": [0, 0]}
+        self._sil_mask: tuple[int, NDArray[np.uint8]] | None = None  # (frame, colour mask)
 
     # --- helpers --------------------------------------------------------------------------------
     @property
@@ -744,7 +749,6 @@ class FusionPipeline:
                            used=upd.used, innovation_rejected=upd.rejected_innovation,
                            off_body_rejected=off_body)
 
-
     def _silhouette(self, f: PoseUKF, name: str) -> bool:
         """Ask the silhouette where filter ``f``'s pose stands; move its root there when the
         answer is far from it (:mod:`edge.fusion.silhouette`). True when it was moved."""
@@ -752,16 +756,21 @@ class FusionPipeline:
         assert sp is not None and self.last_mask is not None and self.camera is not None
         # the subject's colours when the colour model is on (made only for a check: ~1 ms),
         # else the MOG2 mask (session 5: mid-session it no longer shows the subject)
-        m = (self._colour.mask(self._frame_bgr)
-             if self._colour is not None and self._colour.ready and self._frame_bgr is not None
-             else self.last_mask)
+        m = self.last_mask
+        if self._colour is not None and self._colour.ready and self._frame_bgr is not None:
+            if self._sil_mask is None or self._sil_mask[0] != self._frame_index:
+                self._sil_mask = (self._frame_index, self._colour.mask(self._frame_bgr))
+            m = self._sil_mask[1]  # one mask for both filters' checks on a frame
         dec = check_root(self._frame_index, self.camera, self.skeleton, f.orientations(),
                          f.root, m, f.floor_z, sp)
         entry = dec.as_dict()
         entry["filter"] = name
         self.silhouette_log.append(entry)
+        counts = self.silhouette_counts[name]
+        counts[0] += 1
         if dec.place and dec.root is not None:
             f.place_root(dec.root, sp.root_sd_m)
+            counts[1] += 1
             return True
         return False
 

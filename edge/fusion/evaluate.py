@@ -295,8 +295,8 @@ def run(name: str, frames: FrameSource, subject: SubjectMeasurements, truth_px: 
 def _recovery(pipe: FusionPipeline, pipe_io: FusionPipeline | None) -> dict[str, dict[str, int]]:
     """What the two recovery mechanisms did in a run, per filter (see RunResult.recovery)."""
     def count(p: FusionPipeline, filt: str) -> dict[str, int]:
-        log = [d for d in p.silhouette_log if d["filter"] == filt]
-        return {"checks": len(log), "reacquired": sum(bool(d["place"]) for d in log),
+        checks, placed = p.silhouette_counts[filt]
+        return {"checks": int(checks), "reacquired": int(placed),
                 "off_body_refused": int(p.off_body_rejected)}
     out = {"ours": count(pipe, "ours")}
     # the own baseline's filter is its pipeline's "ours"; the shared one is ours' second filter

@@ -66,6 +66,9 @@ def test_the_subject_colours_bring_a_thrown_root_back(rig_inputs) -> None:
     placed = [d for d in pipe.silhouette_log if d["place"] and d["frame"] > THROW_AT]
     assert placed, pipe.silhouette_log
     assert placed[0]["frame"] <= THROW_AT + 10
+    checks, moved = pipe.silhouette_counts["ours"]
+    assert moved >= len(placed) and checks == len([d for d in pipe.silhouette_log
+                                                   if d["filter"] == "ours"])
     tail_on = float(np.nanmean(err_on[-20:]))
     tail_off = float(np.nanmean(err_off[-20:]))
     assert tail_off > 2.0 * tail_on, (tail_on, tail_off)
