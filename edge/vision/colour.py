@@ -137,11 +137,16 @@ class ColourModel:
     def ready(self) -> bool:
         return self._lut is not None
 
-    def _hsv(self, image: U8) -> U8:
+    @staticmethod
+    def _bgr(image: U8) -> U8:
         img = np.asarray(image)
         if img.ndim != 3 or img.shape[2] != 3 or img.dtype != np.uint8:
             raise ColourError(f"the colour model needs a BGR uint8 frame, got {img.dtype} "
                               f"{img.shape}")
+        return img
+
+    def _hsv(self, image: U8) -> U8:
+        img = self._bgr(image)
         k = self.params.downscale
         if k > 1:
             img = cv2.resize(img, (img.shape[1] // k, img.shape[0] // k),
@@ -156,7 +161,7 @@ class ColourModel:
         return np.asarray(cv2.calcHist([hsv], [0, 1], m, [p.bins_h, p.bins_s],
                                        [0, 180, 0, 256]), np.float32)
 
-    def _masks(self, hsv: U8, points: F64, full: tuple[int, int]) -> tuple[U8, U8]:
+    def _masks(self, hsv: U8, points: F64) -> tuple[U8, U8]:
         k = self.params.downscale
         pts = np.asarray(points, dtype=np.float64) / k
         shape = hsv.shape[:2]
@@ -174,7 +179,7 @@ class ColourModel:
     def learn(self, image: U8, points: F64) -> None:
         """Learn the body's and the room's colours from ``image`` with the parts at ``points``."""
         hsv = self._hsv(image)
-        fg, bg = self._masks(hsv, points, image.shape[:2])
+        fg, bg = self._masks(hsv, points)
         if not np.any(fg) or not np.any(bg):
             raise ColourError("the first frame's body region is empty or fills the image")
         self._fg = self._hist(hsv, fg)
@@ -186,7 +191,7 @@ class ColourModel:
         if self._bg is None:
             raise ColourError("relearn() before learn()")
         hsv = self._hsv(image)
-        _, bg = self._masks(hsv, points, image.shape[:2])
+        _, bg = self._masks(hsv, points)
         if not np.any(bg):
             return
         a = self.params.relearn_rate
@@ -208,10 +213,7 @@ class ColourModel:
         converted (at the model's downscale, as :meth:`mask` sees it): ~0.1 ms for six."""
         if self._lut is None:
             raise ColourError("off_body_px() before learn()")
-        img = np.asarray(image)
-        if img.ndim != 3 or img.shape[2] != 3 or img.dtype != np.uint8:
-            raise ColourError(f"the colour model needs a BGR uint8 frame, got {img.dtype} "
-                              f"{img.shape}")
+        img = self._bgr(image)
         k = self.params.downscale
         r = max(int(np.ceil(max_px / k)), 1)  # window half-size, model pixels
         h, w = img.shape[0] // k, img.shape[1] // k
