@@ -22,7 +22,7 @@ from typing import Any
 import cv2
 import numpy as np
 
-from edge.fusion.evaluate import METHODS, RunResult, nan_mean
+from edge.fusion.evaluate import BONES, METHODS, RunResult, nan_mean
 from edge.types import JOINTS
 
 #: The scenario the gate thresholds were chosen on (not to be used to judge them).
@@ -69,6 +69,12 @@ def format_3d(run: RunResult) -> str:
         per = "  ".join(f"{j}: {nan_mean(mm[:, i]):.0f}" for i, j in enumerate(JOINTS))
         lines.append(f"  {LABELS[m]:<9} mean {nan_mean(mm):.0f} mm ({per}); elbow "
                      f"L {nan_mean(el[:, 0]):.1f} R {nan_mean(el[:, 1]):.1f} deg")
+    lines.append("segment direction error (deg; the limbs' orientation, without the root's and "
+                 "the camera's error):")
+    for m in ("ours", "imu_only"):
+        bo = run.bone_errors_deg(m)
+        per = "  ".join(f"{b}: {nan_mean(bo[:, i]):.1f}" for i, b in enumerate(BONES))
+        lines.append(f"  {LABELS[m]:<9} {per}")
     return "\n".join(lines)
 
 
@@ -152,10 +158,13 @@ def summarise(runs: list[RunResult]) -> dict[str, Any]:
         for m in ("ours", "imu_only"):
             mm = r.errors_mm(m)
             el = r.elbow_errors_deg(m)
+            bo = r.bone_errors_deg(m)
             mms[m].append(nan_mean(mm))
             ex[m] = {"mean_mm": nan_mean(mm),
                      "joints_mm": {j: nan_mean(mm[:, i]) for i, j in enumerate(JOINTS)},
-                     "elbow_deg": {"left": nan_mean(el[:, 0]), "right": nan_mean(el[:, 1])}}
+                     "elbow_deg": {"left": nan_mean(el[:, 0]), "right": nan_mean(el[:, 1])},
+                     "segment_direction_deg": {b: nan_mean(bo[:, i])
+                                               for i, b in enumerate(BONES)}}
     summary: dict[str, Any] = {}
     for m in METHODS:
         if sums[m]:

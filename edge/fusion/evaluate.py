@@ -51,11 +51,19 @@ from edge.pipeline import (
     make_tracker,
 )
 from edge.skeleton import TRACKED_ROWS, Skeleton, elbow_angles
-from edge.types import JOINTS, SubjectMeasurements
+from edge.types import JOINTS, MODEL_JOINTS, SubjectMeasurements
 
 F64 = NDArray[np.float64]
 METHODS: tuple[str, ...] = ("ours", "lsst", "ivt", "mil", "imu_only")
 TRACKER_METHODS: tuple[str, ...] = ("lsst", "ivt", "mil")
+#: the segments whose direction RunResult.bone_errors_deg scores: name -> (from, to) joints
+BONES: dict[str, tuple[str, str]] = {
+    "left_upper_arm": ("left_shoulder", "left_elbow"),
+    "left_forearm": ("left_elbow", "left_hand"),
+    "right_upper_arm": ("right_shoulder", "right_elbow"),
+    "right_forearm": ("right_elbow", "right_hand"),
+    "shoulders": ("left_shoulder", "right_shoulder"),
+}
 
 
 @dataclass
@@ -127,6 +135,30 @@ class RunResult:
         al = align_yaw_translation(est.reshape(-1, 3), tru.reshape(-1, 3))
         return np.asarray(1000.0 * np.linalg.norm(al.reshape(est.shape) - tru, axis=-1)[
             :, list(TRACKED_ROWS)])
+
+    def bone_errors_deg(self, method: str) -> F64:
+        """(F', 5) direction errors (deg) of the segments in :data:`BONES` order (upper arms,
+        forearms, the shoulder line), after the same yaw + translation alignment as
+        :meth:`errors_mm`. A direction, not a joint position: it says whether the orientation
+        the fusion reports is the limb's, which a joint error in px or mm mixes with the root's
+        and the camera's. All NaN without estimates."""
+        s = slice(self.calibrated_from, self.n_frames)
+        est = self.est_3d[method][s]
+        tru = self.truth_3d[s]
+        out = np.full((est.shape[0], len(BONES)), np.nan)
+        ok = np.all(np.isfinite(est), axis=-1) & np.all(np.isfinite(tru), axis=-1)
+        if not ok.any():
+            return out
+        al = align_yaw_translation(est.reshape(-1, 3), tru.reshape(-1, 3)).reshape(est.shape)
+        for k, (a, b) in enumerate(BONES.values()):
+            ia, ib = MODEL_JOINTS.index(a), MODEL_JOINTS.index(b)
+            d_est = al[:, ib] - al[:, ia]
+            d_tru = tru[:, ib] - tru[:, ia]
+            with np.errstate(invalid="ignore", divide="ignore"):
+                c = np.sum(d_est * d_tru, axis=-1) / (np.linalg.norm(d_est, axis=-1)
+                                                      * np.linalg.norm(d_tru, axis=-1))
+            out[:, k] = np.degrees(np.arccos(np.clip(c, -1.0, 1.0)))
+        return out
 
     def elbow_errors_deg(self, method: str) -> F64:
         s = slice(self.calibrated_from, self.n_frames)

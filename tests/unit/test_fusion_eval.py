@@ -97,3 +97,38 @@ def test_shared_solves_solve_identical_content_once():
         with pytest.raises(CameraModelError, match="degenerate"):
             shared(acc)
     assert (bad1.solves, bad2.solves) == (1, 0)
+
+
+def test_segment_direction_error_is_the_limbs_angle_after_the_alignment():
+    from edge import quat
+    from edge.types import MODEL_JOINTS
+
+    n = 12
+    rng = np.random.default_rng(1)
+    truth3 = np.zeros((n, 8, 3))
+    truth3[:] = rng.normal(0, 0.3, (8, 3))
+    truth3 += rng.normal(0, 0.5, (n, 1, 3))  # the body moves about the room
+    est = truth3.copy()
+    # the left forearm turned 30 deg about its elbow; the whole estimate yawed by 50 deg and
+    # shifted: the alignment takes the yaw and the shift, not the forearm's turn
+    le, lh = MODEL_JOINTS.index("left_elbow"), MODEL_JOINTS.index("left_hand")
+    d = est[:, lh] - est[:, le]
+    axis = np.cross(d, [0.0, 0.0, 1.0])
+    turn = quat.from_axis_angle(axis, np.full(n, np.radians(30.0)))
+    est[:, lh] = est[:, le] + quat.rotate(turn, d)
+    yaw = quat.from_axis_angle([0.0, 0.0, 1.0], np.radians(50.0))
+    est = quat.rotate(yaw, est.reshape(-1, 3)).reshape(est.shape) + [1.0, -2.0, 0.3]
+    r = _run(n, 0)
+    r.truth_3d, r.est_3d["ours"] = truth3, est
+    bo = r.bone_errors_deg("ours")
+    assert bo.shape == (n, len(ev.BONES))
+    k = list(ev.BONES).index("left_forearm")
+    # the turned forearm pulls the best-fit yaw a little: within 3 deg of 30 and of 0
+    np.testing.assert_allclose(bo[:, k], 30.0, atol=3.0)
+    assert np.delete(bo, k, axis=1).max() < 3.0
+    doc = ef.summarise([r])
+    seg = doc["details"]["t"]["ours"]["segment_direction_deg"]
+    assert set(seg) == set(ev.BONES) and abs(seg["left_forearm"] - 30.0) < 3.0
+    assert "segment direction error" in ef.format_3d(r)
+    # without estimates: NaN, no warning
+    assert np.all(np.isnan(_run(n, n).bone_errors_deg("ours")))
