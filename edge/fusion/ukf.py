@@ -63,6 +63,7 @@ from edge.types import SEGMENTS, SubjectMeasurements
 
 F64 = NDArray[np.float64]
 NSEG = len(SEGMENTS)
+_PINNED_VAR = 1e-8  # rad^2: the variance a pinned torso error keeps (UkfParams.correct_torso)
 
 
 @dataclass(frozen=True)
@@ -147,6 +148,16 @@ class UkfParams:
     # still applies). One part alone lets its tracker, re-acquired at the estimate and searching
     # around it, confirm the estimate's own drift, and leaves the root's depth to it
     min_parts: int = 1
+    # whether vision corrects the torso's orientation (the paper's: True). False: the torso's
+    # error state is pinned at zero (a fixed 1e-4 rad sd, no correlation, re-pinned after every
+    # step that changes the covariance) and its orientation is the IMU's. Against a
+    # self-calibrated camera, whose rotation absorbed the torso IMU's heading offset, and with
+    # two shoulder trackers that slide towards each other on a uniform shirt (wash_self's
+    # torso error sat at -53 to -88 deg for seconds while its IMU was right), leaving it to the
+    # IMU made the fused segment directions better (forty runs: 28.0 -> 24.2 deg, IMU-only 20.6)
+    # but the pixel error worse on every tracker seed (22.8 -> 25.0 px): an option, off (fusion
+    # README)
+    correct_torso: bool = True
     # pseudo-measurement sd of each elbow's flexion angle about the IMUs' own, rad (None: off):
     # the two arm IMUs measure the angle between them well (IMU-only elbow-angle error ~10 deg
     # on the rig, the fused one ~20 deg when the upper arm and forearm are corrected apart)
@@ -327,6 +338,7 @@ class PoseUKF:
         diag = np.concatenate([rot, np.full(3, p.root_init_m**2), np.full(3, p.vel_init_mps**2),
                                np.full(self.nfeet, p.feet_floor_sd_m**2)])
         self.ukf.P = np.diag(diag)
+        self._pin_torso()
         # the slow heading offsets b (5,), rad (UkfParams.heading_learn_tau_s): the nominal
         # orientation the fast error e is relative to is exp(b z) q_imu. heading0 seeds them (the
         # camera solve's arm heading offsets); kept at zero when orientation is not corrected
@@ -484,6 +496,7 @@ class PoseUKF:
             q[self.nrot + 6, self.nrot + 6] = p.feet_floor_walk_mps**2 * dt
         self.ukf.Q = q
         self.ukf.predict(dt=dt)
+        self._pin_torso()
         self.q_imu_raw = quat.normalize(np.asarray(q_imu, dtype=np.float64))
         self.q_imu = self._anchored(self.q_imu_raw)
         self._dt = dt
@@ -612,6 +625,7 @@ class PoseUKF:
         self.ukf.update(zvec, R=np.diag(var))
         # keep P symmetric (rounding in P - K S K^T accumulates over thousands of frames)
         self.ukf.P = 0.5 * (self.ukf.P + self.ukf.P.T)
+        self._pin_torso()
         if p.adapt_r_rate is not None and not reacquired:
             # covariance matching (Mehra 1970; Sage-Husa): E[y y^T] = H P- H^T + R, so
             # (|y|^2 - tr(H P- H^T)) / 2 samples the part's per-axis noise variance. One sample
@@ -640,8 +654,24 @@ class PoseUKF:
         self.ukf.P[r + 3:r + 6, r + 3:r + 6] += np.eye(3) * (0.5 * p.reacquire_root_m) ** 2
         if r:
             self.ukf.P[:r, :r] += np.eye(r) * p.reacquire_rot_rad**2
+        self._pin_torso()
         # the update's gain comes from the sigma points: redraw them from the inflated P
         self.ukf.sigmas_f = self.ukf.points_fn.sigma_points(self.ukf.x, self.ukf.P)
+
+    @property
+    def corrects_torso(self) -> bool:
+        """Whether vision corrects the torso's orientation (``UkfParams.correct_torso``)."""
+        return self.nrot > 0 and self.params.correct_torso
+
+    def _pin_torso(self) -> None:
+        """With the torso left to its IMU: its error rotation zero, its covariance a fixed
+        small diagonal with no correlation to the rest (after every step that changes P)."""
+        if self.nrot == 0 or self.corrects_torso:
+            return
+        self.ukf.x[:3] = 0.0  # SEGMENTS order: the torso first
+        self.ukf.P[:3, :] = 0.0
+        self.ukf.P[:, :3] = 0.0
+        self.ukf.P[:3, :3] = np.eye(3) * _PINNED_VAR
 
     def place_root(self, root: ArrayLike, sd_m: float) -> None:
         """Move the root to ``root`` (world m) with velocity zero and an isotropic root sd

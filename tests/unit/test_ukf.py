@@ -354,3 +354,45 @@ def test_torso_heading_walk_sets_only_the_torso_heading_noise():
     q = np.diag(f.ukf.Q)[:15].reshape(5, 3)
     assert np.isclose(q[0, 2], 0.02**2 * 0.04)
     assert np.allclose(q[1:, 2], 0.1**2 * 0.04) and np.allclose(q[:, :2], 0.02**2 * 0.04)
+
+
+def test_a_torso_left_to_its_imu_is_never_corrected_and_the_arms_still_are():
+    # the torso IMU 30 deg off in heading and both left-arm IMUs 40 deg off, the camera seeing
+    # the truth. Corrected (PoseUKF's default, the paper's), the torso's error follows the
+    # shoulders; left to its IMU (correct_torso=False, an option) it stays zero with its pinned
+    # covariance through every step, a re-acquisition included, and the left arm is corrected
+    # all the same
+    offs = [30.0, 40.0, 40.0, 0.0, 0.0]
+    base = dict(sigma_px_min=2.5, sigma_px_max=20.0, heading_learn_tau_s=None,
+                rot_init_rad=0.6, arm_heading_init_rad=0.6)
+
+    def run(params):
+        m = syn.motion(150, 25.0, seed=3)
+        cam = syn.ceiling_camera(3)
+        uv = cam.project(Skeleton(syn.SUBJECT).tracked(m.q, m.root))
+        rng = np.random.default_rng(3)
+        q_imu = quat.mul(quat.from_axis_angle([0, 0, 1], np.radians(offs))[None], m.q)
+        f = PoseUKF(syn.SUBJECT, cam, m.root[0], q_imu[0], params=params)
+        torso, blocks = [], []
+        for k in range(1, len(m.q)):
+            f.predict(0.04, q_imu[k])
+            if k == 100:
+                f.reacquire()
+            f.update({j: (*(uv[k, i] + rng.normal(0, 2.0, 2)), 0.9)
+                      for i, j in enumerate(JOINTS)})
+            torso.append(np.linalg.norm(f.error_rotations()[0]))
+            blocks.append(f.ukf.P[:3].copy())
+        yaw = np.degrees(quat.yaw(quat.mul(f.orientations(), quat.conj(m.q[-1]))))
+        return np.array(torso), np.array(blocks), yaw, f
+
+    free, _, yaw_free, f_free = run(UkfParams(**base))
+    pinned, blocks, yaw_pinned, f_pinned = run(UkfParams(**base, correct_torso=False))
+    assert f_free.corrects_torso and not f_pinned.corrects_torso
+    assert free.max() > 0.3 and abs(yaw_free[0]) < 10.0  # corrected towards the truth
+    assert np.all(pinned == 0.0)
+    expect = np.zeros((3, f_pinned.dim))
+    expect[:, :3] = np.eye(3) * 1e-8
+    np.testing.assert_array_equal(blocks, np.broadcast_to(expect, blocks.shape))
+    assert abs(abs(yaw_pinned[0]) - 30.0) < 1e-6  # the torso is the IMU's, offset and all
+    # the left arm's 40 deg is corrected in both
+    assert np.abs(yaw_pinned[1:3]).max() < 15.0 and np.abs(yaw_free[1:3]).max() < 15.0
