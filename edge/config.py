@@ -19,8 +19,8 @@ Sections::
     [imu.<segment>]    uri                  segment in edge.types.SEGMENTS
     [camera]           uri fps width height deinterlace
     [recorder]         dir segment_max_mb segment_max_s keep_free_mb max_total_mb video jpeg_quality
-    [fusion]           enabled tracker appearance_threshold position_threshold distance_threshold
-                       init_file camera_file
+    [fusion]           enabled tracker cpu_budget_pct background_solve_frames appearance_threshold
+                       position_threshold distance_threshold init_file camera_file
     [subject]          shoulder_width_m upper_arm_m forearm_m torso_m
     [service]          watchdog_s status_socket reorder_window_ms
 
@@ -120,6 +120,13 @@ class FusionConfig:
     cpu_budget_pct: float = _spec(
         40.0, "max share of one core the per-frame fusion may take (duty cycle); 0: no cap; "
         "frames beyond it are recorded but not fused", min=0.0, max=100.0)
+    # The first camera solve takes 1-4 s here and several times that on a small board; in the
+    # fusion thread nothing would be published meanwhile (the recorder logs the silence). It
+    # runs beside the loop instead and is taken this many frames after it started (the
+    # calibration guide goes on; edge.pipeline.PipelineParams.solve_lag_frames).
+    background_solve_frames: int = _spec(
+        25, "frames the first camera solve runs beside the fusion before it is taken (0: in "
+        "the fusion thread, which then publishes nothing while it solves)", min=0)
     # The paper (Sec. II-C) gives the three gate conditions but not their values. The defaults
     # are the gate's own (edge.fusion.gating.GateParams, chosen on the training scenario), so
     # there is one source of truth; the pixel conditions are fractions of the subject's projected

@@ -30,6 +30,8 @@ accepted calibration points predicts each part from the IMU pose; the trackers s
 and a part far from it is left out of the calibration and moved back onto it). Optionally
 (``PipelineParams.resolve``, off) the camera is solved again over a longer window once the fused
 loop runs and adopted only when held-out frames say it is better (:mod:`edge.fusion.recalib`).
+Live, the first solve runs beside the loop and is taken a fixed number of frames later
+(``PipelineParams.solve_lag_frames``), so the loop keeps publishing while it solves.
 """
 
 from __future__ import annotations
@@ -104,6 +106,13 @@ class PipelineParams:
     :mod:`edge.vision.background`).
     ``resolve``: a later re-solve of the self-calibrated camera over a longer window, adopted
     only when held-out frames say it is better (:mod:`edge.fusion.recalib`; None: off).
+    ``solve_lag_frames``: 0 (offline, the evaluation): the first camera solve runs in the loop
+    on the frame it is due. N > 0 (live: the service's ``fusion.background_solve_frames``, 25):
+    it runs in a background thread on a copy of the accumulated frames while the calibration
+    guide goes on, and is taken exactly N frames later (joined then if slower, so the outcome
+    never depends on the thread's timing); the filter starts at that frame's root, placed on
+    its accepted parts through the new camera. A solve takes 1-4 s here and several times that
+    on a small board: in the loop, the fusion published nothing meanwhile.
     ``drift``: drift correction of the IVT/LSST trackers against their first-frame templates
     (:mod:`edge.vision.drift`, Matthews et al. 2004): after each search the first template is
     re-aligned around the answer; when the two agree the corrected position is the part's
@@ -150,6 +159,43 @@ class PipelineParams:
     drift: DriftParams | None = None
     colour: ColourParams | None = field(default_factory=ColourParams)
     silhouette: SilhouetteParams | None = field(default_factory=SilhouetteParams)
+    solve_lag_frames: int = 0
+
+    def __post_init__(self) -> None:
+        if self.solve_lag_frames < 0:
+            raise ValueError(f"solve_lag_frames must be >= 0, got {self.solve_lag_frames}")
+
+
+class _BackgroundSolve:
+    """One camera solve on a copy of the accumulator in a daemon thread, taken on a given frame.
+
+    Joined on that frame (``result`` blocks if the solve is slower), so what the pipeline does
+    never depends on the thread's timing. The result is the solution or the CameraModelError."""
+
+    def __init__(self, acc: DltAccumulator,
+                 solve: Callable[[DltAccumulator], FreeRootSolution], take_at: int) -> None:
+        import copy
+        import threading
+
+        self.take_at = take_at
+        self._acc = copy.deepcopy(acc)
+        self._out: FreeRootSolution | CameraModelError | None = None
+        self._thread = threading.Thread(target=self._run, args=(solve,), daemon=True,
+                                        name="kinefuse-camera-solve")
+        self._thread.start()
+
+    def _run(self, solve: Callable[[DltAccumulator], FreeRootSolution]) -> None:
+        try:
+            self._out = solve(self._acc)
+        except CameraModelError as exc:
+            self._out = exc
+        except Exception as exc:  # noqa: BLE001 - reported in the loop as a refused solve
+            self._out = CameraModelError(f"the camera solve failed: {exc!r}")
+
+    def result(self) -> FreeRootSolution | CameraModelError:
+        self._thread.join()
+        assert self._out is not None
+        return self._out
 
 
 @dataclass(frozen=True)
@@ -289,6 +335,8 @@ class FusionPipeline:
         self._guide: CalibrationGuide | None = None
         self.guide_drifted = np.zeros(len(JOINTS), dtype=np.int64)  # parts judged drifted
         self._next_solve_frame = 0  # a refused solve waits dlt.retry_frames before the next
+        # the first solve in a background thread (PipelineParams.solve_lag_frames), until taken
+        self._pending_solve: _BackgroundSolve | None = None
         # the camera solve (DltAccumulator.solve unless given: the evaluation's two pipelines
         # on the same frames share one, edge.fusion.evaluate)
         self._solver = solver
@@ -433,6 +481,7 @@ class FusionPipeline:
         self._t_prev = int(t_ns)
         self._frame_index = 0
         self._next_solve_frame = 0
+        self._pending_solve = None  # an earlier session's background solve is dropped
         self._unused_run[:] = 0
         self._prev_raw = centers.copy()
         self._lock_run = 0
@@ -608,37 +657,64 @@ class FusionPipeline:
         if g is not None and self._acc.n_frames:
             g.fit(*self._acc.points())
         self._prev_px = out
-        if (self._acc.n_frames >= self.params.dlt.min_frames and self._acc.ready()
+        solver = self._solver or DltAccumulator.solve
+        taken: FreeRootSolution | CameraModelError | None = None
+        lagged = False
+        if self._pending_solve is not None:
+            if self._frame_index >= self._pending_solve.take_at:
+                taken = self._pending_solve.result()
+                self._pending_solve = None
+                lagged = True
+        elif (self._acc.n_frames >= self.params.dlt.min_frames and self._acc.ready()
                 and self._frame_index >= self._next_solve_frame):
-            try:
-                sol = self._acc.solve() if self._solver is None else self._solver(self._acc)
-            except CameraModelError as exc:
-                self.calibration_info = {"status": "retrying", "reason": str(exc),
-                                         "frames": self._acc.n_frames}
-                self._next_solve_frame = self._frame_index + self.params.dlt.retry_frames
-                if self._acc.n_frames >= self.params.dlt.max_frames:
-                    self._acc = _slide(self._acc)
+            if p.solve_lag_frames > 0:
+                # live: the solve takes seconds on a small board, and the loop would publish
+                # nothing meanwhile; the calibration guide goes on and the camera is taken
+                # solve_lag_frames later, the root placed on that frame's accepted parts
+                self._pending_solve = _BackgroundSolve(self._acc, solver,
+                                                       self._frame_index + p.solve_lag_frames)
             else:
-                roots = sol.roots
-                vel = (roots[-1] - roots[max(0, len(roots) - 6)]) / max(
-                    1e-3, 0.04 * min(5, len(roots) - 1)) if len(roots) > 1 else np.zeros(3)
-                e0 = np.zeros((len(SEGMENTS), 3))
-                if sol.heading_rad is not None and self.params.seed_headings:
-                    # each arm IMU's heading offset to the torso's, wrapped to +-pi (into the
-                    # slow heading offsets when the UKF learns them, see _start_filter)
-                    e0[1:, 2] = np.angle(np.exp(1j * sol.heading_rad))
-                self._start_filter(sol.camera, q, roots[-1], vel, floor_z=0.0, e0=e0)
-                if self.params.resolve is not None and self._acc.K is None:
-                    self._recal = Recalibrator(self.params.resolve, self._acc, sol,
-                                               self._frame_index)
-                self.calibration_info = {
-                    "status": "calibrated", "method": sol.camera.method,
-                    "rms_px": sol.camera.rms_px, "frames": len(sol.frames),
-                    "points": sol.camera.n_points, "spread": self._acc.spread(),
-                    "at_frame": self._frame_index,
-                    "arm_heading_deg": None if sol.heading_rad is None else
-                    [float(np.degrees(h)) for h in sol.heading_rad],
-                }
+                try:
+                    taken = solver(self._acc)
+                except CameraModelError as exc:
+                    taken = exc
+        if isinstance(taken, CameraModelError):
+            self.calibration_info = {"status": "retrying", "reason": str(taken),
+                                     "frames": self._acc.n_frames}
+            self._next_solve_frame = self._frame_index + self.params.dlt.retry_frames
+            if self._acc.n_frames >= self.params.dlt.max_frames:
+                self._acc = _slide(self._acc)
+        elif taken is not None:
+            sol = taken
+            roots = sol.roots
+            vel = (roots[-1] - roots[max(0, len(roots) - 6)]) / max(
+                1e-3, 0.04 * min(5, len(roots) - 1)) if len(roots) > 1 else np.zeros(3)
+            root = roots[-1]
+            if lagged:
+                # taken after the frames it was solved on: the root of this frame, from the
+                # parts accepted on it (those the guide did not call drifted)
+                use = ok & np.all(np.isfinite(out), axis=1)
+                try:
+                    root = root_for_pixels(sol.camera, rel[use], out[use], start=roots[-1])
+                except CameraModelError:
+                    root = roots[-1]
+            e0 = np.zeros((len(SEGMENTS), 3))
+            if sol.heading_rad is not None and self.params.seed_headings:
+                # each arm IMU's heading offset to the torso's, wrapped to +-pi (into the
+                # slow heading offsets when the UKF learns them, see _start_filter)
+                e0[1:, 2] = np.angle(np.exp(1j * sol.heading_rad))
+            self._start_filter(sol.camera, q, root, vel, floor_z=0.0, e0=e0)
+            if self.params.resolve is not None and self._acc.K is None:
+                self._recal = Recalibrator(self.params.resolve, self._acc, sol,
+                                           self._frame_index)
+            self.calibration_info = {
+                "status": "calibrated", "method": sol.camera.method,
+                "rms_px": sol.camera.rms_px, "frames": len(sol.frames),
+                "points": sol.camera.n_points, "spread": self._acc.spread(),
+                "at_frame": self._frame_index,
+                "arm_heading_deg": None if sol.heading_rad is None else
+                [float(np.degrees(h)) for h in sol.heading_rad],
+            }
         return FrameResult(self._frame_index, t_ns, False, out.copy(), centers, conf,
                            tuple(gates))
 

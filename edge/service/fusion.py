@@ -119,9 +119,12 @@ class LiveFusion:
         session = None if path is None else CameraSession(
             path, Skeleton(cfg.subject.measurements()),
             cfg.camera.uri if cfg.camera is not None else "", load=bootstrap is None)
+        from edge.pipeline import PipelineParams
+
+        params = PipelineParams(solve_lag_frames=cfg.fusion.background_solve_frames)
         return cls(cfg.subject.measurements(), tracker=cfg.fusion.tracker, gate=gate,
-                   camera_fps=fps, bootstrap=bootstrap,
-                   mounting=mounting, camera_session=session)
+                   camera_fps=fps, bootstrap=bootstrap, mounting=mounting,
+                   pipeline_params=params, camera_session=session)
 
     # -- FusionEngine --------------------------------------------------------------------------
     def on_imu(self, s: ImuSample) -> None:

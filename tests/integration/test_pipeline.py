@@ -224,3 +224,63 @@ def test_a_known_camera_start_seeds_the_slow_heading_offsets_torso_included():
     # the same orientation either way
     np.testing.assert_allclose(np.abs(np.sum(pipe.ukf.orientations() * old.ukf.orientations(),
                                              axis=-1)), 1.0, atol=1e-9)
+
+
+def test_a_background_camera_solve_is_taken_on_its_frame_and_the_loop_goes_on_meanwhile():
+    # live, the first solve runs beside the loop (PipelineParams.solve_lag_frames): frames keep
+    # coming back (calibrating) while it runs, the camera is taken exactly lag frames after the
+    # solve started whatever the thread's timing, and the filter starts at that frame's root
+    import threading
+
+    from edge.camera_model import DltAccumulator
+
+    m, cam, q_imu, J, uv = _scene()
+    bg = syn.background(seed=1)
+    release = threading.Event()
+    started: list[int] = []
+
+    def slow_solver(acc):
+        started.append(acc.n_frames)
+        assert release.wait(60.0), "the test never released the solve"
+        return DltAccumulator.solve(acc)
+
+    def run(lag, solver=None, hook=None):
+        rng = np.random.default_rng(0)
+        pipe = FusionPipeline(syn.SUBJECT, PipelineParams(n_particles=60, solve_lag_frames=lag),
+                              solver=solver)
+        res = [pipe.start(syn.render(cam, J[0], bg, rng), 0, q_imu[0],
+                          boxes_from_points(uv[0], syn.SUBJECT))]
+        for k in range(1, len(uv)):
+            if hook is not None:
+                hook(pipe, k)
+            res.append(pipe.step(syn.render(cam, J[k], bg, rng), int(k * 40e6), q_imu[k]))
+        return pipe, res
+
+    lag = 6
+
+    def hook(pipe, k):
+        # the solve is blocked until the frame before it is due: the loop must not wait on it
+        if pipe._pending_solve is not None and k == pipe._pending_solve.take_at - 1:
+            release.set()
+
+    sync, rs = run(0)
+    bgp, rb = run(lag, slow_solver, hook)
+    k_sync = next(i for i, r in enumerate(rs) if r.calibrated)
+    k_bg = next(i for i, r in enumerate(rb) if r.calibrated)
+    assert len(started) == 1 and release.is_set()
+    assert bgp.calibration_info["status"] == "calibrated"
+    assert bgp.calibration_info["at_frame"] == k_bg - 1 == k_sync - 1 + lag
+    # the same camera from the same frames; the fused joints as good once both run
+    np.testing.assert_allclose(bgp.camera.P / np.linalg.norm(bgp.camera.P),
+                               sync.camera.P / np.linalg.norm(sync.camera.P), atol=1e-9)
+    err_s = np.mean([np.linalg.norm(r.fused_px - uv[i], axis=1).mean()
+                     for i, r in enumerate(rs) if i > k_bg])
+    err_b = np.mean([np.linalg.norm(r.fused_px - uv[i], axis=1).mean()
+                     for i, r in enumerate(rb) if i > k_bg])
+    assert err_b < max(2.0 * err_s, 8.0), (err_b, err_s)
+    # no thread timing in the result: the same run twice is the same
+    _, ra = run(lag)
+    np.testing.assert_array_equal(np.array([r.fused_px for r in ra[k_bg:]]),
+                                  np.array([r.fused_px for r in run(lag)[1][k_bg:]]))
+    with pytest.raises(ValueError, match="solve_lag_frames"):
+        PipelineParams(solve_lag_frames=-1)
