@@ -130,7 +130,13 @@ class UkfParams:
     # of that state, m/sqrt(s) (the floor does not move; a small walk keeps it adaptable)
     feet_floor_sd_m: float = 0.25
     feet_floor_walk_mps: float = 0.002
-    sigma_px_min: float = 6.0  # measurement sd of a fully confident part
+    # measurement sd of a fully confident part, px per axis. 17: what the tracker answers the
+    # gate accepts are really worth on the training scenario (short_test, tracker seed 0,
+    # session-6 code: median distance from the truth 20.0 px, i.e. sd 17 px per axis for a
+    # circular Gaussian, whose median radius is 1.177 sd), where they were nearer the truth
+    # than the filter's own prediction on only 20 % of the part-frames. It was 6 px: the filter
+    # trusted them three times too much and bent the pose to fit them (fusion README, session 7)
+    sigma_px_min: float = 17.0
     sigma_px_max: float = 30.0  # ... of a part with confidence 0
     max_innovation_sigma: float | None = 4.0  # drop a part whose innovation exceeds this many sd
     # covariance matching of R per part (None: off): the confidence-based sd is a floor, and an

@@ -213,7 +213,8 @@ def test_elbow_pseudo_measurement_keeps_the_imu_elbow_angle():
 
     def flexion_change(sigma):
         # independent, isotropic walks: the elbow term alone is what keeps the flexion
-        p = UkfParams(elbow_sigma_rad=sigma, rot_init_rad=1e-3, arm_heading_init_rad=1e-3,
+        p = UkfParams(elbow_sigma_rad=sigma, sigma_px_min=6.0, rot_init_rad=1e-3,
+                      arm_heading_init_rad=1e-3,
                       accel_mps2=1e-3, arm_walk_correlation=0.0, rot_walk_tilt_rps=None,
                       floor_sigma_m=None, root_init_m=1e-3, vel_init_mps=1e-3)
         f = PoseUKF(syn.SUBJECT, cam, m.root[0], m.q[0], params=p)
