@@ -122,11 +122,12 @@ class FusionConfig:
         "frames beyond it are recorded but not fused", min=0.0, max=100.0)
     # The first camera solve takes 1-4 s here and several times that on a small board; in the
     # fusion thread nothing would be published meanwhile (the recorder logs the silence). It
-    # runs beside the loop instead and is taken this many frames after it started (the
-    # calibration guide goes on; edge.pipeline.PipelineParams.solve_lag_frames).
+    # runs beside the loop instead and is taken when ready, at the latest this many frames after
+    # it started (the calibration guide goes on; edge.pipeline.PipelineParams.solve_lag_frames).
     background_solve_frames: int = _spec(
-        25, "frames the first camera solve runs beside the fusion before it is taken (0: in "
-        "the fusion thread, which then publishes nothing while it solves)", min=0)
+        250, "the first camera solve runs beside the fusion and is taken when ready, waited for "
+        "at most this many frames after it started (0: in the fusion thread, which then "
+        "publishes nothing while it solves)", min=0)
     # The paper (Sec. II-C) gives the three gate conditions but not their values. The defaults
     # are the gate's own (edge.fusion.gating.GateParams, chosen on the training scenario), so
     # there is one source of truth; the pixel conditions are fractions of the subject's projected

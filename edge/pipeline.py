@@ -30,7 +30,7 @@ accepted calibration points predicts each part from the IMU pose; the trackers s
 and a part far from it is left out of the calibration and moved back onto it). Optionally
 (``PipelineParams.resolve``, off) the camera is solved again over a longer window once the fused
 loop runs and adopted only when held-out frames say it is better (:mod:`edge.fusion.recalib`).
-Live, the first solve runs beside the loop and is taken a fixed number of frames later
+Live, the first solve runs beside the loop and is taken when it is ready
 (``PipelineParams.solve_lag_frames``), so the loop keeps publishing while it solves.
 """
 
@@ -106,13 +106,15 @@ class PipelineParams:
     :mod:`edge.vision.background`).
     ``resolve``: a later re-solve of the self-calibrated camera over a longer window, adopted
     only when held-out frames say it is better (:mod:`edge.fusion.recalib`; None: off).
-    ``solve_lag_frames``: 0 (offline, the evaluation): the first camera solve runs in the loop
-    on the frame it is due. N > 0 (live: the service's ``fusion.background_solve_frames``, 25):
-    it runs in a background thread on a copy of the accumulated frames while the calibration
-    guide goes on, and is taken exactly N frames later (joined then if slower, so the outcome
-    never depends on the thread's timing); the filter starts at that frame's root, placed on
-    its accepted parts through the new camera. A solve takes 1-4 s here and several times that
-    on a small board: in the loop, the fusion published nothing meanwhile.
+    ``solve_lag_frames``: 0 (offline, the evaluation: deterministic): the first camera solve
+    runs in the loop on the frame it is due. N > 0 (live: the service's
+    ``fusion.background_solve_frames``, 250): it runs in a background thread on a copy of the
+    accumulated frames while the calibration guide goes on, and is taken on the first frame it
+    is ready on, at the latest N frames after it started (joined then); the filter starts at
+    that frame's root, placed on its accepted parts through the new camera. A solve takes 1-4 s
+    here and several times that on a small board: in the loop, the fusion published nothing
+    meanwhile. Live, when it is taken depends on the machine's speed (as which frames the
+    service has time to fuse already does).
     ``drift``: drift correction of the IVT/LSST trackers against their first-frame templates
     (:mod:`edge.vision.drift`, Matthews et al. 2004): after each search the first template is
     re-aligned around the answer; when the two agree the corrected position is the part's
@@ -166,11 +168,16 @@ class PipelineParams:
             raise ValueError(f"solve_lag_frames must be >= 0, got {self.solve_lag_frames}")
 
 
-class _BackgroundSolve:
-    """One camera solve on a copy of the accumulator in a daemon thread, taken on a given frame.
+_FRAME_S = 0.04  # s, the nominal frame period (25 fps) the start-up velocity is taken at
+_WALK_MPS = 2.0  # m/s, a brisk walk: how far a root may have moved during a background solve
+_REACH_M = 0.3  # m, plus the solve's own uncertainty of that root
 
-    Joined on that frame (``result`` blocks if the solve is slower), so what the pipeline does
-    never depends on the thread's timing. The result is the solution or the CameraModelError."""
+
+class _BackgroundSolve:
+    """One camera solve on a copy of the accumulator in a daemon thread.
+
+    Taken on the first frame it is ``done`` on, at the latest on frame ``take_at`` (``result``
+    then blocks until it is). The result is the solution or the CameraModelError."""
 
     def __init__(self, acc: DltAccumulator,
                  solve: Callable[[DltAccumulator], FreeRootSolution], take_at: int) -> None:
@@ -191,6 +198,9 @@ class _BackgroundSolve:
             self._out = exc
         except Exception as exc:  # noqa: BLE001 - reported in the loop as a refused solve
             self._out = CameraModelError(f"the camera solve failed: {exc!r}")
+
+    def done(self) -> bool:
+        return not self._thread.is_alive()
 
     def result(self) -> FreeRootSolution | CameraModelError:
         self._thread.join()
@@ -661,7 +671,7 @@ class FusionPipeline:
         taken: FreeRootSolution | CameraModelError | None = None
         lagged = False
         if self._pending_solve is not None:
-            if self._frame_index >= self._pending_solve.take_at:
+            if self._pending_solve.done() or self._frame_index >= self._pending_solve.take_at:
                 taken = self._pending_solve.result()
                 self._pending_solve = None
                 lagged = True
@@ -669,8 +679,9 @@ class FusionPipeline:
                 and self._frame_index >= self._next_solve_frame):
             if p.solve_lag_frames > 0:
                 # live: the solve takes seconds on a small board, and the loop would publish
-                # nothing meanwhile; the calibration guide goes on and the camera is taken
-                # solve_lag_frames later, the root placed on that frame's accepted parts
+                # nothing meanwhile; the calibration guide goes on and the camera is taken when
+                # it is ready (at most solve_lag_frames later), the root placed on that frame's
+                # accepted parts
                 self._pending_solve = _BackgroundSolve(self._acc, solver,
                                                        self._frame_index + p.solve_lag_frames)
             else:
@@ -692,12 +703,21 @@ class FusionPipeline:
             root = roots[-1]
             if lagged:
                 # taken after the frames it was solved on: the root of this frame, from the
-                # parts accepted on it (those the guide did not call drifted)
+                # parts accepted on it (those the guide did not call drifted), when there are
+                # enough of them and the answer is one a walking subject can have reached
+                # (two parts leave the depth along the viewing ray free: on short_test a root
+                # placed from two was 6 m off); otherwise the solve's last root
                 use = ok & np.all(np.isfinite(out), axis=1)
+                elapsed_s = _FRAME_S * max(0, self._frame_index - (sol.frames[-1] if sol.frames
+                                                                   else self._frame_index))
                 try:
-                    root = root_for_pixels(sol.camera, rel[use], out[use], start=roots[-1])
+                    if use.sum() >= 4:
+                        placed = root_for_pixels(sol.camera, rel[use], out[use], start=roots[-1])
+                        if np.linalg.norm(placed - roots[-1]) <= (
+                                _REACH_M + _WALK_MPS * elapsed_s):
+                            root = placed
                 except CameraModelError:
-                    root = roots[-1]
+                    pass
             e0 = np.zeros((len(SEGMENTS), 3))
             if sol.heading_rad is not None and self.params.seed_headings:
                 # each arm IMU's heading offset to the torso's, wrapped to +-pi (into the

@@ -226,10 +226,11 @@ def test_a_known_camera_start_seeds_the_slow_heading_offsets_torso_included():
                                              axis=-1)), 1.0, atol=1e-9)
 
 
-def test_a_background_camera_solve_is_taken_on_its_frame_and_the_loop_goes_on_meanwhile():
+def test_a_background_camera_solve_lets_the_loop_go_on_and_is_taken_when_ready():
     # live, the first solve runs beside the loop (PipelineParams.solve_lag_frames): frames keep
-    # coming back (calibrating) while it runs, the camera is taken exactly lag frames after the
-    # solve started whatever the thread's timing, and the filter starts at that frame's root
+    # coming back (calibrating) while it runs, the camera is taken on the first frame after it
+    # is ready (at the latest lag frames after it started) and the filter starts at that
+    # frame's root
     import threading
 
     from edge.camera_model import DltAccumulator
@@ -237,12 +238,18 @@ def test_a_background_camera_solve_is_taken_on_its_frame_and_the_loop_goes_on_me
     m, cam, q_imu, J, uv = _scene()
     bg = syn.background(seed=1)
     release = threading.Event()
+    finished = threading.Event()
     started: list[int] = []
 
     def slow_solver(acc):
         started.append(acc.n_frames)
         assert release.wait(60.0), "the test never released the solve"
-        return DltAccumulator.solve(acc)
+        try:
+            return DltAccumulator.solve(acc)
+        finally:
+            finished.set()
+
+    hold = 6  # frames the loop runs on while the solve is held
 
     def run(lag, solver=None, hook=None):
         rng = np.random.default_rng(0)
@@ -256,20 +263,27 @@ def test_a_background_camera_solve_is_taken_on_its_frame_and_the_loop_goes_on_me
             res.append(pipe.step(syn.render(cam, J[k], bg, rng), int(k * 40e6), q_imu[k]))
         return pipe, res
 
-    lag = 6
+    seen: dict[str, int] = {}
 
     def hook(pipe, k):
-        # the solve is blocked until the frame before it is due: the loop must not wait on it
-        if pipe._pending_solve is not None and k == pipe._pending_solve.take_at - 1:
-            release.set()
+        p = pipe._pending_solve
+        if p is not None:
+            seen.setdefault("start", k - 1)
+            if k == seen["start"] + 1 + hold:
+                # the loop got here while the solve was held: it does not wait on it. Let the
+                # solve finish before this frame, so that this frame takes it
+                release.set()
+                assert finished.wait(60.0)
 
     sync, rs = run(0)
-    bgp, rb = run(lag, slow_solver, hook)
+    bgp, rb = run(200, slow_solver, hook)
     k_sync = next(i for i, r in enumerate(rs) if r.calibrated)
     k_bg = next(i for i, r in enumerate(rb) if r.calibrated)
     assert len(started) == 1 and release.is_set()
+    assert seen["start"] == k_sync - 1  # the solve was due on the same frame
     assert bgp.calibration_info["status"] == "calibrated"
-    assert bgp.calibration_info["at_frame"] == k_bg - 1 == k_sync - 1 + lag
+    # taken on the first frame after it was ready, not at the 200-frame cap
+    assert bgp.calibration_info["at_frame"] == seen["start"] + 1 + hold == k_bg - 1
     # the same camera from the same frames; the fused joints as good once both run
     np.testing.assert_allclose(bgp.camera.P / np.linalg.norm(bgp.camera.P),
                                sync.camera.P / np.linalg.norm(sync.camera.P), atol=1e-9)
@@ -278,9 +292,20 @@ def test_a_background_camera_solve_is_taken_on_its_frame_and_the_loop_goes_on_me
     err_b = np.mean([np.linalg.norm(r.fused_px - uv[i], axis=1).mean()
                      for i, r in enumerate(rb) if i > k_bg])
     assert err_b < max(2.0 * err_s, 8.0), (err_b, err_s)
-    # no thread timing in the result: the same run twice is the same
-    _, ra = run(lag)
-    np.testing.assert_array_equal(np.array([r.fused_px for r in ra[k_bg:]]),
-                                  np.array([r.fused_px for r in run(lag)[1][k_bg:]]))
+    # a solve slower than its cap is waited for on the cap's frame
+    release.clear()
+    finished.clear()
+    started.clear()
+    seen.clear()
+
+    def never_released(pipe, k):
+        p = pipe._pending_solve
+        if p is not None:
+            seen.setdefault("start", k - 1)
+            if k == seen["start"] + 3:  # the cap's frame: release it from another thread
+                threading.Timer(0.2, release.set).start()
+
+    capped, rc = run(3, slow_solver, never_released)
+    assert capped.calibration_info["at_frame"] == seen["start"] + 3
     with pytest.raises(ValueError, match="solve_lag_frames"):
         PipelineParams(solve_lag_frames=-1)
