@@ -699,7 +699,7 @@ class FusionPipeline:
             sol = taken
             roots = sol.roots
             vel = (roots[-1] - roots[max(0, len(roots) - 6)]) / max(
-                1e-3, 0.04 * min(5, len(roots) - 1)) if len(roots) > 1 else np.zeros(3)
+                1e-3, _FRAME_S * min(5, len(roots) - 1)) if len(roots) > 1 else np.zeros(3)
             root = roots[-1]
             if lagged:
                 # taken after the frames it was solved on: the root of this frame, from the
