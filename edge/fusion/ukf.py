@@ -162,7 +162,8 @@ class UkfParams:
     # torso error sat at -53 to -88 deg for seconds while its IMU was right), leaving it to the
     # IMU made the fused segment directions better (forty runs: 28.0 -> 24.2 deg, IMU-only 20.6)
     # but the pixel error worse on every tracker seed (22.8 -> 25.0 px; both with sigma_px_min
-    # 6): an option, off (fusion README)
+    # 6); with 17: segment directions 22.8 -> 21.0 deg, px 22.2 -> 22.9 (one run 42 -> 75 px).
+    # An option, off (fusion README)
     correct_torso: bool = True
     # pseudo-measurement sd of each elbow's flexion angle about the IMUs' own, rad (None: off):
     # the two arm IMUs measure the angle between them well (IMU-only elbow-angle error ~10 deg
