@@ -83,26 +83,49 @@ def rss_bytes() -> int:
 class HeapTrimmer:
     """Gives the heaps' free memory back after a transient, not on every tick.
 
-    :meth:`tick` (about once a second): once ``settle_s`` seconds have passed since the last trim
-    (or the start) the resident size then is the settled level; when the resident size is later
-    more than ``slack_bytes`` above it, ``trim()`` runs and the level is measured again
-    ``settle_s`` later. Trimming in steady state would only make the next fusion steps re-fault
-    their temporaries (about one slow frame per trim), so it happens only after growth.
-    ``trim`` and ``rss`` are injectable (tests). Not thread-safe (the monitor thread)."""
+    :meth:`tick` (about once a second): once ``settle_s`` seconds have passed since the start the
+    resident size then is the settled level. When the resident size is later more than
+    ``slack_bytes`` above it, ``trim()`` runs, and again every ``retry_s`` while it stays above,
+    ``tries`` trims in all: the growth is seen while the backlog that caused it is still in use
+    (a stalled fusion's queue, a slow disk's), and a trim then gives back nothing; the retries
+    catch it drained. Once the resident size is back within the slack the level is unchanged;
+    when it is still above after the last try, the memory is in use and the level is measured
+    again ``settle_s`` after that try. Measured in the fault run of
+    tests/integration/test_service_faults.py: with one trim per growth (the first version) a 3 s
+    fusion stall that triggered the trim during the stall left the level 17 MB (5.2 %) above the
+    one before it, the stall's high-water mark, for good. Trimming in steady state would only
+    make the next fusion steps re-fault their temporaries (about one slow frame per trim), so it
+    happens only after growth. ``trim`` and ``rss`` are injectable (tests). Not thread-safe (the
+    monitor thread)."""
 
     def __init__(self, slack_bytes: int = 8 * MIB, settle_s: float = 5.0,
                  trim: Callable[[], bool] = malloc_trim,
-                 rss: Callable[[], int] = rss_bytes) -> None:
-        if slack_bytes <= 0 or settle_s < 0:
-            raise ValueError(f"HeapTrimmer needs slack_bytes > 0 and settle_s >= 0, got "
-                             f"{slack_bytes}, {settle_s}")
+                 rss: Callable[[], int] = rss_bytes, *, retry_s: float = 2.0,
+                 tries: int = 3) -> None:
+        if slack_bytes <= 0 or settle_s < 0 or retry_s <= 0 or tries < 1:
+            raise ValueError(f"HeapTrimmer needs slack_bytes > 0, settle_s >= 0, retry_s > 0 and "
+                             f"tries >= 1, got {slack_bytes}, {settle_s}, {retry_s}, {tries}")
         self.slack_bytes = int(slack_bytes)
         self.settle_s = float(settle_s)
+        self.retry_s = float(retry_s)
+        self.tries = int(tries)
         self._trim = trim
         self._rss = rss
         self._since_s: float | None = None  # start of the current settling period
         self._level: int | None = None  # settled resident size, bytes
+        self._left = 0  # trims left in the current growth
+        self._next_s = 0.0  # time of the next try in the current growth
         self.trims = 0
+
+    def _do_trim(self, now_s: float) -> bool:
+        self._trim()
+        self.trims += 1
+        self._left -= 1
+        self._next_s = now_s + self.retry_s
+        level = self._level if self._level is not None else 0
+        if self._left == 0 and self._rss() > level + self.slack_bytes:
+            self._since_s, self._level = now_s, None  # the last try: what it left is in use
+        return True
 
     def tick(self, now_s: float) -> bool:
         """One check at monotonic time ``now_s`` (s). True when it trimmed."""
@@ -112,9 +135,14 @@ class HeapTrimmer:
             if now_s - self._since_s >= self.settle_s:
                 self._level = self._rss()
             return False
-        if self._rss() <= self._level + self.slack_bytes:
+        above = self._rss() > self._level + self.slack_bytes
+        if self._left > 0:  # in a growth: retry while above, stop once back within the slack
+            if not above:
+                self._left = 0
+            elif now_s >= self._next_s:
+                return self._do_trim(now_s)
             return False
-        self._trim()
-        self.trims += 1
-        self._since_s, self._level = now_s, None
-        return True
+        if not above:
+            return False
+        self._left = self.tries
+        return self._do_trim(now_s)

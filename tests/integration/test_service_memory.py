@@ -45,13 +45,55 @@ def test_trimmer_waits_for_growth_above_the_settled_level() -> None:
     assert not t.tick(6.0)
     rss[0] = 159 * MIB  # a backlog left the heap above the level + slack
     assert t.tick(7.0) and trims == [1]
-    rss[0] = 170 * MIB  # settling again after the trim: no trim in a row
+    rss[0] = 170 * MIB  # no trim in a row: the next try is retry_s (2 s) later
     assert not t.tick(8.0)
-    assert not t.tick(12.0)  # the new level (170 MB)
+    rss[0] = 157 * MIB  # the backlog gave its memory back: the level stays, no more tries
+    assert not t.tick(9.0)
     assert not t.tick(13.0)
     assert t.trims == 1
+
+
+def test_trimmer_retries_while_the_backlog_is_still_in_use() -> None:
+    # the fault run's pattern: a stalled fusion's backlog raises the resident size; the trim it
+    # triggers runs during the stall and gives nothing back; a retry after the stall does
+    rss = [320 * MIB]
+    trimmed_to = [331 * MIB]
+
+    def trim() -> bool:
+        rss[0] = trimmed_to[0]
+        return True
+
+    t = HeapTrimmer(slack_bytes=8 * MIB, settle_s=5.0, trim=trim, rss=lambda: rss[0])
+    assert not t.tick(0.0) and not t.tick(5.0)  # settled at 320 MB
+    rss[0] = trimmed_to[0] = 331 * MIB
+    assert t.tick(21.0) and t.trims == 1  # during the stall: nothing to give back
+    rss[0] = trimmed_to[0] = 337 * MIB  # the high-water mark, still in use
+    assert not t.tick(22.0)
+    assert t.tick(23.0) and t.trims == 2
+    trimmed_to[0] = 321 * MIB  # the stall is over: the backlog is free in the heap
+    assert not t.tick(24.0)
+    assert t.tick(25.0) and t.trims == 3 and rss[0] == 321 * MIB
+    rss[0] = 328 * MIB  # the level is still 320 MB: 328 is within its slack...
+    assert not t.tick(26.0) and not t.tick(40.0)
+    rss[0] = 330 * MIB  # ...and 330 MB is above it: a new growth
+    assert t.tick(41.0) and t.trims == 4
+
+
+def test_trimmer_takes_a_lasting_growth_as_the_new_level_after_its_tries() -> None:
+    rss = [100 * MIB]
+    t = HeapTrimmer(slack_bytes=8 * MIB, settle_s=5.0, trim=lambda: True, rss=lambda: rss[0],
+                    retry_s=2.0, tries=3)
+    assert not t.tick(0.0) and not t.tick(5.0)
+    rss[0] = 140 * MIB  # memory really in use: no trim gives it back
+    assert t.tick(6.0) and not t.tick(7.0) and t.tick(8.0) and not t.tick(9.0)
+    assert t.tick(10.0) and t.trims == 3  # the last try...
+    assert not t.tick(12.0) and not t.tick(15.0)  # ...settling: 140 MB is the level
+    assert not t.tick(16.0) and not t.tick(60.0)
+    assert t.trims == 3
 
 
 def test_trimmer_rejects_bad_parameters() -> None:
     with pytest.raises(ValueError, match="slack_bytes"):
         HeapTrimmer(slack_bytes=0)
+    with pytest.raises(ValueError, match="tries"):
+        HeapTrimmer(tries=0)
