@@ -91,6 +91,9 @@ TOPICS: tuple[TopicSpec, ...] = tuple(
     TopicSpec("/log", "foxglove.Log", 0.0, True, "log", "application log lines"),
 )
 
+#: The fusion's results (what :func:`edge.service.fusion.publish_result` writes per frame).
+FUSION_TOPICS: tuple[str, ...] = tuple(t.topic for t in TOPICS if t.kind in ("pose", "joints2d"))
+
 _BY_TOPIC: dict[str, TopicSpec] = {t.topic: t for t in TOPICS}
 _IMU_TEMPLATE: TopicSpec = _BY_TOPIC[imu_topic(SEGMENTS[0])]
 

@@ -246,6 +246,10 @@ def main(words: list[str], argv: list[str]) -> int:
         rec.sources_ended([T.imu_topic(s) for s in SEGMENTS]
                           + ["/camera/image", "/camera/image_raw", "/camera/frame_info"],
                           "capture finished; the fusion runs over the captured session")
+        # ...which it does at its own pace (a frame's results once the frame is fused with the
+        # three baselines, ~0.3 s; the camera solve's frame ~2 s here): their gaps are not the
+        # live silence the recorder watches for (the service solves beside the fusion)
+        rec.offline_topics(T.FUSION_TOPICS, "the demo's fusion over the captured session")
         mounting = Mounting(np.asarray(tru["mount_quat"], dtype=np.float64))
         results: list[tuple[int, Any]] = []
         keep = set(np.linspace(0, n - 1, 12).round().astype(int).tolist())

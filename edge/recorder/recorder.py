@@ -231,9 +231,10 @@ class Recorder:
         self._written: dict[str, int] = {}
         self._last_seen: dict[str, int] = {}
         self._silent: set[str] = set()
-        # topics whose sources were ended on purpose (sources_ended): never "silent"
+        # topics whose sources were ended on purpose (sources_ended) or that are written at an
+        # offline computation's pace (offline_topics): never "silent"
         self._ended_lock = threading.Lock()
-        self._ended_pending: list[tuple[tuple[str, ...], str, int]] = []
+        self._ended_pending: list[tuple[str, tuple[str, ...], str, int]] = []
         self._ended: set[str] = set()
         # drops: (topic, reason) -> [count, t_first, t_last, source]; producers and writer
         self._drops_lock = threading.Lock()
@@ -408,7 +409,19 @@ class Recorder:
         if not why.strip():
             raise ValueError("sources_ended needs a reason (it goes into /diagnostics)")
         with self._ended_lock:
-            self._ended_pending.append((tuple(topics), why, self._clock()))
+            self._ended_pending.append(("sources_ended", tuple(topics), why, self._clock()))
+
+    def offline_topics(self, topics: Iterable[str], why: str) -> None:
+        """Say that ``topics`` are written from now on at the pace of an offline computation
+        over a captured session (the demo's fusion over its capture: a frame's results when
+        that frame is processed, a camera solve taking a second or two), not at their nominal
+        rate: a gap between their messages is not a ``topic_silent`` warning, and the log gets
+        one ``offline_topics`` info line naming them and ``why``. Their messages' times are the
+        capture's, as always. Raises ValueError for an empty ``why``."""
+        if not why.strip():
+            raise ValueError("offline_topics needs a reason (it goes into /diagnostics)")
+        with self._ended_lock:
+            self._ended_pending.append(("offline_topics", tuple(topics), why, self._clock()))
 
     def write_clock_fit(self, source: str, t_ns: int, offset_ns: int, drift_ppm: float,
                         residual_ns: float, n_points: int, ok: bool = True) -> bool:
@@ -804,14 +817,14 @@ class Recorder:
     def _watch_topics(self, now: int) -> None:
         """A topic with an expected rate that goes quiet (a dead reader thread, an unplugged
         node) gets a warning; its return gets an info line. Topics named to
-        :meth:`sources_ended` are left out (one info line says so)."""
+        :meth:`sources_ended` or :meth:`offline_topics` are left out (one info line says so)."""
         with self._ended_lock:
             ended, self._ended_pending = self._ended_pending, []
-        for topics, why, t_ns in ended:
+        for code, topics, why, t_ns in ended:
             self._ended.update(topics)
-            self._diag(t_ns, "info", "sources_ended",
-                       f"{', '.join(topics) or 'no topics'}: {why} (their silence from now "
-                       "on is expected)")
+            said = ("their silence from now on is expected" if code == "sources_ended" else
+                    "written at the processing's pace from now on, not at their rate")
+            self._diag(t_ns, "info", code, f"{', '.join(topics) or 'no topics'}: {why} ({said})")
         for topic, last in list(self._last_seen.items()):
             if topic in self._ended:
                 continue

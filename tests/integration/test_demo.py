@@ -56,3 +56,6 @@ def test_short_demo_writes_every_artefact(tmp_path, capsys):
                 diags.append(msg.message)
     assert not any("[topic_silent]" in m for m in diags), diags
     assert sum("[sources_ended]" in m for m in diags) == 1
+    # and the fusion's results, written at the offline fusion's pace, are said to be so once
+    offline = [m for m in diags if "[offline_topics]" in m]
+    assert len(offline) == 1 and "/fusion/pose" in offline[0], diags

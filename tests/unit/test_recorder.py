@@ -534,6 +534,30 @@ def test_write_imus_batch_writes_the_records_write_imu_does(tmp_path: Path) -> N
     assert rec.status().dropped["/imu/left_upper_arm"]["recorder_stopped"] == 2
 
 
+def test_offline_topics_gaps_are_not_silence(tmp_path: Path) -> None:
+    """Results written at an offline computation's pace (the demo's fusion): a gap longer than
+    the silence limit is not topic_silent once the topic is named to offline_topics; the same
+    gap on a topic not named is; every message is written."""
+    rec = Recorder(_cfg(tmp_path, silence_s=0.3))
+    rec.start()
+    rec.offline_topics(["/imu/torso"], "re-processing")
+    with pytest.raises(ValueError, match="reason"):
+        rec.offline_topics(["/imu/torso"], "")
+    for k in range(6):  # a message, then a 0.6 s pause (a slow offline step), twice the limit
+        t = time.monotonic_ns()
+        rec.write_imu(imu_sample("torso", k, t))
+        rec.write_imu(imu_sample("left_forearm", k, t))
+        time.sleep(0.6)
+    st = rec.stop()
+    assert st.written["/imu/torso"] == 6 and st.written["/imu/left_forearm"] == 6
+    diags = rec.poll_diagnostics()
+    silent = [d.message for d in diags if d.code == "topic_silent"]
+    assert any("/imu/left_forearm" in m for m in silent)
+    assert not any("/imu/torso" in m for m in silent)
+    said = [d.message for d in diags if d.code == "offline_topics"]
+    assert len(said) == 1 and "/imu/torso" in said[0] and "re-processing" in said[0]
+
+
 def test_sources_ended_on_purpose_are_not_silent(tmp_path: Path) -> None:
     """A capture that ends while the log stays open (the demo's fusion phase): the topics named
     to sources_ended get one info line instead of topic_silent warnings; another topic that
