@@ -118,7 +118,7 @@ def body_region(points: F64, shape: tuple[int, int], params: ColourParams,
     cv2.fillConvexPoly(m, quad, 255)
     if margin_widths > 0:
         k = max(int(round(margin_widths * sw)) | 1, 3)
-        m = cv2.dilate(m, np.ones((k, k), np.uint8))
+        m = np.asarray(cv2.dilate(m, np.ones((k, k), np.uint8)), np.uint8)
     return m
 
 
@@ -149,8 +149,8 @@ class ColourModel:
         img = self._bgr(image)
         k = self.params.downscale
         if k > 1:
-            img = cv2.resize(img, (img.shape[1] // k, img.shape[0] // k),
-                             interpolation=cv2.INTER_AREA)
+            img = np.asarray(cv2.resize(img, (img.shape[1] // k, img.shape[0] // k),
+                                        interpolation=cv2.INTER_AREA), np.uint8)
         return np.asarray(cv2.cvtColor(img, cv2.COLOR_BGR2HSV), np.uint8)
 
     def _hist(self, hsv: U8, m: U8) -> NDArray[np.float32]:
@@ -175,6 +175,11 @@ class ColourModel:
         self._lut = np.asarray((self._fg + eps) / (self._fg + self._bg + 2 * eps), np.float32)
         # the back-projection as bytes (calcBackProject saturates to uint8)
         self._lut255 = np.asarray(np.round(self._lut * 255.0), np.float32)
+
+    def _lut_bytes(self) -> NDArray[np.float32]:
+        if self._lut255 is None:
+            raise ColourError("the colour model is used before learn()")
+        return self._lut255
 
     def learn(self, image: U8, points: F64) -> None:
         """Learn the body's and the room's colours from ``image`` with the parts at ``points``."""
@@ -202,7 +207,7 @@ class ColourModel:
         """P(body | colour) per pixel of the downscaled frame."""
         if self._lut is None:
             raise ColourError("probability() before learn()")
-        back = cv2.calcBackProject([self._hsv(image)], [0, 1], self._lut255, [0, 180, 0, 256],
+        back = cv2.calcBackProject([self._hsv(image)], [0, 1], self._lut_bytes(), [0, 180, 0, 256],
                                    1.0)
         return np.asarray(back, np.float32) / np.float32(255.0)
 
@@ -226,9 +231,10 @@ class ColourModel:
             x1, y1 = min(int(u) + r + 1, w), min(int(v) + r + 1, h)
             crop = img[y0 * k:y1 * k, x0 * k:x1 * k]
             if k > 1:
-                crop = cv2.resize(crop, (x1 - x0, y1 - y0), interpolation=cv2.INTER_AREA)
+                crop = np.asarray(cv2.resize(crop, (x1 - x0, y1 - y0),
+                                             interpolation=cv2.INTER_AREA), np.uint8)
             hsv = cv2.cvtColor(np.ascontiguousarray(crop), cv2.COLOR_BGR2HSV)
-            back = cv2.calcBackProject([hsv], [0, 1], self._lut255, [0, 180, 0, 256], 1.0)
+            back = cv2.calcBackProject([hsv], [0, 1], self._lut_bytes(), [0, 180, 0, 256], 1.0)
             ys, xs = np.nonzero(back > self._thr255)
             if len(xs):
                 d = float(np.min(np.hypot(xs + x0 - int(u), ys + y0 - int(v)))) * k
@@ -240,7 +246,7 @@ class ColourModel:
         """The subject's colours on ``image`` (full size, uint8, 255 = body)."""
         if self._lut is None:
             raise ColourError("mask() before learn()")
-        back = cv2.calcBackProject([self._hsv(image)], [0, 1], self._lut255, [0, 180, 0, 256],
+        back = cv2.calcBackProject([self._hsv(image)], [0, 1], self._lut_bytes(), [0, 180, 0, 256],
                                    1.0)
         _, m = cv2.threshold(back, self._thr255, 255, cv2.THRESH_BINARY)
         k = self.params.downscale
