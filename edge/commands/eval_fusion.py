@@ -75,6 +75,15 @@ def format_3d(run: RunResult) -> str:
         bo = run.bone_errors_deg(m)
         per = "  ".join(f"{b}: {nan_mean(bo[:, i]):.1f}" for i, b in enumerate(BONES))
         lines.append(f"  {LABELS[m]:<9} {per}")
+    echo = run.measurement_echo()
+    if echo["all"]["n"] >= 2:
+        a = echo["all"]
+        lines.append(
+            f"fused tracker answers (ours, {a['n']:.0f} part-frames): their error follows the "
+            f"prediction's with slope {a['slope']:.2f} (1 = an echo of it, 0 = independent), "
+            f"correlation {a['corr']:.2f}; median {a['tracker_px']:.1f} px from the truth "
+            f"against the prediction's {a['prediction_px']:.1f}, nearer on "
+            f"{100 * a['nearer']:.0f} %")
     return "\n".join(lines)
 
 
@@ -165,6 +174,7 @@ def summarise(runs: list[RunResult]) -> dict[str, Any]:
                      "elbow_deg": {"left": nan_mean(el[:, 0]), "right": nan_mean(el[:, 1])},
                      "segment_direction_deg": {b: nan_mean(bo[:, i])
                                                for i, b in enumerate(BONES)}}
+        ex["ours"]["measurement_echo"] = r.measurement_echo()
     summary: dict[str, Any] = {}
     for m in METHODS:
         if sums[m]:

@@ -88,6 +88,10 @@ class RunResult:
     #: ("reacquired"), silhouette checks made ("checks") and gate-accepted parts refused off the
     #: subject's colours ("off_body_refused")
     recovery: dict[str, dict[str, int]] = field(default_factory=dict)
+    #: ours' per-frame tracker answers and the UKF's prediction they were searched around
+    #: (F, 6, 2) each, NaN where a frame has none (before calibration): see measurement_echo
+    measured_px: F64 | None = None
+    predicted_px: F64 | None = None
 
     @property
     def evaluated(self) -> bool:
@@ -158,6 +162,43 @@ class RunResult:
                 c = np.sum(d_est * d_tru, axis=-1) / (np.linalg.norm(d_est, axis=-1)
                                                       * np.linalg.norm(d_tru, axis=-1))
             out[:, k] = np.degrees(np.arccos(np.clip(c, -1.0, 1.0)))
+        return out
+
+    def measurement_echo(self) -> dict[str, dict[str, float]]:
+        """What the parts the UKF fused said that its prediction did not, per joint (and
+        "all"): over the evaluated part-frames the gate accepted and the filter used,
+        ``slope``: the least-squares slope of the tracker answer's error on the prediction's
+        error (pixel vectors about the truth, both axes pooled; 1: the answer carries the
+        prediction's error whole, an echo with no news about it; 0: independent of it),
+        ``corr`` their correlation, ``tracker_px`` / ``prediction_px`` the median distances to
+        the truth, ``nearer`` the share of part-frames where the answer was nearer the truth than
+        the prediction, ``n`` part-frames. NaN without such part-frames. A Kalman update
+        assumes the measurement's error independent of the prediction's; with slope near 1 the
+        correction moves the pose by the answer's own noise (the fusion README measures it)."""
+        keys = ("slope", "corr", "tracker_px", "prediction_px", "nearer", "n")
+        out = {j: dict.fromkeys(keys, float("nan")) for j in (*JOINTS, "all")}
+        if self.measured_px is None or self.predicted_px is None or not self.evaluated:
+            return out
+        s = slice(self.calibrated_from, self.n_frames)
+        et = self.measured_px[s] - self.truth_px[s]
+        ep = self.predicted_px[s] - self.truth_px[s]
+        used = (self.gate_accept[s] == 1.0) & np.all(np.isfinite(et), -1) & np.all(
+            np.isfinite(ep), -1)
+        for key, cols in [*((j, [i]) for i, j in enumerate(JOINTS)), ("all", list(range(6)))]:
+            m = used[:, cols]
+            a, b = et[:, cols][m], ep[:, cols][m]  # (n, 2)
+            d = out[key]
+            d["n"] = float(len(a))
+            if len(a) < 2:
+                continue
+            x, y = b.ravel(), a.ravel()
+            xx = float(np.dot(x, x))
+            d["slope"] = float(np.dot(x, y) / xx) if xx > 0 else float("nan")
+            if np.std(x) > 0 and np.std(y) > 0:
+                d["corr"] = float(np.corrcoef(x, y)[0, 1])
+            rt, rp = np.linalg.norm(a, axis=1), np.linalg.norm(b, axis=1)
+            d["tracker_px"], d["prediction_px"] = float(np.median(rt)), float(np.median(rp))
+            d["nearer"] = float(np.mean(rt < rp))
         return out
 
     def elbow_errors_deg(self, method: str) -> F64:
@@ -257,6 +298,8 @@ def run(name: str, frames: FrameSource, subject: SubjectMeasurements, truth_px: 
     px = {m: np.full((n, len(JOINTS), 2), np.nan) for m in ("ours", "imu_only", *base)}
     est3 = {m: np.full((n, 8, 3), np.nan) for m in ("ours", "imu_only")}
     gate_acc = np.full((n, len(JOINTS)), np.nan)
+    measured = np.full((n, len(JOINTS), 2), np.nan)
+    predicted = np.full((n, len(JOINTS), 2), np.nan)
     own = imu_only_trackers == "own"
     solves = _SharedSolves()
     # ours keeps its in-loop root-only filter either way: its FrameResult.imu_only_px is what
@@ -313,6 +356,8 @@ def run(name: str, frames: FrameSource, subject: SubjectMeasurements, truth_px: 
             est3["imu_only"][k] = res.imu_only_3d
         if res.calibrated and res.gates:
             gate_acc[k] = [1.0 if (g.accepted and g.joint in res.used) else 0.0 for g in res.gates]
+            if res.predicted_px is not None:
+                measured[k], predicted[k] = res.tracked_px, res.predicted_px
         gates.append([g.as_dict() for g in res.gates])
         if on_result is not None:
             on_result(k, image, res)
@@ -321,7 +366,7 @@ def run(name: str, frames: FrameSource, subject: SubjectMeasurements, truth_px: 
     return RunResult(name, n, px, truth_px, visible, truth_3d, est3, calibrated_from,
                      dict(pipe.calibration_info), gate_acc, gates,
                      time.perf_counter() - t_start, fusion_s, seen,
-                     _recovery(pipe, pipe_io))
+                     _recovery(pipe, pipe_io), measured, predicted)
 
 
 def _recovery(pipe: FusionPipeline, pipe_io: FusionPipeline | None) -> dict[str, dict[str, int]]:

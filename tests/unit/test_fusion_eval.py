@@ -132,3 +132,31 @@ def test_segment_direction_error_is_the_limbs_angle_after_the_alignment():
     assert "segment direction error" in ef.format_3d(r)
     # without estimates: NaN, no warning
     assert np.all(np.isnan(_run(n, n).bone_errors_deg("ours")))
+
+
+def test_measurement_echo_tells_an_echo_of_the_prediction_from_news_about_it():
+    n, cal = 400, 100
+    r = _run(n, cal)
+    rng = np.random.default_rng(1)
+    pred_err = rng.normal(0, 15.0, (n, 6, 2))
+    noise = rng.normal(0, 8.0, (n, 6, 2))
+    r.predicted_px = r.truth_px + pred_err
+    r.gate_accept = np.ones((n, 6))
+    r.gate_accept[:cal] = np.nan
+    r.gate_accept[:, 2] = 0.0  # the left hand never fused: not counted
+    assert np.isnan(r.measurement_echo()["all"]["slope"])  # no answers recorded: NaN, no warning
+    r.measured_px = r.predicted_px + noise  # the answer = the prediction + its own noise
+    echo = r.measurement_echo()
+    assert echo["all"]["n"] == (n - cal) * 5 and echo["left_hand"]["n"] == 0
+    assert np.isnan(echo["left_hand"]["slope"])
+    assert echo["all"]["slope"] == pytest.approx(1.0, abs=0.05)
+    assert echo["all"]["nearer"] < 0.5  # noise on top of the prediction's error: mostly farther
+    r.measured_px = r.truth_px + noise  # independent of the prediction: news about its error
+    echo = r.measurement_echo()
+    assert abs(echo["all"]["slope"]) < 0.05 and abs(echo["all"]["corr"]) < 0.05
+    assert echo["all"]["tracker_px"] < echo["all"]["prediction_px"]
+    assert echo["all"]["nearer"] > 0.5
+    text = ef.format_3d(r)
+    assert "slope 0.0" in text or "slope -0.0" in text
+    doc = ef.summarise([r])
+    assert doc["details"]["t"]["ours"]["measurement_echo"]["all"]["n"] == (n - cal) * 5
