@@ -168,12 +168,14 @@ class RunResult:
         """What the parts the UKF fused said that its prediction did not, per joint (and
         "all"): over the evaluated part-frames the gate accepted and the filter used,
         ``slope``: the least-squares slope of the tracker answer's error on the prediction's
-        error (pixel vectors about the truth, both axes pooled; 1: the answer carries the
-        prediction's error whole, an echo with no news about it; 0: independent of it),
+        error (pixel vectors about the truth, both axes pooled; 0: independent of it, as a
+        Kalman update assumes; 1: the answer carries the prediction's error whole, so the
+        innovation is uncorrelated with that error and says nothing about it, however it arose:
+        trackers pulled onto the prediction, or a filter that has absorbed a lasting bias of
+        the answers),
         ``corr`` their correlation, ``tracker_px`` / ``prediction_px`` the median distances to
         the truth, ``nearer`` the share of part-frames where the answer was nearer the truth than
-        the prediction, ``n`` part-frames. NaN without such part-frames. A Kalman update
-        assumes the measurement's error independent of the prediction's; with slope near 1 the
+        the prediction, ``n`` part-frames. NaN without such part-frames. With slope near 1 a
         correction moves the pose by the answer's own noise (the fusion README measures it)."""
         keys = ("slope", "corr", "tracker_px", "prediction_px", "nearer", "n")
         out = {j: dict.fromkeys(keys, float("nan")) for j in (*JOINTS, "all")}
