@@ -19,8 +19,9 @@ Sections::
     [imu.<segment>]    uri                  segment in edge.types.SEGMENTS
     [camera]           uri fps width height deinterlace
     [recorder]         dir segment_max_mb segment_max_s keep_free_mb max_total_mb video jpeg_quality
-    [fusion]           enabled tracker cpu_budget_pct background_solve_frames appearance_threshold
-                       position_threshold distance_threshold init_file camera_file
+    [fusion]           enabled tracker cpu_budget_pct background_solve_frames
+                       learn_after_calibration appearance_threshold position_threshold
+                       distance_threshold init_file camera_file
     [subject]          shoulder_width_m upper_arm_m forearm_m torso_m
     [service]          watchdog_s status_socket reorder_window_ms
 
@@ -128,6 +129,15 @@ class FusionConfig:
         250, "the first camera solve runs beside the fusion and is taken when ready, waited for "
         "at most this many frames after it started (0: in the fusion thread, which then "
         "publishes nothing while it solves)", min=0)
+    # Once the camera is calibrated the trackers' appearance learns from one accepted answer in
+    # this many (edge.pipeline.PipelineParams.learn_after_calibration; measured in
+    # edge/fusion/README.md): learning at every one pulls the templates along with the IMU
+    # prediction they are gated by, and the measurements then say little about its error.
+    # The default is PipelineParams' (a test holds them equal; this module stays light).
+    learn_after_calibration: int = _spec(
+        10, "once the camera is calibrated, the trackers' appearance learns "
+        "from one accepted answer in this many (1: every one, the paper's; 0: none, the "
+        "templates stay those learnt while calibrating)", min=0)
     # The paper (Sec. II-C) gives the three gate conditions but not their values. The defaults
     # are the gate's own (edge.fusion.gating.GateParams, chosen on the training scenario), so
     # there is one source of truth; the pixel conditions are fractions of the subject's projected

@@ -10,7 +10,9 @@ camera frame (:meth:`FusionPipeline.step`):
    (``PipelineParams.drift``, off) its answer is re-aligned with the part's first-frame template
    and only an agreeing answer is corrected and learnt (:mod:`edge.vision.drift`);
 4. the gate (three conditions, :mod:`edge.fusion.gating`) decides per part whether the new
-   appearance is learnt and its position measured; rejected parts keep their old template and
+   appearance is learnt and its position measured (once the camera is calibrated, the
+   appearance learns from one accepted answer in ``PipelineParams.learn_after_calibration``,
+   ten by default: see there); rejected parts keep their old template and
    fall back to the IMU-predicted position (their tracker is moved there); an accepted part whose
    answer is off the subject's colours (:mod:`edge.vision.colour`, learnt on the first frame) is
    treated as rejected too (``FrameResult.off_body_rejected``);
@@ -72,6 +74,10 @@ Box = tuple[float, float, float, float]
 
 class PipelineError(RuntimeError):
     """The loop was used out of order (a frame before start) or given unusable input."""
+
+
+#: PipelineParams.learn_after_calibration's default (see there)
+LEARN_AFTER_CALIBRATION = 10
 
 
 @dataclass(frozen=True)
@@ -139,6 +145,15 @@ class PipelineParams:
     error model (``UkfParams.heading_learn_tau_s``) they seed its slow offsets instead, as does a
     known-camera start's ``e0``. Off: re-measured with offsets that persist it was worse (mean px
     over ten runs, elbow-angle error doubled; edge/fusion/README.md).
+    ``learn_after_calibration``: once the camera is calibrated (the UKF runs), a part's
+    appearance learns from one accepted answer in this many (10; 1: every one, the paper's;
+    0: none: the templates stay those learnt while calibrating). While calibrating every accepted
+    answer is learnt (the trackers must follow the subject there with no IMU prediction to
+    fall back on). Learning at every answer the gate accepts pulls the templates along with
+    the prediction the answers are searched around and gated by: the fused answers' error
+    followed the prediction's with slope 0.8-1.0 (:meth:`edge.fusion.evaluate.RunResult
+    .measurement_echo`), so the updates said next to nothing about the prediction's error.
+    Measured in edge/fusion/README.md (session 8); a departure from the paper.
     """
 
     tracker: str = "lsst"
@@ -162,10 +177,14 @@ class PipelineParams:
     colour: ColourParams | None = field(default_factory=ColourParams)
     silhouette: SilhouetteParams | None = field(default_factory=SilhouetteParams)
     solve_lag_frames: int = 0
+    learn_after_calibration: int = LEARN_AFTER_CALIBRATION
 
     def __post_init__(self) -> None:
         if self.solve_lag_frames < 0:
             raise ValueError(f"solve_lag_frames must be >= 0, got {self.solve_lag_frames}")
+        if self.learn_after_calibration < 0:
+            raise ValueError(f"learn_after_calibration must be >= 0 (0: never, 1: every "
+                             f"accepted answer), got {self.learn_after_calibration}")
 
 
 _FRAME_S = 0.04  # s, the nominal frame period (25 fps) the start-up velocity is taken at
@@ -369,6 +388,8 @@ class FusionPipeline:
         self._drift: dict[str, DriftCorrector] = {}  # per part, with PipelineParams.drift
         self._drift_ok = np.ones(len(JOINTS), dtype=bool)  # this frame's answer may be learnt
         self._drift_agree = np.ones(len(JOINTS), dtype=bool)  # its check agreed (or none made)
+        #: answers offered for learning per part since calibration (learn_after_calibration)
+        self._offered = np.zeros(len(JOINTS), dtype=np.int64)
         #: drift checks made / agreed per part since start (PipelineParams.drift)
         self.drift_checked = np.zeros(len(JOINTS), dtype=np.int64)
         self.drift_agreed = np.zeros(len(JOINTS), dtype=np.int64)
@@ -611,9 +632,15 @@ class FusionPipeline:
         return results, centers, conf, app
 
     def _learn(self, image: NDArray[np.uint8], joint: str, result: object) -> None:
-        if not self._drift_ok[JOINTS.index(joint)]:
+        i = JOINTS.index(joint)
+        if not self._drift_ok[i]:
             # the first template disagreed with this answer: keep the old appearance
             return
+        every = self.params.learn_after_calibration
+        if self.calibrated and every != 1:
+            self._offered[i] += 1
+            if every == 0 or self._offered[i] % every:
+                return
         self._trackers[joint].learn(image, result)  # type: ignore[attr-defined]
         # the existing dictionary template of Eq. 2 is the last template that was kept: the
         # trackers' PCA mean is a blurred average whose histogram is narrower than any real

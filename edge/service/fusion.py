@@ -121,7 +121,8 @@ class LiveFusion:
             cfg.camera.uri if cfg.camera is not None else "", load=bootstrap is None)
         from edge.pipeline import PipelineParams
 
-        params = PipelineParams(solve_lag_frames=cfg.fusion.background_solve_frames)
+        params = PipelineParams(solve_lag_frames=cfg.fusion.background_solve_frames,
+                                learn_after_calibration=cfg.fusion.learn_after_calibration)
         return cls(cfg.subject.measurements(), tracker=cfg.fusion.tracker, gate=gate,
                    camera_fps=fps, bootstrap=bootstrap, mounting=mounting,
                    pipeline_params=params, camera_session=session)

@@ -48,18 +48,45 @@ def test_calibrates_and_records_every_gate_decision(run):
     assert sum(len(r.used) for r in fused) > 0
 
 
-def test_fused_joints_beat_the_drifting_imu_and_the_trackers(run):
-    _, res, uv, _ = run
-    last = res[-30:]
+@pytest.fixture(scope="module")
+def scenes():
+    """Eight drifting scenes (seeds 3-10), last 30 frames: per scene the mean error (px) of
+    the fused, IMU-only and tracked joints, (8, 6) each."""
+    out = {"fused_px": [], "imu_only_px": [], "tracked_px": []}
+    for seed in range(3, 11):
+        m, cam, q_imu, J, uv = _scene(seed=seed)
+        rng = np.random.default_rng(0)
+        bg = syn.background(seed=1)
+        pipe = FusionPipeline(syn.SUBJECT, PipelineParams(n_particles=100))
+        res = [pipe.start(syn.render(cam, J[0], bg, rng), 0, q_imu[0],
+                          boxes_from_points(uv[0], syn.SUBJECT))]
+        for k in range(1, len(uv)):
+            res.append(pipe.step(syn.render(cam, J[k], bg, rng), int(k * 40e6), q_imu[k]))
+        for attr, v in out.items():
+            v.append(np.mean([np.linalg.norm(getattr(r, attr) - uv[r.seq], axis=1)
+                              for r in res[-30:]], 0))
+    return {k: np.array(v) for k, v in out.items()}
 
-    def err(attr):
-        return np.mean([np.linalg.norm(getattr(r, attr) - uv[r.seq], axis=1) for r in last], 0)
 
-    fused, imu, trk = err("fused_px"), err("imu_only_px"), err("tracked_px")
-    upper = [0, 1, 3, 4]  # shoulders and elbows, where the trackers mostly hold here
-    assert fused[upper].mean() < imu[upper].mean()
-    # the hands' trackers lose their blobs in this scene; the fused pose must not follow them
-    assert fused.mean() < trk.mean()
+def test_fused_joints_beat_the_drifting_imu_and_the_trackers(scenes):
+    # One 90-frame scene is one sample of a chaotic loop (a tracker locking on another blob
+    # moves it by several px), so the claim is over eight: on shoulders and elbows, where the
+    # trackers mostly hold here, the fused joints are nearer the truth than the drifting IMU's
+    # projection on at least five of them and on the median scene. Measured (session 8, fused /
+    # IMU-only per scene): learning every accepted answer after calibration (the paper's)
+    # 7.9/8.0 2.5/6.4 6.0/5.8 7.4/7.1 33.3/30.5 11.4/13.1 7.9/8.3 29.6/26.5 (below on 4 of 8,
+    # median ratio 1.01: seed 3, this test's only scene before, passed by 0.1 px); one in ten
+    # (the default) 13.6/13.3 3.5/5.2 3.3/4.0 3.8/5.8 13.0/13.6 9.4/9.2 7.6/8.1 27.3/23.4 (5 of
+    # 8, median ratio 0.95); none 14.2/12.9 3.4/4.9 15.4/15.5 6.4/9.3 37.3/36.5 6.6/7.6 2.9/4.6
+    # 23.1/24.1 (6 of 8, median ratio 0.92).
+    upper = [0, 1, 3, 4]
+    fused = scenes["fused_px"][:, upper].mean(1)
+    imu = scenes["imu_only_px"][:, upper].mean(1)
+    ratio = fused / imu
+    assert (fused < imu).sum() >= 5, (fused.round(1), imu.round(1))
+    assert float(np.median(ratio)) < 1.0, ratio.round(2)
+    # the hands' trackers lose their blobs in these scenes; the fused pose must not follow them
+    assert scenes["fused_px"].mean() < scenes["tracked_px"].mean()
 
 
 def test_errors_out_of_order():
@@ -309,3 +336,62 @@ def test_a_background_camera_solve_lets_the_loop_go_on_and_is_taken_when_ready()
     assert capped.calibration_info["at_frame"] == seen["start"] + 3
     with pytest.raises(ValueError, match="solve_lag_frames"):
         PipelineParams(solve_lag_frames=-1)
+
+
+class _CountingTracker(_TruthTracker):
+    """On its part from the first frame; counts the answers it was asked to learn."""
+
+    def __init__(self, joint, truth):
+        super().__init__(joint, truth)
+        self.learnt: list[int] = []
+
+    def track(self, image, prior=None, mask=None):
+        from edge.vision.base import TrackResult, histogram
+
+        c = self.truth[self.k, self.i]
+        return TrackResult(box=(c[0] - 10, c[1] - 10, 20, 20), center=(float(c[0]), float(c[1])),
+                           confidence=0.9, template=self.appearance,
+                           histogram=histogram(self.appearance))
+
+    def learn(self, image, result):
+        self.learnt.append(self.k)
+
+
+@pytest.mark.parametrize("every", [1, 3, 0])
+def test_appearance_learns_every_answer_while_calibrating_and_one_in_n_after(every):
+    # while calibrating every accepted answer is learnt; once the UKF runs, one in
+    # learn_after_calibration (1: every one, the paper's; 10 the default; 0: none), and the
+    # measurements are used either way
+    m, cam, q, J, uv = _scene(n=60, seed=4)
+    trackers = {}
+
+    def factory(joint, seed):
+        trackers[joint] = _CountingTracker(joint, uv)
+        return trackers[joint]
+
+    pipe = FusionPipeline(syn.SUBJECT, PipelineParams(learn_after_calibration=every),
+                          tracker_factory=factory, with_imu_only=False)
+    img = np.zeros((576, 720, 3), np.uint8)
+    pipe.start(img, 0, m.q[0], boxes_from_points(uv[0], syn.SUBJECT))
+    first, used = None, {j: 0 for j in JOINTS}
+    for k in range(1, 60):
+        for tr in trackers.values():
+            tr.k = k
+        r = pipe.step(img, int(k * 40e6), m.q[k])
+        if r.calibrated and first is None:
+            first = k
+        if first is not None and k > first:
+            for j in r.used:
+                used[j] += 1
+    assert first is not None and first < 45
+    for j, tr in trackers.items():
+        before = [k for k in tr.learnt if k <= first]
+        after = [k for k in tr.learnt if k > first]
+        assert len(before) >= 20, (j, before)  # calibrating: learnt on (nearly) every frame
+        assert used[j] >= 10  # fused from after calibration on, learnt or not
+        if every == 0:
+            assert after == []
+        else:
+            assert abs(len(after) - used[j] / every) <= 1.0, (j, len(after), used[j])
+    with pytest.raises(ValueError, match="learn_after_calibration"):
+        PipelineParams(learn_after_calibration=-1)

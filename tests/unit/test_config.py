@@ -182,3 +182,18 @@ def test_optional_path(tmp_path: Path) -> None:
                       env={"KINEFUSE_FUSION__INIT_FILE": "none"})
     assert cfg.fusion.init_file is None
     assert resolve(parse_toml(to_toml(cfg)), {}) == cfg
+
+
+def test_fusion_defaults_are_the_pipelines(tmp_path: Path) -> None:
+    # the config stays light (no OpenCV import), so its learn_after_calibration default is a
+    # literal: it must be the pipeline's, and a set value must reach the service's pipeline
+    from edge.pipeline import PipelineParams
+    from edge.service.fusion import LiveFusion
+
+    cfg = load_config(write(tmp_path, FULL), env={})
+    assert cfg.fusion.learn_after_calibration == PipelineParams().learn_after_calibration
+    cfg = load_config(write(tmp_path, FULL), env={},
+                      overrides={"fusion.learn_after_calibration": 4})
+    assert LiveFusion.from_config(cfg).pipeline.params.learn_after_calibration == 4
+    with pytest.raises(ConfigError, match="learn_after_calibration"):
+        load_config(write(tmp_path, FULL), env={}, overrides={"fusion.learn_after_calibration": -1})
