@@ -131,8 +131,9 @@ class FusionConfig:
         "publishes nothing while it solves)", min=0)
     # Once the camera is calibrated the trackers' appearance learns from one accepted answer in
     # this many (edge.pipeline.PipelineParams.learn_after_calibration; measured in
-    # edge/fusion/README.md): learning at every one pulls the templates along with the IMU
-    # prediction they are gated by, and the measurements then say little about its error.
+    # edge/fusion/README.md): learning at every one let the templates drift with the answers
+    # the gate lets through (those moving like the IMU prediction): 22.2 against 19.4 px over
+    # forty simulated runs.
     # The default is PipelineParams' (a test holds them equal; this module stays light).
     learn_after_calibration: int = _spec(
         10, "once the camera is calibrated, the trackers' appearance learns "
