@@ -18,9 +18,9 @@ def _scene(n=90, seed=3):
     return syn.drifting_scene(n, seed)
 
 
-@pytest.fixture(scope="module")
-def run():
-    m, cam, q_imu, J, uv = _scene()
+def _fuse_scene(seed=3):
+    """The default pipeline over a rendered drifting scene: (pipeline, results, truth px, q)."""
+    m, cam, q_imu, J, uv = _scene(seed=seed)
     rng = np.random.default_rng(0)
     bg = syn.background(seed=1)
     pipe = FusionPipeline(syn.SUBJECT, PipelineParams(n_particles=100))
@@ -29,6 +29,11 @@ def run():
     for k in range(1, len(uv)):
         res.append(pipe.step(syn.render(cam, J[k], bg, rng), int(k * 40e6), q_imu[k]))
     return pipe, res, uv, q_imu
+
+
+@pytest.fixture(scope="module")
+def run():
+    return _fuse_scene()
 
 
 def test_calibrates_and_records_every_gate_decision(run):
@@ -54,14 +59,7 @@ def scenes():
     the fused, IMU-only and tracked joints, (8, 6) each."""
     out = {"fused_px": [], "imu_only_px": [], "tracked_px": []}
     for seed in range(3, 11):
-        m, cam, q_imu, J, uv = _scene(seed=seed)
-        rng = np.random.default_rng(0)
-        bg = syn.background(seed=1)
-        pipe = FusionPipeline(syn.SUBJECT, PipelineParams(n_particles=100))
-        res = [pipe.start(syn.render(cam, J[0], bg, rng), 0, q_imu[0],
-                          boxes_from_points(uv[0], syn.SUBJECT))]
-        for k in range(1, len(uv)):
-            res.append(pipe.step(syn.render(cam, J[k], bg, rng), int(k * 40e6), q_imu[k]))
+        _, res, uv, _ = _fuse_scene(seed)
         for attr, v in out.items():
             v.append(np.mean([np.linalg.norm(getattr(r, attr) - uv[r.seq], axis=1)
                               for r in res[-30:]], 0))
@@ -98,8 +96,19 @@ def test_errors_out_of_order():
         pipe.start(img, 0, np.tile(quat.IDENTITY, (5, 1)))
 
 
+def _factory(cls, uv, trackers):
+    """A tracker_factory making ``cls(joint, uv)`` trackers, kept in ``trackers`` by joint."""
+    def factory(joint, seed):
+        trackers[joint] = cls(joint, uv)
+        return trackers[joint]
+    return factory
+
+
 class _TruthTracker:
-    """Lost (150 px off) for the first frames, then finds its part exactly wherever it was put."""
+    """Lost (150 px off) for the first ``lost_frames`` frames, then finds its part exactly
+    wherever it was put."""
+
+    lost_frames = 5
 
     def __init__(self, joint, truth):
         self.i = JOINTS.index(joint)
@@ -114,7 +123,7 @@ class _TruthTracker:
     def track(self, image, prior=None, mask=None):
         from edge.vision.base import TrackResult, histogram
 
-        c = self.truth[self.k, self.i] + (150.0 if self.k < 5 else 0.0)  # lost, then found
+        c = self.truth[self.k, self.i] + (150.0 if self.k < self.lost_frames else 0.0)
         return TrackResult(box=(c[0] - 10, c[1] - 10, 20, 20), center=(float(c[0]), float(c[1])),
                            confidence=0.9, template=self.appearance,
                            histogram=histogram(self.appearance))
@@ -138,10 +147,7 @@ def test_the_gate_does_not_lock_itself_out_behind_a_wrong_fused_pose(after, lock
     # motion once after 10 frames with fewer than two parts used, and the filter follows.
     m, cam, q, J, uv = _scene(n=40, seed=4)
     trackers = {}
-
-    def factory(joint, seed):
-        trackers[joint] = _TruthTracker(joint, uv)
-        return trackers[joint]
+    factory = _factory(_TruthTracker, uv, trackers)
 
     side = np.cross(m.root[0] - cam.centre, [0.0, 0.0, 1.0])
     root0 = m.root[0] + 0.4 * side / np.linalg.norm(side)
@@ -195,10 +201,7 @@ def test_calibration_guide_keeps_a_drifting_tracker_out_of_the_camera(guide):
     # out and moved back onto its prediction
     m, cam, q, J, uv = _scene(n=45, seed=4)
     trackers = {}
-
-    def factory(joint, seed):
-        trackers[joint] = _DriftTracker(joint, uv)
-        return trackers[joint]
+    factory = _factory(_DriftTracker, uv, trackers)
 
     params = PipelineParams() if guide else PipelineParams(calib_guide=None)
     pipe = FusionPipeline(syn.SUBJECT, params, tracker_factory=factory, with_imu_only=False)
@@ -341,17 +344,11 @@ def test_a_background_camera_solve_lets_the_loop_go_on_and_is_taken_when_ready()
 class _CountingTracker(_TruthTracker):
     """On its part from the first frame; counts the answers it was asked to learn."""
 
+    lost_frames = 0
+
     def __init__(self, joint, truth):
         super().__init__(joint, truth)
         self.learnt: list[int] = []
-
-    def track(self, image, prior=None, mask=None):
-        from edge.vision.base import TrackResult, histogram
-
-        c = self.truth[self.k, self.i]
-        return TrackResult(box=(c[0] - 10, c[1] - 10, 20, 20), center=(float(c[0]), float(c[1])),
-                           confidence=0.9, template=self.appearance,
-                           histogram=histogram(self.appearance))
 
     def learn(self, image, result):
         self.learnt.append(self.k)
@@ -364,10 +361,7 @@ def test_appearance_learns_every_answer_while_calibrating_and_one_in_n_after(eve
     # measurements are used either way
     m, cam, q, J, uv = _scene(n=60, seed=4)
     trackers = {}
-
-    def factory(joint, seed):
-        trackers[joint] = _CountingTracker(joint, uv)
-        return trackers[joint]
+    factory = _factory(_CountingTracker, uv, trackers)
 
     pipe = FusionPipeline(syn.SUBJECT, PipelineParams(learn_after_calibration=every),
                           tracker_factory=factory, with_imu_only=False)

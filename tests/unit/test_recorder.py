@@ -534,6 +534,20 @@ def test_write_imus_batch_writes_the_records_write_imu_does(tmp_path: Path) -> N
     assert rec.status().dropped["/imu/left_upper_arm"]["recorder_stopped"] == 2
 
 
+def _only_torso_excused(rec: Recorder, n: int, code: str, why: str) -> None:
+    """After a run writing ``n`` samples each to /imu/torso (excused by ``code``) and
+    /imu/left_forearm (not): all written; the forearm's silence warned, the torso's not; one
+    ``code`` line naming the torso and ``why``."""
+    st = rec.stop()
+    assert st.written["/imu/torso"] == n and st.written["/imu/left_forearm"] == n
+    diags = rec.poll_diagnostics()
+    silent = [d.message for d in diags if d.code == "topic_silent"]
+    assert any("/imu/left_forearm" in m for m in silent)
+    assert not any("/imu/torso" in m for m in silent)
+    said = [d.message for d in diags if d.code == code]
+    assert len(said) == 1 and "/imu/torso" in said[0] and why in said[0]
+
+
 def test_offline_topics_gaps_are_not_silence(tmp_path: Path) -> None:
     """Results written at an offline computation's pace (the demo's fusion): a gap longer than
     the silence limit is not topic_silent once the topic is named to offline_topics; the same
@@ -548,14 +562,7 @@ def test_offline_topics_gaps_are_not_silence(tmp_path: Path) -> None:
         rec.write_imu(imu_sample("torso", k, t))
         rec.write_imu(imu_sample("left_forearm", k, t))
         time.sleep(0.6)
-    st = rec.stop()
-    assert st.written["/imu/torso"] == 6 and st.written["/imu/left_forearm"] == 6
-    diags = rec.poll_diagnostics()
-    silent = [d.message for d in diags if d.code == "topic_silent"]
-    assert any("/imu/left_forearm" in m for m in silent)
-    assert not any("/imu/torso" in m for m in silent)
-    said = [d.message for d in diags if d.code == "offline_topics"]
-    assert len(said) == 1 and "/imu/torso" in said[0] and "re-processing" in said[0]
+    _only_torso_excused(rec, 6, "offline_topics", "re-processing")
 
 
 def test_sources_ended_on_purpose_are_not_silent(tmp_path: Path) -> None:
@@ -573,13 +580,6 @@ def test_sources_ended_on_purpose_are_not_silent(tmp_path: Path) -> None:
     with pytest.raises(ValueError, match="reason"):
         rec.sources_ended(["/imu/torso"], " ")
     time.sleep(2.3)  # two of the writer's once-a-second silence checks
-    st = rec.stop()
-    assert st.written["/imu/torso"] == 20 and st.written["/imu/left_forearm"] == 20
-    diags = rec.poll_diagnostics()
-    silent = [d.message for d in diags if d.code == "topic_silent"]
-    assert any("/imu/left_forearm" in m for m in silent)
-    assert not any("/imu/torso" in m for m in silent)
-    ended = [d.message for d in diags if d.code == "sources_ended"]
-    assert len(ended) == 1 and "/imu/torso" in ended[0] and "capture finished" in ended[0]
+    _only_torso_excused(rec, 20, "sources_ended", "capture finished")
     got = _read_dir(tmp_path)
     assert any("[sources_ended]" in d.message for _, _, d in got["/diagnostics"])
