@@ -90,10 +90,10 @@ class HeapTrimmer:
     (a stalled fusion's queue, a slow disk's), and a trim then gives back nothing; the retries
     catch it drained. Once the resident size is back within the slack the level is unchanged;
     when it is still above after the last try, the memory is in use and the level is measured
-    again ``settle_s`` after that try. Measured in the fault run of
-    tests/integration/test_service_faults.py: with one trim per growth (the first version) a 3 s
-    fusion stall that triggered the trim during the stall left the level 17 MB (5.2 %) above the
-    one before it, the stall's high-water mark, for good. Trimming in steady state would only
+    again ``settle_s`` after that try. Seen in a CI run of the fault test
+    (tests/integration/test_service_faults.py): with one trim per growth (the first version) a
+    3 s fusion stall that triggered the trim during the stall left the resident size 17 MB
+    (5.2 %) above the level before it, the stall's high-water mark, for good. Trimming in steady state would only
     make the next fusion steps re-fault their temporaries (about one slow frame per trim), so it
     happens only after growth. ``trim`` and ``rss`` are injectable (tests). Not thread-safe (the
     monitor thread)."""
