@@ -93,10 +93,10 @@ class HeapTrimmer:
     again ``settle_s`` after that try. Seen in a CI run of the fault test
     (tests/integration/test_service_faults.py): with one trim per growth (the first version) a
     3 s fusion stall that triggered the trim during the stall left the resident size 17 MB
-    (5.2 %) above the level before it, the stall's high-water mark, for good. Trimming in steady state would only
-    make the next fusion steps re-fault their temporaries (about one slow frame per trim), so it
-    happens only after growth. ``trim`` and ``rss`` are injectable (tests). Not thread-safe (the
-    monitor thread)."""
+    (5.2 %) above the level before it, the stall's high-water mark, for good. Trimming in
+    steady state would only make the next fusion steps re-fault their temporaries (about one
+    slow frame per trim), so it happens only after growth. ``trim`` and ``rss`` are injectable
+    (tests). Not thread-safe (the monitor thread)."""
 
     def __init__(self, slack_bytes: int = 8 * MIB, settle_s: float = 5.0,
                  trim: Callable[[], bool] = malloc_trim,
