@@ -406,10 +406,7 @@ class Recorder:
         operator): their silence is not a ``topic_silent`` warning, and the log gets one
         ``sources_ended`` info line naming them and ``why``. Messages still queued for them
         are written as usual. Raises ValueError for an empty ``why``."""
-        if not why.strip():
-            raise ValueError("sources_ended needs a reason (it goes into /diagnostics)")
-        with self._ended_lock:
-            self._ended_pending.append(("sources_ended", tuple(topics), why, self._clock()))
+        self._excuse("sources_ended", topics, why)
 
     def offline_topics(self, topics: Iterable[str], why: str) -> None:
         """Say that ``topics`` are written from now on at the pace of an offline computation
@@ -418,10 +415,14 @@ class Recorder:
         rate: a gap between their messages is not a ``topic_silent`` warning, and the log gets
         one ``offline_topics`` info line naming them and ``why``. Their messages' times are the
         capture's, as always. Raises ValueError for an empty ``why``."""
+        self._excuse("offline_topics", topics, why)
+
+    def _excuse(self, code: str, topics: Iterable[str], why: str) -> None:
+        """Queue ``topics`` to be left out of the silence watch, said in one ``code`` line."""
         if not why.strip():
-            raise ValueError("offline_topics needs a reason (it goes into /diagnostics)")
+            raise ValueError(f"{code} needs a reason (it goes into /diagnostics)")
         with self._ended_lock:
-            self._ended_pending.append(("offline_topics", tuple(topics), why, self._clock()))
+            self._ended_pending.append((code, tuple(topics), why, self._clock()))
 
     def write_clock_fit(self, source: str, t_ns: int, offset_ns: int, drift_ppm: float,
                         residual_ns: float, n_points: int, ok: bool = True) -> bool:
