@@ -287,7 +287,7 @@ class _Scorer:
         t = max(1, int(self.leg_radius_m * (ppm[a] + ppm[b]) + 0.5))
         cv2.line(lroi, p[a], p[b], 1, t, cv2.LINE_8, 3)
         f = self.fg[y0:y1, x0:x1]
-        lab = self.labels[y0:y1, x0:x1]
+        lab = np.asarray(self.labels[y0:y1, x0:x1], dtype=np.intp)
         s = roi.astype(bool)
         touched = np.unique(lab[s & (lab > 0)])
         if touched.size == 0:

@@ -193,7 +193,7 @@ def find_feet(mask: U8, camera: CameraModel, root: F64, feet_z_m: float,
     n, labels, stats, _ = cv2.connectedComponentsWithStats(win, connectivity=8)
     keep = np.zeros(n, dtype=bool)
     keep[1:] = stats[1:, cv2.CC_STAT_AREA] >= max(2.0, p.min_area_m2 * ppm**2)
-    win = keep[labels]
+    win = keep[np.asarray(labels, dtype=np.intp)]
     share = float(np.count_nonzero(win)) / win.size
     if not np.any(win):
         return FeetCue(None, 0.0, frac, "no foreground under the predicted body")
