@@ -61,6 +61,7 @@ from edge.fusion.gating import GateDecision, GateParams
 from edge.fusion.ground import GroundParams, MotionMask, find_feet, standing_root_height_m
 from edge.fusion.recalib import Recalibrator, ResolveDecision, ResolveParams, root_for_pixels
 from edge.fusion.silhouette import SilhouetteParams, check_root
+from edge.fusion.structure import StructureParams, noise_shape, scene_reference, structure_tensor
 from edge.fusion.ukf import PoseUKF, UkfParams
 from edge.skeleton import TRACKED_ROWS, Skeleton
 from edge.types import JOINTS, SEGMENTS, SubjectMeasurements
@@ -181,6 +182,7 @@ class PipelineParams:
     silhouette: SilhouetteParams | None = field(default_factory=SilhouetteParams)
     solve_lag_frames: int = 0
     learn_after_calibration: int = LEARN_AFTER_CALIBRATION
+    structure: StructureParams | None = None
 
     def __post_init__(self) -> None:
         if self.solve_lag_frames < 0:
@@ -402,6 +404,7 @@ class FusionPipeline:
         self._t_prev: int | None = None
         self._frame_index = 0
         self.calibration_info: dict[str, object] = {}
+        self._structure_ref = float("nan")  # PipelineParams.structure: the first frame's reference
         self._recal: Recalibrator | None = None
         self.resolve_log: list[dict[str, object]] = []  # the re-solves' decisions
         self.last_mask: NDArray[np.uint8] | None = None
@@ -505,6 +508,12 @@ class FusionPipeline:
                 dc = DriftCorrector(self.params.drift)
                 dc.start(to_gray_float(image), state_from_box(boxes[j], t), t)
                 self._drift[j] = dc
+        if self.params.structure is not None:
+            from edge.vision.base import to_gray_float
+
+            g0 = to_gray_float(image)
+            self._structure_ref = scene_reference(
+                [structure_tensor(g0, boxes[j]) for j in JOINTS])
         self._drift_ok[:] = True
         self._drift_agree[:] = True
         self.drift_agreed[:] = 0
@@ -812,11 +821,18 @@ class FusionPipeline:
                       | ~self.on_body_parts)
         off_body = tuple(j for i, j in enumerate(JOINTS) if gates[i].accepted and not off_ok[i])
         self.off_body_rejected += len(off_body)
+        shapes: dict[str, F64] | None = {} if p.structure is not None else None
         for i, j in enumerate(JOINTS):
             if gates[i].accepted and off_ok[i] and not (rej and not self._drift_agree[i]):
                 self._learn(image, j, results[i])
                 obs[j] = (float(centers[i, 0]), float(centers[i, 1]), float(conf[i]))
-        upd = ukf.update(obs, feet=self._feet_cue(ukf))
+                if shapes is not None and p.structure is not None:
+                    from edge.vision.base import to_gray_float
+
+                    gray = to_gray_float(image)  # the shared conversion: no copy
+                    shapes[j] = noise_shape(structure_tensor(gray, results[i].box),  # type: ignore[attr-defined]
+                                            self._structure_ref, p.structure)
+        upd = ukf.update(obs, feet=self._feet_cue(ukf), shapes=shapes)
         fused3 = ukf.predicted_joints()
         fused = self.camera.project(fused3[list(TRACKED_ROWS)])
         # parts not used fall back to the (now corrected) IMU-predicted position in the output;
@@ -855,7 +871,7 @@ class FusionPipeline:
         if self._imu_only is not None:
             self._imu_only.predict(dt, q)
             self._imu_only.update({j: obs[j] for j in upd.used if j in obs},
-                                  feet=self._feet_cue(self._imu_only))
+                                  feet=self._feet_cue(self._imu_only), shapes=shapes)
             if check:
                 self._silhouette(self._imu_only, "imu_only")
             io_3d = self._imu_only.predicted_joints()

@@ -552,7 +552,8 @@ class PoseUKF:
         return bool(np.isfinite(d2) and (lim is None or d2 <= lim**2))
 
     def update(self, observations: dict[str, tuple[float, float, float]],
-               feet: tuple[float, float, float] | None = None) -> UpdateResult:
+               feet: tuple[float, float, float] | None = None,
+               shapes: dict[str, F64] | None = None) -> UpdateResult:
         """Fuse the accepted parts ``{joint: (u_px, v_px, confidence)}``; others are skipped.
 
         Each part's innovation is tested against its predicted spread plus its measurement
@@ -560,9 +561,20 @@ class PoseUKF:
         fused, and their innovations update the adapted measurement noise (``adapt_r_rate``).
         ``feet`` ``(u_px, v_px, sd_px)``: the ground cue (:func:`edge.fusion.ground.find_feet`),
         the image of the floor point under the root; used only by a filter made with
-        ``feet_z_m`` and only when it passes the same innovation check.
+        ``feet_z_m`` and only when it passes the same innovation check. ``shapes``: per part an
+        optional (2, 2) symmetric multiplier of its variance (``sd^2 * shape`` instead of
+        ``sd^2 * I``: :func:`edge.fusion.structure.noise_shape`, an answer whose patch localises
+        little in some direction); the innovation check uses it and covariance matching is
+        done in its metric, so the adapted sd stays the isotropic base.
         """
         from edge.types import JOINTS
+
+        eye2 = np.eye(2)
+
+        def shape_of(j: str) -> F64:
+            if shapes is None or j not in shapes:
+                return eye2
+            return np.asarray(shapes[j], dtype=np.float64)
 
         p = self.params
         names = [j for j in JOINTS if j in observations]
@@ -583,7 +595,7 @@ class PoseUKF:
                 i = JOINTS.index(j)
                 y = np.array([u, v]) - zp_of[j]
                 innov[j] = float(np.hypot(*y))
-                s_mat = pzz_of[j] + np.eye(2) * self.measurement_sd_px(i, c) ** 2
+                s_mat = pzz_of[j] + shape_of(j) * self.measurement_sd_px(i, c) ** 2
                 d2 = float(y @ np.linalg.solve(s_mat, y))
                 if not np.isfinite(d2) or d2 > p.max_innovation_sigma**2:
                     rejected.append(j)
@@ -613,6 +625,7 @@ class PoseUKF:
         zvec = np.array(z, dtype=np.float64).reshape(-1)
         sds = [self.measurement_sd_px(JOINTS.index(j), observations[j][2]) for j in names]
         var = np.repeat(np.square(sds), 2)
+        blocks = [(k, shape_of(j)) for k, j in enumerate(names) if shapes and j in shapes]
         if self._with_feet:
             assert feet is not None
             zvec = np.concatenate([zvec, np.asarray(feet[:2], dtype=np.float64)])
@@ -629,7 +642,10 @@ class PoseUKF:
             zvec = np.concatenate([zvec, elbow_angles(self.skeleton.forward(
                 self.q_imu_raw, np.zeros(3)))])
             var = np.concatenate([var, np.full(2, p.elbow_sigma_rad**2)])
-        self.ukf.update(zvec, R=np.diag(var))
+        r_mat = np.diag(var)
+        for k, shp in blocks:
+            r_mat[2 * k:2 * k + 2, 2 * k:2 * k + 2] = sds[k] ** 2 * shp
+        self.ukf.update(zvec, R=r_mat)
         # keep P symmetric (rounding in P - K S K^T accumulates over thousands of frames)
         self.ukf.P = 0.5 * (self.ukf.P + self.ukf.P.T)
         self._pin_torso()
@@ -643,7 +659,8 @@ class PoseUKF:
             for j, sd in zip(names, sds, strict=True):
                 i = JOINTS.index(j)
                 y = np.asarray(observations[j][:2]) - zp_of[j]
-                sample = max(0.0, (float(y @ y) - float(np.trace(pzz_of[j]))) / 2.0)
+                si = np.linalg.inv(shape_of(j))
+                sample = max(0.0, (float(y @ si @ y) - float(np.trace(si @ pzz_of[j]))) / 2.0)
                 sample = min(sample, 4.0 * sd**2)
                 self.r_adapt_px2[i] = max(p.sigma_px_min**2,
                                           (1.0 - a) * self.r_adapt_px2[i] + a * sample)

@@ -389,3 +389,57 @@ def test_appearance_learns_every_answer_while_calibrating_and_one_in_n_after(eve
             assert abs(len(after) - used[j] / every) <= 1.0, (j, len(after), used[j])
     with pytest.raises(ValueError, match="learn_after_calibration"):
         PipelineParams(learn_after_calibration=-1)
+
+
+def test_structure_shaped_noise_reaches_both_filters_and_weights_down_a_flat_part(monkeypatch):
+    # PipelineParams.structure: every used part's variance is shaped by its answer's patch
+    # (edge.fusion.structure), in the fused filter and the in-loop IMU-only one alike; a part
+    # whose surroundings are painted flat counts at most max_factor times less, textured ones not
+    from edge.fusion.structure import StructureParams
+    from edge.fusion.ukf import PoseUKF
+
+    m, cam, q, J, uv = _scene(n=60, seed=4)
+    trackers = {}
+    factory = _factory(_CountingTracker, uv, trackers)
+    seen: list[tuple[int, dict]] = []
+    real_update = PoseUKF.update
+
+    def spy(self, observations, feet=None, shapes=None):
+        seen.append((id(self), {j: np.array(s) for j, s in (shapes or {}).items()},
+                     tuple(observations)))
+        return real_update(self, observations, feet=feet, shapes=shapes)
+
+    monkeypatch.setattr(PoseUKF, "update", spy)
+    p = StructureParams(max_factor=16.0)
+    pipe = FusionPipeline(syn.SUBJECT, PipelineParams(structure=p), tracker_factory=factory)
+    bg = syn.background(seed=1)
+    rng = np.random.default_rng(0)
+    flat = JOINTS.index("left_hand")
+
+    def frame(k):
+        img = syn.render(cam, J[k], bg, rng)
+        if k > 0:  # the first frame (the reference) as drawn; later the hand's surroundings flat
+            # in the hand's own colour, so that the subject colour check still finds it on body
+            x, y = (int(v) for v in uv[k, flat])
+            img[max(0, y - 20):y + 20, max(0, x - 20):x + 20] = img[y, x].copy()
+        return img
+
+    pipe.start(frame(0), 0, q[0], boxes_from_points(uv[0], syn.SUBJECT))
+    for k in range(1, 60):
+        for tr in trackers.values():
+            tr.k = k
+        pipe.step(frame(k), int(k * 40e6), q[k])
+    assert np.isfinite(pipe._structure_ref) and pipe._structure_ref > 0
+    filters = {fid for fid, s, obs in seen if obs and s}
+    assert len(filters) == 2  # the fused filter and the in-loop IMU-only one
+    shaped = [(s, obs) for _, s, obs in seen if obs]
+    assert len(shaped) > 20
+    for s, obs in shaped:
+        assert set(s) == set(obs)  # a shape for every part offered
+        for v in s.values():
+            assert np.allclose(v, v.T) and np.all(np.linalg.eigvalsh(v) >= 1.0 - 1e-9)
+            assert np.all(np.linalg.eigvalsh(v) <= 16.0 + 1e-9)
+    hand = [s["left_hand"] for s, _ in shaped if "left_hand" in s]
+    others = [v for s, _ in shaped for j, v in s.items() if j != "left_hand"]
+    assert hand and all(np.allclose(v, 16.0 * np.eye(2)) for v in hand)
+    assert np.median([np.trace(v) / 2 for v in others]) < 8.0
