@@ -158,6 +158,16 @@ class PipelineParams:
     edge/fusion/README.md, session 8; a departure from the paper). Either way the fused answers'
     error follows the prediction's (slope 0.7-1.0, :meth:`edge.fusion.evaluate.RunResult
     .measurement_echo`): they still say little about the prediction's own error.
+    ``reset_appearance``: when the camera is solved, every tracker's appearance model (and the
+    gate's condition-1 histogram) is put back to the one made on the first frame's boxes, so the
+    fused loop starts from templates centred on their parts rather than from what the
+    calibration window's learning drifted them to (IVT/LSST: ``appearance_snapshot`` /
+    ``restore_appearance``; a tracker without them is left alone). See edge/fusion/README.md
+    for what it measured with and without learning after it.
+    ``structure``: the measurement noise of each used part shaped by its answer patch's
+    structure tensor (:mod:`edge.fusion.structure`; None: off): raised along the directions in
+    which the patch localises less than the scene's first-frame parts typically do, in the
+    fused and the IMU-only filters alike.
     """
 
     tracker: str = "lsst"
@@ -183,6 +193,7 @@ class PipelineParams:
     solve_lag_frames: int = 0
     learn_after_calibration: int = LEARN_AFTER_CALIBRATION
     structure: StructureParams | None = None
+    reset_appearance: bool = False
 
     def __post_init__(self) -> None:
         if self.solve_lag_frames < 0:
@@ -404,6 +415,7 @@ class FusionPipeline:
         self._t_prev: int | None = None
         self._frame_index = 0
         self.calibration_info: dict[str, object] = {}
+        self._first_app: dict[str, tuple[object, NDArray[np.float32]]] = {}
         self._structure_ref = float("nan")  # PipelineParams.structure: the first frame's reference
         self._recal: Recalibrator | None = None
         self.resolve_log: list[dict[str, object]] = []  # the re-solves' decisions
@@ -500,6 +512,8 @@ class FusionPipeline:
             tr.init(image, tuple(float(v) for v in boxes[j]))  # type: ignore[attr-defined]
             self._trackers[j] = tr
             self._hist[j] = self._appearance_hist(j)
+            if self.params.reset_appearance and hasattr(tr, "appearance_snapshot"):
+                self._first_app[j] = (tr.appearance_snapshot(), self._hist[j].copy())
             if self.params.drift is not None and hasattr(tr, "shift_to"):
                 from edge.vision.base import to_gray_float
                 from edge.vision.particles import state_from_box
@@ -763,6 +777,9 @@ class FusionPipeline:
                 # slow heading offsets when the UKF learns them, see _start_filter)
                 e0[1:, 2] = np.angle(np.exp(1j * sol.heading_rad))
             self._start_filter(sol.camera, q, root, vel, floor_z=0.0, e0=e0)
+            for j, (snap, hist) in self._first_app.items():
+                self._trackers[j].restore_appearance(snap)  # type: ignore[attr-defined]
+                self._hist[j] = hist.copy()
             if self.params.resolve is not None and self._acc.K is None:
                 self._recal = Recalibrator(self.params.resolve, self._acc, sol,
                                            self._frame_index)

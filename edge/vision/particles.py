@@ -275,6 +275,23 @@ class AffineParticleTracker(ABC):
                                       self.params.max_basis)
             self._batch = []
 
+    def appearance_snapshot(self) -> object:
+        """The appearance model as it is now (for :meth:`restore_appearance`)."""
+        import copy
+
+        self._require()
+        return (copy.deepcopy(self._model), [b.copy() for b in self._batch])
+
+    def restore_appearance(self, snapshot: object) -> None:
+        """Put back an appearance model taken by :meth:`appearance_snapshot` (the search's
+        particles are left where they are)."""
+        import copy
+
+        self._require()
+        model, batch = snapshot  # type: ignore[misc]
+        self._model = copy.deepcopy(model)
+        self._batch = [b.copy() for b in batch]
+
     def update(self, frame: NDArray[np.uint8], prior: Prior | None = None,
                mask: NDArray[np.uint8] | None = None) -> TrackResult:
         result = self.track(frame, prior, mask)

@@ -443,3 +443,47 @@ def test_structure_shaped_noise_reaches_both_filters_and_weights_down_a_flat_par
     others = [v for s, _ in shaped for j, v in s.items() if j != "left_hand"]
     assert hand and all(np.allclose(v, 16.0 * np.eye(2)) for v in hand)
     assert np.median([np.trace(v) / 2 for v in others]) < 8.0
+
+
+class _SnapshotTracker(_CountingTracker):
+    """A counting tracker whose appearance can be snapshot and put back (as IVT/LSST's)."""
+
+    def __init__(self, joint, truth):
+        super().__init__(joint, truth)
+        self.snapshots: list[int] = []
+        self.restored: list[tuple[int, object]] = []
+
+    def appearance_snapshot(self):
+        self.snapshots.append(self.k)
+        return ("first", self.i)
+
+    def restore_appearance(self, snap):
+        self.restored.append((self.k, snap))
+
+
+@pytest.mark.parametrize("reset", [True, False])
+def test_reset_appearance_puts_the_first_frame_templates_back_when_the_camera_is_solved(reset):
+    m, cam, q, J, uv = _scene(n=50, seed=4)
+    trackers = {}
+    pipe = FusionPipeline(syn.SUBJECT, PipelineParams(reset_appearance=reset),
+                          tracker_factory=_factory(_SnapshotTracker, uv, trackers),
+                          with_imu_only=False)
+    img = np.zeros((576, 720, 3), np.uint8)
+    pipe.start(img, 0, m.q[0], boxes_from_points(uv[0], syn.SUBJECT))
+    hist0 = {j: h.copy() for j, h in pipe._hist.items()}
+    first = None
+    for k in range(1, 50):
+        for tr in trackers.values():
+            tr.k = k
+        if pipe.step(img, int(k * 40e6), m.q[k]).calibrated and first is None:
+            first = k
+    assert first is not None
+    for j, tr in trackers.items():
+        if reset:
+            assert tr.snapshots == [0]  # taken once, on the first frame
+            # put back once, on the frame the camera is solved on (that frame's own output is
+            # still the calibration window's: the first fused output is the next frame's)
+            assert tr.restored == [(first - 1, ("first", tr.i))]
+            np.testing.assert_array_equal(pipe._hist[j], hist0[j])
+        else:
+            assert tr.snapshots == [] and tr.restored == []

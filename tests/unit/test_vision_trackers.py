@@ -148,6 +148,29 @@ def test_track_without_learn_keeps_the_appearance() -> None:
     assert tr.model.rank > rank
 
 
+@pytest.mark.parametrize("make", [ivt, lsst], ids=["ivt", "lsst"])
+def test_an_appearance_snapshot_is_put_back_whole_and_learning_leaves_it_alone(make) -> None:
+    frames, truth = _scene(20, occlude=False)
+    tr = make(n_particles=100)
+    tr.init(frames[0], truth[0])
+    snap = tr.appearance_snapshot()
+    first, rank = tr.appearance.copy(), tr.model.rank
+    for f in frames[1:13]:
+        tr.update(f)  # 12 learns: two batches in the model, two samples queued
+    learnt = tr.appearance.copy()
+    assert not np.array_equal(learnt, first) and tr.model.rank > rank
+    tr.restore_appearance(snap)
+    np.testing.assert_array_equal(tr.appearance, first)
+    assert tr.model.rank == rank
+    for f in frames[13:]:
+        tr.update(f)  # learning again changes the tracker, not the snapshot it came from
+    tr.restore_appearance(snap)
+    np.testing.assert_array_equal(tr.appearance, first)
+    r = tr.track(frames[-1])  # and it still tracks the target from where the search stands
+    t = truth[-1]
+    assert np.hypot(r.center[0] - (t[0] + t[2] / 2), r.center[1] - (t[1] + t[3] / 2)) < 3.0
+
+
 def test_prior_pulls_the_search_and_relocate_moves_it() -> None:
     frames, truth = _scene(20, occlude=False)
     tr = lsst(n_particles=200, sigma_xy_px=1.0)
