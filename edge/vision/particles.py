@@ -275,20 +275,21 @@ class AffineParticleTracker(ABC):
                                       self.params.max_basis)
             self._batch = []
 
-    def appearance_snapshot(self) -> object:
+    def appearance_snapshot(self) -> tuple[Subspace, list[F32]]:
         """The appearance model as it is now (for :meth:`restore_appearance`)."""
         import copy
 
         self._require()
-        return (copy.deepcopy(self._model), [b.copy() for b in self._batch])
+        assert self._model is not None
+        return copy.deepcopy(self._model), [b.copy() for b in self._batch]
 
-    def restore_appearance(self, snapshot: object) -> None:
+    def restore_appearance(self, snapshot: tuple[Subspace, list[F32]]) -> None:
         """Put back an appearance model taken by :meth:`appearance_snapshot` (the search's
         particles are left where they are)."""
         import copy
 
         self._require()
-        model, batch = snapshot  # type: ignore[misc]
+        model, batch = snapshot
         self._model = copy.deepcopy(model)
         self._batch = [b.copy() for b in batch]
 
