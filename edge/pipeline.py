@@ -6,9 +6,10 @@ camera frame (:meth:`FusionPipeline.step`):
 1. background mask (MOG2, on a downscaled copy of the frame for speed; the trackers' mask
    weighting only needs the foreground share of each particle's box);
 2. the UKF predicts with the IMU's new orientations (Eqs. 3, 5) and gives the predicted 2D joints;
-3. each part's tracker searches around that prediction (``Prior``); optionally
-   (``PipelineParams.drift``, off) its answer is re-aligned with the part's first-frame template
-   and only an agreeing answer is corrected and learnt (:mod:`edge.vision.drift`);
+3. each part's tracker searches around that prediction (``Prior``); once the camera is solved
+   (``PipelineParams.drift``, on; the templates were put back to the first frame's then,
+   ``PipelineParams.reset_appearance``) its answer is re-aligned with the part's first-frame
+   template and only an agreeing answer is corrected and learnt (:mod:`edge.vision.drift`);
 4. the gate (three conditions, :mod:`edge.fusion.gating`) decides per part whether the new
    appearance is learnt and its position measured (once the camera is calibrated, the
    appearance learns from one accepted answer in ``PipelineParams.learn_after_calibration``,
@@ -126,8 +127,10 @@ class PipelineParams:
     (:mod:`edge.vision.drift`, Matthews et al. 2004): after each search the first template is
     re-aligned around the answer; when the two agree the corrected position is the part's
     measurement and the appearance learns there, otherwise the appearance is not updated (and,
-    with ``DriftParams.reject_disagree``, the part is not used). None: off. The trackers alone of
-    the evaluation never use it.
+    with ``DriftParams.reject_disagree``, the part is not used). On by default since session 9,
+    once the camera is solved (``DriftParams(in_calibration=False)``: while calibrating the
+    trackers must follow the subject with nothing to hold them), together with
+    ``reset_appearance``; None: off. The trackers alone of the evaluation never use it.
     ``silhouette``: re-acquisition of a locked-out body from its silhouette
     (:mod:`edge.fusion.silhouette`; on by default since session 6, None: off): after a run of
     frames with fewer than two parts used, the root is moved to where the silhouette search puts
@@ -158,12 +161,17 @@ class PipelineParams:
     edge/fusion/README.md, session 8; a departure from the paper). Either way the fused answers'
     error follows the prediction's (slope 0.7-1.0, :meth:`edge.fusion.evaluate.RunResult
     .measurement_echo`): they still say little about the prediction's own error.
-    ``reset_appearance``: when the camera is solved, every tracker's appearance model (and the
-    gate's condition-1 histogram) is put back to the one made on the first frame's boxes, so the
-    fused loop starts from templates centred on their parts rather than from what the
-    calibration window's learning drifted them to (IVT/LSST: ``appearance_snapshot`` /
-    ``restore_appearance``; a tracker without them is left alone). See edge/fusion/README.md
-    for what it measured with and without learning after it.
+    ``reset_appearance`` (on by default since session 9): when the camera is solved, every
+    tracker's appearance model (and the gate's condition-1 histogram) is put back to the one
+    made on the first frame's boxes, so the fused loop starts from templates centred on their
+    parts rather than from what the calibration window's learning drifted them to (IVT/LSST:
+    ``appearance_snapshot`` / ``restore_appearance``; a tracker without them is left alone).
+    With ``drift`` the appearance then learns only answers the first template confirms (one in
+    ``learn_after_calibration`` of those). Forty runs (edge/fusion/README.md, session 9): the
+    fused mean error 24.2 -> 22.7 px, ours below IMU-only on 148 of 234 joints against 132 of
+    240; without the drift check (learning one in ten unconfirmed) a run blew up to 114 px, and
+    with no learning at all after the reset the first frame's look of a subject bent over could
+    not be left (133 px).
     ``structure``: the measurement noise of each used part shaped by its answer patch's
     structure tensor (:mod:`edge.fusion.structure`; None: off): raised along the directions in
     which the patch localises less than the scene's first-frame parts typically do, in the
@@ -187,13 +195,13 @@ class PipelineParams:
     ground: GroundParams | None = None
     resolve: ResolveParams | None = None
     background: BackgroundParams = field(default_factory=BackgroundParams)
-    drift: DriftParams | None = None
+    drift: DriftParams | None = field(default_factory=lambda: DriftParams(in_calibration=False))
     colour: ColourParams | None = field(default_factory=ColourParams)
     silhouette: SilhouetteParams | None = field(default_factory=SilhouetteParams)
     solve_lag_frames: int = 0
     learn_after_calibration: int = LEARN_AFTER_CALIBRATION
     structure: StructureParams | None = None
-    reset_appearance: bool = False
+    reset_appearance: bool = True
 
     def __post_init__(self) -> None:
         if self.solve_lag_frames < 0:

@@ -20,9 +20,12 @@ the box), so one set serves every box size.
 ``correct(gray, state, t) -> DriftCheck``. The particle trackers apply an agreed correction with
 :meth:`edge.vision.particles.AffineParticleTracker.shift_to`. The fusion loop
 (:mod:`edge.pipeline`, ``PipelineParams.drift``) wires it; the trackers "alone" of the
-evaluation never use it (they are the published methods). On the rig it lowers the trackers'
-own error on most runs but did not improve the fused ten-run means on both tracker seeds, so
-it is off (every variant's numbers: edge/fusion/README.md, "Drift correction of the trackers").
+evaluation never use it (they are the published methods). Session 4 measured it off: it
+lowered the trackers' own error on most runs but not the fused ten-run means. Since session 9
+it is on after calibration (``in_calibration=False``), with the templates put back to the
+first frame's when the camera is solved (``PipelineParams.reset_appearance``): the first
+template the check re-aligns is then also the one the tracker searches with, and the fused
+forty-run mean improved (every variant's numbers: edge/fusion/README.md).
 """
 
 from __future__ import annotations

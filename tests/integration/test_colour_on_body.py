@@ -54,7 +54,10 @@ def rig_inputs():
 def _run(rig_inputs, on_body: float | None):
     subject, frames, truth = rig_inputs
     wide = GateParams(appearance_threshold=1e9, position_threshold=1e9, distance_threshold=1e9)
-    params = PipelineParams(gate=wide, colour=ColourParams(on_body_widths=on_body))
+    # drift=None: this is the colour check alone. With the first-template drift check (on by
+    # default after calibration) the thrown answer is mostly re-aligned onto the hand before
+    # the colour check sees it (measured: only the right elbow was refused at frame 50)
+    params = PipelineParams(gate=wide, colour=ColourParams(on_body_widths=on_body), drift=None)
     thrown: dict[str, _Thrown] = {}
 
     def factory(joint: str, seed: int) -> object:
