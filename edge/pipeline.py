@@ -424,6 +424,8 @@ class FusionPipeline:
         self._frame_index = 0
         self.calibration_info: dict[str, object] = {}
         self._first_app: dict[str, tuple[object, NDArray[np.float32]]] = {}
+        #: whether the first-frame templates anchor the trackers (given boxes; see start)
+        self.anchored = False
         self._structure_ref = float("nan")  # PipelineParams.structure: the first frame's reference
         self._recal: Recalibrator | None = None
         self.resolve_log: list[dict[str, object]] = []  # the re-solves' decisions
@@ -489,7 +491,13 @@ class FusionPipeline:
         (boxes from the projected IMU pose). Raises PipelineError otherwise. ``e0`` (5, 3): with
         a known camera, the UKF's starting world-frame error rotations (the pose is
         ``exp(e0) q``; the automatic start's heading offsets), zeros when None.
+
+        The first-template anchor (``PipelineParams.drift``, ``reset_appearance``) is taken only
+        from given boxes: boxes projected from the IMU pose are off their joints by the pose's
+        and root's error (9-35 px in ``edge.fusion.autostart_eval``), and holding the trackers
+        to them measured worse (the automatic start's live test: 37.1 -> 40.5 px).
         """
+        self.anchored = boxes is not None
         if boxes is None:
             if self.camera is None or root is None:
                 raise PipelineError(
@@ -515,14 +523,16 @@ class FusionPipeline:
         if self._acc.image_size is None:
             self._acc.image_size = (int(image.shape[1]), int(image.shape[0]))
         self._drift = {}
+        self._first_app = {}
         for i, j in enumerate(JOINTS):
             tr = self._factory(j, self.params.seed + 17 * i)
             tr.init(image, tuple(float(v) for v in boxes[j]))  # type: ignore[attr-defined]
             self._trackers[j] = tr
             self._hist[j] = self._appearance_hist(j)
-            if self.params.reset_appearance and hasattr(tr, "appearance_snapshot"):
+            if (self.params.reset_appearance and self.anchored
+                    and hasattr(tr, "appearance_snapshot")):
                 self._first_app[j] = (tr.appearance_snapshot(), self._hist[j].copy())
-            if self.params.drift is not None and hasattr(tr, "shift_to"):
+            if self.params.drift is not None and self.anchored and hasattr(tr, "shift_to"):
                 from edge.vision.base import to_gray_float
                 from edge.vision.particles import state_from_box
 

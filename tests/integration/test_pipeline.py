@@ -487,3 +487,30 @@ def test_reset_appearance_puts_the_first_frame_templates_back_when_the_camera_is
             np.testing.assert_array_equal(pipe._hist[j], hist0[j])
         else:
             assert tr.snapshots == [] and tr.restored == []
+
+
+def test_the_first_template_anchor_comes_only_from_given_boxes():
+    # boxes projected from the IMU pose (a known camera and root: the automatic start) are off
+    # their joints by the pose's error, so neither the reset nor the drift check anchors to them
+    m, cam, q, J, uv = _scene(n=5, seed=4)
+    img = syn.render(cam, J[0], syn.background(seed=1), np.random.default_rng(0))
+    for given in (True, False):
+        trackers = {}
+        pipe = FusionPipeline(syn.SUBJECT, PipelineParams(), camera=None if given else cam,
+                              tracker_factory=_factory(_SnapshotTracker, uv, trackers),
+                              with_imu_only=False)
+        if given:
+            pipe.start(img, 0, m.q[0], boxes_from_points(uv[0], syn.SUBJECT))
+        else:
+            pipe.start(img, 0, m.q[0], root=m.root[0])
+        assert pipe.anchored is given
+        assert all(tr.snapshots == ([0] if given else []) for tr in trackers.values())
+    # real LSST trackers: the drift correctors exist only for given boxes
+    for given in (True, False):
+        pipe = FusionPipeline(syn.SUBJECT, PipelineParams(n_particles=30),
+                              camera=None if given else cam, with_imu_only=False)
+        if given:
+            pipe.start(img, 0, m.q[0], boxes_from_points(uv[0], syn.SUBJECT))
+        else:
+            pipe.start(img, 0, m.q[0], root=m.root[0])
+        assert (len(pipe._drift) == len(JOINTS)) is given and (pipe._drift == {}) is not given
