@@ -138,7 +138,8 @@ class FusionConfig:
     learn_after_calibration: int = _spec(
         10, "once the camera is calibrated, the trackers' appearance learns "
         "from one accepted answer in this many (1: every one, the paper's; 0: none, the "
-        "templates stay those learnt while calibrating)", min=0)
+        "templates stay as they are once calibrated: the first frame's after a start from given "
+        "boxes, else those learnt while calibrating)", min=0)
     # The paper (Sec. II-C) gives the three gate conditions but not their values. The defaults
     # are the gate's own (edge.fusion.gating.GateParams, chosen on the training scenario), so
     # there is one source of truth; the pixel conditions are fractions of the subject's projected

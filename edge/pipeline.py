@@ -150,14 +150,14 @@ class PipelineParams:
     known-camera start's ``e0``. Off: re-measured with offsets that persist it was worse (mean px
     over ten runs, elbow-angle error doubled; edge/fusion/README.md).
     ``learn_after_calibration``: once the camera is calibrated (the UKF runs), a part's
-    appearance learns from one accepted answer in this many (10; 1: every one, the paper's;
-    0: none: the templates stay those learnt while calibrating). While calibrating every accepted
-    answer is learnt (the trackers must follow the subject there with no IMU prediction to
-    fall back on). Learning at every answer the gate accepts lets the templates drift with
-    what the gate lets through (answers that move like the prediction they are searched
-    around): on the training scenario (short_test, 400 frames, tracker seed 0) the fused
-    answers were a median 15.6 px from the truth with it and 9.9 px with one in ten (wash_self
-    23.0 / 17.5), and over forty runs the mean error fell from 22.2 to 19.4 px (measured in
+    appearance learns from one accepted answer in this many (10; 1: every one, the paper's; 0:
+    none: the templates stay as calibrated, see ``reset_appearance``). While calibrating every
+    accepted answer is learnt (the trackers must follow the subject there with no IMU prediction
+    to fall back on). Learning at every answer the gate accepts lets the templates drift with
+    what the gate lets through (answers that move like the prediction they are searched around):
+    on the training scenario (short_test, 400 frames, tracker seed 0) the fused answers were a
+    median 15.6 px from the truth with it and 9.9 px with one in ten (wash_self 23.0 / 17.5),
+    and over forty runs the mean error fell from 22.2 to 19.4 px (measured in
     edge/fusion/README.md, session 8; a departure from the paper). Either way the fused answers'
     error follows the prediction's (slope 0.7-1.0, :meth:`edge.fusion.evaluate.RunResult
     .measurement_echo`): they still say little about the prediction's own error.
