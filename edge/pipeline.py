@@ -166,12 +166,13 @@ class PipelineParams:
     made on the first frame's boxes, so the fused loop starts from templates centred on their
     parts rather than from what the calibration window's learning drifted them to (IVT/LSST:
     ``appearance_snapshot`` / ``restore_appearance``; a tracker without them is left alone).
-    With ``drift`` the appearance then learns only answers the first template confirms (one in
-    ``learn_after_calibration`` of those). Forty runs (edge/fusion/README.md, session 9): the
-    fused mean error 24.2 -> 22.7 px, ours below IMU-only on 148 of 234 joints against 132 of
-    240; without the drift check (learning one in ten unconfirmed) a run blew up to 114 px, and
-    with no learning at all after the reset the first frame's look of a subject bent over could
-    not be left (133 px).
+    Both it and ``drift`` apply only after a start from given boxes
+    (:meth:`FusionPipeline.start` says why). With ``drift`` the appearance then learns only
+    answers the first template confirms (one in ``learn_after_calibration`` of those). Forty
+    runs (edge/fusion/README.md, session 9): the fused mean error 24.2 -> 23.0 px, ours below
+    IMU-only on 154 of 240 joints against 132; without the drift check (learning one in ten
+    unconfirmed) a run blew up to 114 px, and with no learning at all after the reset the first
+    frame's look of a subject bent over could not be left (133 px).
     ``structure``: the measurement noise of each used part shaped by its answer patch's
     structure tensor (:mod:`edge.fusion.structure`; None: off): raised along the directions in
     which the patch localises less than the scene's first-frame parts typically do, in the
