@@ -857,15 +857,16 @@ class FusionPipeline:
                       | ~self.on_body_parts)
         off_body = tuple(j for i, j in enumerate(JOINTS) if gates[i].accepted and not off_ok[i])
         self.off_body_rejected += len(off_body)
-        shapes: dict[str, F64] | None = {} if p.structure is not None else None
+        shapes: dict[str, F64] | None = None
+        if p.structure is not None:
+            from edge.vision.base import to_gray_float
+
+            shapes, gray = {}, to_gray_float(image)  # the shared conversion: no copy
         for i, j in enumerate(JOINTS):
             if gates[i].accepted and off_ok[i] and not (rej and not self._drift_agree[i]):
                 self._learn(image, j, results[i])
                 obs[j] = (float(centers[i, 0]), float(centers[i, 1]), float(conf[i]))
                 if shapes is not None and p.structure is not None:
-                    from edge.vision.base import to_gray_float
-
-                    gray = to_gray_float(image)  # the shared conversion: no copy
                     shapes[j] = noise_shape(structure_tensor(gray, results[i].box),  # type: ignore[attr-defined]
                                             self._structure_ref, p.structure)
         upd = ukf.update(obs, feet=self._feet_cue(ukf), shapes=shapes)
