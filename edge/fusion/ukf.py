@@ -659,8 +659,12 @@ class PoseUKF:
             for j, sd in zip(names, sds, strict=True):
                 i = JOINTS.index(j)
                 y = np.asarray(observations[j][:2]) - zp_of[j]
-                si = np.linalg.inv(shape_of(j))
-                sample = max(0.0, (float(y @ si @ y) - float(np.trace(si @ pzz_of[j]))) / 2.0)
+                if shapes and j in shapes:
+                    si = np.linalg.inv(shape_of(j))
+                    yy, tr = float(y @ si @ y), float(np.trace(si @ pzz_of[j]))
+                else:
+                    yy, tr = float(y @ y), float(np.trace(pzz_of[j]))
+                sample = max(0.0, (yy - tr) / 2.0)
                 sample = min(sample, 4.0 * sd**2)
                 self.r_adapt_px2[i] = max(p.sigma_px_min**2,
                                           (1.0 - a) * self.r_adapt_px2[i] + a * sample)
