@@ -83,20 +83,26 @@ def rss_bytes() -> int:
 class HeapTrimmer:
     """Gives the heaps' free memory back after a transient, not on every tick.
 
-    :meth:`tick` (about once a second): once ``settle_s`` seconds have passed since the start the
-    resident size then is the settled level. When the resident size is later more than
+    :meth:`tick` (about once a second): once ``settle_s`` seconds have passed since the start
+    the resident size then is the settled level. When the resident size is later more than
     ``slack_bytes`` above it, ``trim()`` runs, and again every ``retry_s`` while it stays above,
     ``tries`` trims in all: the growth is seen while the backlog that caused it is still in use
     (a stalled fusion's queue, a slow disk's), and a trim then gives back nothing; the retries
-    catch it drained. Once the resident size is back within the slack the level is unchanged;
-    when it is still above after the last try, the memory is in use and the level is measured
-    again ``settle_s`` after that try. Seen in a CI run of the fault test
-    (tests/integration/test_service_faults.py): with one trim per growth (the first version) a
-    3 s fusion stall that triggered the trim during the stall left the resident size 17 MB
-    (5.2 %) above the level before it, the stall's high-water mark, for good. Trimming in
-    steady state would only make the next fusion steps re-fault their temporaries (about one
-    slow frame per trim), so it happens only after growth. ``trim`` and ``rss`` are injectable
-    (tests). Not thread-safe (the monitor thread)."""
+    catch it drained. Once the resident size is back within the slack the level is the lower of
+    the old level and the size then: a trim that gave back more than the growth (memory of the
+    start-up, free since the level was taken) lowers it, so that growth above the trimmed size
+    is trimmed again; when the size is still above after the last try, the memory is in use and
+    the level is measured again ``settle_s`` after that try. Seen in a clean-clone CI run of the
+    fault test (session 9): the level taken at 5 s at about 380 MB, a trim at 11 s down to 313
+    MB, then 46 MB of growth that stayed under the old level + slack and was never trimmed (8.9
+    % against the test's 5 %); trimming every 2-5 s in isolated fault runs kept the resident
+    size at 190-204 MB throughout, so such growth is free heap, not memory in use. Seen in an
+    earlier CI run of the fault test (tests/integration/test_service_faults.py): with one trim
+    per growth (the first version) a 3 s fusion stall that triggered the trim during the stall
+    left the resident size 17 MB (5.2 %) above the level before it, the stall's high-water mark,
+    for good. Trimming in steady state would only make the next fusion steps re-fault their
+    temporaries (about one slow frame per trim), so it happens only after growth. ``trim`` and
+    ``rss`` are injectable (tests). Not thread-safe (the monitor thread)."""
 
     def __init__(self, slack_bytes: int = 8 * MIB, settle_s: float = 5.0,
                  trim: Callable[[], bool] = malloc_trim,
@@ -139,6 +145,7 @@ class HeapTrimmer:
         if self._left > 0:  # in a growth: retry while above, stop once back within the slack
             if not above:
                 self._left = 0
+                self._level = min(self._level, self._rss())  # a trim below the level lowers it
             elif now_s >= self._next_s:
                 return self._do_trim(now_s)
             return False

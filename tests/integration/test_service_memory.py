@@ -97,3 +97,31 @@ def test_trimmer_rejects_bad_parameters() -> None:
         HeapTrimmer(slack_bytes=0)
     with pytest.raises(ValueError, match="tries"):
         HeapTrimmer(tries=0)
+
+
+def test_a_trim_below_the_level_lowers_it_and_later_free_growth_is_trimmed_again() -> None:
+    # a clean-clone CI run of the fault test (session 9): the level was taken at ~380 MB during
+    # start-up, a trim at 11 s gave back down to 313 MB, and the heap then grew by 46 MB of free
+    # memory that stayed under the old level + slack, so nothing trimmed it again
+    rss = [380 * MIB]
+    free = [0]  # trimmable bytes above what is in use
+
+    def trim() -> bool:
+        rss[0] -= free[0]
+        free[0] = 0
+        return True
+
+    t = HeapTrimmer(slack_bytes=8 * MIB, settle_s=5.0, trim=trim, rss=lambda: rss[0])
+    assert not t.tick(0.0) and not t.tick(5.0)  # settled at 380 MB
+    rss[0], free[0] = 389 * MIB, 76 * MIB  # start-up memory now free, and a little growth
+    assert t.tick(11.0) and rss[0] == 313 * MIB
+    assert not t.tick(12.0)  # back within the slack: the level is now 313 MB
+    rss[0], free[0] = 330 * MIB, 15 * MIB  # free growth, still under the old 388 MB
+    assert t.tick(20.0) and rss[0] == 315 * MIB
+    assert not t.tick(21.0) and not t.tick(30.0)
+    assert t.trims == 2
+    # memory really in use above the lowered level: after its tries it becomes the level
+    rss[0] = 340 * MIB
+    assert t.tick(31.0) and t.tick(33.0) and t.tick(35.0) and t.trims == 5
+    assert not t.tick(41.0) and not t.tick(60.0)  # settled at 340 MB, no more trims
+    assert t.trims == 5
