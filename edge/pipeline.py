@@ -177,6 +177,14 @@ class PipelineParams:
     structure tensor (:mod:`edge.fusion.structure`; None: off): raised along the directions in
     which the patch localises less than the scene's first-frame parts typically do, in the
     fused and the IMU-only filters alike.
+    ``agreed_variance`` / ``disagreed_variance``: with ``drift``, a used part's measurement
+    variance is multiplied by the first while its first-template check agreed on this frame
+    and by the second while it disagreed (None: unchanged; a part with no check made keeps its
+    variance), in both filters. The agreeing answers the gate passes are the better ones (the
+    four shipped scenarios, tracker seed 0: median 3.4-8.8 px from the truth against 9.1-17.1
+    px for the disagreeing ones, the prediction 5.3-9.3 and 9.7-19.7 px there). Off: forty runs
+    did not settle it (edge/fusion/README.md, session 10: 0.25 gave 21.8 px against 23.0, but
+    0.5 gave 25.4 and 0.1 22.6, fewer joints below IMU-only each time).
     """
 
     tracker: str = "lsst"
@@ -203,10 +211,16 @@ class PipelineParams:
     learn_after_calibration: int = LEARN_AFTER_CALIBRATION
     structure: StructureParams | None = None
     reset_appearance: bool = True
+    agreed_variance: float | None = None
+    disagreed_variance: float | None = None
 
     def __post_init__(self) -> None:
         if self.solve_lag_frames < 0:
             raise ValueError(f"solve_lag_frames must be >= 0, got {self.solve_lag_frames}")
+        for name in ("agreed_variance", "disagreed_variance"):
+            v = getattr(self, name)
+            if v is not None and not (np.isfinite(v) and v > 0):
+                raise ValueError(f"{name} must be a positive variance factor or None, got {v}")
         if self.learn_after_calibration < 0:
             raise ValueError(f"learn_after_calibration must be >= 0 (0: never, 1: every "
                              f"accepted answer), got {self.learn_after_calibration}")
@@ -413,6 +427,7 @@ class FusionPipeline:
         self._drift: dict[str, DriftCorrector] = {}  # per part, with PipelineParams.drift
         self._drift_ok = np.ones(len(JOINTS), dtype=bool)  # this frame's answer may be learnt
         self._drift_agree = np.ones(len(JOINTS), dtype=bool)  # its check agreed (or none made)
+        self._drift_made = np.zeros(len(JOINTS), dtype=bool)  # a check was made this frame
         #: answers offered for learning per part since calibration (learn_after_calibration)
         self._offered = np.zeros(len(JOINTS), dtype=np.int64)
         #: drift checks made / agreed per part since start (PipelineParams.drift)
@@ -662,11 +677,13 @@ class FusionPipeline:
             if dc is None:
                 r = tr.track(image, prior=prior, mask=mask)  # type: ignore[attr-defined]
                 self._drift_ok[i] = self._drift_agree[i] = True
+                self._drift_made[i] = False
             else:
                 # Matthews et al.'s strategy 3: re-align the first template from the answer;
                 # agreement -> the corrected position (and learning there), else no update
                 r, chk = track_corrected(tr, dc, image, prior, mask)
                 self._drift_agree[i] = chk.agreed
+                self._drift_made[i] = True
                 self._drift_ok[i] = chk.agreed or not dc.params.hold_on_disagree
                 self.drift_checked[i] += 1
                 self.drift_agreed[i] += int(chk.agreed)
@@ -869,6 +886,14 @@ class FusionPipeline:
                 if shapes is not None and p.structure is not None:
                     shapes[j] = noise_shape(structure_tensor(gray, results[i].box),  # type: ignore[attr-defined]
                                             self._structure_ref, p.structure)
+        if p.agreed_variance is not None or p.disagreed_variance is not None:
+            shapes = {} if shapes is None else shapes
+            for i, j in enumerate(JOINTS):
+                if j not in obs or not self._drift_made[i]:
+                    continue
+                f = p.agreed_variance if self._drift_agree[i] else p.disagreed_variance
+                if f is not None:
+                    shapes[j] = f * shapes.get(j, np.eye(2))
         upd = ukf.update(obs, feet=self._feet_cue(ukf), shapes=shapes)
         fused3 = ukf.predicted_joints()
         fused = self.camera.project(fused3[list(TRACKED_ROWS)])

@@ -514,3 +514,48 @@ def test_the_first_template_anchor_comes_only_from_given_boxes():
         else:
             pipe.start(img, 0, m.q[0], root=m.root[0])
         assert (len(pipe._drift) == len(JOINTS)) is given and (pipe._drift == {}) is not given
+
+
+def test_drift_checked_parts_are_weighted_by_their_check(monkeypatch):
+    # PipelineParams.agreed_variance / disagreed_variance: a used part whose first-template
+    # check agreed this frame has its variance multiplied by the one, a disagreeing one by the
+    # other, in both filters; a part with no check made keeps its plain variance
+    from edge.fusion.ukf import PoseUKF
+
+    m, cam, q, J, uv = _scene(n=70, seed=4)
+    seen: list[tuple[dict, dict, np.ndarray, np.ndarray]] = []
+    real_update = PoseUKF.update
+    pipe = FusionPipeline(syn.SUBJECT, PipelineParams(n_particles=40, agreed_variance=0.25,
+                                                      disagreed_variance=3.0))
+
+    def spy(self, observations, feet=None, shapes=None):
+        seen.append(({j: np.array(s) for j, s in (shapes or {}).items()}, dict(observations),
+                     pipe._drift_agree.copy(), pipe._drift_made.copy()))
+        return real_update(self, observations, feet=feet, shapes=shapes)
+
+    monkeypatch.setattr(PoseUKF, "update", spy)
+    bg, rng = syn.background(seed=1), np.random.default_rng(0)
+    pipe.start(syn.render(cam, J[0], bg, rng), 0, q[0], boxes_from_points(uv[0], syn.SUBJECT))
+    for k in range(1, 70):
+        pipe.step(syn.render(cam, J[k], bg, rng), int(k * 40e6), q[k])
+    assert pipe.calibrated and len(pipe._drift) == len(JOINTS)
+    offered = [(s, obs, ag, made) for s, obs, ag, made in seen if obs]
+    assert len(offered) > 20
+    n = {"agreed": 0, "disagreed": 0}
+    for s, obs, ag, made in offered:
+        assert set(s) <= set(obs)
+        for j in obs:
+            i = JOINTS.index(j)
+            if not made[i]:
+                assert j not in s
+            elif ag[i]:
+                np.testing.assert_allclose(s[j], 0.25 * np.eye(2))
+                n["agreed"] += 1
+            else:
+                np.testing.assert_allclose(s[j], 3.0 * np.eye(2))
+                n["disagreed"] += 1
+    assert n["agreed"] > 10 and n["disagreed"] > 0, n
+    with pytest.raises(ValueError, match="agreed_variance"):
+        PipelineParams(agreed_variance=0.0)
+    with pytest.raises(ValueError, match="disagreed_variance"):
+        PipelineParams(disagreed_variance=float("nan"))
