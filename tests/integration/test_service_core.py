@@ -162,11 +162,15 @@ def make_service(tmp_path: Path, fuse: bool, engine: FakeEngine | None = None,
     return Service(cfg, parts, fuse=fuse), published
 
 
-def run_for(svc: Service, seconds: float, during: Any = None) -> None:
+def run_for(svc: Service, seconds: float, during: Any = None, until: Any = None,
+            max_s: float = 20.0) -> None:
+    """Run ``svc`` for ``seconds``; with ``until`` (a predicate on the service) go on, up to
+    ``max_s`` in all, until it holds: a loaded machine fuses fewer frames per second."""
     svc.start()
     t0 = time.monotonic()
     try:
-        while time.monotonic() - t0 < seconds:
+        while (time.monotonic() - t0 < seconds
+               or (until is not None and not until(svc) and time.monotonic() - t0 < max_s)):
             svc.poll()
             if during is not None:
                 during(time.monotonic() - t0)
@@ -335,7 +339,9 @@ def test_record_and_fuse_then_replay_is_deterministic(tmp_path: Path,
                          publish=publish_result, notifier=Notifier(env={}))
     svc = Service(cfg, parts)
     assert svc.fuse
-    run_for(svc, 2.0)
+    # two seconds, longer when the machine is loaded (the fusion behind: 0 fused frames once
+    # with three CPU-bound jobs on two cores)
+    run_for(svc, 2.0, until=lambda s: s.counters().fused_frames > 10)
     c = svc.counters()
     live = audit_dir(tmp_path / "logs")
     assert live.valid and c.fused_frames > 10
