@@ -84,25 +84,26 @@ class HeapTrimmer:
     """Gives the heaps' free memory back after a transient, not on every tick.
 
     :meth:`tick` (about once a second): once ``settle_s`` seconds have passed since the start
-    the resident size then is the settled level. When the resident size is later more than
-    ``slack_bytes`` above it, ``trim()`` runs, and again every ``retry_s`` while it stays above,
-    ``tries`` trims in all: the growth is seen while the backlog that caused it is still in use
-    (a stalled fusion's queue, a slow disk's), and a trim then gives back nothing; the retries
-    catch it drained. Once the resident size is back within the slack the level is the lower of
-    the old level and the size then: a trim that gave back more than the growth (memory of the
-    start-up, free since the level was taken) lowers it, so that growth above the trimmed size
-    is trimmed again; when the size is still above after the last try, the memory is in use and
-    the level is measured again ``settle_s`` after that try. Seen in a clean-clone CI run of the
-    fault test (session 9): the level taken at 5 s at about 380 MB, a trim at 11 s down to 313
-    MB, then 46 MB of growth that stayed under the old level + slack and was never trimmed (8.9
-    % against the test's 5 %); trimming every 2-5 s in isolated fault runs kept the resident
-    size at 190-204 MB throughout, so such growth is free heap, not memory in use. Seen in an
-    earlier CI run of the fault test (tests/integration/test_service_faults.py): with one trim
-    per growth (the first version) a 3 s fusion stall that triggered the trim during the stall
-    left the resident size 17 MB (5.2 %) above the level before it, the stall's high-water mark,
-    for good. Trimming in steady state would only make the next fusion steps re-fault their
-    temporaries (about one slow frame per trim), so it happens only after growth. ``trim`` and
-    ``rss`` are injectable (tests). Not thread-safe (the monitor thread)."""
+    the resident size then is the settled level; afterwards the level follows the resident size
+    down (memory given back by a trim, or by a large block unmapped, lowers it). When the
+    resident size is more than ``slack_bytes`` above the level, ``trim()`` runs, and again every
+    ``retry_s`` while it stays above, ``tries`` trims in all: the growth is seen while the
+    backlog that caused it is still in use (a stalled fusion's queue, a slow disk's), and a trim
+    then gives back nothing; the retries catch it drained. When the size is still above after
+    the last try, the memory is in use: the level is measured again ``settle_s`` after that try,
+    with one more trim just before (a backlog that drained after the tries would otherwise stay
+    resident: the new level would include it). Seen in clean-clone CI runs of the fault test
+    (tests/integration/test_service_faults.py): with one trim per growth (the first version) a
+    3 s fusion stall that triggered the trim during the stall left the resident size 17 MB (5.2
+    %) above the level before it, the stall's high-water mark, for good; the level taken at 5 s
+    at about 380 MB (start-up memory since freed), a trim at 11 s down to 313 MB, then 46 MB of
+    growth under the old level + slack never trimmed (8.9 %, session 9); the same with the drop
+    at 11 s coming from the last try, which did not lower the level (8.4 %, session 10).
+    Trimming every 2-5 s in isolated fault runs kept the resident size at 190-204 MB
+    throughout, so such growth is free heap, not memory in use. Trimming in steady state would
+    only make the next fusion steps re-fault their temporaries (about one slow frame per trim),
+    so it happens only after growth. ``trim`` and ``rss`` are injectable (tests). Not
+    thread-safe (the monitor thread)."""
 
     def __init__(self, slack_bytes: int = 8 * MIB, settle_s: float = 5.0,
                  trim: Callable[[], bool] = malloc_trim,
@@ -121,6 +122,7 @@ class HeapTrimmer:
         self._level: int | None = None  # settled resident size, bytes
         self._left = 0  # trims left in the current growth
         self._next_s = 0.0  # time of the next try in the current growth
+        self._trim_at_settle = False  # the settling follows tries that gave nothing back
         self.trims = 0
 
     def _do_trim(self, now_s: float) -> bool:
@@ -128,9 +130,16 @@ class HeapTrimmer:
         self.trims += 1
         self._left -= 1
         self._next_s = now_s + self.retry_s
-        level = self._level if self._level is not None else 0
-        if self._left == 0 and self._rss() > level + self.slack_bytes:
-            self._since_s, self._level = now_s, None  # the last try: what it left is in use
+        assert self._level is not None
+        size = self._rss()
+        if size <= self._level + self.slack_bytes:
+            # back within the slack: done, and a trim that gave back more than the growth
+            # (memory of the start-up, free since the level was taken) lowers the level
+            self._left = 0
+            self._level = min(self._level, size)
+        elif self._left == 0:  # the last try: what it left is in use
+            self._since_s, self._level = now_s, None
+            self._trim_at_settle = True
         return True
 
     def tick(self, now_s: float) -> bool:
@@ -138,14 +147,21 @@ class HeapTrimmer:
         if self._since_s is None:
             self._since_s = now_s
         if self._level is None:
-            if now_s - self._since_s >= self.settle_s:
-                self._level = self._rss()
-            return False
-        above = self._rss() > self._level + self.slack_bytes
+            if now_s - self._since_s < self.settle_s:
+                return False
+            trimmed = self._trim_at_settle
+            if trimmed:
+                self._trim()
+                self.trims += 1
+                self._trim_at_settle = False
+            self._level = self._rss()
+            return trimmed
+        size = self._rss()
+        self._level = min(self._level, size)  # memory given back lowers the level
+        above = size > self._level + self.slack_bytes
         if self._left > 0:  # in a growth: retry while above, stop once back within the slack
             if not above:
                 self._left = 0
-                self._level = min(self._level, self._rss())  # a trim below the level lowers it
             elif now_s >= self._next_s:
                 return self._do_trim(now_s)
             return False

@@ -87,9 +87,10 @@ def test_trimmer_takes_a_lasting_growth_as_the_new_level_after_its_tries() -> No
     rss[0] = 140 * MIB  # memory really in use: no trim gives it back
     assert t.tick(6.0) and not t.tick(7.0) and t.tick(8.0) and not t.tick(9.0)
     assert t.tick(10.0) and t.trims == 3  # the last try...
-    assert not t.tick(12.0) and not t.tick(15.0)  # ...settling: 140 MB is the level
+    assert not t.tick(12.0)  # ...settling, with one trim before the level is taken
+    assert t.tick(15.0) and t.trims == 4  # (in use: it gives nothing back, 140 MB is the level)
     assert not t.tick(16.0) and not t.tick(60.0)
-    assert t.trims == 3
+    assert t.trims == 4
 
 
 def test_trimmer_rejects_bad_parameters() -> None:
@@ -123,5 +124,41 @@ def test_a_trim_below_the_level_lowers_it_and_later_free_growth_is_trimmed_again
     # memory really in use above the lowered level: after its tries it becomes the level
     rss[0] = 340 * MIB
     assert t.tick(31.0) and t.tick(33.0) and t.tick(35.0) and t.trims == 5
-    assert not t.tick(41.0) and not t.tick(60.0)  # settled at 340 MB, no more trims
-    assert t.trims == 5
+    assert t.tick(41.0) and t.trims == 6  # the trim before the level is measured again
+    assert not t.tick(42.0) and not t.tick(60.0)  # settled at 340 MB, no more trims
+    assert t.trims == 6
+
+
+def test_a_drop_from_the_last_try_lowers_the_level_and_a_drained_backlog_is_trimmed() -> None:
+    # a clean-clone CI run of the fault test (session 10): the level taken at 5 s at ~380 MB,
+    # growth in use through two tries, the last one giving back down to 318 MB (the level stayed
+    # 380, so 40 MB of later growth was never trimmed: 8.4 %); and a stall's backlog that is in
+    # use through every try and drains only afterwards
+    rss = [380 * MIB]
+    free = [0]  # trimmable bytes above what is in use
+
+    def trim() -> bool:
+        rss[0] -= free[0]
+        free[0] = 0
+        return True
+
+    t = HeapTrimmer(slack_bytes=8 * MIB, settle_s=5.0, trim=trim, rss=lambda: rss[0])
+    assert not t.tick(0.0) and not t.tick(5.0)  # settled at 380 MB
+    rss[0] = 390 * MIB  # in use
+    assert t.tick(6.0) and not t.tick(7.0) and t.tick(8.0) and rss[0] == 390 * MIB
+    free[0] = 72 * MIB  # start-up memory freed meanwhile: the last try gives it back
+    assert t.tick(10.0) and rss[0] == 318 * MIB and t.trims == 3
+    rss[0], free[0] = 334 * MIB, 14 * MIB  # free growth above the lowered level
+    assert t.tick(16.0) and rss[0] == 320 * MIB and t.trims == 4
+    # a drop the trimmer did not make (a large block unmapped) lowers the level too
+    rss[0] = 300 * MIB
+    assert not t.tick(17.0)
+    rss[0], free[0] = 312 * MIB, 10 * MIB
+    assert t.tick(18.0) and rss[0] == 302 * MIB and t.trims == 5
+    # the stall: in use through the three tries, drained after the last one
+    rss[0] = 340 * MIB
+    assert t.tick(21.0) and t.tick(23.0) and t.tick(25.0) and t.trims == 8
+    free[0] = 36 * MIB  # drained at 26 s, still resident
+    assert not t.tick(26.0) and not t.tick(29.0)  # settling
+    assert t.tick(30.0) and rss[0] == 304 * MIB and t.trims == 9  # given back before the level
+    assert not t.tick(31.0) and not t.tick(60.0)
