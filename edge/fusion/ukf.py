@@ -121,6 +121,15 @@ class UkfParams:
     root_init_m: float = 0.10
     vel_init_mps: float = 0.3
     floor_sigma_m: float | None = 0.05  # root height pseudo-measurement sd (None: off)
+    # the root's drop when the torso leans, m per unit of (1 - cos tilt) (None: the height of
+    # calibration whatever the lean): a person bending forward drops the pelvis too (hips and
+    # knees flex). The height pseudo-measurement's target is then floor_z - k (1 - cos tilt),
+    # tilt the torso IMU's (root -> neck from the vertical; gravity pins it), less the same at
+    # the filter's start (the calibration height holds that lean's drop). On the rig's
+    # real motion capture the relation holds on every scenario (correlation -0.79 to -1.00);
+    # k fitted on the training scenario, short_test: 0.28 m (residual 0.04 m rms against 0.08
+    # with none); the others' own fits 0.20-0.48 m
+    root_drop_m: float | None = None
     # the root height pseudo-measurement's sd on frames whose feet measurement (the ground
     # cue, edge.fusion.ground) is used, m (None: floor_sigma_m): the feet pin the floor position
     # and depth, so the height may give way to the shoulders (squats, bending)
@@ -355,6 +364,8 @@ class PoseUKF:
         self.q_imu_raw = quat.normalize(np.asarray(q_imu0, dtype=np.float64))
         self.q_imu = self._anchored(self.q_imu_raw)
         self.floor_z = floor_z_m if floor_z_m is not None else float(np.asarray(root0)[2])
+        # the lean at the start, whose drop the calibration height already holds
+        self._drop0 = self.root_drop()
         self._obs_rows: NDArray[np.int64] = np.zeros(0, dtype=np.int64)
         self._with_floor = False
         self._with_elbow = False
@@ -635,7 +646,7 @@ class PoseUKF:
             sd_floor = p.floor_sigma_m
             if self._with_feet and p.floor_sigma_feet_m is not None:
                 sd_floor = p.floor_sigma_feet_m
-            zvec = np.concatenate([zvec, [self.floor_z]])
+            zvec = np.concatenate([zvec, [self.floor_z + self._drop0 - self.root_drop()]])
             var = np.concatenate([var, [sd_floor**2]])
         if self._with_elbow:
             assert p.elbow_sigma_rad is not None
@@ -671,6 +682,17 @@ class PoseUKF:
         if not reacquired:
             self._learn_headings(tuple(names), self._dt)
         return UpdateResult(tuple(names), tuple(rejected), innov, feet_used=self._with_feet)
+
+    def root_drop(self) -> float:
+        """How far below the calibration height the root is expected, m, from the torso IMU's
+        lean (``UkfParams.root_drop_m``; 0 when off)."""
+        k = self.params.root_drop_m
+        if k is None:
+            return 0.0
+        j = self.skeleton.forward(self.q_imu_raw, np.zeros(3))
+        v = j[1] - j[0]  # root -> neck
+        cos_tilt = float(v[2] / max(float(np.linalg.norm(v)), 1e-9))
+        return float(k) * (1.0 - cos_tilt)
 
     def reacquire(self) -> None:
         """Re-inflate the root and rotation covariances (``reacquire_root_m``/``_rot_rad``) after
