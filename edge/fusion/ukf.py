@@ -128,7 +128,8 @@ class UkfParams:
     # the filter's start (the calibration height holds that lean's drop). On the rig's
     # real motion capture the relation holds on every scenario (correlation -0.79 to -1.00);
     # k fitted on the training scenario, short_test: 0.28 m (residual 0.04 m rms against 0.08
-    # with none); the others' own fits 0.20-0.48 m
+    # with none); the others' own fits 0.20-0.48 m. Off: forty runs with 0.28 and 0.20 were no
+    # better in px (23.8 and 22.6 against 23.0; the washing clips worse; fusion README)
     root_drop_m: float | None = None
     # the root height pseudo-measurement's sd on frames whose feet measurement (the ground
     # cue, edge.fusion.ground) is used, m (None: floor_sigma_m): the feet pin the floor position

@@ -92,3 +92,39 @@ def test_a_wild_feet_measurement_is_dropped_by_the_innovation_check():
     assert r.feet_used
     assert np.linalg.norm(f.root - before) < 0.05
     assert f.dim == PoseUKF(syn.SUBJECT, cam, m.root[0], m.q[0], params=BASE).dim + 1
+
+
+def _bend(params, seed=4, n=100, k_true=0.3):
+    """The torso leans 0 -> 70 deg -> 0 while the root drops k_true (1 - cos lean), as the rig's
+    motion capture does; all six joints seen with 1 px noise. Root error (m) per frame."""
+    from edge import quat
+
+    m = syn.motion(n, 25.0, seed=seed, walk_mps=0.0, amplitude=0.2)
+    lean = np.radians(70.0) * np.sin(np.pi * np.arange(n) / (n - 1)) ** 2
+    q = m.q.copy()
+    about_x = np.stack([lean, np.zeros(n), np.zeros(n)], axis=1)  # a forward bend
+    q[:, 0] = quat.mul(quat.from_rotvec(about_x), m.q[:, 0])
+    root = m.root.copy()
+    root[:, 2] = 1.0 - k_true * (1.0 - np.cos(lean))
+    cam = syn.ceiling_camera(seed)
+    uv = cam.project(Skeleton(syn.SUBJECT).tracked(q, root))
+    rng = np.random.default_rng(seed)
+    f = PoseUKF(syn.SUBJECT, cam, root[0], q[0], params=params, floor_z_m=1.0)
+    err = []
+    for k in range(1, n):
+        f.predict(0.04, q[k])
+        f.update({j: (*(uv[k, i] + rng.normal(0, 1.0, 2)), 0.9) for i, j in enumerate(JOINTS)})
+        err.append(np.linalg.norm(f.root - root[k]))
+    return np.array(err), f, lean
+
+
+def test_the_height_prior_follows_the_torso_lean_with_root_drop():
+    # UkfParams.root_drop_m: the height pseudo-measurement's target drops with the torso IMU's
+    # lean; without it the drop is explained by moving the root along the viewing ray
+    old, _, lean = _bend(BASE)
+    new, f, _ = _bend(UkfParams(sigma_px_min=2.5, sigma_px_max=20.0, root_drop_m=0.3))
+    mid = slice(40, 60)  # the deepest lean, ~0.2 m of drop
+    assert np.degrees(lean[mid]).min() > 60
+    assert old[mid].mean() > 0.1
+    assert new[mid].mean() < 0.5 * old[mid].mean() and new[mid].mean() < 0.05
+    assert f.root_drop() < 0.01  # upright again at the end
