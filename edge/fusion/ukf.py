@@ -35,7 +35,8 @@ decays without evidence (``vel_tau_s``), from the same 2D measurements (mostly t
 whose position depends on the torso orientation and the root only). A soft pseudo-measurement
 keeps the root at the height found at calibration (``floor_sigma_m``; the subject walks on a flat
 floor), which removes the depth-along-the-ray ambiguity of a single camera but cannot follow a
-squat. Optional (``feet_z_m`` given; off by default in the pipeline, see the fusion README): the
+squat (``UkfParams.root_drop_m``, off: its target lowered with the torso IMU's lean, as a
+person bending forward drops the pelvis). Optional (``feet_z_m`` given; off by default in the pipeline, see the fusion README): the
 ground cue of :mod:`edge.fusion.ground`, the image of the floor point under the root
 ``(x, y, feet_z)``, as a 2D measurement through the same camera (``update(..., feet=)``, innovation-
 checked like a part). It fixes the horizontal position and depth and leaves the height free, so
