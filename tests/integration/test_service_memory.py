@@ -100,19 +100,25 @@ def test_trimmer_rejects_bad_parameters() -> None:
         HeapTrimmer(tries=0)
 
 
-def test_a_trim_below_the_level_lowers_it_and_later_free_growth_is_trimmed_again() -> None:
-    # a clean-clone CI run of the fault test (session 9): the level was taken at ~380 MB during
-    # start-up, a trim at 11 s gave back down to 313 MB, and the heap then grew by 46 MB of free
-    # memory that stayed under the old level + slack, so nothing trimmed it again
-    rss = [380 * MIB]
-    free = [0]  # trimmable bytes above what is in use
+def _heap(size: int) -> tuple[list[int], list[int], HeapTrimmer]:
+    """A simulated heap of ``size`` resident bytes (``rss[0]``) of which ``free[0]`` a trim
+    gives back, and a trimmer on it (slack 8 MB, settling 5 s)."""
+    rss, free = [size], [0]
 
     def trim() -> bool:
         rss[0] -= free[0]
         free[0] = 0
         return True
 
-    t = HeapTrimmer(slack_bytes=8 * MIB, settle_s=5.0, trim=trim, rss=lambda: rss[0])
+    return rss, free, HeapTrimmer(slack_bytes=8 * MIB, settle_s=5.0, trim=trim,
+                                  rss=lambda: rss[0])
+
+
+def test_a_trim_below_the_level_lowers_it_and_later_free_growth_is_trimmed_again() -> None:
+    # a clean-clone CI run of the fault test (session 9): the level was taken at ~380 MB during
+    # start-up, a trim at 11 s gave back down to 313 MB, and the heap then grew by 46 MB of free
+    # memory that stayed under the old level + slack, so nothing trimmed it again
+    rss, free, t = _heap(380 * MIB)
     assert not t.tick(0.0) and not t.tick(5.0)  # settled at 380 MB
     rss[0], free[0] = 389 * MIB, 76 * MIB  # start-up memory now free, and a little growth
     assert t.tick(11.0) and rss[0] == 313 * MIB
@@ -134,15 +140,7 @@ def test_a_drop_from_the_last_try_lowers_the_level_and_a_drained_backlog_is_trim
     # growth in use through two tries, the last one giving back down to 318 MB (the level stayed
     # 380, so 40 MB of later growth was never trimmed: 8.4 %); and a stall's backlog that is in
     # use through every try and drains only afterwards
-    rss = [380 * MIB]
-    free = [0]  # trimmable bytes above what is in use
-
-    def trim() -> bool:
-        rss[0] -= free[0]
-        free[0] = 0
-        return True
-
-    t = HeapTrimmer(slack_bytes=8 * MIB, settle_s=5.0, trim=trim, rss=lambda: rss[0])
+    rss, free, t = _heap(380 * MIB)
     assert not t.tick(0.0) and not t.tick(5.0)  # settled at 380 MB
     rss[0] = 390 * MIB  # in use
     assert t.tick(6.0) and not t.tick(7.0) and t.tick(8.0) and rss[0] == 390 * MIB
