@@ -400,6 +400,11 @@ class FusionPipeline:
         self.skeleton = Skeleton(subject)
         self.camera = camera
         self._acc = DltAccumulator(self.params.dlt, K=K, dist=dist)
+        # the orientations of the frames accumulated for the camera solve, by frame index: the
+        # solve's world is anchored at its first frame's root, whose lean the root height prior
+        # needs (UkfParams.root_drop_m); the anchor frame's is kept once the camera is solved
+        self._calib_q: dict[int, F64] = {}
+        self._floor_ref_q: F64 | None = None
         self._guide: CalibrationGuide | None = None
         self.guide_drifted = np.zeros(len(JOINTS), dtype=np.int64)  # parts judged drifted
         self._next_solve_frame = 0  # a refused solve waits dlt.retry_frames before the next
@@ -585,6 +590,8 @@ class FusionPipeline:
                                e0=None if e0 is None else np.asarray(e0, dtype=np.float64),
                                known_camera=True)
         else:
+            self._calib_q = {0: np.asarray(q, dtype=np.float64).copy()}
+            self._floor_ref_q = None
             self._acc.add(0, self._relative(q), centers, None, *self.skeleton.arm_bones(q))
         return FrameResult(0, int(t_ns), self.calibrated, centers.copy(), centers.copy(),
                            np.ones(len(JOINTS)), ())
@@ -616,15 +623,20 @@ class FusionPipeline:
             e0 = np.asarray(e0, dtype=np.float64).reshape(len(SEGMENTS), 3).copy()
             heading0 = e0[:, 2].copy()
             e0[:, 2] = 0.0
+        # the root height prior's reference lean: the calibration anchor frame's when the
+        # height is the solve's (floor_z given), else this frame's
+        ref_q = self._floor_ref_q if floor_z is not None else None
         self._ukf = PoseUKF(self.subject, camera, root, q, up, floor_z_m=floor_z,
-                            vel0=vel, e0=e0, heading0=heading0, feet_z_m=feet_z)
+                            vel0=vel, e0=e0, heading0=heading0, feet_z_m=feet_z,
+                            floor_ref_q=ref_q)
         if self._with_imu_only:
             # the baseline's root filter gets the same root model (height prior, ground cue) and
             # camera but no heading offsets: the IMU orientations without vision's correction,
             # so the comparison isolates that correction (see edge.fusion.evaluate)
             self._imu_only = PoseUKF(self.subject, camera, root, q,
                                      replace(self.params.ukf, correct_orientation=False),
-                                     floor_z_m=floor_z, vel0=vel, feet_z_m=feet_z)
+                                     floor_z_m=floor_z, vel0=vel, feet_z_m=feet_z,
+                                     floor_ref_q=ref_q)
         self._prev_proj = self._ukf.predicted_pixels()
 
     # --- per frame ------------------------------------------------------------------------------
@@ -753,6 +765,7 @@ class FusionPipeline:
                 self._learn(image, j, results[i])
         self._prev_track = out.copy()
         self._acc.add(self._frame_index, rel, centers, ok, bones, seg)
+        self._calib_q[self._frame_index] = q.copy()
         if g is not None and self._acc.n_frames:
             g.fit(*self._acc.points())
         self._prev_px = out
@@ -784,6 +797,8 @@ class FusionPipeline:
             self._next_solve_frame = self._frame_index + self.params.dlt.retry_frames
             if self._acc.n_frames >= self.params.dlt.max_frames:
                 self._acc = _slide(self._acc)
+                kept = set(self._acc.frames)
+                self._calib_q = {k: v for k, v in self._calib_q.items() if k in kept}
         elif taken is not None:
             sol = taken
             roots = sol.roots
@@ -812,6 +827,8 @@ class FusionPipeline:
                 # each arm IMU's heading offset to the torso's, wrapped to +-pi (into the
                 # slow heading offsets when the UKF learns them, see _start_filter)
                 e0[1:, 2] = np.angle(np.exp(1j * sol.heading_rad))
+            self._floor_ref_q = self._calib_q.get(sol.frames[0]) if sol.frames else None
+            self._calib_q = {}
             self._start_filter(sol.camera, q, root, vel, floor_z=0.0, e0=e0)
             for j, (snap, hist) in self._first_app.items():
                 self._trackers[j].restore_appearance(snap)  # type: ignore[attr-defined]
@@ -1051,7 +1068,8 @@ class FusionPipeline:
         if io_root is not None and io_r_adapt is not None:
             self._imu_only = PoseUKF(self.subject, cam, io_root, q,
                                      replace(self.params.ukf, correct_orientation=False),
-                                     floor_z_m=0.0, vel0=np.zeros(3))
+                                     floor_z_m=0.0, vel0=np.zeros(3),
+                                     floor_ref_q=self._floor_ref_q)
             self._imu_only.r_adapt_px2[:] = io_r_adapt
         self.calibration_info = {**self.calibration_info, "resolved_at": self._frame_index,
                                  "resolved_focal_px": cam.focal_px,

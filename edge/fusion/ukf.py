@@ -36,13 +36,14 @@ whose position depends on the torso orientation and the root only). A soft pseud
 keeps the root at the height found at calibration (``floor_sigma_m``; the subject walks on a flat
 floor), which removes the depth-along-the-ray ambiguity of a single camera but cannot follow a
 squat (``UkfParams.root_drop_m``, off: its target lowered with the torso IMU's lean, as a
-person bending forward drops the pelvis). Optional (``feet_z_m`` given; off by default in the pipeline, see the fusion README): the
-ground cue of :mod:`edge.fusion.ground`, the image of the floor point under the root
-``(x, y, feet_z)``, as a 2D measurement through the same camera (``update(..., feet=)``, innovation-
-checked like a part). It fixes the horizontal position and depth and leaves the height free, so
-the height prior may give way while the feet are seen (``floor_sigma_feet_m``); the floor's height
-``feet_z`` is then one more state (prior: a standing root's height below the calibration root, from
-anthropometry, sd ``feet_floor_sd_m``; a slow walk), since the cue says nothing without it.
+person bending forward drops the pelvis). Optional (``feet_z_m`` given; off by default in the
+pipeline, see the fusion README): the ground cue of :mod:`edge.fusion.ground`, the image of
+the floor point under the root ``(x, y, feet_z)``, as a 2D measurement through the same camera
+(``update(..., feet=)``, innovation-checked like a part). It fixes the horizontal position and
+depth and leaves the height free, so the height prior may give way while the feet are seen
+(``floor_sigma_feet_m``); the floor's height ``feet_z`` is then one more state (prior: a standing
+root's height below the calibration root, from anthropometry, sd ``feet_floor_sd_m``; a slow
+walk), since the cue says nothing without it.
 
 Measurement (Eqs. 4, 6): the accepted joints' pixels ``perspectiveProj(P (q V q^-1))`` through the
 skeleton, ``R`` per part from the tracker confidence. Only gated parts update.
@@ -126,7 +127,8 @@ class UkfParams:
     # calibration whatever the lean): a person bending forward drops the pelvis too (hips and
     # knees flex). The height pseudo-measurement's target is then floor_z - k (1 - cos tilt),
     # tilt the torso IMU's (root -> neck from the vertical; gravity pins it), less the same at
-    # the filter's start (the calibration height holds that lean's drop). On the rig's
+    # the frame whose root height floor_z is (the calibration's anchor frame; the filter's
+    # start when the root is given). On the rig's
     # real motion capture the relation holds on every scenario (correlation -0.79 to -1.00);
     # k fitted on the training scenario, short_test: 0.28 m (residual 0.04 m rms against 0.08
     # with none); the others' own fits 0.20-0.48 m. Off: forty runs with 0.28 and 0.20 were no
@@ -324,7 +326,8 @@ class PoseUKF:
     def __init__(self, subject: SubjectMeasurements, camera: CameraModel, root0: ArrayLike,
                  q_imu0: ArrayLike, params: UkfParams | None = None, floor_z_m: float | None = None,
                  vel0: ArrayLike | None = None, e0: ArrayLike | None = None,
-                 heading0: ArrayLike | None = None, feet_z_m: float | None = None) -> None:
+                 heading0: ArrayLike | None = None, feet_z_m: float | None = None,
+                 floor_ref_q: ArrayLike | None = None) -> None:
         self.params = p = params or UkfParams()
         self.skeleton = Skeleton(subject)
         self.camera = camera
@@ -366,8 +369,11 @@ class PoseUKF:
         self.q_imu_raw = quat.normalize(np.asarray(q_imu0, dtype=np.float64))
         self.q_imu = self._anchored(self.q_imu_raw)
         self.floor_z = floor_z_m if floor_z_m is not None else float(np.asarray(root0)[2])
-        # the lean at the start, whose drop the calibration height already holds
-        self._drop0 = self.root_drop()
+        # the lean of the frame whose root height floor_z is, whose drop that height already
+        # holds: the first calibration frame's (floor_ref_q; the self-calibrated camera's world
+        # is anchored there), else the start's (a root given at this frame's lean)
+        self._drop0 = self.root_drop(None if floor_ref_q is None else
+                                     quat.normalize(np.asarray(floor_ref_q, dtype=np.float64)))
         self._obs_rows: NDArray[np.int64] = np.zeros(0, dtype=np.int64)
         self._with_floor = False
         self._with_elbow = False
@@ -685,13 +691,14 @@ class PoseUKF:
             self._learn_headings(tuple(names), self._dt)
         return UpdateResult(tuple(names), tuple(rejected), innov, feet_used=self._with_feet)
 
-    def root_drop(self) -> float:
-        """How far below the calibration height the root is expected, m, from the torso IMU's
-        lean (``UkfParams.root_drop_m``; 0 when off)."""
+    def root_drop(self, q_imu: F64 | None = None) -> float:
+        """How far below a standing root the root is expected, m, from the torso IMU's lean
+        (``UkfParams.root_drop_m``; 0 when off) in orientations ``q_imu`` (5, 4) (None: the
+        current IMU's)."""
         k = self.params.root_drop_m
         if k is None:
             return 0.0
-        j = self.skeleton.forward(self.q_imu_raw, np.zeros(3))
+        j = self.skeleton.forward(self.q_imu_raw if q_imu is None else q_imu, np.zeros(3))
         v = j[1] - j[0]  # root -> neck
         cos_tilt = float(v[2] / max(float(np.linalg.norm(v)), 1e-9))
         return float(k) * (1.0 - cos_tilt)
