@@ -63,7 +63,7 @@ from edge.fusion.ground import GroundParams, MotionMask, find_feet, standing_roo
 from edge.fusion.recalib import Recalibrator, ResolveDecision, ResolveParams, root_for_pixels
 from edge.fusion.silhouette import SilhouetteParams, check_root
 from edge.fusion.structure import StructureParams, noise_shape, scene_reference, structure_tensor
-from edge.fusion.ukf import PoseUKF, UkfParams
+from edge.fusion.ukf import PoseUKF, UkfParams, lean_drop_m
 from edge.skeleton import TRACKED_ROWS, Skeleton
 from edge.types import JOINTS, SEGMENTS, SubjectMeasurements
 from edge.vision.background import BackgroundParams
@@ -400,11 +400,6 @@ class FusionPipeline:
         self.skeleton = Skeleton(subject)
         self.camera = camera
         self._acc = DltAccumulator(self.params.dlt, K=K, dist=dist)
-        # the orientations of the frames accumulated for the camera solve, by frame index: the
-        # solve's world is anchored at its first frame's root, whose lean the root height prior
-        # needs (UkfParams.root_drop_m); the anchor frame's is kept once the camera is solved
-        self._calib_q: dict[int, F64] = {}
-        self._floor_ref_q: F64 | None = None
         self._guide: CalibrationGuide | None = None
         self.guide_drifted = np.zeros(len(JOINTS), dtype=np.int64)  # parts judged drifted
         self._next_solve_frame = 0  # a refused solve waits dlt.retry_frames before the next
@@ -590,14 +585,30 @@ class FusionPipeline:
                                e0=None if e0 is None else np.asarray(e0, dtype=np.float64),
                                known_camera=True)
         else:
-            self._calib_q = {0: np.asarray(q, dtype=np.float64).copy()}
-            self._floor_ref_q = None
-            self._acc.add(0, self._relative(q), centers, None, *self.skeleton.arm_bones(q))
+            self._acc.add(0, self._standing_relative(q), centers, None,
+                          *self.skeleton.arm_bones(q))
         return FrameResult(0, int(t_ns), self.calibrated, centers.copy(), centers.copy(),
                            np.ones(len(JOINTS)), ())
 
     def _relative(self, q: F64) -> F64:
         return self.skeleton.relative(q)[list(TRACKED_ROWS)]
+
+    def _drop(self, q: F64) -> F64:
+        """The root's expected drop below a standing root at the lean of ``q``, as a vector
+        (0, 0, drop) m (zero unless ``UkfParams.root_drop_m``; :func:`lean_drop_m`)."""
+        k = self.params.ukf.root_drop_m
+        d = 0.0 if k is None else lean_drop_m(self.skeleton, q, k)
+        return np.array([0.0, 0.0, d])
+
+    def _standing_relative(self, q: F64) -> F64:
+        """The tracked joints relative to the *standing* root, the root raised by its expected
+        drop (:meth:`_drop`). The camera solve, the calibration guide and the re-solve take
+        these, so their per-frame roots are standing roots, which the solve's floor prior ties
+        to one height whatever the subject's lean while calibrating (wash_self bends 87 deg
+        there, the root 0.19 m down); the UKF's height prior is then relative to a standing
+        root too (``PoseUKF(floor_drop_m=0)``). Without ``root_drop_m`` the same as
+        :meth:`_relative`."""
+        return self._relative(q) + self._drop(q)
 
     def _start_filter(self, camera: CameraModel, q: F64, root: F64, vel: F64,
                       floor_z: float | None, e0: F64 | None = None,
@@ -623,12 +634,12 @@ class FusionPipeline:
             e0 = np.asarray(e0, dtype=np.float64).reshape(len(SEGMENTS), 3).copy()
             heading0 = e0[:, 2].copy()
             e0[:, 2] = 0.0
-        # the root height prior's reference lean: the calibration anchor frame's when the
-        # height is the solve's (floor_z given), else this frame's
-        ref_q = self._floor_ref_q if floor_z is not None else None
+        # the floor height given is a standing root's (the solve's world, _standing_relative);
+        # a root given without one (known camera) is at this frame's lean
+        ref_drop = 0.0 if floor_z is not None else None
         self._ukf = PoseUKF(self.subject, camera, root, q, up, floor_z_m=floor_z,
                             vel0=vel, e0=e0, heading0=heading0, feet_z_m=feet_z,
-                            floor_ref_q=ref_q)
+                            floor_drop_m=ref_drop)
         if self._with_imu_only:
             # the baseline's root filter gets the same root model (height prior, ground cue) and
             # camera but no heading offsets: the IMU orientations without vision's correction,
@@ -636,7 +647,7 @@ class FusionPipeline:
             self._imu_only = PoseUKF(self.subject, camera, root, q,
                                      replace(self.params.ukf, correct_orientation=False),
                                      floor_z_m=floor_z, vel0=vel, feet_z_m=feet_z,
-                                     floor_ref_q=ref_q)
+                                     floor_drop_m=ref_drop)
         self._prev_proj = self._ukf.predicted_pixels()
 
     # --- per frame ------------------------------------------------------------------------------
@@ -726,7 +737,7 @@ class FusionPipeline:
         assert self._prev_px is not None
         p = self.params
         g = self._guide
-        rel = self._relative(q)
+        rel = self._standing_relative(q)
         bones, seg = self.skeleton.arm_bones(q)
         pred = sigma = None
         if g is not None:
@@ -765,7 +776,6 @@ class FusionPipeline:
                 self._learn(image, j, results[i])
         self._prev_track = out.copy()
         self._acc.add(self._frame_index, rel, centers, ok, bones, seg)
-        self._calib_q[self._frame_index] = q.copy()
         if g is not None and self._acc.n_frames:
             g.fit(*self._acc.points())
         self._prev_px = out
@@ -797,8 +807,6 @@ class FusionPipeline:
             self._next_solve_frame = self._frame_index + self.params.dlt.retry_frames
             if self._acc.n_frames >= self.params.dlt.max_frames:
                 self._acc = _slide(self._acc)
-                kept = set(self._acc.frames)
-                self._calib_q = {k: v for k, v in self._calib_q.items() if k in kept}
         elif taken is not None:
             sol = taken
             roots = sol.roots
@@ -827,9 +835,8 @@ class FusionPipeline:
                 # each arm IMU's heading offset to the torso's, wrapped to +-pi (into the
                 # slow heading offsets when the UKF learns them, see _start_filter)
                 e0[1:, 2] = np.angle(np.exp(1j * sol.heading_rad))
-            self._floor_ref_q = self._calib_q.get(sol.frames[0]) if sol.frames else None
-            self._calib_q = {}
-            self._start_filter(sol.camera, q, root, vel, floor_z=0.0, e0=e0)
+            # the solve's roots are standing roots (_standing_relative): this frame's is lower
+            self._start_filter(sol.camera, q, root - self._drop(q), vel, floor_z=0.0, e0=e0)
             for j, (snap, hist) in self._first_app.items():
                 self._trackers[j].restore_appearance(snap)  # type: ignore[attr-defined]
                 self._hist[j] = hist.copy()
@@ -1019,7 +1026,7 @@ class FusionPipeline:
         assert rc is not None and self._ukf is not None
         if not rc.done:
             bones, seg = self.skeleton.arm_bones(q)
-            rc.record(self._frame_index, self._relative(q), centers, used, bones, seg)
+            rc.record(self._frame_index, self._standing_relative(q), centers, used, bones, seg)
             if rc.due(self._frame_index):
                 rc.start(self._frame_index)
         dec = rc.result(self._frame_index)
@@ -1068,8 +1075,7 @@ class FusionPipeline:
         if io_root is not None and io_r_adapt is not None:
             self._imu_only = PoseUKF(self.subject, cam, io_root, q,
                                      replace(self.params.ukf, correct_orientation=False),
-                                     floor_z_m=0.0, vel0=np.zeros(3),
-                                     floor_ref_q=self._floor_ref_q)
+                                     floor_z_m=0.0, vel0=np.zeros(3), floor_drop_m=0.0)
             self._imu_only.r_adapt_px2[:] = io_r_adapt
         self.calibration_info = {**self.calibration_info, "resolved_at": self._frame_index,
                                  "resolved_focal_px": cam.focal_px,

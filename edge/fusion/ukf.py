@@ -219,6 +219,16 @@ def rotvec_mean(rv: F64, w: F64) -> F64:
     return np.asarray(quat.to_rotvec(mean).reshape(-1), dtype=np.float64)
 
 
+def lean_drop_m(skeleton: Skeleton, q: F64, k_m: float) -> float:
+    """The root's expected drop below a standing root, m, at the torso lean of segment
+    orientations ``q`` (5, 4): ``k (1 - cos tilt)``, tilt the root -> neck direction's from the
+    vertical (``UkfParams.root_drop_m``)."""
+    j = skeleton.forward(q, np.zeros(3))
+    v = j[1] - j[0]  # root -> neck
+    cos_tilt = float(v[2] / max(float(np.linalg.norm(v)), 1e-9))
+    return float(k_m) * (1.0 - cos_tilt)
+
+
 def apply_eq5(e: F64, q_imu_prev: F64, q_imu_now: F64) -> F64:
     """Paper Eq. 5 applied literally: ``q_t = q_{t-1} x dq``, returned as the new error state.
 
@@ -327,7 +337,7 @@ class PoseUKF:
                  q_imu0: ArrayLike, params: UkfParams | None = None, floor_z_m: float | None = None,
                  vel0: ArrayLike | None = None, e0: ArrayLike | None = None,
                  heading0: ArrayLike | None = None, feet_z_m: float | None = None,
-                 floor_ref_q: ArrayLike | None = None) -> None:
+                 floor_drop_m: float | None = None) -> None:
         self.params = p = params or UkfParams()
         self.skeleton = Skeleton(subject)
         self.camera = camera
@@ -369,11 +379,10 @@ class PoseUKF:
         self.q_imu_raw = quat.normalize(np.asarray(q_imu0, dtype=np.float64))
         self.q_imu = self._anchored(self.q_imu_raw)
         self.floor_z = floor_z_m if floor_z_m is not None else float(np.asarray(root0)[2])
-        # the lean of the frame whose root height floor_z is, whose drop that height already
-        # holds: the first calibration frame's (floor_ref_q; the self-calibrated camera's world
-        # is anchored there), else the start's (a root given at this frame's lean)
-        self._drop0 = self.root_drop(None if floor_ref_q is None else
-                                     quat.normalize(np.asarray(floor_ref_q, dtype=np.float64)))
+        # the drop the height floor_z already holds (UkfParams.root_drop_m): given (the
+        # pipeline's self-calibrated camera solves for standing roots: 0), else the starting
+        # lean's (a root given at this frame's lean)
+        self._drop0 = self.root_drop() if floor_drop_m is None else float(floor_drop_m)
         self._obs_rows: NDArray[np.int64] = np.zeros(0, dtype=np.int64)
         self._with_floor = False
         self._with_elbow = False
@@ -691,17 +700,11 @@ class PoseUKF:
             self._learn_headings(tuple(names), self._dt)
         return UpdateResult(tuple(names), tuple(rejected), innov, feet_used=self._with_feet)
 
-    def root_drop(self, q_imu: F64 | None = None) -> float:
+    def root_drop(self) -> float:
         """How far below a standing root the root is expected, m, from the torso IMU's lean
-        (``UkfParams.root_drop_m``; 0 when off) in orientations ``q_imu`` (5, 4) (None: the
-        current IMU's)."""
+        (``UkfParams.root_drop_m``; 0 when off; :func:`lean_drop_m`)."""
         k = self.params.root_drop_m
-        if k is None:
-            return 0.0
-        j = self.skeleton.forward(self.q_imu_raw if q_imu is None else q_imu, np.zeros(3))
-        v = j[1] - j[0]  # root -> neck
-        cos_tilt = float(v[2] / max(float(np.linalg.norm(v)), 1e-9))
-        return float(k) * (1.0 - cos_tilt)
+        return 0.0 if k is None else lean_drop_m(self.skeleton, self.q_imu_raw, k)
 
     def reacquire(self) -> None:
         """Re-inflate the root and rotation covariances (``reacquire_root_m``/``_rot_rad``) after

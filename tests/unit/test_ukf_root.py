@@ -97,8 +97,8 @@ def test_a_wild_feet_measurement_is_dropped_by_the_innovation_check():
 def _bend(params, seed=4, n=100, k_true=0.3, start=0, ref=None):
     """The torso leans 0 -> 70 deg -> 0 while the root drops k_true (1 - cos lean), as the rig's
     motion capture does; all six joints seen with 1 px noise. Root error (m) per frame. The
-    filter starts at frame ``start`` with the upright height 1.0 as its floor; ``ref``: give it
-    frame 0's orientations as the floor's reference lean (None: none given)."""
+    filter starts at frame ``start`` with the upright height 1.0 as its floor; ``ref``: tell it
+    that height is a standing root's (None: not told)."""
     from edge import quat
 
     m = syn.motion(n, 25.0, seed=seed, walk_mps=0.0, amplitude=0.2)
@@ -112,7 +112,7 @@ def _bend(params, seed=4, n=100, k_true=0.3, start=0, ref=None):
     uv = cam.project(Skeleton(syn.SUBJECT).tracked(q, root))
     rng = np.random.default_rng(seed)
     f = PoseUKF(syn.SUBJECT, cam, root[start], q[start], params=params, floor_z_m=1.0,
-                floor_ref_q=None if ref is None else q[0])
+                floor_drop_m=None if ref is None else 0.0)
     err = []
     for k in range(start + 1, n):
         f.predict(0.04, q[k])
@@ -133,11 +133,11 @@ def test_the_height_prior_follows_the_torso_lean_with_root_drop():
     assert f.root_drop() < 0.01  # upright again at the end
 
 
-def test_the_lean_following_height_prior_is_relative_to_the_floor_frames_lean():
-    # the self-calibrated camera's world is anchored at the first calibration frame's root, so
-    # the floor height is that frame's; a filter started mid-bend (as after a calibration window
-    # in which the subject bent) must take the drop relative to that frame's lean, not its own
-    # start's: else, upright again, the prior holds the root ~0.2 m above its floor (wash_self)
+def test_the_lean_following_height_prior_is_relative_to_the_floors_lean():
+    # the pipeline's self-calibrated camera solves for standing roots, so its floor height is a
+    # standing root's; a filter started mid-bend (as after a calibration window in which the
+    # subject bent) must take the drop relative to standing, not to its own start's lean: else,
+    # upright again, the prior holds the root ~0.2 m above its floor (wash_self)
     params = UkfParams(sigma_px_min=2.5, sigma_px_max=20.0, root_drop_m=0.3)
     own, _, lean = _bend(params, start=45)
     anchored, f, _ = _bend(params, start=45, ref=True)
