@@ -602,13 +602,13 @@ class FusionPipeline:
 
     def _standing_relative(self, q: F64) -> F64:
         """The tracked joints relative to the *standing* root, the root raised by its expected
-        drop (:meth:`_drop`). The camera solve, the calibration guide and the re-solve take
-        these, so their per-frame roots are standing roots, which the solve's floor prior ties
-        to one height whatever the subject's lean while calibrating (wash_self bends 87 deg
-        there, the root 0.19 m down); the UKF's height prior is then relative to a standing
-        root too (``PoseUKF(floor_drop_m=0)``). Without ``root_drop_m`` the same as
-        :meth:`_relative`."""
-        return self._relative(q) + self._drop(q)
+        drop (:meth:`_drop`; the joints are that much lower relative to it). The camera solve,
+        the calibration guide and the re-solve take these, so their per-frame roots are
+        standing roots, which the solve's floor prior ties to one height whatever the subject's
+        lean while calibrating (wash_self bends 87 deg there, the root 0.19 m down); the UKF's
+        height prior is then relative to a standing root too (``PoseUKF(floor_drop_m=0)``).
+        Without ``root_drop_m`` the same as :meth:`_relative`."""
+        return self._relative(q) - self._drop(q)
 
     def _start_filter(self, camera: CameraModel, q: F64, root: F64, vel: F64,
                       floor_z: float | None, e0: F64 | None = None,
