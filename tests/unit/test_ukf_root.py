@@ -1,6 +1,7 @@
 """The root model: the ground cue's feet measurement and the height prior that gives way."""
 
 import numpy as np
+import pytest
 
 from edge.fusion import synthetic as syn
 from edge.fusion.ukf import PoseUKF, UkfParams
@@ -145,3 +146,40 @@ def test_the_lean_following_height_prior_is_relative_to_the_floors_lean():
     end = slice(-15, None)  # upright again
     assert own[end].mean() > 0.1
     assert anchored[end].mean() < 0.05 and anchored[end].mean() < 0.3 * own[end].mean()
+
+
+@pytest.mark.parametrize("seed", [1, 2, 3])
+def test_a_bend_while_calibrating_does_not_bend_the_camera_with_standing_roots(seed):
+    # with root_drop_m the pipeline gives the camera solve the joints relative to the standing
+    # root (FusionPipeline._standing_relative), so the solve's floor prior, which ties every
+    # calibration frame's root to the first one's height, holds while the subject bends 80 deg
+    # and the root drops 0.3 (1 - cos lean) m (wash_self bends 87 deg while calibrating)
+    from edge import quat
+    from edge.camera_model import DltAccumulator, DltParams
+    from edge.pipeline import FusionPipeline, PipelineParams
+
+    n = 40
+    m = syn.motion(n, 25.0, seed=seed, walk_mps=0.0, amplitude=0.3)
+    lean = np.radians(80.0) * np.sin(np.pi * np.arange(n) / (n - 1)) ** 2
+    q = m.q.copy()
+    q[:, 0] = quat.mul(quat.from_rotvec(np.stack([lean, 0 * lean, 0 * lean], 1)), m.q[:, 0])
+    root = m.root.copy()
+    root[:, 2] -= 0.3 * (1.0 - np.cos(lean))
+    cam = syn.ceiling_camera(seed)
+    sk = Skeleton(syn.SUBJECT)
+    uv = cam.project(sk.forward(q, root)[:, 2:])
+    uv = uv + np.random.default_rng(seed).normal(0.0, 1.0, uv.shape)
+    bones, seg = sk.arm_bones(q)
+    pipe = FusionPipeline(syn.SUBJECT, PipelineParams(ukf=UkfParams(root_drop_m=0.3)))
+
+    def centre_error(rel_of):
+        acc = DltAccumulator(DltParams(min_spread=0.05), image_size=(720, 576))
+        for f in range(n):
+            acc.add(f, rel_of(q[f]), uv[f], None, bones[f], seg)
+        sol = acc.solve()
+        # the solve's world has its origin at the first frame's root (standing there)
+        return float(np.linalg.norm(sol.camera.centre - (cam.centre - root[0])))
+
+    plain, standing = centre_error(pipe._relative), centre_error(pipe._standing_relative)
+    assert plain > 0.4  # the camera moved to explain the drop
+    assert standing < 0.2 and standing < 0.3 * plain
