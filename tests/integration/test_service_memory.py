@@ -35,8 +35,12 @@ def test_frame_sized_temporaries_do_not_fault_each_time() -> None:
 def test_trimmer_waits_for_growth_above_the_settled_level() -> None:
     rss = [100 * MIB]
     trims: list[int] = []
-    t = HeapTrimmer(slack_bytes=8 * MIB, settle_s=5.0, trim=lambda: trims.append(1) or True,
-                    rss=lambda: rss[0])
+
+    def trim() -> bool:
+        trims.append(1)
+        return True
+
+    t = HeapTrimmer(slack_bytes=8 * MIB, settle_s=5.0, trim=trim, rss=lambda: rss[0])
     assert not t.tick(0.0)
     rss[0] = 150 * MIB  # start-up growth before the level is settled: no trim
     assert not t.tick(2.0)
