@@ -99,6 +99,14 @@ class CameraConfig:
     width: int = _spec(720, "image width in px", min=16, max=8192)
     height: int = _spec(576, "image height in px", min=16, max=8192)
     deinterlace: str = _spec("none", "deinterlacing of interlaced sources", choices=DEINTERLACE)
+    # Without a checkerboard calibration the camera is self-calibrated from the first seconds of
+    # the subject moving, which pins the focal length poorly (edge/fusion/README.md, session 11:
+    # 2-12 m from the subject against the rig's 3-4.5 m); the lens's horizontal field of view,
+    # printed on its datasheet, is a soft prior on it (log-normal, sd a factor 1.4). 0 (the
+    # default): unknown, no prior (a wrong one biases the camera). Not used with known intrinsics.
+    hfov_deg: float = _spec(
+        0.0, "the lens's horizontal field of view, deg, from its datasheet: a soft prior for the "
+        "self-calibration; 0: unknown (none)", min=0.0, max=120.0)
 
 
 @dataclass(frozen=True, slots=True)
@@ -449,6 +457,11 @@ def resolve(file_data: Mapping[str, Any] | None = None, env: Mapping[str, str] |
         camera = sections.pop("camera")
         _check_uri("camera.uri", camera.uri, "camera", origins.get("camera.uri", "default"),
                    errors)
+        if 0.0 < camera.hfov_deg < 30.0:
+            errors.append(f"camera.hfov_deg = {camera.hfov_deg:g} "
+                          f"({origins.get('camera.hfov_deg', 'file')}): the lens's horizontal "
+                          "field of view must be 30-120 deg (the self-calibration's bounds), "
+                          "or 0 for no prior")
     else:
         sections.pop("camera")
         for k in [k for k in origins if k.startswith("camera.")]:

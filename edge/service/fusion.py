@@ -123,6 +123,11 @@ class LiveFusion:
 
         params = PipelineParams(solve_lag_frames=cfg.fusion.background_solve_frames,
                                 learn_after_calibration=cfg.fusion.learn_after_calibration)
+        if cfg.camera is not None:
+            # the lens's field of view (load_config checked it is 0 or 30-120 deg)
+            hfov = cfg.camera.hfov_deg
+            prior = replace(params.dlt.prior, hfov_deg=hfov if hfov else None)
+            params = replace(params, dlt=replace(params.dlt, prior=prior))
         return cls(cfg.subject.measurements(), tracker=cfg.fusion.tracker, gate=gate,
                    camera_fps=fps, bootstrap=bootstrap, mounting=mounting,
                    pipeline_params=params, camera_session=session)

@@ -197,3 +197,23 @@ def test_fusion_defaults_are_the_pipelines(tmp_path: Path) -> None:
     assert LiveFusion.from_config(cfg).pipeline.params.learn_after_calibration == 4
     with pytest.raises(ConfigError, match="learn_after_calibration"):
         load_config(write(tmp_path, FULL), env={}, overrides={"fusion.learn_after_calibration": -1})
+
+
+def test_the_lens_field_of_view_reaches_the_self_calibration(tmp_path: Path) -> None:
+    # camera.hfov_deg (the lens's datasheet field of view) is the self-calibration's focal
+    # prior; its default (0, unknown) is the pipeline's (none), a value off the bounds is refused
+    from edge.pipeline import PipelineParams
+    from edge.service.fusion import LiveFusion
+
+    cfg = load_config(write(tmp_path, FULL), env={})
+    assert cfg.camera is not None and cfg.camera.hfov_deg == 0.0
+    assert PipelineParams().dlt.prior.hfov_deg is None
+    assert LiveFusion.from_config(cfg).pipeline.params.dlt.prior.hfov_deg is None
+    cfg = load_config(write(tmp_path, FULL), env={}, overrides={"camera.hfov_deg": 92})
+    assert LiveFusion.from_config(cfg).pipeline.params.dlt.prior.hfov_deg == 92.0
+    cfg = load_config(write(tmp_path, FULL), env={}, overrides={"camera.hfov_deg": 0})
+    assert LiveFusion.from_config(cfg).pipeline.params.dlt.prior.hfov_deg is None
+    with pytest.raises(ConfigError, match="hfov_deg.*30-120"):
+        load_config(write(tmp_path, FULL), env={}, overrides={"camera.hfov_deg": 20})
+    with pytest.raises(ConfigError, match="hfov_deg"):
+        load_config(write(tmp_path, FULL), env={}, overrides={"camera.hfov_deg": 150})
