@@ -217,7 +217,8 @@ def check_targets(runs: list[RunResult]) -> list[str]:
 def run_rig_scenario(path: str, seed: int | None, stop: int | None, quiet: bool,
                      on_result: Any = None, intrinsics: tuple[Any, Any] | str | None = None,
                      body: bool = False, mag_calibration: bool = False,
-                     imu_only_trackers: str = "own") -> RunResult:
+                     imu_only_trackers: str = "own",
+                     hfov_deg: float | str | None = None) -> RunResult:
     """One scenario, every method. ``intrinsics``: (K, dist) known intrinsics for ours' camera,
     or "rig" for the simulated camera's own K and distortion (standing in for an installer's
     checkerboard calibration; the extrinsics are still self-calibrated). ``body``: the IMU stage
@@ -225,7 +226,11 @@ def run_rig_scenario(path: str, seed: int | None, stop: int | None, quiet: bool,
     IMU-only both). ``mag_calibration``: the nodes' magnetometers corrected by the rig's hard and
     soft iron (standing in for an installation calibration). ``imu_only_trackers``: "own" (the
     IMU-only baseline runs as a second pipeline with its own trackers) or "shared" (it takes
-    ours' gated parts), see :func:`edge.fusion.evaluate.run`."""
+    ours' gated parts), see :func:`edge.fusion.evaluate.run`. ``hfov_deg``: the lens's
+    horizontal field of view (deg) as the self-calibration's focal prior (the service's
+    ``camera.hfov_deg``), or "rig" for the simulated lens's own (a datasheet standing in)."""
+    from dataclasses import replace
+
     from drivers.sim.rig import Rig
     from edge.fusion import evaluate as ev
     from edge.vision import single_thread
@@ -244,9 +249,17 @@ def run_rig_scenario(path: str, seed: int | None, stop: int | None, quiet: bool,
         k, d = np.asarray(rig.camera.K, dtype=np.float64), np.asarray(rig.camera.dist, np.float64)
     elif isinstance(intrinsics, tuple):
         k, d = (np.asarray(v, dtype=np.float64) for v in intrinsics)
+    params = None
+    if hfov_deg is not None:
+        from edge.pipeline import PipelineParams
+
+        hf = float(np.degrees(2.0 * np.arctan(0.5 * rig.camera.width / rig.camera.K[0, 0]))
+                   ) if hfov_deg == "rig" else float(hfov_deg)
+        base = PipelineParams()
+        params = replace(base, dlt=replace(base.dlt, prior=replace(base.dlt.prior, hfov_deg=hf)))
     res = ev.run(name, ev.rig_frames(rig, inp["q"], inp["n"]), rig.subject, inp["truth_px"],
-                 inp["truth_3d"], inp["visible"], progress=progress, on_result=on_result,
-                 K=k, dist=d, imu_only_trackers=imu_only_trackers)
+                 inp["truth_3d"], inp["visible"], params=params, progress=progress,
+                 on_result=on_result, K=k, dist=d, imu_only_trackers=imu_only_trackers)
     if not quiet:
         print(file=sys.stderr)
     return res
@@ -281,7 +294,20 @@ def main(words: list[str], argv: list[str]) -> int:
                    help="give ours the simulated camera's true K and distortion, standing in for "
                         "an installer's checkerboard calibration (the pose is still found from "
                         "the tracked joints; no true extrinsics, no truth 2D after frame 0)")
+    h = p.add_mutually_exclusive_group()
+    h.add_argument("--hfov", type=float, default=None, metavar="DEG",
+                   help="the lens's horizontal field of view (its datasheet's, 30-120 deg) as a "
+                        "soft prior on the self-calibrated focal length, as the service's "
+                        "camera.hfov_deg (ours and IMU-only)")
+    h.add_argument("--rig-hfov", action="store_true",
+                   help="the same with the simulated lens's own field of view (a datasheet "
+                        "standing in)")
     args = p.parse_args(argv)
+    if args.hfov is not None and not 30.0 <= args.hfov <= 120.0:
+        print(f"kinefuse eval fusion: --hfov {args.hfov:g}: the lens's horizontal field of view "
+              "must be 30-120 deg (the self-calibration's bounds)", file=sys.stderr)
+        return 2
+    hfov: float | str | None = "rig" if args.rig_hfov else args.hfov
     intr: tuple[Any, Any] | str | None = None
     if args.rig_intrinsics:
         intr = "rig"
@@ -304,7 +330,7 @@ def main(words: list[str], argv: list[str]) -> int:
             r = run_rig_scenario(sc, args.seed, args.frames, args.quiet, intrinsics=intr,
                                  body=args.body_orientation,
                                  mag_calibration=args.rig_mag_calibration,
-                                 imu_only_trackers=args.imu_only_trackers)
+                                 imu_only_trackers=args.imu_only_trackers, hfov_deg=hfov)
         except Exception as exc:  # the scenario layer's own errors carry the reason
             if type(exc).__name__ in ("ScenarioError", "CameraModelError", "PipelineError"):
                 print(f"kinefuse eval fusion: {sc}: {exc}", file=sys.stderr)

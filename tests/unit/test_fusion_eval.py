@@ -160,3 +160,28 @@ def test_measurement_echo_tells_an_echo_of_the_prediction_from_news_about_it():
     assert "slope 0.0" in text or "slope -0.0" in text
     doc = ef.summarise([r])
     assert doc["details"]["t"]["ours"]["measurement_echo"]["all"]["n"] == (n - cal) * 5
+
+
+def test_the_lens_field_of_view_option_reaches_the_self_calibration(monkeypatch, capsys):
+    # --hfov DEG / --rig-hfov: the focal prior of ours' and IMU-only's self-calibration (the
+    # service's camera.hfov_deg); a value off the 30-120 deg bounds is refused before any run
+    from types import SimpleNamespace
+
+    from drivers.sim import rig as rig_mod
+
+    assert ef.main(["eval", "fusion"], ["x.toml", "--hfov", "20"]) == 2
+    assert "30-120 deg" in capsys.readouterr().err
+    cam = SimpleNamespace(width=720, K=np.array([[444.56, 0, 360], [0, 444.56, 288], [0, 0, 1]]))
+    fake = SimpleNamespace(camera=cam, scenario=SimpleNamespace(name="fake"), subject=None)
+    monkeypatch.setattr(rig_mod.Rig, "from_scenario", staticmethod(lambda path, seed=None: fake))
+    monkeypatch.setattr(ev, "scenario_inputs", lambda *a, **k: {
+        "q": None, "n": 0, "truth_px": None, "truth_3d": None, "visible": None})
+    monkeypatch.setattr(ev, "rig_frames", lambda *a: None)
+    seen = []
+    monkeypatch.setattr(ev, "run", lambda *a, params=None, **k: seen.append(params))
+    ef.run_rig_scenario("x.toml", None, None, True, hfov_deg=92.0)
+    ef.run_rig_scenario("x.toml", None, None, True, hfov_deg="rig")
+    ef.run_rig_scenario("x.toml", None, None, True)
+    assert seen[0].dlt.prior.hfov_deg == 92.0
+    assert seen[1].dlt.prior.hfov_deg == pytest.approx(78.0, abs=0.1)  # 2 atan(360 / 444.56)
+    assert seen[2] is None  # the pipeline's defaults: no focal prior
