@@ -126,13 +126,14 @@ class UkfParams:
     # the root's drop when the torso leans, m per unit of (1 - cos tilt) (None: the height of
     # calibration whatever the lean): a person bending forward drops the pelvis too (hips and
     # knees flex). The height pseudo-measurement's target is then floor_z - k (1 - cos tilt),
-    # tilt the torso IMU's (root -> neck from the vertical; gravity pins it), less the same at
-    # the frame whose root height floor_z is (the calibration's anchor frame; the filter's
-    # start when the root is given). On the rig's
+    # tilt the torso IMU's (root -> neck from the vertical; gravity pins it), less the drop
+    # floor_z already holds (PoseUKF's floor_drop_m: 0 behind the pipeline's self-calibrated
+    # camera, whose solve is for standing roots; else the starting lean's). On the rig's
     # real motion capture the relation holds on every scenario (correlation -0.79 to -1.00);
     # k fitted on the training scenario, short_test: 0.28 m (residual 0.04 m rms against 0.08
-    # with none); the others' own fits 0.20-0.48 m. Off: forty runs with 0.28 and 0.20 were no
-    # better in px (23.8 and 22.6 against 23.0; the washing clips worse; fusion README)
+    # with none); the others' own fits 0.20-0.48 m. Off: eighty runs with 0.28 gave ours 22.0
+    # px against 22.4 (within the seed noise), IMU-only 21.5 against 22.5, ours' mm worse on
+    # average (437 against 404; the held-out washing clips' far cameras; fusion README)
     root_drop_m: float | None = None
     # the root height pseudo-measurement's sd on frames whose feet measurement (the ground
     # cue, edge.fusion.ground) is used, m (None: floor_sigma_m): the feet pin the floor position
