@@ -39,6 +39,7 @@ Live, the first solve runs beside the loop and is taken when it is ready
 
 from __future__ import annotations
 
+import logging
 import math
 from collections import deque
 from collections.abc import Callable, Mapping
@@ -59,7 +60,13 @@ from edge.camera_model import (
 from edge.fusion import gating
 from edge.fusion.calib_guide import CalibrationGuide, GuideParams
 from edge.fusion.gating import GateDecision, GateParams
-from edge.fusion.ground import GroundParams, MotionMask, find_feet, standing_root_height_m
+from edge.fusion.ground import (
+    ARM_FRACTION_OF_STATURE,
+    GroundParams,
+    MotionMask,
+    find_feet,
+    standing_root_height_m,
+)
 from edge.fusion.recalib import Recalibrator, ResolveDecision, ResolveParams, root_for_pixels
 from edge.fusion.silhouette import SilhouetteParams, check_root
 from edge.fusion.structure import StructureParams, noise_shape, scene_reference, structure_tensor
@@ -69,6 +76,9 @@ from edge.types import JOINTS, SEGMENTS, SubjectMeasurements
 from edge.vision.background import BackgroundParams
 from edge.vision.colour import ColourModel, ColourParams
 from edge.vision.drift import DriftCorrector, DriftParams, track_corrected
+from edge.vision.skin import HAND_FRACTION_OF_STATURE, SkinParams, find_hands, skin_share
+
+log = logging.getLogger(__name__)
 
 F64 = NDArray[np.float64]
 Box = tuple[float, float, float, float]
@@ -213,6 +223,7 @@ class PipelineParams:
     reset_appearance: bool = True
     agreed_variance: float | None = None
     disagreed_variance: float | None = None
+    skin: SkinParams | None = None
 
     def __post_init__(self) -> None:
         if self.solve_lag_frames < 0:
@@ -452,6 +463,11 @@ class FusionPipeline:
         self._colour = ColourModel(self.params.colour) if self.params.colour is not None else None
         self._frame_bgr: NDArray[np.uint8] | None = None  # this frame in colour (the check)
         self.off_body_rejected = 0  # parts refused as off the body since start (diagnostics)
+        #: PipelineParams.skin: per hand whether the skin cue is on (a colour first frame
+        #: showing skin in the hand's box), its measurements fused and its refusals by reason
+        self.skin_hands = np.zeros(2, dtype=bool)
+        self.skin_used = np.zeros(2, dtype=np.int64)
+        self.skin_refused: dict[str, int] = {}
         #: the parts the subject colour check applies to (ColourParams.on_body_widths): those
         #: on the subject's colours on the first frame
         self.on_body_parts = np.ones(len(JOINTS), dtype=bool)
@@ -536,6 +552,9 @@ class FusionPipeline:
                                              - c0[JOINTS.index("right_shoulder")]))
                 tol = cp.on_body_widths * max(width, 1.0)
                 self.on_body_parts = self._colour.off_body_px(image, c0, tol) <= tol
+        self.skin_hands[:] = False
+        if self.params.skin is not None:
+            self._skin_start(image, boxes)
         if self._acc.image_size is None:
             self._acc.image_size = (int(image.shape[1]), int(image.shape[0]))
         self._drift = {}
@@ -854,6 +873,69 @@ class FusionPipeline:
         return FrameResult(self._frame_index, t_ns, False, out.copy(), centers, conf,
                            tuple(gates))
 
+    _HANDS = (("left_hand", 3, 4), ("right_hand", 6, 7))  # joint, elbow and wrist model rows
+
+    def _skin_start(self, image: NDArray[np.uint8], boxes: Mapping[str, Box]) -> None:
+        """Which hands the skin cue (``PipelineParams.skin``) measures: those whose first-frame
+        box shows skin (a grey camera or gloves: none, said once in the log)."""
+        sp = self.params.skin
+        assert sp is not None
+        if image.ndim != 3:
+            log.warning("skin hand cue off: the camera gives no colour")
+            return
+        for h, (j, _, _) in enumerate(self._HANDS):
+            b = boxes[j]
+            share = skin_share(image, (float(b[0]), float(b[1]), float(b[2]), float(b[3])), sp)
+            self.skin_hands[h] = share >= 0.02
+            if not self.skin_hands[h]:
+                log.warning("skin hand cue off for the %s: its first-frame box shows %.1f %% "
+                            "skin (gloves, a sleeve over it?)", j.replace("_", " "),
+                            100.0 * share)
+
+    def _skin_observe(self, joints: F64, sig: F64, obs: dict[str, tuple[float, float, float]],
+                      shapes: dict[str, F64], sp: SkinParams, sigma_min_px: float) -> None:
+        """Replace the hands' observations by the skin cue where it finds them.
+
+        The blob's centroid is the hand's middle; the wrist measurement is the centroid less the
+        predicted pose's image offset from the wrist to the hand centre (half a hand length along
+        the forearm). Its sd is ``sp.sd_px`` (a variance shape against the part's base sd, so the
+        UKF's covariance matching still raises it when the innovations say so)."""
+        assert self.camera is not None and self._frame_bgr is not None
+        subj = self.subject
+        stature = (subj.upper_arm_m + subj.forearm_m) / ARM_FRACTION_OF_STATURE
+        hand_m = HAND_FRACTION_OF_STATURE * stature
+        rows, centres, wrists, radii, areas = [], [], [], [], []
+        for h, (j, er, wr) in enumerate(self._HANDS):
+            if not self.skin_hands[h]:
+                continue
+            d = joints[wr] - joints[er]
+            c3 = joints[wr] + 0.5 * hand_m * d / max(float(np.linalg.norm(d)), 1e-9)
+            uv = self.camera.project(np.stack([joints[wr], c3]))
+            ppm = float(self.camera.jacobian_scale(c3))
+            rows.append(h)
+            wrists.append(uv[0])
+            centres.append(uv[1])
+            radii.append(float(np.clip(sp.radius_sd * sig[JOINTS.index(j)], *sp.radius_px)))
+            areas.append(0.45 * (hand_m * ppm) ** 2)
+        if not rows:
+            return
+        up = joints[1] - joints[0]
+        fc3 = joints[1] + sp.face_above_neck_m * up / max(float(np.linalg.norm(up)), 1e-9)
+        face = (self.camera.project(fc3[None])[0],
+                sp.face_radius_m * float(self.camera.jacobian_scale(fc3)))
+        cues = find_hands(self._frame_bgr, np.array(centres), np.array(radii), np.array(areas),
+                          face, sp)
+        shape = (sp.sd_px / sigma_min_px) ** 2 * np.eye(2)
+        for k, h in enumerate(rows):
+            cue, j = cues[k], self._HANDS[h][0]
+            if cue.uv is None:
+                self.skin_refused[cue.reason] = self.skin_refused.get(cue.reason, 0) + 1
+                continue
+            z = cue.uv - (centres[k] - wrists[k])
+            obs[j] = (float(z[0]), float(z[1]), 1.0)
+            shapes[j] = shape
+            self.skin_used[h] += 1
+
     def _step_fused(self, image: NDArray[np.uint8], t_ns: int, q: F64,
                     mask: NDArray[np.uint8], dt: float) -> FrameResult:
         ukf = self._ukf
@@ -918,6 +1000,9 @@ class FusionPipeline:
                 f = p.agreed_variance if self._drift_agree[i] else p.disagreed_variance
                 if f is not None:
                     shapes[j] = f * shapes.get(j, np.eye(2))
+        if p.skin is not None and self._frame_bgr is not None and self.skin_hands.any():
+            shapes = {} if shapes is None else shapes
+            self._skin_observe(joints, sig, obs, shapes, p.skin, ukf.params.sigma_px_min)
         upd = ukf.update(obs, feet=self._feet_cue(ukf), shapes=shapes)
         fused3 = ukf.predicted_joints()
         fused = self.camera.project(fused3[list(TRACKED_ROWS)])
