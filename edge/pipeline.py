@@ -195,6 +195,14 @@ class PipelineParams:
     px for the disagreeing ones, the prediction 5.3-9.3 and 9.7-19.7 px there). Off: forty runs
     did not settle it (edge/fusion/README.md, session 10: 0.25 gave 21.8 px against 23.0, but
     0.5 gave 25.4 and 0.1 22.6, fewer joints below IMU-only each time).
+    ``skin``: the hands measured by their skin colour (:mod:`edge.vision.skin`; on by default
+    since session 12, None: off): on a colour camera, each hand whose first-frame box shows
+    skin is measured as the skin blob nearest its predicted centre, and that measurement (the
+    centroid less the predicted wrist-to-hand-centre offset, sd ``SkinParams.sd_px``) replaces
+    the hand tracker's answer in the update of both filters; the hand trackers still run (the
+    gate's third condition and the logs use them). Twenty 400-frame runs (ten scenarios, seeds
+    0-1): ours 21.7 -> 16.6 px, IMU-only 23.0 -> 21.3, joints below IMU-only 90 -> 100 of 120
+    (fusion README).
     """
 
     tracker: str = "lsst"
@@ -223,7 +231,7 @@ class PipelineParams:
     reset_appearance: bool = True
     agreed_variance: float | None = None
     disagreed_variance: float | None = None
-    skin: SkinParams | None = None
+    skin: SkinParams | None = field(default_factory=SkinParams)
 
     def __post_init__(self) -> None:
         if self.solve_lag_frames < 0:
@@ -877,15 +885,20 @@ class FusionPipeline:
 
     def _skin_start(self, image: NDArray[np.uint8], boxes: Mapping[str, Box]) -> None:
         """Which hands the skin cue (``PipelineParams.skin``) measures: those whose first-frame
-        box shows skin (a grey camera or gloves: none, said once in the log)."""
+        box shows skin (a grey camera or gloves: none, said once in the log). Boxes projected
+        from the IMU pose (the automatic start) are 9-35 px off their joints, so there the box
+        looked in is twice the size (on short_test's automatic start the left hand's own box
+        showed no skin)."""
         sp = self.params.skin
         assert sp is not None
         if image.ndim != 3:
             log.warning("skin hand cue off: the camera gives no colour")
             return
+        grow = 1.0 if self.anchored else 2.0
         for h, (j, _, _) in enumerate(self._HANDS):
-            b = boxes[j]
-            share = skin_share(image, (float(b[0]), float(b[1]), float(b[2]), float(b[3])), sp)
+            x, y, w, ht = (float(v) for v in boxes[j])
+            box = (x - 0.5 * (grow - 1.0) * w, y - 0.5 * (grow - 1.0) * ht, grow * w, grow * ht)
+            share = skin_share(image, box, sp)
             self.skin_hands[h] = share >= 0.02
             if not self.skin_hands[h]:
                 log.warning("skin hand cue off for the %s: its first-frame box shows %.1f %% "
@@ -899,15 +912,15 @@ class FusionPipeline:
         The blob's centroid is the hand's middle; the wrist measurement is the centroid less the
         predicted pose's image offset from the wrist to the hand centre (half a hand length along
         the forearm). Its sd is ``sp.sd_px`` (a variance shape against the part's base sd, so the
-        UKF's covariance matching still raises it when the innovations say so)."""
+        UKF's covariance matching still raises it when the innovations say so). Both hands are
+        searched even when one is off, so a hand that took the other's blob is refused ("hands
+        together") rather than measured there."""
         assert self.camera is not None and self._frame_bgr is not None
         subj = self.subject
         stature = (subj.upper_arm_m + subj.forearm_m) / ARM_FRACTION_OF_STATURE
         hand_m = HAND_FRACTION_OF_STATURE * stature
         rows, centres, wrists, radii, areas = [], [], [], [], []
         for h, (j, er, wr) in enumerate(self._HANDS):
-            if not self.skin_hands[h]:
-                continue
             d = joints[wr] - joints[er]
             c3 = joints[wr] + 0.5 * hand_m * d / max(float(np.linalg.norm(d)), 1e-9)
             uv = self.camera.project(np.stack([joints[wr], c3]))
@@ -917,8 +930,6 @@ class FusionPipeline:
             centres.append(uv[1])
             radii.append(float(np.clip(sp.radius_sd * sig[JOINTS.index(j)], *sp.radius_px)))
             areas.append(0.45 * (hand_m * ppm) ** 2)
-        if not rows:
-            return
         up = joints[1] - joints[0]
         fc3 = joints[1] + sp.face_above_neck_m * up / max(float(np.linalg.norm(up)), 1e-9)
         face = (self.camera.project(fc3[None])[0],
@@ -928,6 +939,8 @@ class FusionPipeline:
         shape = (sp.sd_px / sigma_min_px) ** 2 * np.eye(2)
         for k, h in enumerate(rows):
             cue, j = cues[k], self._HANDS[h][0]
+            if not self.skin_hands[h]:
+                continue
             if cue.uv is None:
                 self.skin_refused[cue.reason] = self.skin_refused.get(cue.reason, 0) + 1
                 continue

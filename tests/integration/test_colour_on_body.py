@@ -57,7 +57,10 @@ def _run(rig_inputs, on_body: float | None):
     # drift=None: this is the colour check alone. With the first-template drift check (on by
     # default after calibration) the thrown answer is mostly re-aligned onto the hand before
     # the colour check sees it (measured: only the right elbow was refused at frame 50)
-    params = PipelineParams(gate=wide, colour=ColourParams(on_body_widths=on_body), drift=None)
+    # skin=None: a hand measured by its skin (on by default since session 12) is used whatever
+    # its tracker answered, and this test is about the trackers' answers
+    params = PipelineParams(gate=wide, colour=ColourParams(on_body_widths=on_body), drift=None,
+                            skin=None)
     thrown: dict[str, _Thrown] = {}
 
     def factory(joint: str, seed: int) -> object:

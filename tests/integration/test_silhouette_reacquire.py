@@ -38,9 +38,12 @@ def rig_inputs():
 
 def _run(rig_inputs, silhouette: bool) -> tuple[np.ndarray, FusionPipeline]:
     subject, frames, truth = rig_inputs
+    # skin=None: this is the silhouette alone. With the skin hand cue (on by default since
+    # session 12) the thrown run also comes back without the silhouette (measured: the last
+    # frames 10.5 px off without it, 8.3 px with it)
     params = PipelineParams(colour=ColourParams(combine="none"),
                             silhouette=SilhouetteParams(lockout_only=False, every_frames=5)
-                            if silhouette else None)
+                            if silhouette else None, skin=None)
     pipe = FusionPipeline(subject, params, with_imu_only=False)
     err = np.full(len(frames), np.nan)
     for k, t_ns, image, q in frames:
