@@ -476,7 +476,6 @@ class FusionPipeline:
         self.skin_hands = np.zeros(2, dtype=bool)
         self.skin_used = np.zeros(2, dtype=np.int64)
         self.skin_refused: dict[str, int] = {}
-        self.skin_calibration_points = 0  # hand points the camera solve took from the cue
         #: the parts the subject colour check applies to (ColourParams.on_body_widths): those
         #: on the subject's colours on the first frame
         self.on_body_parts = np.ones(len(JOINTS), dtype=bool)
@@ -803,11 +802,6 @@ class FusionPipeline:
             if ok[i]:
                 self._learn(image, j, results[i])
         self._prev_track = out.copy()
-        sp = p.skin
-        if (sp is not None and sp.in_calibration and g is not None and pred is not None
-                and sigma is not None and self._frame_bgr is not None and self.skin_hands.any()):
-            rel, centers, ok, bones = self._skin_calibration_points(q, rel, centers, ok, bones,
-                                                                    seg, g, float(sigma[0]), sp)
         self._acc.add(self._frame_index, rel, centers, ok, bones, seg)
         if g is not None and self._acc.n_frames:
             g.fit(*self._acc.points())
@@ -922,7 +916,9 @@ class FusionPipeline:
         searched even when one is off, so a hand that took the other's blob is refused ("hands
         together") rather than measured there."""
         assert self.camera is not None and self._frame_bgr is not None
-        hand_m = self._hand_length_m()
+        subj = self.subject
+        stature = (subj.upper_arm_m + subj.forearm_m) / ARM_FRACTION_OF_STATURE
+        hand_m = HAND_FRACTION_OF_STATURE * stature
         rows, centres, wrists, radii, areas = [], [], [], [], []
         for h, (j, er, wr) in enumerate(self._HANDS):
             d = joints[wr] - joints[er]
@@ -952,55 +948,6 @@ class FusionPipeline:
             obs[j] = (float(z[0]), float(z[1]), 1.0)
             shapes[j] = shape
             self.skin_used[h] += 1
-
-    def _hand_length_m(self) -> float:
-        """The subject's hand length, m (a fraction of the stature the arm lengths give)."""
-        subj = self.subject
-        stature = (subj.upper_arm_m + subj.forearm_m) / ARM_FRACTION_OF_STATURE
-        return HAND_FRACTION_OF_STATURE * stature
-
-    def _skin_calibration_points(self, q: F64, rel: F64, centers: F64, ok: NDArray[np.bool_],
-                                 bones: F64, seg: NDArray[np.int64], g: CalibrationGuide,
-                                 sd_px: float, sp: SkinParams
-                                 ) -> tuple[F64, F64, NDArray[np.bool_], F64]:
-        """The calibration window's hand points from the skin cue: where a hand's skin blob is
-        found around the guide's predicted hand centre, its point is (IMU pose's hand centre,
-        blob centroid) instead of (wrist, tracker answer), its forearm bone lengthened to the
-        hand centre for the solve's heading model. Copies; the trackers are not touched."""
-        rel, centers, ok, bones = rel.copy(), centers.copy(), ok.copy(), bones.copy()
-        full = self.skeleton.relative(q) - self._drop(q)
-        half = 0.5 * self._hand_length_m()
-        pts, bpts, spts = [], [], []
-        for j, er, wr in self._HANDS:
-            i = JOINTS.index(j)
-            d = full[wr] - full[er]
-            pts.append(full[wr] + half * d / max(float(np.linalg.norm(d)), 1e-9))
-            b = bones[i].copy()
-            b[1] *= (self.subject.forearm_m + half) / self.subject.forearm_m
-            bpts.append(b)
-            spts.append(seg[i])
-        up = full[1] - full[0]
-        pts.append(full[1] + sp.face_above_neck_m * up / max(float(np.linalg.norm(up)), 1e-9))
-        bpts.append(np.zeros((2, 3)))
-        spts.append(np.zeros(2, dtype=np.int64))
-        uv = g.predict(np.array(pts), np.array(bpts), np.array(spts))
-        fit = g.fit_result
-        if uv is None or fit is None:
-            return rel, centers, ok, bones
-        radius = float(np.clip(sp.radius_sd * sd_px, *sp.radius_px))
-        area = 0.45 * (2.0 * half * fit.scale) ** 2
-        bgr = self._frame_bgr
-        assert bgr is not None
-        cues = find_hands(bgr, uv[:2], np.full(2, radius), np.full(2, area),
-                          (uv[2], sp.face_radius_m * fit.scale), sp)
-        for h, (j, _, _) in enumerate(self._HANDS):
-            cue = cues[h]
-            if not self.skin_hands[h] or cue.uv is None:
-                continue
-            i = JOINTS.index(j)
-            rel[i], centers[i], ok[i], bones[i] = pts[h], cue.uv, True, bpts[h]
-            self.skin_calibration_points += 1
-        return rel, centers, ok, bones
 
     def _step_fused(self, image: NDArray[np.uint8], t_ns: int, q: F64,
                     mask: NDArray[np.uint8], dt: float) -> FrameResult:

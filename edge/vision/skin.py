@@ -67,9 +67,6 @@ class SkinParams:
     max_area_hands: float = 3.0
     face_radius_m: float = 0.12
     face_above_neck_m: float = 0.12
-    # while the camera is being solved, the hands' calibration points are the skin centroids
-    # against the IMU pose's hand centres (searched around the calibration guide's prediction)
-    in_calibration: bool = False
 
     def __post_init__(self) -> None:
         for name in ("cr", "cb"):
