@@ -296,7 +296,9 @@ class FrameResult:
     (the baseline); ``gates`` one decision per part (the paper's three conditions);
     ``orientations`` fused (5, 4); ``used`` the parts the UKF took; ``innovation_rejected`` and
     ``off_body_rejected`` the parts the gate accepted but the UKF's innovation check or the
-    subject colour check (``ColourParams.on_body_widths``) refused.
+    subject colour check (``ColourParams.on_body_widths``) refused. ``skin_measured``: the hands
+    the UKF was given the skin cue's measurement for instead of their tracker's answer
+    (``PipelineParams.skin``; ``used`` and ``innovation_rejected`` then say what became of it).
     """
 
     seq: int
@@ -314,6 +316,7 @@ class FrameResult:
     used: tuple[str, ...] = ()
     innovation_rejected: tuple[str, ...] = ()
     off_body_rejected: tuple[str, ...] = ()
+    skin_measured: tuple[str, ...] = ()
 
 
 TrackerFactory = Callable[[str, int], object]
@@ -906,7 +909,8 @@ class FusionPipeline:
                             100.0 * share)
 
     def _skin_observe(self, joints: F64, sig: F64, obs: dict[str, tuple[float, float, float]],
-                      shapes: dict[str, F64], sp: SkinParams, sigma_min_px: float) -> None:
+                      shapes: dict[str, F64], sp: SkinParams, sigma_min_px: float
+                      ) -> tuple[str, ...]:
         """Replace the hands' observations by the skin cue where it finds them.
 
         The blob's centroid is the hand's middle; the wrist measurement is the centroid less the
@@ -937,6 +941,7 @@ class FusionPipeline:
         cues = find_hands(self._frame_bgr, np.array(centres), np.array(radii), np.array(areas),
                           face, sp)
         shape = (sp.sd_px / sigma_min_px) ** 2 * np.eye(2)
+        measured: list[str] = []
         for k, h in enumerate(rows):
             cue, j = cues[k], self._HANDS[h][0]
             if not self.skin_hands[h]:
@@ -948,6 +953,8 @@ class FusionPipeline:
             obs[j] = (float(z[0]), float(z[1]), 1.0)
             shapes[j] = shape
             self.skin_used[h] += 1
+            measured.append(j)
+        return tuple(measured)
 
     def _step_fused(self, image: NDArray[np.uint8], t_ns: int, q: F64,
                     mask: NDArray[np.uint8], dt: float) -> FrameResult:
@@ -1013,9 +1020,11 @@ class FusionPipeline:
                 f = p.agreed_variance if self._drift_agree[i] else p.disagreed_variance
                 if f is not None:
                     shapes[j] = f * shapes.get(j, np.eye(2))
+        skin_measured: tuple[str, ...] = ()
         if p.skin is not None and self._frame_bgr is not None and self.skin_hands.any():
             shapes = {} if shapes is None else shapes
-            self._skin_observe(joints, sig, obs, shapes, p.skin, ukf.params.sigma_px_min)
+            skin_measured = self._skin_observe(joints, sig, obs, shapes, p.skin,
+                                               ukf.params.sigma_px_min)
         upd = ukf.update(obs, feet=self._feet_cue(ukf), shapes=shapes)
         fused3 = ukf.predicted_joints()
         fused = self.camera.project(fused3[list(TRACKED_ROWS)])
@@ -1073,7 +1082,7 @@ class FusionPipeline:
                            fused_3d=fused3, predicted_px=pred, imu_only_px=io_px,
                            imu_only_3d=io_3d, orientations=ukf.orientations(),
                            used=upd.used, innovation_rejected=upd.rejected_innovation,
-                           off_body_rejected=off_body)
+                           off_body_rejected=off_body, skin_measured=skin_measured)
 
     def _silhouette(self, f: PoseUKF, name: str) -> bool:
         """Ask the silhouette where filter ``f``'s pose stands; move its root there when the

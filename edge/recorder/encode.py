@@ -50,6 +50,7 @@ LOG_LEVELS: dict[str, int] = {"debug": 1, "info": 2, "warning": 3, "error": 4, "
 GATE_KEYS: tuple[str, ...] = (
     "accepted", "appearance_ok", "position_ok", "distances_ok",
     "appearance_change", "position_diff_px", "distances_change_px", "used", "refused_by",
+    "measured_by",
 )
 
 
@@ -219,6 +220,7 @@ def _gate(msg: Any, joint: str, g: Mapping[str, Any]) -> None:
     msg.distances_change_px = float(g.get("distances_change_px", math.nan))
     msg.used = bool(g.get("used", msg.accepted))  # (a caller that does not say: as accepted)
     msg.refused_by = str(g.get("refused_by", ""))
+    msg.measured_by = str(g.get("measured_by", "tracker"))
 
 
 def pose_messages(t_ns: int, segments: Mapping[str, Sequence[float]],
@@ -277,8 +279,9 @@ def joints2d_messages(t_ns: int, camera: str, joints2d: Mapping[str, Sequence[fl
     """(/camera/annotations ImageAnnotations, /vision/joints2d Joints2D) for one frame.
 
     Tracked points are green when their gate accepted the update, red when it did not, orange
-    when it did but the part was refused after it (``refused_by``), grey when no gate decision
-    was given; IMU predictions are blue.
+    when it did but the part was refused after it (``refused_by``), cyan for a hand the UKF
+    took from its skin (``measured_by`` "skin", whatever its tracker's gate said), grey when no
+    gate decision was given; IMU predictions are blue.
     """
     utc = t_ns + utc_offset_ns
     conf = confidence or {}
@@ -302,6 +305,8 @@ def joints2d_messages(t_ns: int, camera: str, joints2d: Mapping[str, Sequence[fl
         c = tracked.outline_colors.add(a=1.0)
         if j not in gts:
             c.r = c.g = c.b = 0.7
+        elif gts[j].get("measured_by") == "skin" and gts[j].get("used", True):
+            c.g = c.b = 1.0  # measured by the hand's skin: cyan
         elif gts[j].get("accepted", False) and gts[j].get("used", True):
             c.g = 1.0
         elif gts[j].get("accepted", False):

@@ -382,7 +382,8 @@ class Recorder:
         world); ``joints3d``: joint -> xyz m. Writes /tf, /skeleton, /fusion/pose; with
         ``joints2d`` (joint -> (u, v) px) also /camera/annotations and /vision/joints2d.
         ``gates``: joint -> {accepted, appearance_ok, position_ok, distances_ok,
-        appearance_change, position_diff_px, distances_change_px, used, refused_by}."""
+        appearance_change, position_diff_px, distances_change_px, used, refused_by,
+        measured_by}."""
         ok = self._put(_POSE, (t_ns, dict(segments), dict(joints3d), gates))
         if joints2d is not None:
             ok = self.write_joints2d(t_ns, joints2d, confidence, predicted, gates, camera) and ok

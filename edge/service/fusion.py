@@ -255,8 +255,12 @@ def file_bootstrap(path: Path, subject: SubjectMeasurements) -> tuple[Bootstrap,
 
 
 def _gate_dict(g: Any, result: Any) -> dict[str, Any]:
+    # a hand measured by its skin (PipelineParams.skin): the gate judged its tracker, whose
+    # answer the UKF was not given, so only the innovation check can have refused the part
+    skin = g.joint in getattr(result, "skin_measured", ())
     refused = ("innovation" if g.joint in getattr(result, "innovation_rejected", ()) else
-               "off_body" if g.joint in getattr(result, "off_body_rejected", ()) else "")
+               "off_body" if (not skin and g.joint in getattr(result, "off_body_rejected", ()))
+               else "")
     # while calibrating there is no UKF: an accepted part goes to the camera's points
     used = (g.joint in result.used) if result.calibrated else bool(g.accepted)
     return {"accepted": bool(g.accepted), "appearance_ok": bool(g.appearance_ok),
@@ -264,7 +268,7 @@ def _gate_dict(g: Any, result: Any) -> dict[str, Any]:
             "appearance_change": float(g.appearance_change),
             "position_diff_px": float(abs(g.position_change - g.imu_position_change)),
             "distances_change_px": float(g.distance_change), "used": used,
-            "refused_by": refused}
+            "refused_by": refused, "measured_by": "skin" if skin else "tracker"}
 
 
 def publish_result(rec: Any, frame: Frame, result: Any) -> None:

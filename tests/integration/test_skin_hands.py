@@ -65,7 +65,7 @@ def test_the_blob_is_the_projected_hand_centre(rig_inputs) -> None:
 def _run(frames, truth, subject, skin: SkinParams | None):
     params = PipelineParams(skin=skin)
     pipe = FusionPipeline(subject, params, with_imu_only=False)
-    fused, cal = [], []
+    fused, cal, measured = [], [], 0
     for k, t_ns, image, q in frames:
         if k == 0:
             res = pipe.start(image, t_ns, q, boxes_from_points(truth[0], subject, params.box_m))
@@ -73,6 +73,12 @@ def _run(frames, truth, subject, skin: SkinParams | None):
             res = pipe.step(image, t_ns, q)
         fused.append(res.fused_px)
         cal.append(res.calibrated)
+        # FrameResult says which hands the skin measured; each was fused or refused by the
+        # innovation check
+        assert set(res.skin_measured) <= {"left_hand", "right_hand"}
+        assert all(j in res.used or j in res.innovation_rejected for j in res.skin_measured)
+        measured += len(res.skin_measured)
+    assert measured == int(pipe.skin_used.sum())
     return pipe, np.array(fused), np.array(cal)
 
 

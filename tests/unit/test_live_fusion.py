@@ -114,6 +114,19 @@ def test_gate_log_says_which_accepted_parts_were_used() -> None:
     assert d["left_elbow"]["refused_by"] == "innovation" and not d["left_elbow"]["used"]
     assert d["right_hand"]["used"] and d["right_hand"]["refused_by"] == ""
     assert not d["right_elbow"]["accepted"] and not d["right_elbow"]["used"]
+    assert all(d[j]["measured_by"] == "tracker" for j in d)
+    # the hands measured by their skin: the left one whose tracker answer the colour check
+    # refused is used (refused_by says nothing of its tracker), the right one the UKF's
+    # innovation check refused says so
+    sk = FrameResult(41, 0, True, np.zeros((6, 2)), np.zeros((6, 2)), np.ones(6), gates,
+                     used=("left_hand",), innovation_rejected=("right_hand",),
+                     off_body_rejected=("left_hand",), skin_measured=("left_hand", "right_hand"))
+    d = {g.joint: _gate_dict(g, sk) for g in gates}
+    assert d["left_hand"]["measured_by"] == "skin" and d["left_hand"]["used"]
+    assert d["left_hand"]["refused_by"] == ""
+    assert d["right_hand"]["measured_by"] == "skin"
+    assert d["right_hand"]["refused_by"] == "innovation"
+    assert d["left_elbow"]["measured_by"] == "tracker"
     # while calibrating (no UKF) an accepted part counts as used (it goes to the camera)
     cal = FrameResult(5, 0, False, np.zeros((6, 2)), np.zeros((6, 2)), np.ones(6), gates)
     assert _gate_dict(gates[0], cal)["used"] and not _gate_dict(gates[3], cal)["used"]

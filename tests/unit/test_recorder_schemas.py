@@ -101,6 +101,18 @@ def test_pose_and_joint_messages() -> None:
                                  None, None, refused, 0)
     cols = ann.points[0].outline_colors
     assert (cols[0].r, cols[0].g) == (1.0, 0.6) and (cols[1].r, cols[1].g) == (0.0, 1.0)
+    assert g["left_hand"].measured_by == "tracker"  # not said: its tracker
+    # a hand measured by its skin although its tracker's gate rejected the update: cyan
+    skin = {"left_hand": {"accepted": False, "used": True, "measured_by": "skin"},
+            "left_elbow": {"accepted": False, "used": False}}
+    _, _, fused = E.pose_messages(10, q, j, skin, 100)
+    g = {x.joint: x for x in fused.gates}
+    assert g["left_hand"].measured_by == "skin" and g["left_hand"].used
+    ann, _ = E.joints2d_messages(10, "cam", {"left_elbow": (100, 200), "left_hand": (90, 260)},
+                                 None, None, skin, 0)
+    cols = ann.points[0].outline_colors
+    assert (cols[0].r, cols[0].g, cols[0].b) == (1.0, 0.0, 0.0)
+    assert (cols[1].r, cols[1].g, cols[1].b) == (0.0, 1.0, 1.0)
 
 
 def test_event_and_log_encoders() -> None:
