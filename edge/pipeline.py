@@ -923,13 +923,12 @@ class FusionPipeline:
         subj = self.subject
         stature = (subj.upper_arm_m + subj.forearm_m) / ARM_FRACTION_OF_STATURE
         hand_m = HAND_FRACTION_OF_STATURE * stature
-        rows, centres, wrists, radii, areas = [], [], [], [], []
-        for h, (j, er, wr) in enumerate(self._HANDS):
+        centres, wrists, radii, areas = [], [], [], []
+        for j, er, wr in self._HANDS:
             d = joints[wr] - joints[er]
             c3 = joints[wr] + 0.5 * hand_m * d / max(float(np.linalg.norm(d)), 1e-9)
             uv = self.camera.project(np.stack([joints[wr], c3]))
             ppm = float(self.camera.jacobian_scale(c3))
-            rows.append(h)
             wrists.append(uv[0])
             centres.append(uv[1])
             radii.append(float(np.clip(sp.radius_sd * sig[JOINTS.index(j)], *sp.radius_px)))
@@ -942,14 +941,13 @@ class FusionPipeline:
                           face, sp)
         shape = (sp.sd_px / sigma_min_px) ** 2 * np.eye(2)
         measured: list[str] = []
-        for k, h in enumerate(rows):
-            cue, j = cues[k], self._HANDS[h][0]
+        for h, (cue, (j, _, _)) in enumerate(zip(cues, self._HANDS, strict=True)):
             if not self.skin_hands[h]:
                 continue
             if cue.uv is None:
                 self.skin_refused[cue.reason] = self.skin_refused.get(cue.reason, 0) + 1
                 continue
-            z = cue.uv - (centres[k] - wrists[k])
+            z = cue.uv - (centres[h] - wrists[h])
             obs[j] = (float(z[0]), float(z[1]), 1.0)
             shapes[j] = shape
             self.skin_used[h] += 1
