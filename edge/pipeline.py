@@ -888,7 +888,8 @@ class FusionPipeline:
 
     def _skin_start(self, image: NDArray[np.uint8], boxes: Mapping[str, Box]) -> None:
         """Which hands the skin cue (``PipelineParams.skin``) measures: those whose first-frame
-        box shows skin (a grey camera or gloves: none, said once in the log). Boxes projected
+        box shows skin and whose elbow's box (the sleeve) hardly does (a grey camera, gloves,
+        bare or skin-coloured sleeves: none, said once in the log). Boxes projected
         from the IMU pose (the automatic start) are 9-35 px off their joints, so there the box
         looked in is twice the size (on short_test's automatic start the left hand's own box
         showed no skin)."""
@@ -898,15 +899,23 @@ class FusionPipeline:
             log.warning("skin hand cue off: the camera gives no colour")
             return
         grow = 1.0 if self.anchored else 2.0
+
+        def share(joint: str, scale: float) -> float:
+            x, y, w, ht = (float(v) for v in boxes[joint])
+            return skin_share(image, (x - 0.5 * (scale - 1.0) * w, y - 0.5 * (scale - 1.0) * ht,
+                                      scale * w, scale * ht), sp)
+
         for h, (j, _, _) in enumerate(self._HANDS):
-            x, y, w, ht = (float(v) for v in boxes[j])
-            box = (x - 0.5 * (grow - 1.0) * w, y - 0.5 * (grow - 1.0) * ht, grow * w, grow * ht)
-            share = skin_share(image, box, sp)
-            self.skin_hands[h] = share >= 0.02
-            if not self.skin_hands[h]:
-                log.warning("skin hand cue off for the %s: its first-frame box shows %.1f %% "
-                            "skin (gloves, a sleeve over it?)", j.replace("_", " "),
-                            100.0 * share)
+            side = j.split("_")[0]
+            hand, sleeve = share(j, grow), share(f"{side}_elbow", 1.0)
+            self.skin_hands[h] = hand >= sp.min_hand_share and sleeve <= sp.max_sleeve_share
+            if hand < sp.min_hand_share:
+                log.warning("skin hand cue off for the %s hand: its first-frame box shows %.1f %% "
+                            "skin (gloves, a sleeve over it?)", side, 100.0 * hand)
+            elif sleeve > sp.max_sleeve_share:
+                log.warning("skin hand cue off for the %s hand: the %s elbow's first-frame box "
+                            "shows %.0f %% skin colour (short or skin-coloured sleeves: the "
+                            "blob would not be the hand's)", side, side, 100.0 * sleeve)
 
     def _skin_observe(self, joints: F64, sig: F64, obs: dict[str, tuple[float, float, float]],
                       shapes: dict[str, F64], sp: SkinParams, sigma_min_px: float

@@ -26,8 +26,9 @@ Measured offline before it was wired in (truth-centred windows jittered by 10 px
 of 400 frames; median |centroid - projected hand centre|, px): short_test 3.3 / 6.8 (left /
 right), punch_walking 5.6 / 9.1, wash_self 4.1 / 7.9, the held-out h_short_a 5.7 / 9.6; the
 90th percentiles are 14-29 px (the other hand, the face): what the UKF's innovation check is
-for. Frames without colour (grey cameras) and a first frame showing no skin in a hand's box
-(gloves) switch the cue off for that hand; the pipeline says so once.
+for. Frames without colour (grey cameras), a first frame showing no skin in a hand's box
+(gloves) and one showing skin colour at the hand's elbow (short sleeves, a skin-coloured shirt:
+the blob would be the arm) switch the cue off for that hand; the pipeline says so once.
 """
 
 from __future__ import annotations
@@ -67,6 +68,13 @@ class SkinParams:
     max_area_hands: float = 3.0
     face_radius_m: float = 0.12
     face_above_neck_m: float = 0.12
+    # at the start (first-frame boxes): a hand is measured when its box shows at least
+    # min_hand_share skin and its elbow's box (the sleeve) at most max_sleeve_share. The rig's
+    # first frames (ten scenarios): hands 0.16-0.28, elbows 0.00-0.07; a beige shirt (BGR 120,
+    # 170, 210, inside the chroma box) 0.55-0.83 at the elbows, where the cue took the whole arm
+    # (punch_walking 23.0 -> 46.0 px with it)
+    min_hand_share: float = 0.02
+    max_sleeve_share: float = 0.25
 
     def __post_init__(self) -> None:
         for name in ("cr", "cb"):
@@ -78,6 +86,8 @@ class SkinParams:
         lo, hi = self.radius_px
         if not (0 < lo <= hi):
             raise SkinError(f"radius_px must be 0 < low <= high, got {self.radius_px}")
+        if not (0.0 <= self.min_hand_share <= 1.0 and 0.0 <= self.max_sleeve_share <= 1.0):
+            raise SkinError("min_hand_share and max_sleeve_share are shares, 0..1")
         if self.radius_sd <= 0 or self.min_area_px < 1 or self.max_area_hands <= 0:
             raise SkinError("radius_sd and max_area_hands must be positive, min_area_px >= 1")
 

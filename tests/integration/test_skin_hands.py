@@ -121,3 +121,17 @@ def test_a_hand_without_skin_in_its_box_is_not_measured(rig_inputs, caplog) -> N
         pipe.start(gloved, t_ns, q, boxes)
     assert pipe.skin_hands.tolist() == [True, False]
     assert "right hand" in caplog.text
+
+
+def test_a_skin_coloured_sleeve_switches_its_hand_off(rig_inputs, caplog) -> None:
+    rig, inp, frames = rig_inputs
+    _k, t_ns, image, q = frames[0]
+    boxes = boxes_from_points(inp["truth_px"][0], rig.subject, 0.2)
+    x, y, w, h = (int(round(v)) for v in boxes["left_elbow"])
+    bare = image.copy()
+    bare[max(0, y):y + h, max(0, x):x + w] = (120, 150, 200)  # the rig's skin at the elbow
+    pipe = FusionPipeline(rig.subject, PipelineParams(skin=SkinParams()), with_imu_only=False)
+    with caplog.at_level(logging.WARNING, logger="edge.pipeline"):
+        pipe.start(bare, t_ns, q, boxes)
+    assert pipe.skin_hands.tolist() == [False, True]
+    assert "left elbow" in caplog.text and "sleeves" in caplog.text

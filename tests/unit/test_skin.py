@@ -79,3 +79,5 @@ def test_bad_parameters_are_refused() -> None:
         SkinParams(sd_px=0.0)
     with pytest.raises(SkinError, match="radius_px"):
         SkinParams(radius_px=(30.0, 10.0))
+    with pytest.raises(SkinError, match="shares"):
+        SkinParams(max_sleeve_share=1.5)
