@@ -148,6 +148,14 @@ class FusionConfig:
         "from one accepted answer in this many (1: every one, the paper's; 0: none, the "
         "templates stay as they are once calibrated: the first frame's after a start from given "
         "boxes, else those learnt while calibrating)", min=0)
+    # the hands measured by their skin colour (edge.vision.skin; PipelineParams.skin, on by
+    # default): off for subjects it does not suit (edge/fusion/README.md: on the rig's
+    # punch_walking with a lighter or darker skin than its default the fused joints were worse
+    # with it)
+    skin_hands: bool = _spec(
+        True, "measure the hands by their skin colour (the skin blob at each predicted hand) "
+        "instead of their trackers' answers; gloves, sleeves over the hands and grey cameras "
+        "switch it off by themselves")
     # The paper (Sec. II-C) gives the three gate conditions but not their values. The defaults
     # are the gate's own (edge.fusion.gating.GateParams, chosen on the training scenario), so
     # there is one source of truth; the pixel conditions are fractions of the subject's projected

@@ -123,6 +123,8 @@ class LiveFusion:
 
         params = PipelineParams(solve_lag_frames=cfg.fusion.background_solve_frames,
                                 learn_after_calibration=cfg.fusion.learn_after_calibration)
+        if not cfg.fusion.skin_hands:
+            params = replace(params, skin=None)
         if cfg.camera is not None:
             # the lens's field of view (load_config checked it is 0 or 30-120 deg)
             hfov = cfg.camera.hfov_deg

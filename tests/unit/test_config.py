@@ -217,3 +217,17 @@ def test_the_lens_field_of_view_reaches_the_self_calibration(tmp_path: Path) -> 
         load_config(write(tmp_path, FULL), env={}, overrides={"camera.hfov_deg": 20})
     with pytest.raises(ConfigError, match="hfov_deg"):
         load_config(write(tmp_path, FULL), env={}, overrides={"camera.hfov_deg": 150})
+
+
+def test_skin_hands_switch(tmp_path: Path) -> None:
+    # fusion.skin_hands: the skin hand cue, on by default like PipelineParams.skin
+    from edge.pipeline import PipelineParams
+    from edge.service.fusion import LiveFusion
+
+    cfg = load_config(write(tmp_path, FULL), env={})
+    assert cfg.fusion.skin_hands and PipelineParams().skin is not None
+    assert LiveFusion.from_config(cfg).pipeline.params.skin is not None
+    cfg = load_config(write(tmp_path, FULL), env={}, overrides={"fusion.skin_hands": False})
+    assert LiveFusion.from_config(cfg).pipeline.params.skin is None
+    with pytest.raises(ConfigError, match="skin_hands"):
+        load_config(write(tmp_path, FULL), env={}, overrides={"fusion.skin_hands": "maybe"})
