@@ -73,6 +73,10 @@ class SkinParams:
     # first frames (ten scenarios): hands 0.16-0.28, elbows 0.00-0.07; a beige shirt (BGR 120,
     # 170, 210, inside the chroma box) 0.55-0.83 at the elbows, where the cue took the whole arm
     # (punch_walking 23.0 -> 46.0 px with it)
+    # refusals of the nearest blob: fewer pixels than min_area_hands projected hand areas, or
+    # its nearest pixel farther than max_distance_px from the predicted hand centre (None: off)
+    min_area_hands: float = 0.0
+    max_distance_px: float | None = None
     min_hand_share: float = 0.02
     max_sleeve_share: float = 0.25
 
@@ -165,6 +169,12 @@ def find_hands(bgr: NDArray[np.uint8], centres: F64, radii: F64, hand_area_px: F
             out[i] = HandCue(None, 0, float("nan"), "no skin near the predicted hand")
             continue
         area = int(stats[best, cv2.CC_STAT_AREA])
+        if params.max_distance_px is not None and best_d > params.max_distance_px:
+            out[i] = HandCue(None, area, best_d, "skin blob too far from the predicted hand")
+            continue
+        if area < params.min_area_hands * float(hand_area_px[i]):
+            out[i] = HandCue(None, area, best_d, "skin blob too small for a hand")
+            continue
         if area > params.max_area_hands * max(float(hand_area_px[i]), 1.0):
             out[i] = HandCue(None, area, best_d, "skin blob too large for a hand (bare arm, "
                              "face)")
