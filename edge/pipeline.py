@@ -200,9 +200,9 @@ class PipelineParams:
     skin is measured as the skin blob nearest its predicted centre, and that measurement (the
     centroid less the predicted wrist-to-hand-centre offset, sd ``SkinParams.sd_px``) replaces
     the hand tracker's answer in the update of both filters; the hand trackers still run (the
-    gate's third condition and the logs use them). Twenty 400-frame runs (ten scenarios, seeds
-    0-1): ours 21.7 -> 16.6 px, IMU-only 23.0 -> 21.3, joints below IMU-only 90 -> 100 of 120
-    (fusion README).
+    gate's third condition and the logs use them). Eighty 400-frame runs (ten scenarios,
+    tracker seeds 0-7): ours 22.4 -> 15.9 px, IMU-only 22.5 -> 20.6, joints below IMU-only
+    291 -> 408 of 480; worse on other skin tones in one scenario of two (fusion README).
     """
 
     tracker: str = "lsst"
