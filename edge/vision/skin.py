@@ -16,7 +16,8 @@ two (hand centre = wrist + half a hand length along the forearm: hand length 0.1
 Drillis & Contini via Winter, *Biomechanics and Motor Control of Human Movement*, Table 4.1; a
 wrist bent away from the forearm's line is the model's error). Refused, so nothing is measured:
 
-* no skin pixel in the window, or the nearest blob further than the radius;
+* no skin pixel in the window, or the nearest blob further than the radius, or than
+  ``max_distance_px`` (12 px), or smaller than ``min_area_hands`` (0.15) projected hand areas;
 * a blob larger than ``max_area_hands`` projected hand areas (an arm in short sleeves, the
   face, the hands together with the face): its centroid is not the hand's;
 * both hands picking the same blob (hands together): neither is measured;
@@ -73,10 +74,15 @@ class SkinParams:
     # first frames (ten scenarios): hands 0.16-0.28, elbows 0.00-0.07; a beige shirt (BGR 120,
     # 170, 210, inside the chroma box) 0.55-0.83 at the elbows, where the cue took the whole arm
     # (punch_walking 23.0 -> 46.0 px with it)
-    # refusals of the nearest blob: fewer pixels than min_area_hands projected hand areas, or
-    # its nearest pixel farther than max_distance_px from the predicted hand centre (None: off)
-    min_area_hands: float = 0.0
-    max_distance_px: float | None = None
+    # refusals of the nearest blob: fewer pixels than min_area_hands projected hand areas (a
+    # fragment: a shaded hand's edge, a face's rim), or its nearest pixel farther than
+    # max_distance_px from the predicted hand centre (None: off). On the rig's punch_walking
+    # with a light skin the wrong blobs the UKF took were a median 8.4 px from the prediction
+    # (the right ones 0.8, 90 % within 7.4) and a median 0.28 hand areas (right ones 0.42):
+    # with 12 px and 0.15 its three tracker seeds went 25.0 / 23.7 / 24.2 -> 10.1 / 9.8 /
+    # 13.5 px and the ten-run harness improved too (fusion README)
+    min_area_hands: float = 0.15
+    max_distance_px: float | None = 12.0
     min_hand_share: float = 0.02
     max_sleeve_share: float = 0.25
 

@@ -49,8 +49,10 @@ def test_the_blob_is_the_projected_hand_centre(rig_inputs) -> None:
             centres.append(rig.camera.project(t3[wr] + 0.5 * hand_m * d / np.linalg.norm(d))[0][0])
         centres = np.array(centres)
         pred = centres + rng.normal(0.0, 8.0, centres.shape)  # a prediction ~10 px off
+        # the centroid's accuracy: the refusals of far and small blobs are off here (their
+        # own test is in tests/unit/test_skin.py; the pipeline test below runs the defaults)
         cues = find_hands(image, pred, np.array([30.0, 30.0]), np.array([400.0, 400.0]), None,
-                          SkinParams())
+                          SkinParams(max_distance_px=None, min_area_hands=0.0))
         n += 1
         for h in (0, 1):
             if cues[h].uv is not None:

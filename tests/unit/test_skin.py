@@ -67,6 +67,15 @@ def test_refusals_say_why() -> None:
     cues = find_hands(im, np.array([[160.0, 55.0], [230.0, 160.0]]), r30,
                       np.array([600.0, 150.0]), (np.array([160.0, 30.0]), 12.0), p)
     assert cues[0].uv is None and "face" in cues[0].reason and cues[1].uv is not None
+    # a blob whose nearest pixel is more than max_distance_px from the prediction, and one
+    # smaller than min_area_hands hands
+    im2 = scene([(100, 150), (230, 160)])
+    off = find_hands(im2, np.array([[100.0, 170.0], [230.0, 160.0]]), r30, a, None,
+                     SkinParams(max_distance_px=12.0))
+    assert off[0].uv is None and "too far" in off[0].reason and off[1].uv is not None
+    small = find_hands(im2, np.array([[100.0, 150.0], [230.0, 160.0]]), r30,
+                       np.array([150.0, 1500.0]), None, SkinParams(min_area_hands=0.15))
+    assert small[0].uv is not None and small[1].uv is None and "too small" in small[1].reason
     # no prediction
     nan = find_hands(im, np.full((2, 2), np.nan), r30, a, None, p)
     assert all(c.uv is None and c.reason == "no prediction" for c in nan)
