@@ -13,7 +13,7 @@ radius, and returns the centroid of the skin blob nearest the predicted hand cen
 there is none. The centroid is the hand's middle, not the wrist the skeleton ends at: the
 pipeline turns it into a wrist measurement by the offset the predicted pose gives between the
 two (hand centre = wrist + half a hand length along the forearm: hand length 0.108 x stature,
-Drillis & Contini via Winter, *Biomechanics and Motor Control of Human Movement*, Table 4.1; a
+Drillis & Contini via Winter, *Biomechanics and Motor Control of Human Movement*, Fig. 4.1; a
 wrist bent away from the forearm's line is the model's error). Refused, so nothing is measured:
 
 * no skin pixel in the window, or the nearest blob further than the radius, or than
@@ -42,7 +42,7 @@ from numpy.typing import NDArray
 
 F64 = NDArray[np.float64]
 
-#: hand length as a fraction of stature (Drillis & Contini, in Winter's Table 4.1)
+#: hand length as a fraction of stature (Drillis & Contini, in Winter's Fig. 4.1)
 HAND_FRACTION_OF_STATURE = 0.108
 
 
