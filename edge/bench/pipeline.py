@@ -14,6 +14,7 @@ import argparse
 import json
 import sys
 import time
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -44,6 +45,8 @@ def main(words: list[str], argv: list[str]) -> int:
     p.add_argument("--tracker", default="lsst", choices=("lsst", "ivt", "mil"))
     p.add_argument("--particles", type=int, default=None,
                    help="particles per tracker (default: the pipeline's default)")
+    p.add_argument("--no-skin", action="store_true",
+                   help="without the skin hand cue (PipelineParams.skin), to see its cost")
     args = p.parse_args(argv)
 
     import cv2
@@ -62,6 +65,8 @@ def main(words: list[str], argv: list[str]) -> int:
         if args.particles < 10:
             p.error("--particles must be >= 10")
         params = PipelineParams(tracker=args.tracker, n_particles=args.particles)
+    if args.no_skin:
+        params = replace(params, skin=None)
     pipe = FusionPipeline(d["subject"], params, with_imu_only=False)
     boxes = boxes_from_points(d["truth_px"][0], d["subject"], params.box_m)
     pipe.start(d["images"][0], d["t"][0], d["q"][0], boxes)
@@ -95,6 +100,7 @@ def main(words: list[str], argv: list[str]) -> int:
         "fps_mil6": 1.0 / mmed, "ms_per_frame_mil6_median": mmed * 1e3,
         "ratio_vs_mil6": mmed / med, "frames_timed": len(times), "tracker": args.tracker,
         "n_particles": params.n_particles, "mog_downscale": params.mog_downscale,
+        "skin": params.skin is not None,
         "frame_size": list(d["images"][0].shape[1::-1]), "target_fps": 50.0,
         "calibration_frames": pipe.calibration_info.get("at_frame"),
     }
