@@ -111,29 +111,28 @@ def test_grey_frames_switch_the_cue_off_and_say_so(rig_inputs, caplog) -> None:
     assert "no colour" in caplog.text
 
 
-def test_a_hand_without_skin_in_its_box_is_not_measured(rig_inputs, caplog) -> None:
+def _start_painted(rig_inputs, caplog, joint: str, bgr: tuple[int, int, int]):
+    """A pipeline started on the first frame with ``joint``'s box painted ``bgr``."""
     rig, inp, frames = rig_inputs
     _k, t_ns, image, q = frames[0]
     boxes = boxes_from_points(inp["truth_px"][0], rig.subject, 0.2)
-    x, y, w, h = (int(round(v)) for v in boxes["right_hand"])
-    gloved = image.copy()
-    gloved[max(0, y):y + h, max(0, x):x + w] = (40, 40, 40)  # a dark glove over the box
+    x, y, w, h = (int(round(v)) for v in boxes[joint])
+    painted = image.copy()
+    painted[max(0, y):y + h, max(0, x):x + w] = bgr
     pipe = FusionPipeline(rig.subject, PipelineParams(skin=SkinParams()), with_imu_only=False)
     with caplog.at_level(logging.WARNING, logger="edge.pipeline"):
-        pipe.start(gloved, t_ns, q, boxes)
+        pipe.start(painted, t_ns, q, boxes)
+    return pipe
+
+
+def test_a_hand_without_skin_in_its_box_is_not_measured(rig_inputs, caplog) -> None:
+    pipe = _start_painted(rig_inputs, caplog, "right_hand", (40, 40, 40))  # a dark glove
     assert pipe.skin_hands.tolist() == [True, False]
     assert "right hand" in caplog.text
 
 
 def test_a_skin_coloured_sleeve_switches_its_hand_off(rig_inputs, caplog) -> None:
-    rig, inp, frames = rig_inputs
-    _k, t_ns, image, q = frames[0]
-    boxes = boxes_from_points(inp["truth_px"][0], rig.subject, 0.2)
-    x, y, w, h = (int(round(v)) for v in boxes["left_elbow"])
-    bare = image.copy()
-    bare[max(0, y):y + h, max(0, x):x + w] = (120, 150, 200)  # the rig's skin at the elbow
-    pipe = FusionPipeline(rig.subject, PipelineParams(skin=SkinParams()), with_imu_only=False)
-    with caplog.at_level(logging.WARNING, logger="edge.pipeline"):
-        pipe.start(bare, t_ns, q, boxes)
+    # the rig's skin colour over the left elbow's box (a bare forearm, a beige sleeve)
+    pipe = _start_painted(rig_inputs, caplog, "left_elbow", (120, 150, 200))
     assert pipe.skin_hands.tolist() == [False, True]
     assert "left elbow" in caplog.text and "sleeves" in caplog.text
