@@ -155,19 +155,18 @@ def find_hands(bgr: NDArray[np.uint8], centres: F64, radii: F64, hand_area_px: F
     if x1 <= x0 or y1 <= y0:
         return [HandCue(None, 0, float("nan"), "off the image")] * n
     mask = skin_mask(bgr[y0:y1, x0:x1], params).astype(np.uint8)
-    count, lab, stats, cents = cv2.connectedComponentsWithStats(mask, connectivity=8)
+    _, lab, stats, cents = cv2.connectedComponentsWithStats(mask, connectivity=8)
     ys, xs = np.nonzero(lab)
     labels = lab[ys, xs]
     picked: list[int] = []
     for i in range(n):
         c, r = centres[i], float(radii[i])
-        near = np.hypot(xs + x0 - c[0], ys + y0 - c[1]) <= r
+        dist = np.hypot(xs + x0 - c[0], ys + y0 - c[1])  # of every skin pixel
         best, best_d = -1, np.inf
-        for b in np.unique(labels[near]):
+        for b in np.unique(labels[dist <= r]):
             if stats[b, cv2.CC_STAT_AREA] < params.min_area_px:
                 continue
-            sel = labels == b
-            d = float(np.min(np.hypot(xs[sel] + x0 - c[0], ys[sel] + y0 - c[1])))
+            d = float(np.min(dist[labels == b]))
             if d < best_d:
                 best, best_d = int(b), d
         picked.append(best)
