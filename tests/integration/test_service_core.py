@@ -653,6 +653,10 @@ class GapEngine(FakeEngine):
         self.gaps: list[dict[str, int]] = []
         self.order_ok = True
         self.last_extrapolation_ns: dict[str, int] = {}
+        # per frame, how long after its own time it reached the engine (ns): the bus held it
+        # at least this long. Measured from the frame's time, not from its arrival at the host,
+        # so a camera thread the scheduler woke late cannot shorten it
+        self.held_ns: list[int] = []
 
     def on_imu(self, s: ImuSample) -> None:
         super().on_imu(s)
@@ -663,6 +667,7 @@ class GapEngine(FakeEngine):
     def on_frame(self, f: Frame) -> Any:
         gap = {n: f.t_sample_ns - t for n, t in self.newest.items()}
         self.gaps.append(gap)
+        self.held_ns.append(time.monotonic_ns() - f.t_sample_ns)
         # as LiveFusion: the nodes with samples missing (more than 1.5 periods behind)
         self.last_extrapolation_ns = {n: g for n, g in gap.items() if g > 1.5 * PERIOD_NS}
         return super().on_frame(f)
@@ -691,7 +696,8 @@ def test_frames_go_to_the_fusion_once_the_imus_are_within_the_lead(
     run_for(svc, 1.6)
     c = svc.counters()
     # both nodes heard from; the last frames are handed over at shutdown whatever the IMUs
-    gaps = [g for g in engine.gaps if len(g) == 2][2:-3]
+    both = [i for i, g in enumerate(engine.gaps) if len(g) == 2][2:-3]
+    gaps = [engine.gaps[i] for i in both]
     assert len(gaps) > 15
     worst = [max(g.values()) for g in gaps]
     bus_ms = sorted(r / 1e6 for r, _, _ in list(svc.latency_parts_ns)[2:-3])
@@ -710,8 +716,11 @@ def test_frames_go_to_the_fusion_once_the_imus_are_within_the_lead(
         assert bus_ms[len(bus_ms) // 2] < 10.0
         assert logged and "extrapolated" in logged[0]
     else:
-        # each frame waited for the sample after it (15 ms late, less at most one period)
-        assert bus_ms[0] >= 15.0 - PERIOD_NS / 1e6
+        # each frame waited for the sample after it (15 ms late, less at most one period),
+        # counted from the frame's own time (its arrival at the host may be late on a loaded
+        # machine, which shortened the bus's share of the wait, never this)
+        held_ms = min(engine.held_ns[i] for i in both) / 1e6
+        assert held_ms >= 15.0 - PERIOD_NS / 1e6
         assert svc.extrapolated_frames <= 3  # only frames handed over at shutdown
     # every frame fused over missing samples is logged, and only those
     assert svc.extrapolated_frames == sum(1 for g in engine.gaps
