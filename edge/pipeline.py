@@ -918,8 +918,8 @@ class FusionPipeline:
                             "blob would not be the hand's)", side, side, 100.0 * sleeve)
 
     def _skin_observe(self, joints: F64, sig: F64, obs: dict[str, tuple[float, float, float]],
-                      shapes: dict[str, F64], sp: SkinParams, sigma_min_px: float
-                      ) -> tuple[str, ...]:
+                      shapes: dict[str, F64], sp: SkinParams, sigma_min_px: float,
+                      extend: dict[str, float] | None = None) -> tuple[str, ...]:
         """Replace the hands' observations by the skin cue where it finds them.
 
         The blob's centroid is the hand's middle; the wrist measurement is the centroid less the
@@ -956,8 +956,13 @@ class FusionPipeline:
             if cue.uv is None:
                 self.skin_refused[cue.reason] = self.skin_refused.get(cue.reason, 0) + 1
                 continue
-            z = cue.uv - (centres[h] - wrists[h])
-            obs[j] = (float(z[0]), float(z[1]), 1.0)
+            if extend is not None:
+                # the centroid itself, half a hand past the wrist: each filter projects its own
+                obs[j] = (float(cue.uv[0]), float(cue.uv[1]), 1.0)
+                extend[j] = 0.5 * hand_m
+            else:
+                z = cue.uv - (centres[h] - wrists[h])
+                obs[j] = (float(z[0]), float(z[1]), 1.0)
             shapes[j] = shape
             self.skin_used[h] += 1
             measured.append(j)
@@ -1028,11 +1033,13 @@ class FusionPipeline:
                 if f is not None:
                     shapes[j] = f * shapes.get(j, np.eye(2))
         skin_measured: tuple[str, ...] = ()
+        extend: dict[str, float] | None = None
         if p.skin is not None and self._frame_bgr is not None and self.skin_hands.any():
             shapes = {} if shapes is None else shapes
+            extend = {} if p.skin.measure_middle else None
             skin_measured = self._skin_observe(joints, sig, obs, shapes, p.skin,
-                                               ukf.params.sigma_px_min)
-        upd = ukf.update(obs, feet=self._feet_cue(ukf), shapes=shapes)
+                                               ukf.params.sigma_px_min, extend)
+        upd = ukf.update(obs, feet=self._feet_cue(ukf), shapes=shapes, extend_m=extend)
         fused3 = ukf.predicted_joints()
         fused = self.camera.project(fused3[list(TRACKED_ROWS)])
         # parts not used fall back to the (now corrected) IMU-predicted position in the output;
@@ -1071,7 +1078,8 @@ class FusionPipeline:
         if self._imu_only is not None:
             self._imu_only.predict(dt, q)
             self._imu_only.update({j: obs[j] for j in upd.used if j in obs},
-                                  feet=self._feet_cue(self._imu_only), shapes=shapes)
+                                  feet=self._feet_cue(self._imu_only), shapes=shapes,
+                                  extend_m=extend)
             if check:
                 self._silhouette(self._imu_only, "imu_only")
             io_3d = self._imu_only.predicted_joints()

@@ -316,6 +316,11 @@ class _VectorisedUKF(UnscentedKalmanFilter):  # type: ignore[misc]
         return np.asarray((dx * self.Wc[:, None]).T @ dz)
 
 
+#: the joint each extensible part's bone starts at (``PoseUKF.update``'s ``extend_m``)
+_BONE_PARENT = {"left_hand": "left_elbow", "right_hand": "right_elbow",
+                "left_elbow": "left_shoulder", "right_elbow": "right_shoulder"}
+
+
 @dataclass(frozen=True)
 class UpdateResult:
     """What one update did: the parts used and dropped (and why), the innovations in px."""
@@ -385,6 +390,10 @@ class PoseUKF:
         # lean's (a root given at this frame's lean)
         self._drop0 = self.root_drop() if floor_drop_m is None else float(floor_drop_m)
         self._obs_rows: NDArray[np.int64] = np.zeros(0, dtype=np.int64)
+        # per observed row: how far beyond the joint, along its bone from the parent row, the
+        # measured point lies, m (0: the joint itself; see update's ``extend_m``)
+        self._obs_ext: F64 = np.zeros(0)
+        self._obs_parent: NDArray[np.int64] = np.zeros(0, dtype=np.int64)
         self._with_floor = False
         self._with_elbow = False
         self._with_feet = False
@@ -447,7 +456,14 @@ class PoseUKF:
     def _hx(self, x: F64) -> F64:
         """Eq. 6 for the observed parts, batched over sigma points x (S, dim) -> (S, dim_z)."""
         joints = self.skeleton.forward(self.orientations(x), x[..., self.nrot:self.nrot + 3])
-        uv = self.camera.project(joints[..., self._obs_rows, :])
+        pts = joints[..., self._obs_rows, :]
+        if self._obs_ext.size and np.any(self._obs_ext):
+            # a point measured beyond its joint (a hand's middle past the wrist): each sigma
+            # point's own bone direction carries it, so the measurement speaks of that bone too
+            d = pts - joints[..., self._obs_parent, :]
+            n = np.maximum(np.linalg.norm(d, axis=-1, keepdims=True), 1e-9)
+            pts = pts + self._obs_ext[:, None] * d / n
+        uv = self.camera.project(pts)
         uv = uv.reshape(uv.shape[:-2] + (-1,))
         parts = [uv]
         if self._with_feet:
@@ -554,10 +570,21 @@ class PoseUKF:
         return float(min(max(sd, np.sqrt(self.r_adapt_px2[joint_index])),
                          max(sd, p.sigma_px_adapt_max)))
 
-    def _predicted_measurements(self, rows: NDArray[np.int64]) -> tuple[F64, F64]:
-        """Unscented mean (2m,) and covariance (2m, 2m) of the pixels of model rows ``rows``
+    def _set_rows(self, names: list[str], extend_m: dict[str, float] | None) -> None:
+        """The observed parts ``names`` (JOINTS names) as model rows, with their extensions."""
+        from edge.types import JOINTS
+
+        self._obs_rows = np.array([TRACKED_ROWS[JOINTS.index(j)] for j in names], dtype=np.int64)
+        ext = extend_m or {}
+        self._obs_ext = np.array([float(ext.get(j, 0.0)) for j in names])
+        self._obs_parent = np.array([TRACKED_ROWS[JOINTS.index(_BONE_PARENT[j])]
+                                     if ext.get(j) else 0 for j in names], dtype=np.int64)
+
+    def _predicted_measurements(self, names: list[str], extend_m: dict[str, float] | None
+                                ) -> tuple[F64, F64]:
+        """Unscented mean (2m,) and covariance (2m, 2m) of the pixels of parts ``names``
         from the predicted sigma points (no measurement noise)."""
-        self._obs_rows = rows
+        self._set_rows(names, extend_m)
         self._with_floor = False
         self._with_elbow = False
         self._with_feet = False
@@ -582,7 +609,8 @@ class PoseUKF:
 
     def update(self, observations: dict[str, tuple[float, float, float]],
                feet: tuple[float, float, float] | None = None,
-               shapes: dict[str, F64] | None = None) -> UpdateResult:
+               shapes: dict[str, F64] | None = None,
+               extend_m: dict[str, float] | None = None) -> UpdateResult:
         """Fuse the accepted parts ``{joint: (u_px, v_px, confidence)}``; others are skipped.
 
         Each part's innovation is tested against its predicted spread plus its measurement
@@ -594,7 +622,11 @@ class PoseUKF:
         optional (2, 2) symmetric multiplier of its variance (``sd^2 * shape`` instead of
         ``sd^2 * I``: :func:`edge.fusion.structure.noise_shape`, an answer whose patch localises
         little in some direction); the innovation check uses it and covariance matching is
-        done in its metric, so the adapted sd stays the isotropic base.
+        done in its metric, so the adapted sd stays the isotropic base. ``extend_m``: per part
+        (hands and elbows only) the measured point's distance beyond the joint along its bone
+        (parent -> joint), m: the skin cue's hand middle, half a hand past the wrist. Each sigma
+        point projects its own such point, so the measurement is not converted to a joint
+        through the predicted pose's bone direction (which biased it by that bone's error).
         """
         from edge.types import JOINTS
 
@@ -612,8 +644,7 @@ class PoseUKF:
         pzz_of: dict[str, F64] = {}
         zp_of: dict[str, F64] = {}
         if names:
-            rows = np.array([TRACKED_ROWS[JOINTS.index(j)] for j in names], dtype=np.int64)
-            zp, pzz = self._predicted_measurements(rows)
+            zp, pzz = self._predicted_measurements(names, extend_m)
             for k, j in enumerate(names):
                 zp_of[j] = zp[2 * k:2 * k + 2]
                 pzz_of[j] = pzz[2 * k:2 * k + 2, 2 * k:2 * k + 2]
@@ -641,7 +672,7 @@ class PoseUKF:
             # confident covariance would reject the evidence for ever
             self._diverging = 0
             self.reacquire()
-        self._obs_rows = np.array([TRACKED_ROWS[JOINTS.index(j)] for j in names], dtype=np.int64)
+        self._set_rows(names, extend_m)
         self._with_floor = p.floor_sigma_m is not None
         # the elbow pseudo-measurement only with some part seen (alone it would just hold)
         self._with_elbow = p.elbow_sigma_rad is not None and self.nrot > 0 and bool(names)

@@ -85,6 +85,13 @@ class SkinParams:
     max_distance_px: float | None = 12.0
     min_hand_share: float = 0.02
     max_sleeve_share: float = 0.25
+    # how the centroid reaches the UKF. True: as the hand's middle, a point half a hand past
+    # the wrist along the forearm that each sigma point projects itself (PoseUKF.update's
+    # extend_m), so the measurement speaks of the forearm's direction too, and each filter
+    # (ours, the IMU-only ablation) uses its own pose. False (session 12): converted once to a
+    # wrist measurement by the fused prediction's wrist -> middle offset, which the IMU-only
+    # filter then took with ours' offset, off by the difference of the two poses
+    measure_middle: bool = True
 
     def __post_init__(self) -> None:
         for name in ("cr", "cb"):

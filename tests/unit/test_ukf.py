@@ -397,3 +397,70 @@ def test_a_torso_left_to_its_imu_is_never_corrected_and_the_arms_still_are():
     assert abs(abs(yaw_pinned[0]) - 30.0) < 1e-6  # the torso is the IMU's, offset and all
     # the left arm's 40 deg is corrected in both
     assert np.abs(yaw_pinned[1:3]).max() < 15.0 and np.abs(yaw_free[1:3]).max() < 15.0
+
+
+
+def _middle_run(extend: bool | None, n: int = 120, seed: int = 5):
+    """Both hands measured by their middles (half a hand past the wrist along the forearm) on a
+    pose whose forearm IMUs are 35 deg off in heading; shoulders and elbows measured too.
+    ``extend``: True, the middles handed over as such (``extend_m``); False, each converted to
+    a wrist measurement by the predicted pose's wrist -> middle offset (the pipeline's old
+    way); None: the middles handed over as if they were wrists (wrong by half a hand)."""
+    m = syn.motion(n, 25.0, seed=seed)
+    cam = syn.ceiling_camera(seed)
+    sk = Skeleton(syn.SUBJECT)
+    rng = np.random.default_rng(seed)
+    off = np.radians([0.0, 0.0, 35.0, 0.0, -35.0])  # the two forearms' heading offsets
+    q_imu = quat.mul(quat.from_axis_angle([0, 0, 1], off), m.q)
+    half = 0.09  # m, half a hand
+    f = PoseUKF(syn.SUBJECT, cam, m.root[0], q_imu[0],
+                params=UkfParams(sigma_px_min=3.0, sigma_px_max=20.0))
+    hands = {"left_hand": (4, 3), "right_hand": (7, 6)}  # model rows: wrist, elbow
+    err = []
+    for k in range(1, n):
+        f.predict(0.04, q_imu[k])
+        j3 = sk.forward(m.q[k], m.root[k])
+        uv = cam.project(j3[[2, 3, 4, 5, 6, 7]])
+        obs = {j: (*(uv[i] + rng.normal(0, 1.5, 2)), 1.0) for i, j in enumerate(JOINTS)}
+        ext = {}
+        pj = f.predicted_joints()
+        for j, (w, e) in hands.items():
+            d = j3[w] - j3[e]
+            mid = cam.project((j3[w] + half * d / np.linalg.norm(d))[None])[0]
+            mid = mid + rng.normal(0, 1.5, 2)
+            if extend:
+                ext[j] = half
+            elif extend is False:
+                dp = pj[w] - pj[e]
+                pm = cam.project(np.stack([pj[w], pj[w] + half * dp / np.linalg.norm(dp)]))
+                mid = mid - (pm[1] - pm[0])
+            obs[j] = (float(mid[0]), float(mid[1]), 1.0)
+        f.update(obs, extend_m=ext or None)
+        err.append(np.linalg.norm(f.predicted_pixels() - uv, axis=1))
+    return np.array(err)
+
+
+def test_a_hand_measured_by_its_middle_is_projected_through_each_sigma_points_forearm():
+    # the predicted measurement of an extended part is the projection of the point beyond the
+    # joint (innovation = the distance from it)
+    m = syn.motion(3, 25.0, seed=2)
+    cam = syn.ceiling_camera(2)
+    f = PoseUKF(syn.SUBJECT, cam, m.root[0], m.q[0],
+                params=UkfParams(rot_init_rad=1e-4, arm_heading_init_rad=1e-4,
+                                 root_init_m=1e-4, vel_init_mps=1e-4))
+    f.predict(1e-4, m.q[0])
+    j3 = f.predicted_joints()
+    d = j3[4] - j3[3]
+    mid = cam.project((j3[4] + 0.09 * d / np.linalg.norm(d))[None])[0]
+    r = f.update({"left_hand": (float(mid[0]) + 3.0, float(mid[1]), 1.0)},
+                 extend_m={"left_hand": 0.09})
+    assert abs(r.innovation_px["left_hand"] - 3.0) < 0.05
+    # the hands' middles of a moving pose with 35 deg forearm errors: the wrists end at the
+    # truth, as with the old conversion through the predicted forearm (the same fixed point:
+    # it differs in what the update may change, not in where it ends); the middles taken for
+    # wrists leave the wrists half a hand off
+    e_ext = np.median(_middle_run(True)[50:, [2, 5]])
+    e_old = np.median(_middle_run(False)[50:, [2, 5]])
+    e_raw = np.median(_middle_run(None)[50:, [2, 5]])
+    assert e_ext < 1.5 and e_old < 1.5
+    assert e_raw > 4.0 * e_ext
