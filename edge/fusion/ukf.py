@@ -131,10 +131,12 @@ class UkfParams:
     # camera, whose solve is for standing roots; else the starting lean's). On the rig's
     # real motion capture the relation holds on every scenario (correlation -0.79 to -1.00);
     # k fitted on the training scenario, short_test: 0.28 m (residual 0.04 m rms against 0.08
-    # with none); the others' own fits 0.20-0.48 m. Off: eighty runs with 0.28 gave ours 22.0
-    # px against 22.4 (within the seed noise), IMU-only 21.5 against 22.5, ours' mm worse on
-    # average (437 against 404; the held-out washing clips' far cameras; fusion README)
-    root_drop_m: float | None = None
+    # with none); the others' own fits 0.20-0.48 m. Off until session 13: eighty runs with
+    # 0.28 gave ours 22.0 px against 22.4 (within the seed noise) with the session 11 code. On
+    # since: with the skin hand cue, eighty runs (ten scenarios, seeds 0-7) ours 16.2 -> 14.7
+    # px (paired -1.5 +- 0.5, better on 52), joints below IMU-only 382 -> 421 of 480, worst
+    # run 41.5 -> 32.2, mm 342 -> 312 (-30 +- 24; fusion README)
+    root_drop_m: float | None = 0.28
     # the root height pseudo-measurement's sd on frames whose feet measurement (the ground
     # cue, edge.fusion.ground) is used, m (None: floor_sigma_m): the feet pin the floor position
     # and depth, so the height may give way to the shoulders (squats, bending)

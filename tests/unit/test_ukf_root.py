@@ -8,7 +8,8 @@ from edge.fusion.ukf import PoseUKF, UkfParams
 from edge.skeleton import Skeleton
 from edge.types import JOINTS
 
-BASE = UkfParams(sigma_px_min=2.5, sigma_px_max=20.0)
+# the height held at the calibration root's whatever the lean (root_drop_m off)
+BASE = UkfParams(sigma_px_min=2.5, sigma_px_max=20.0, root_drop_m=None)
 
 
 def _feet_px(cam, root):
