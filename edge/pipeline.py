@@ -922,12 +922,14 @@ class FusionPipeline:
                       extend: dict[str, float] | None = None) -> tuple[str, ...]:
         """Replace the hands' observations by the skin cue where it finds them.
 
-        The blob's centroid is the hand's middle; the wrist measurement is the centroid less the
-        predicted pose's image offset from the wrist to the hand centre (half a hand length along
-        the forearm). Its sd is ``sp.sd_px`` (a variance shape against the part's base sd, so the
-        UKF's covariance matching still raises it when the innovations say so). Both hands are
-        searched even when one is off, so a hand that took the other's blob is refused ("hands
-        together") rather than measured there."""
+        The blob's centroid is the hand's middle, half a hand length past the wrist along the
+        forearm: with ``SkinParams.measure_middle`` it is the measurement, and ``extend`` gets
+        that length per measured hand for the filters' updates (``PoseUKF.update``'s
+        ``extend_m``); otherwise the wrist measurement is the centroid less the predicted pose's
+        image offset from the wrist to the hand's middle. Its sd is ``sp.sd_px`` (a variance
+        shape against the part's base sd, so the UKF's covariance matching still raises it when
+        the innovations say so). Both hands are searched even when one is off, so a hand that
+        took the other's blob is refused ("hands together") rather than measured there."""
         assert self.camera is not None and self._frame_bgr is not None
         subj = self.subject
         stature = (subj.upper_arm_m + subj.forearm_m) / ARM_FRACTION_OF_STATURE

@@ -627,8 +627,9 @@ class PoseUKF:
         done in its metric, so the adapted sd stays the isotropic base. ``extend_m``: per part
         (hands and elbows only) the measured point's distance beyond the joint along its bone
         (parent -> joint), m: the skin cue's hand middle, half a hand past the wrist. Each sigma
-        point projects its own such point, so the measurement is not converted to a joint
-        through the predicted pose's bone direction (which biased it by that bone's error).
+        point projects its own such point: the measurement constrains that bone's direction too,
+        and is not converted to a joint through one pose's bone (a second filter given that
+        joint would take it with the first one's bone).
         """
         from edge.types import JOINTS
 

@@ -399,7 +399,6 @@ def test_a_torso_left_to_its_imu_is_never_corrected_and_the_arms_still_are():
     assert np.abs(yaw_pinned[1:3]).max() < 15.0 and np.abs(yaw_free[1:3]).max() < 15.0
 
 
-
 def _middle_run(extend: bool | None, n: int = 120, seed: int = 5):
     """Both hands measured by their middles (half a hand past the wrist along the forearm) on a
     pose whose forearm IMUs are 35 deg off in heading; shoulders and elbows measured too.
