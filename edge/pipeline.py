@@ -61,11 +61,11 @@ from edge.fusion import gating
 from edge.fusion.calib_guide import CalibrationGuide, GuideParams
 from edge.fusion.gating import GateDecision, GateParams
 from edge.fusion.ground import (
-    ARM_FRACTION_OF_STATURE,
     GroundParams,
     MotionMask,
     find_feet,
     standing_root_height_m,
+    stature_m,
 )
 from edge.fusion.recalib import Recalibrator, ResolveDecision, ResolveParams, root_for_pixels
 from edge.fusion.silhouette import SilhouetteParams, check_root
@@ -931,9 +931,7 @@ class FusionPipeline:
         the innovations say so). Both hands are searched even when one is off, so a hand that
         took the other's blob is refused ("hands together") rather than measured there."""
         assert self.camera is not None and self._frame_bgr is not None
-        subj = self.subject
-        stature = (subj.upper_arm_m + subj.forearm_m) / ARM_FRACTION_OF_STATURE
-        hand_m = HAND_FRACTION_OF_STATURE * stature
+        hand_m = HAND_FRACTION_OF_STATURE * stature_m(self.subject)
         centres, wrists, radii, areas = [], [], [], []
         for j, er, wr in self._HANDS:
             d = joints[wr] - joints[er]

@@ -72,11 +72,15 @@ class GroundError(ValueError):
     """Unusable input to the feet search (a mask of the wrong shape or type, a bad parameter)."""
 
 
+def stature_m(subject: SubjectMeasurements) -> float:
+    """The subject's stature (m) from the arm lengths (Winter's stature fractions: stature =
+    (upper arm + forearm) / 0.332)."""
+    return (subject.upper_arm_m + subject.forearm_m) / ARM_FRACTION_OF_STATURE
+
+
 def standing_root_height_m(subject: SubjectMeasurements) -> float:
-    """The standing root's height above the floor (m) from the arm lengths (Winter's stature
-    fractions: stature = (upper arm + forearm) / 0.332, hip = 0.530 stature)."""
-    stature = (subject.upper_arm_m + subject.forearm_m) / ARM_FRACTION_OF_STATURE
-    return HIP_FRACTION_OF_STATURE * stature
+    """The standing root's height above the floor (m): hip = 0.530 stature (:func:`stature_m`)."""
+    return HIP_FRACTION_OF_STATURE * stature_m(subject)
 
 
 @dataclass(frozen=True)

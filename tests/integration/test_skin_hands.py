@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from edge.fusion import evaluate as ev
-from edge.fusion.ground import ARM_FRACTION_OF_STATURE
+from edge.fusion.ground import stature_m
 from edge.pipeline import FusionPipeline, PipelineParams, boxes_from_points
 from edge.types import JOINTS
 from edge.vision.skin import HAND_FRACTION_OF_STATURE, SkinParams, find_hands
@@ -34,9 +34,7 @@ def rig_inputs():
 
 def test_the_blob_is_the_projected_hand_centre(rig_inputs) -> None:
     rig, inp, frames = rig_inputs
-    subj = rig.subject
-    stature = (subj.upper_arm_m + subj.forearm_m) / ARM_FRACTION_OF_STATURE
-    hand_m = HAND_FRACTION_OF_STATURE * stature
+    hand_m = HAND_FRACTION_OF_STATURE * stature_m(rig.subject)
     rng = np.random.default_rng(3)
     err = {0: [], 1: []}
     found = {0: 0, 1: 0}
