@@ -208,13 +208,19 @@ _COVER_MARGIN_NS = 1_000_000
 _COVER_MARGIN_MAX_NS = 5_000_000
 
 
-def next_cover_margin_ns(margin_ns: int, covered: bool) -> int:
+def next_cover_margin_ns(margin_ns: int, covered: bool, late_ns: int | None = None) -> int:
     """The wake-up margin after a frame's last sample (:meth:`SerialNodeDriver.
     _wait_for_covering_frame`) after one try: a wake-up that did not find the needed samples was
     early (the frame's way over the link took longer than the margin: a busy host, a node whose
     writes lag its samples), so the margin grows by 1 ms, up to 5 ms; a wake-up that found them
     shrinks it by 0.1 ms, down to 1 ms. A fixed 1 ms margin read twice per need on a run where
-    frames came 1-2 ms late (test_serial_node's coalescing test, once in a clean-clone CI run)."""
+    frames came 1-2 ms late (test_serial_node's coalescing test, once in a clean-clone CI run).
+
+    ``late_ns``: the missed frame has since been read, this long after its last sample; the
+    margin becomes at least that plus 0.5 ms (up to 5 ms), so one miss is enough to learn a
+    slower link (1 ms steps took four misses, and reads, to learn 4 ms)."""
+    if late_ns is not None:
+        return min(_COVER_MARGIN_MAX_NS, max(margin_ns, late_ns + 500_000))
     if covered:
         return max(_COVER_MARGIN_NS, margin_ns - 100_000)
     return min(_COVER_MARGIN_MAX_NS, margin_ns + 1_000_000)
@@ -264,6 +270,8 @@ class SerialNodeDriver(ImuDriver):
         self._have_ns = -(1 << 62)  # t_sample_ns of the newest sample queued
         self._cover_margin_ns = _COVER_MARGIN_NS  # see next_cover_margin_ns
         self._cover_until: int | None = None  # the samples a covering-frame sleep waited for
+        self._cover_last_ns = 0  # when that sleep's covering frame's last sample was measured
+        self._cover_missed: tuple[int, int] | None = None  # (until, last_ns) of a missed frame
         self._thread: threading.Thread | None = None
         self._fatal: DriverError | None = None
         self._info: NodeInfo | None = None
@@ -812,9 +820,16 @@ class SerialNodeDriver(ImuDriver):
         wait = min(0.05, (self._next_sync - time.monotonic_ns()) / 1e9)
         coalesce = self._coalesce_s
         got = self._pump(wait)
-        if self._cover_until is not None:  # the read after a covering-frame sleep
-            self._cover_margin_ns = next_cover_margin_ns(self._cover_margin_ns,
-                                                         self._have_ns >= self._cover_until)
+        if got and self._cover_missed is not None and self._have_ns >= self._cover_missed[0]:
+            # the frame an earlier wake-up missed has come: learn how late it was
+            self._cover_margin_ns = next_cover_margin_ns(
+                self._cover_margin_ns, True, time.monotonic_ns() - self._cover_missed[1])
+            self._cover_missed = self._cover_until = None
+        elif self._cover_until is not None:  # the read after a covering-frame sleep
+            covered = self._have_ns >= self._cover_until
+            self._cover_margin_ns = next_cover_margin_ns(self._cover_margin_ns, covered)
+            if not covered:
+                self._cover_missed = (self._cover_until, self._cover_last_ns)
             self._cover_until = None
         if got and coalesce > 0 and time.monotonic_ns() >= \
                 self._sync_prompt_until and not self._need_config:
@@ -852,6 +867,7 @@ class SerialNodeDriver(ImuDriver):
             # and a third cheaper in CPU than Event.wait (no lock made, taken and released)
             time.sleep(delay_ns / 1e9)
             self._cover_until = until_ns
+            self._cover_last_ns = int(last_ns)
 
 
 def _info_dict(info: NodeInfo) -> dict[str, Any]:

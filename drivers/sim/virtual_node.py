@@ -246,6 +246,11 @@ class VirtualNode:
         self._rng = np.random.default_rng(params.seed + 7919)
         self._faults = params.faults
         self.counters = NodeCounters()
+        #: each SAMPLE frame written: (host time its last sample was measured, host time of the
+        #: write), ns, the newest 8192 (ground truth for tests of the host's wake-up timing: a
+        #: frame written late is the node's lateness, not the driver's)
+        self.sample_writes: deque[tuple[int, int]] = deque(maxlen=8192)
+        self._sample_last_ht: deque[int] = deque()  # queued SAMPLE frames' last sample times
         self._own_dir = link_dir is None
         self._dir = link_dir if link_dir is not None else Path(
             tempfile.mkdtemp(prefix="kinefuse-node-"))
@@ -372,6 +377,7 @@ class VirtualNode:
                     pass
         self._master = self._slave = -1
         self._pending.clear()
+        self._sample_last_ht.clear()
 
     # -- the node's firmware ---------------------------------------------------------------------
     def _clock(self) -> NodeClock:
@@ -491,6 +497,7 @@ class VirtualNode:
                 continue
             self._buf.append((ht, (clock.node_u32(ht), *rec)))
             if len(self._buf) >= self._spf:
+                self._sample_last_ht.append(self._buf[-1][0])
                 self._send("SAMPLE", items=[r for _, r in self._buf])
                 self._buf = []
 
@@ -510,6 +517,7 @@ class VirtualNode:
         while self._pending and self._pending[0][0] <= now:
             _, _, msg = heapq.heappop(self._pending)
             n_samples = len(msg.items)
+            last_ht = self._sample_last_ht.popleft() if msg.type == MsgType.SAMPLE else 0
             fields = msg.fields
             if msg.type == MsgType.SYNC_RESP:
                 fields = dict(fields)
@@ -542,6 +550,8 @@ class VirtualNode:
                 raise
             self.counters.frames_sent += 1
             self.counters.samples_sent += n_samples
+            if msg.type == MsgType.SAMPLE:
+                self.sample_writes.append((last_ht, time.monotonic_ns()))
 
     def _do_reboot(self, now: int) -> None:
         self.counters.reboots += 1
@@ -554,6 +564,7 @@ class VirtualNode:
         self._gyro_fs = int(self.scales.gyro_fs_dps)
         self._buf.clear()
         self._pending.clear()
+        self._sample_last_ht.clear()
         self._decoder.reset()
         # the clock restarts near 0 at boot; keep the crystal's skew
         cp = self.params.clock

@@ -6,6 +6,7 @@ never on timing."""
 
 from __future__ import annotations
 
+import math
 import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
@@ -357,8 +358,8 @@ def test_demand_coalesces_reads_until_newer_samples_are_needed(
         got += collect(drv, lambda g: len(g) >= len(got) + 300)  # 1.3 s
         frames, reads = drv.stats().frames - frames0, pumps[0] - pumps0
         assert reads < 0.6 * frames, (reads, frames)
-        waits, reads_per_need = [], []
-        for _ in range(7):
+        waits, reads_per_need, node_lag_ms = [], [], []
+        for _ in range(20):  # until seven needs whose frame the node wrote on time
             time.sleep(0.05)
             got += drv.read(0.0)
             t_need = time.monotonic_ns()
@@ -368,11 +369,21 @@ def test_demand_coalesces_reads_until_newer_samples_are_needed(
                 got += drv.read(0.5)
             waits.append((time.monotonic_ns() - t_need) / 1e6)
             reads_per_need.append(pumps[0] - pumps0)
+            # the node's own lateness: its covering frame's write after that frame's last sample
+            node_lag_ms.append(next((w - ht for ht, w in tuple(node.sample_writes)
+                                     if ht >= t_need), math.inf) / 1e6)
+            if sum(lag <= 4.0 for lag in node_lag_ms) >= 7:
+                break
         st = drv.stats()
-    assert sorted(waits)[3] < 60.0, waits  # ms; a 3-sample frame is 13 ms at 225 Hz
+    why = (reads_per_need, [round(x, 1) for x in node_lag_ms])
+    assert sorted(waits)[len(waits) // 2] < 60.0, waits  # ms; a 3-sample frame is 13 ms at 225 Hz
     # the frames buffered while coalescing and the one holding the needed sample: one read
-    # (the driver sleeps until that frame can have arrived instead of reading the others first)
-    assert sorted(reads_per_need)[3] <= 1, reads_per_need
+    # (the driver sleeps until that frame can have arrived instead of reading the others first),
+    # judged where the node wrote that frame within 4 ms of its last sample (the driver's
+    # margin learns up to 5 ms; a later node is not the driver's doing)
+    on_time = [r for r, lag in zip(reads_per_need, node_lag_ms, strict=True) if lag <= 4.0]
+    assert len(on_time) >= 7, ("the virtual node wrote late on most needs", why)
+    assert sorted(on_time)[len(on_time) // 2] <= 1, why
     assert st.samples_lost == 0 and [x.seq for x in got] == list(range(len(got)))
     assert st.fit is not None and st.fit.rtt_min_ns < 20_000_000  # SYNC answers still prompt
     with pytest.raises(DriverError, match="coalesce"):
@@ -454,7 +465,8 @@ def test_batched_frames_give_the_scalar_values() -> None:
 
 def test_cover_margin_grows_after_an_early_wake_up_and_shrinks_back() -> None:
     """A covering-frame wake-up that missed its frame widens the margin by 1 ms (to 5 ms at
-    most); each one that found it narrows it by 0.1 ms, back to the 1 ms floor."""
+    most), and to the missed frame's measured lateness plus 0.5 ms once it is read; each
+    wake-up that found its frame narrows it by 0.1 ms, back to the 1 ms floor."""
     from drivers.imu.serial_node import next_cover_margin_ns
 
     m = 1_000_000
@@ -469,3 +481,7 @@ def test_cover_margin_grows_after_an_early_wake_up_and_shrinks_back() -> None:
     for _ in range(100):
         m = next_cover_margin_ns(m, covered=True)
     assert m == 1_000_000
+    # the missed frame read 3.2 ms after its last sample: one miss learns it
+    assert next_cover_margin_ns(2_000_000, True, late_ns=3_200_000) == 3_700_000
+    assert next_cover_margin_ns(4_000_000, True, late_ns=1_000_000) == 4_000_000  # never less
+    assert next_cover_margin_ns(2_000_000, True, late_ns=40_000_000) == 5_000_000
