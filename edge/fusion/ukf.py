@@ -185,6 +185,11 @@ class UkfParams:
     # the two arm IMUs measure the angle between them well (IMU-only elbow-angle error ~10 deg
     # on the rig, the fused one ~20 deg when the upper arm and forearm are corrected apart)
     elbow_sigma_rad: float | None = None
+    # how much of a hand's correction its upper arm may take (1: the plain UKF gain). A hand
+    # seen with a weak elbow cannot tell the upper arm's heading from the forearm's, and the
+    # less certain upper arm takes most of it; below 1 its rows of the gain for the hand's
+    # columns are scaled (a suboptimal gain, so the covariance update is the general form)
+    hand_upper_arm_gain: float = 1.0
     alpha: float = 0.3
     beta: float = 2.0
     kappa: float = 0.0
@@ -291,6 +296,10 @@ class _VectorisedUKF(UnscentedKalmanFilter):  # type: ignore[misc]
                 **fx_args: object) -> None:
         super().predict(dt=dt, UT=self.batch_ut, fx=fx, **fx_args)
 
+    #: (dim_x, dim_z) factors applied to the gain, or None (the optimal gain); see
+    #: UkfParams.hand_upper_arm_gain
+    gain_mask: F64 | None = None
+
     def update(self, z: F64, R: F64 | None = None, UT: Any = None, hx: Any = None,
                **hx_args: Any) -> None:
         hx = hx or self.hx
@@ -303,8 +312,16 @@ class _VectorisedUKF(UnscentedKalmanFilter):  # type: ignore[misc]
         Pxz = self.cross_variance(self.x, zp, self.sigmas_f, self.sigmas_h)
         self.K = Pxz @ self.SI
         self.y = z - zp
-        self.x = self.state_add(self.x, self.K @ self.y)
-        self.P = self.P - self.K @ self.S @ self.K.T
+        mask = self.gain_mask
+        if mask is None:
+            self.x = self.state_add(self.x, self.K @ self.y)
+            self.P = self.P - self.K @ self.S @ self.K.T
+        else:
+            # any gain K: P - K Pxz^T - Pxz K^T + K S K^T (Joseph's form in the UKF's terms)
+            self.K = self.K * mask
+            self.x = self.state_add(self.x, self.K @ self.y)
+            kpxz = self.K @ Pxz.T
+            self.P = self.P - kpxz - kpxz.T + self.K @ self.S @ self.K.T
         self.z = np.array(z, copy=True)
         self.x_post = self.x.copy()
         self.P_post = self.P.copy()
@@ -708,6 +725,7 @@ class PoseUKF:
         r_mat = np.diag(var)
         for k, shp in blocks:
             r_mat[2 * k:2 * k + 2, 2 * k:2 * k + 2] = sds[k] ** 2 * shp
+        self.ukf.gain_mask = self._gain_mask(names, len(zvec))
         self.ukf.update(zvec, R=r_mat)
         # keep P symmetric (rounding in P - K S K^T accumulates over thousands of frames)
         self.ukf.P = 0.5 * (self.ukf.P + self.ukf.P.T)
@@ -734,6 +752,18 @@ class PoseUKF:
         if not reacquired:
             self._learn_headings(tuple(names), self._dt)
         return UpdateResult(tuple(names), tuple(rejected), innov, feet_used=self._with_feet)
+
+    def _gain_mask(self, names: list[str], nz: int) -> F64 | None:
+        """The gain's factors for this update (UkfParams.hand_upper_arm_gain), or None."""
+        g = self.params.hand_upper_arm_gain
+        if g == 1.0 or not self.nrot:
+            return None
+        mask = np.ones((self.dim, nz))
+        for k, j in enumerate(names):
+            if j.endswith("_hand"):
+                seg = SEGMENTS.index(j.replace("_hand", "_upper_arm"))
+                mask[3 * seg:3 * seg + 3, 2 * k:2 * k + 2] = g
+        return mask
 
     def root_drop(self) -> float:
         """How far below a standing root the root is expected, m, from the torso IMU's lean

@@ -463,3 +463,37 @@ def test_a_hand_measured_by_its_middle_is_projected_through_each_sigma_points_fo
     e_raw = np.median(_middle_run(None)[50:, [2, 5]])
     assert e_ext < 1.5 and e_old < 1.5
     assert e_raw > 4.0 * e_ext
+
+
+def test_hand_upper_arm_gain_keeps_a_hands_correction_off_its_upper_arm():
+    m = syn.motion(3, 25.0, seed=4)
+    cam = syn.ceiling_camera(4)
+    i = JOINTS.index("right_hand")
+    res = {}
+    for g in (1.0, 0.0):
+        f = PoseUKF(syn.SUBJECT, cam, m.root[0], m.q[0],
+                    params=UkfParams(min_parts=1, hand_upper_arm_gain=g))
+        f.predict(0.04, m.q[0])
+        x0, pred = f.ukf.x.copy(), f.predicted_pixels()
+        r = f.update({"right_hand": (pred[i, 0] + 15.0, pred[i, 1] - 6.0, 1.0)})
+        assert r.used == ("right_hand",)
+        dx = f.ukf.x - x0
+        res[g] = (np.linalg.norm(dx[9:12]), np.linalg.norm(dx[12:15]),
+                  float(np.linalg.norm(f.predicted_pixels()[i] - pred[i])), f.ukf.P)
+    # the plain gain turns the right upper arm too; with 0 only the forearm (and the root) move
+    assert res[1.0][0] > 1e-3 and res[0.0][0] < 1e-12 and res[0.0][1] > 1e-3
+    assert res[0.0][2] > 3.0  # the hand still moves towards its measurement
+    p0 = res[0.0][3]
+    assert np.allclose(p0, p0.T) and np.linalg.eigvalsh(p0).min() > 0
+    # a suboptimal gain leaves more uncertainty than the optimal one (general covariance form)
+    assert np.trace(p0) > np.trace(res[1.0][3])
+    # the general form with an all-ones mask is the plain update
+    f1 = PoseUKF(syn.SUBJECT, cam, m.root[0], m.q[0], params=UkfParams(min_parts=1))
+    f2 = PoseUKF(syn.SUBJECT, cam, m.root[0], m.q[0], params=UkfParams(min_parts=1))
+    for f in (f1, f2):
+        f.predict(0.04, m.q[0])
+    obs = {j: (*(f1.predicted_pixels()[k] + 5.0), 0.8) for k, j in enumerate(JOINTS)}
+    f1.update(obs)
+    f2._gain_mask = lambda names, nz: np.ones((f2.dim, nz))  # type: ignore[method-assign]
+    f2.update(obs)
+    assert np.allclose(f1.ukf.x, f2.ukf.x) and np.allclose(f1.ukf.P, f2.ukf.P, atol=1e-12)
