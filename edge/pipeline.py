@@ -919,7 +919,8 @@ class FusionPipeline:
 
     def _skin_observe(self, joints: F64, sig: F64, obs: dict[str, tuple[float, float, float]],
                       shapes: dict[str, F64], sp: SkinParams, sigma_min_px: float,
-                      extend: dict[str, float] | None = None) -> tuple[str, ...]:
+                      extend: dict[str, float] | None = None,
+                      axes: dict[str, tuple[float, float]] | None = None) -> tuple[str, ...]:
         """Replace the hands' observations by the skin cue where it finds them.
 
         The blob's centroid is the hand's middle, half a hand length past the wrist along the
@@ -929,7 +930,9 @@ class FusionPipeline:
         image offset from the wrist to the hand's middle. Its sd is ``sp.sd_px`` (a variance
         shape against the part's base sd, so the UKF's covariance matching still raises it when
         the innovations say so). Both hands are searched even when one is off, so a hand that
-        took the other's blob is refused ("hands together") rather than measured there."""
+        took the other's blob is refused ("hands together") rather than measured there.
+        ``axes`` (when ``SkinParams.axis_sd_rad`` is set) gets the measured hands' blob axes,
+        those elongated enough (``PoseUKF.update``'s ``axes``)."""
         assert self.camera is not None and self._frame_bgr is not None
         hand_m = HAND_FRACTION_OF_STATURE * stature_m(self.subject)
         centres, wrists, radii, areas = [], [], [], []
@@ -964,6 +967,9 @@ class FusionPipeline:
                 z = cue.uv - (centres[h] - wrists[h])
                 obs[j] = (float(z[0]), float(z[1]), 1.0)
             shapes[j] = shape
+            if axes is not None and sp.axis_sd_rad is not None and \
+                    cue.elongation >= sp.axis_min_elongation:
+                axes[j] = (cue.axis_rad, sp.axis_sd_rad)
             self.skin_used[h] += 1
             measured.append(j)
         return tuple(measured)
@@ -1034,12 +1040,15 @@ class FusionPipeline:
                     shapes[j] = f * shapes.get(j, np.eye(2))
         skin_measured: tuple[str, ...] = ()
         extend: dict[str, float] | None = None
+        axes: dict[str, tuple[float, float]] | None = None
         if p.skin is not None and self._frame_bgr is not None and self.skin_hands.any():
             shapes = {} if shapes is None else shapes
             extend = {} if p.skin.measure_middle else None
+            axes = {} if p.skin.axis_sd_rad is not None else None
             skin_measured = self._skin_observe(joints, sig, obs, shapes, p.skin,
-                                               ukf.params.sigma_px_min, extend)
-        upd = ukf.update(obs, feet=self._feet_cue(ukf), shapes=shapes, extend_m=extend)
+                                               ukf.params.sigma_px_min, extend, axes)
+        upd = ukf.update(obs, feet=self._feet_cue(ukf), shapes=shapes, extend_m=extend,
+                         axes=axes or None)
         fused3 = ukf.predicted_joints()
         fused = self.camera.project(fused3[list(TRACKED_ROWS)])
         # parts not used fall back to the (now corrected) IMU-predicted position in the output;

@@ -190,6 +190,9 @@ class UkfParams:
     # less certain upper arm takes most of it; below 1 its rows of the gain for the hand's
     # columns are scaled (a suboptimal gain, so the covariance update is the general form)
     hand_upper_arm_gain: float = 1.0
+    # a hand's measured image axis (PoseUKF.update's ``axes``) further than this many sds
+    # (its own and the prediction's spread) from the predicted axis is not used
+    axis_max_sigma: float = 3.0
     alpha: float = 0.3
     beta: float = 2.0
     kappa: float = 0.0
@@ -225,6 +228,11 @@ def rotvec_mean(rv: F64, w: F64) -> F64:
         if np.max(np.abs(step)) < 1e-10:
             break
     return np.asarray(quat.to_rotvec(mean).reshape(-1), dtype=np.float64)
+
+
+def _wrap_axial(a: F64 | float) -> F64:
+    """An axial angle difference (a line's direction, modulo pi) wrapped to [-pi/2, pi/2)."""
+    return np.asarray((np.asarray(a) + 0.5 * np.pi) % np.pi - 0.5 * np.pi)
 
 
 def lean_drop_m(skeleton: Skeleton, q: F64, k_m: float) -> float:
@@ -348,6 +356,7 @@ class UpdateResult:
     rejected_innovation: tuple[str, ...]
     innovation_px: dict[str, float]
     feet_used: bool = False  # the ground cue's feet measurement was fused
+    axes_used: tuple[str, ...] = ()  # the hands whose image axis was fused (update's ``axes``)
 
 
 class PoseUKF:
@@ -416,6 +425,10 @@ class PoseUKF:
         self._with_floor = False
         self._with_elbow = False
         self._with_feet = False
+        # the hands' image axes measured this update: model rows (wrist, elbow), the length
+        # along the forearm past the wrist the axis is taken over (m), and the reference angle
+        # the measured and predicted angles are taken relative to (rad; see update's ``axes``)
+        self._axis_rows: list[tuple[int, int, float, float]] = []
         self._diverging = 0
         self._dt = 0.04  # the last predict's step, s (the heading offsets learn per frame)
         self.reacquisitions = 0  # how often the covariance was re-inflated (see UkfParams)
@@ -494,7 +507,22 @@ class PoseUKF:
             parts.append(x[..., self.nrot + 2:self.nrot + 3])
         if self._with_elbow:
             parts.append(elbow_angles(joints))
+        if self._axis_rows:
+            parts.append(self._axis_angles(joints))
         return np.concatenate(parts, axis=-1) if len(parts) > 1 else np.asarray(uv)
+
+    def _axis_angles(self, joints: F64) -> F64:
+        """Per axis row, the image angle of the forearm's continuation past the wrist (the
+        hand's axis) less its reference angle, wrapped axially to [-pi/2, pi/2)."""
+        out = []
+        for w, e, length, ref in self._axis_rows:
+            d = joints[..., w, :] - joints[..., e, :]
+            n = np.maximum(np.linalg.norm(d, axis=-1, keepdims=True), 1e-9)
+            a = self.camera.project(np.stack([joints[..., w, :],
+                                              joints[..., w, :] + length * d / n], axis=-2))
+            v = a[..., 1, :] - a[..., 0, :]
+            out.append(_wrap_axial(np.arctan2(v[..., 1], v[..., 0]) - ref))
+        return np.stack(out, axis=-1)
 
     # --- the slow heading offsets (two-timescale orientation error) ------------------------------
     def _anchored(self, q_imu: F64) -> F64:
@@ -607,6 +635,7 @@ class PoseUKF:
         self._with_floor = False
         self._with_elbow = False
         self._with_feet = False
+        self._axis_rows = []
         sig = np.atleast_2d(self._hx(self.ukf.sigmas_f))
         zp = self.ukf.Wm @ sig
         dz = sig - zp
@@ -629,7 +658,8 @@ class PoseUKF:
     def update(self, observations: dict[str, tuple[float, float, float]],
                feet: tuple[float, float, float] | None = None,
                shapes: dict[str, F64] | None = None,
-               extend_m: dict[str, float] | None = None) -> UpdateResult:
+               extend_m: dict[str, float] | None = None,
+               axes: dict[str, tuple[float, float]] | None = None) -> UpdateResult:
         """Fuse the accepted parts ``{joint: (u_px, v_px, confidence)}``; others are skipped.
 
         Each part's innovation is tested against its predicted spread plus its measurement
@@ -647,6 +677,11 @@ class PoseUKF:
         point projects its own such point: the measurement constrains that bone's direction too,
         and is not converted to a joint through one pose's bone (a second filter given that
         joint would take it with the first one's bone).
+        ``axes``: per hand (used ones only, with orientation corrected) ``(theta_rad, sd_rad)``,
+        the image angle of the hand's long axis (the skin blob's, taken as the forearm's
+        continuation past the wrist; axial, modulo pi) and its sd. It tells the forearm's
+        heading from the upper arm's, which the hand's position alone does not. An axis more
+        than ``UkfParams.axis_max_sigma`` sds from its prediction is not used.
         """
         from edge.types import JOINTS
 
@@ -722,6 +757,13 @@ class PoseUKF:
             zvec = np.concatenate([zvec, elbow_angles(self.skeleton.forward(
                 self.q_imu_raw, np.zeros(3)))])
             var = np.concatenate([var, np.full(2, p.elbow_sigma_rad**2)])
+        axes_used = self._set_axes(names, axes, extend_m) if axes else ()
+        if axes_used:
+            assert axes is not None
+            refs = [ref for *_, ref in self._axis_rows]
+            zvec = np.concatenate([zvec, [float(_wrap_axial(axes[j][0] - r))
+                                          for j, r in zip(axes_used, refs, strict=True)]])
+            var = np.concatenate([var, [axes[j][1] ** 2 for j in axes_used]])
         r_mat = np.diag(var)
         for k, shp in blocks:
             r_mat[2 * k:2 * k + 2, 2 * k:2 * k + 2] = sds[k] ** 2 * shp
@@ -751,7 +793,45 @@ class PoseUKF:
                                           (1.0 - a) * self.r_adapt_px2[i] + a * sample)
         if not reacquired:
             self._learn_headings(tuple(names), self._dt)
-        return UpdateResult(tuple(names), tuple(rejected), innov, feet_used=self._with_feet)
+        return UpdateResult(tuple(names), tuple(rejected), innov, feet_used=self._with_feet,
+                            axes_used=axes_used)
+
+    def _set_axes(self, names: list[str], axes: dict[str, tuple[float, float]],
+                  extend_m: dict[str, float] | None) -> tuple[str, ...]:
+        """The axis rows of this update (``self._axis_rows``) for the used hands in ``axes``
+        that pass their innovation check; returns those hands."""
+        from edge.types import JOINTS
+
+        self._axis_rows = []
+        if not self.nrot:
+            return ()
+        mean_joints = self.predicted_joints()
+        sig_joints = self.skeleton.forward(self.orientations(self.ukf.sigmas_f),
+                                           self.ukf.sigmas_f[..., self.nrot:self.nrot + 3])
+        used: list[str] = []
+        rows: list[tuple[int, int, float, float]] = []
+        for j in names:
+            if j not in axes or not j.endswith("_hand"):
+                continue
+            theta, sd = axes[j]
+            if not (np.isfinite(theta) and np.isfinite(sd) and sd > 0):
+                continue
+            w = TRACKED_ROWS[JOINTS.index(j)]
+            e = TRACKED_ROWS[JOINTS.index(_BONE_PARENT[j])]
+            length = float((extend_m or {}).get(j) or 0.05)
+            self._axis_rows = [(w, e, length, 0.0)]
+            ref = float(self._axis_angles(mean_joints)[0])
+            self._axis_rows = [(w, e, length, ref)]
+            a = self._axis_angles(sig_joints)[:, 0]
+            mu = float(self.ukf.Wm @ a)
+            spread = float(self.ukf.Wc @ (a - mu) ** 2)
+            y = float(_wrap_axial(theta - ref)) - mu
+            if y * y > self.params.axis_max_sigma ** 2 * (spread + sd * sd):
+                continue
+            used.append(j)
+            rows.append((w, e, length, ref))
+        self._axis_rows = rows
+        return tuple(used)
 
     def _gain_mask(self, names: list[str], nz: int) -> F64 | None:
         """The gain's factors for this update (UkfParams.hand_upper_arm_gain), or None."""

@@ -92,6 +92,15 @@ class SkinParams:
     # wrist measurement by the fused prediction's wrist -> middle offset, which the IMU-only
     # filter then took with ours' offset, off by the difference of the two poses
     measure_middle: bool = True
+    # the blob's long axis as a measurement of the forearm's image direction (PoseUKF.update's
+    # ``axes``): its sd, rad, for a blob at least axis_min_elongation long for its width
+    # (None: off). A hand continues its forearm only up to the wrist's flexion: on the rig the
+    # axis is a median 19 deg (left hand) and 39 deg (right) off the projected forearm on
+    # short_test, so the sd is wide. 0.3 (chosen before measuring; 0.5 was no better) over
+    # eighty runs of the ten-scenario harness: ours -0.41 +- 0.37 px paired, short_test's
+    # right elbow below IMU-only on all eight tracker seeds (fusion README)
+    axis_sd_rad: float | None = 0.3
+    axis_min_elongation: float = 1.6
 
     def __post_init__(self) -> None:
         for name in ("cr", "cb"):
@@ -118,6 +127,10 @@ class HandCue:
     area_px: int
     distance_px: float
     reason: str
+    # the blob's long axis: its image angle (rad, modulo pi, from the pixels' second moments)
+    # and elongation (the square root of the moments' eigenvalue ratio, 1 for a round blob)
+    axis_rad: float = float("nan")
+    elongation: float = float("nan")
 
 
 def skin_mask(bgr: NDArray[np.uint8], params: SkinParams) -> NDArray[np.bool_]:
@@ -198,7 +211,12 @@ def find_hands(bgr: NDArray[np.uint8], centres: F64, radii: F64, hand_area_px: F
                 out[i] = HandCue(None, area, best_d, "skin blob touches the face")
                 continue
         uv = np.asarray(cents[best], dtype=np.float64) + (x0, y0)
-        out[i] = HandCue(uv, area, best_d, "")
+        sel = labels == best
+        cov = np.cov(np.stack([xs[sel], ys[sel]]).astype(np.float64))
+        lam = np.linalg.eigvalsh(cov)
+        out[i] = HandCue(uv, area, best_d, "",
+                         0.5 * float(np.arctan2(2.0 * cov[0, 1], cov[0, 0] - cov[1, 1])),
+                         float(np.sqrt(lam[1] / max(lam[0], 1e-9))))
     for i in range(n):
         for k in range(i + 1, n):
             if picked[i] >= 0 and picked[i] == picked[k]:

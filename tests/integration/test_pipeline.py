@@ -404,10 +404,10 @@ def test_structure_shaped_noise_reaches_both_filters_and_weights_down_a_flat_par
     seen: list[tuple[int, dict]] = []
     real_update = PoseUKF.update
 
-    def spy(self, observations, feet=None, shapes=None, extend_m=None):
+    def spy(self, observations, feet=None, shapes=None, **kw):
         seen.append((id(self), {j: np.array(s) for j, s in (shapes or {}).items()},
                      tuple(observations)))
-        return real_update(self, observations, feet=feet, shapes=shapes, extend_m=extend_m)
+        return real_update(self, observations, feet=feet, shapes=shapes, **kw)
 
     monkeypatch.setattr(PoseUKF, "update", spy)
     p = StructureParams(max_factor=16.0)
@@ -528,10 +528,10 @@ def test_drift_checked_parts_are_weighted_by_their_check(monkeypatch):
     pipe = FusionPipeline(syn.SUBJECT, PipelineParams(n_particles=40, agreed_variance=0.25,
                                                       disagreed_variance=3.0))
 
-    def spy(self, observations, feet=None, shapes=None, extend_m=None):
+    def spy(self, observations, feet=None, shapes=None, **kw):
         seen.append(({j: np.array(s) for j, s in (shapes or {}).items()}, dict(observations),
                      pipe._drift_agree.copy(), pipe._drift_made.copy()))
-        return real_update(self, observations, feet=feet, shapes=shapes, extend_m=extend_m)
+        return real_update(self, observations, feet=feet, shapes=shapes, **kw)
 
     monkeypatch.setattr(PoseUKF, "update", spy)
     bg, rng = syn.background(seed=1), np.random.default_rng(0)

@@ -44,6 +44,10 @@ def test_each_hand_is_the_centroid_of_its_nearest_blob() -> None:
     assert np.allclose(cues[0].uv, (100, 150), atol=0.6)
     assert np.allclose(cues[1].uv, (230, 160), atol=0.6)
     assert 0 < cues[0].distance_px < 11
+    # the blobs' long axes: the ellipses' 30 deg (image angle, y down), 9 x 5 px
+    for c in cues:
+        assert abs(np.degrees(c.axis_rad) - 30.0) < 3.0, np.degrees(c.axis_rad)
+        assert 1.6 < c.elongation < 2.0, c.elongation
 
 
 def test_refusals_say_why() -> None:

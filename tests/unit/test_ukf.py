@@ -497,3 +497,70 @@ def test_hand_upper_arm_gain_keeps_a_hands_correction_off_its_upper_arm():
     f2._gain_mask = lambda names, nz: np.ones((f2.dim, nz))  # type: ignore[method-assign]
     f2.update(obs)
     assert np.allclose(f1.ukf.x, f2.ukf.x) and np.allclose(f1.ukf.P, f2.ukf.P, atol=1e-12)
+
+
+def _axis_run(with_axes: bool, n: int = 150, seed: int = 6):
+    """Hands measured by their middles on a pose whose upper-arm and forearm IMUs are off in
+    heading by opposite amounts (+25 / -30 deg); shoulders measured, no elbows. ``with_axes``:
+    the hands' image axes (the forearms' continuation past the wrists) measured too."""
+    from edge.fusion.ukf import TRACKED_ROWS
+
+    m = syn.motion(n, 25.0, seed=seed)
+    cam = syn.ceiling_camera(seed)
+    sk = Skeleton(syn.SUBJECT)
+    rng = np.random.default_rng(seed)
+    off = np.radians([0.0, 25.0, -30.0, -25.0, 30.0])
+    q_imu = quat.mul(quat.from_axis_angle([0, 0, 1], off), m.q)
+    half = 0.09
+    f = PoseUKF(syn.SUBJECT, cam, m.root[0], q_imu[0],
+                params=UkfParams(sigma_px_min=3.0, sigma_px_max=20.0))
+    err = []
+    for k in range(1, n):
+        f.predict(0.04, q_imu[k])
+        j3 = sk.forward(m.q[k], m.root[k])
+        uv = cam.project(j3[list(TRACKED_ROWS)])
+        obs = {j: (*(uv[i] + rng.normal(0, 1.5, 2)), 1.0)
+               for i, j in enumerate(JOINTS) if j.endswith("shoulder")}
+        ext, axes = {}, {}
+        for j in ("left_hand", "right_hand"):
+            w, e = TRACKED_ROWS[JOINTS.index(j)], TRACKED_ROWS[JOINTS.index(j) - 1]
+            d = j3[w] - j3[e]
+            a, b = cam.project(np.stack([j3[w], j3[w] + half * d / np.linalg.norm(d)]))
+            obs[j] = (*(b + rng.normal(0, 1.5, 2)), 1.0)
+            ext[j] = half
+            v = b - a
+            # the blob's axis: modulo pi, so hand it over turned half a turn now and then
+            axes[j] = (float(np.arctan2(v[1], v[0]) + rng.normal(0, 0.05) + np.pi * (k % 2)),
+                       0.1)
+        r = f.update(obs, extend_m=ext, axes=axes if with_axes else None)
+        if with_axes and k > 5:
+            assert set(r.axes_used) == {"left_hand", "right_hand"}
+        err.append(np.linalg.norm(f.predicted_pixels() - uv, axis=1))
+    return np.array(err)
+
+
+def test_a_hands_image_axis_tells_the_forearm_from_the_upper_arm():
+    from edge.fusion.ukf import _wrap_axial
+
+    assert np.allclose(_wrap_axial(np.array([0.1, np.pi + 0.1, -np.pi + 0.1, 1.5 * np.pi])),
+                       [0.1, 0.1, 0.1, -0.5 * np.pi])
+    # the hands' positions alone leave the elbows where the split between the two segments
+    # puts them; their axes (modulo pi, each taken the nearer way) pin it
+    e_pos = np.median([_axis_run(False, seed=s)[20:, [1, 4]] for s in (6, 7)])
+    e_axis = np.median([_axis_run(True, seed=s)[20:, [1, 4]] for s in (6, 7)])
+    assert e_axis < 0.75 * e_pos, (e_axis, e_pos)  # 1.5 against 2.6 px when written
+    # an axis across the predicted one (a hand seen end-on, a blob that is not the hand) is
+    # not used
+    m = syn.motion(3, 25.0, seed=2)
+    cam = syn.ceiling_camera(2)
+    f = PoseUKF(syn.SUBJECT, cam, m.root[0], m.q[0], params=UkfParams(min_parts=1))
+    f.predict(0.04, m.q[0])
+    pred = f.predicted_pixels()
+    i = JOINTS.index("left_hand")
+    j3 = f.predicted_joints()
+    d = j3[4] - j3[3]
+    a, b = cam.project(np.stack([j3[4], j3[4] + 0.09 * d / np.linalg.norm(d)]))
+    across = float(np.arctan2(b[1] - a[1], b[0] - a[0]) + 0.5 * np.pi)
+    r = f.update({"left_hand": (float(pred[i, 0]), float(pred[i, 1]), 1.0)},
+                 extend_m={"left_hand": 0.09}, axes={"left_hand": (across, 0.1)})
+    assert r.used == ("left_hand",) and r.axes_used == ()
