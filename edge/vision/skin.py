@@ -97,9 +97,11 @@ class SkinParams:
     # (None: off). A hand continues its forearm only up to the wrist's flexion: on the rig the
     # axis is a median 19 deg (left hand) and 39 deg (right) off the projected forearm on
     # short_test, so the sd is wide. 0.3 (chosen before measuring; 0.5 was no better) over
-    # eighty runs of the ten-scenario harness: ours -0.41 +- 0.37 px paired, short_test's
-    # right elbow below IMU-only on all eight tracker seeds (fusion README)
-    axis_sd_rad: float | None = 0.3
+    # eighty runs of the ten-scenario harness: ours -0.41 +- 0.37 px paired and short_test's
+    # right elbow below IMU-only on all eight tracker seeds, but as many joints below IMU-only
+    # as without (420 / 421 of 480), fewer on the held-out scenarios (253 / 262): off by
+    # default (fusion README)
+    axis_sd_rad: float | None = None
     axis_min_elongation: float = 1.6
 
     def __post_init__(self) -> None:
