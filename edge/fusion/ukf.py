@@ -511,11 +511,13 @@ class PoseUKF:
             parts.append(self._axis_angles(joints))
         return np.concatenate(parts, axis=-1) if len(parts) > 1 else np.asarray(uv)
 
-    def _axis_angles(self, joints: F64) -> F64:
-        """Per axis row, the image angle of the forearm's continuation past the wrist (the
-        hand's axis) less its reference angle, wrapped axially to [-pi/2, pi/2)."""
+    def _axis_angles(self, joints: F64,
+                     rows: list[tuple[int, int, float, float]] | None = None) -> F64:
+        """Per axis row (default: this update's), the image angle of the forearm's
+        continuation past the wrist (the hand's axis) less its reference angle, wrapped
+        axially to [-pi/2, pi/2)."""
         out = []
-        for w, e, length, ref in self._axis_rows:
+        for w, e, length, ref in self._axis_rows if rows is None else rows:
             d = joints[..., w, :] - joints[..., e, :]
             n = np.maximum(np.linalg.norm(d, axis=-1, keepdims=True), 1e-9)
             a = self.camera.project(np.stack([joints[..., w, :],
@@ -819,10 +821,8 @@ class PoseUKF:
             w = TRACKED_ROWS[JOINTS.index(j)]
             e = TRACKED_ROWS[JOINTS.index(_BONE_PARENT[j])]
             length = float((extend_m or {}).get(j) or 0.05)
-            self._axis_rows = [(w, e, length, 0.0)]
-            ref = float(self._axis_angles(mean_joints)[0])
-            self._axis_rows = [(w, e, length, ref)]
-            a = self._axis_angles(sig_joints)[:, 0]
+            ref = float(self._axis_angles(mean_joints, [(w, e, length, 0.0)])[0])
+            a = self._axis_angles(sig_joints, [(w, e, length, ref)])[:, 0]
             mu = float(self.ukf.Wm @ a)
             spread = float(self.ukf.Wc @ (a - mu) ** 2)
             y = float(_wrap_axial(theta - ref)) - mu
