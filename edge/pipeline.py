@@ -58,6 +58,7 @@ from edge.camera_model import (
     FreeRootSolution,
 )
 from edge.fusion import gating
+from edge.fusion.arm_silhouette import ArmLineParams, elbow_from_lines, segment_line
 from edge.fusion.calib_guide import CalibrationGuide, GuideParams
 from edge.fusion.gating import GateDecision, GateParams
 from edge.fusion.ground import (
@@ -203,6 +204,10 @@ class PipelineParams:
     gate's third condition and the logs use them). Eighty 400-frame runs (ten scenarios,
     tracker seeds 0-7): ours 22.4 -> 15.9 px, IMU-only 22.5 -> 20.6, joints below IMU-only
     291 -> 408 of 480; worse on other skin tones in one scenario of two (fusion README).
+    ``arm_lines``: the elbows from the arms' silhouettes on the subject colour mask
+    (:mod:`edge.fusion.arm_silhouette`; None: off; needs ``colour``): where a forearm is seen
+    against the room, its centre line measures the elbow across that line, and the measurement
+    replaces the elbow tracker's answer in both filters' updates.
     """
 
     tracker: str = "lsst"
@@ -232,6 +237,7 @@ class PipelineParams:
     agreed_variance: float | None = None
     disagreed_variance: float | None = None
     skin: SkinParams | None = field(default_factory=SkinParams)
+    arm_lines: ArmLineParams | None = None
 
     def __post_init__(self) -> None:
         if self.solve_lag_frames < 0:
@@ -299,6 +305,8 @@ class FrameResult:
     subject colour check (``ColourParams.on_body_widths``) refused. ``skin_measured``: the hands
     the UKF was given the skin cue's measurement for instead of their tracker's answer
     (``PipelineParams.skin``; ``used`` and ``innovation_rejected`` then say what became of it).
+    ``lines_measured``: the elbows measured by the arm line cue (``PipelineParams.arm_lines``)
+    instead of their tracker's answer, likewise.
     """
 
     seq: int
@@ -317,6 +325,7 @@ class FrameResult:
     innovation_rejected: tuple[str, ...] = ()
     off_body_rejected: tuple[str, ...] = ()
     skin_measured: tuple[str, ...] = ()
+    lines_measured: tuple[str, ...] = ()
 
 
 TrackerFactory = Callable[[str, int], object]
@@ -479,6 +488,12 @@ class FusionPipeline:
         self.skin_hands = np.zeros(2, dtype=bool)
         self.skin_used = np.zeros(2, dtype=np.int64)
         self.skin_refused: dict[str, int] = {}
+        #: the skin-measured wrists of this frame (pixels), for the arm silhouette cue
+        self._skin_wrists: dict[str, F64] = {}
+        #: PipelineParams.arm_lines: per elbow the measurements made, per segment line not
+        #: found the reason (edge.fusion.arm_silhouette.segment_line)
+        self.arm_lines_used = np.zeros(2, dtype=np.int64)
+        self.arm_lines_refused: dict[str, int] = {}
         #: the parts the subject colour check applies to (ColourParams.on_body_widths): those
         #: on the subject's colours on the first frame
         self.on_body_parts = np.ones(len(JOINTS), dtype=bool)
@@ -966,12 +981,62 @@ class FusionPipeline:
             else:
                 z = cue.uv - (centres[h] - wrists[h])
                 obs[j] = (float(z[0]), float(z[1]), 1.0)
+            self._skin_wrists[j] = cue.uv - (centres[h] - wrists[h])
             shapes[j] = shape
             if axes is not None and sp.axis_sd_rad is not None and \
                     cue.elongation >= sp.axis_min_elongation:
                 axes[j] = (cue.axis_rad, sp.axis_sd_rad)
             self.skin_used[h] += 1
             measured.append(j)
+        return tuple(measured)
+
+    _ARMS = (("left_shoulder", "left_elbow", "left_hand", 2, 3, 4),
+             ("right_shoulder", "right_elbow", "right_hand", 5, 6, 7))
+
+    def _colour_mask(self) -> NDArray[np.uint8]:
+        """This frame's subject colour mask, made once a frame (the silhouette check's too)."""
+        assert self._colour is not None and self._frame_bgr is not None
+        if self._sil_mask is None or self._sil_mask[0] != self._frame_index:
+            self._sil_mask = (self._frame_index, self._colour.mask(self._frame_bgr))
+        return self._sil_mask[1]
+
+    def _elbow_observe(self, joints: F64, pred: F64, obs: dict[str, tuple[float, float, float]],
+                       shapes: dict[str, F64], ap: ArmLineParams,
+                       sigma_min_px: float) -> tuple[str, ...]:
+        """Replace the elbows' observations by the arm line cue where it finds a line
+        (:mod:`edge.fusion.arm_silhouette`). The forearm is searched about the predicted elbow
+        and the skin-measured wrist (else the predicted one), the upper arm about the shoulder's
+        accepted tracker answer (else its prediction) and the predicted elbow. The measurement's
+        covariance is the cue's (a variance shape against the part's base sd, as the skin
+        cue's)."""
+        assert self.camera is not None
+        m = self._colour_mask()
+        measured: list[str] = []
+        for a, (sj, ej, hj, sr, er, wr) in enumerate(self._ARMS):
+            e_uv = pred[JOINTS.index(ej)]
+            lines = []
+            for seg in ap.segments:
+                if seg == "forearm":
+                    a_uv, b_uv = e_uv, self._skin_wrists.get(hj, pred[JOINTS.index(hj)])
+                    mid = 0.5 * (joints[er] + joints[wr])
+                else:
+                    a_uv = np.array(obs[sj][:2]) if sj in obs else pred[JOINTS.index(sj)]
+                    b_uv = e_uv
+                    mid = 0.5 * (joints[sr] + joints[er])
+                width = ap.width_m * float(self.camera.jacobian_scale(mid))
+                line, why = segment_line(m, a_uv, b_uv, width, ap)
+                if line is None:
+                    key = f"{seg}: {why}"
+                    self.arm_lines_refused[key] = self.arm_lines_refused.get(key, 0) + 1
+                    continue
+                lines.append(line)
+            if not lines:
+                continue
+            z, cov = elbow_from_lines(e_uv, lines, ap)
+            obs[ej] = (float(z[0]), float(z[1]), 1.0)
+            shapes[ej] = cov / sigma_min_px ** 2
+            self.arm_lines_used[a] += 1
+            measured.append(ej)
         return tuple(measured)
 
     def _step_fused(self, image: NDArray[np.uint8], t_ns: int, q: F64,
@@ -986,6 +1051,7 @@ class FusionPipeline:
             self._motion.push(image)
             self._motion_mask = None
         ukf.predict(dt, q)
+        self._skin_wrists = {}
         joints = ukf.predicted_joints()
         pred = self.camera.project(joints[list(TRACKED_ROWS)])
         sig = np.array([ukf._prior_px_sd(i, joints) for i in range(len(JOINTS))])
@@ -1039,6 +1105,7 @@ class FusionPipeline:
                 if f is not None:
                     shapes[j] = f * shapes.get(j, np.eye(2))
         skin_measured: tuple[str, ...] = ()
+        lines_measured: tuple[str, ...] = ()
         extend: dict[str, float] | None = None
         axes: dict[str, tuple[float, float]] | None = None
         if p.skin is not None and self._frame_bgr is not None and self.skin_hands.any():
@@ -1047,6 +1114,11 @@ class FusionPipeline:
             axes = {} if p.skin.axis_sd_rad is not None else None
             skin_measured = self._skin_observe(joints, sig, obs, shapes, p.skin,
                                                ukf.params.sigma_px_min, extend, axes)
+        if (p.arm_lines is not None and self._colour is not None and self._colour.ready
+                and self._frame_bgr is not None):
+            shapes = {} if shapes is None else shapes
+            lines_measured = self._elbow_observe(joints, pred, obs, shapes, p.arm_lines,
+                                                 ukf.params.sigma_px_min)
         upd = ukf.update(obs, feet=self._feet_cue(ukf), shapes=shapes, extend_m=extend,
                          axes=axes or None)
         fused3 = ukf.predicted_joints()
@@ -1106,7 +1178,8 @@ class FusionPipeline:
                            fused_3d=fused3, predicted_px=pred, imu_only_px=io_px,
                            imu_only_3d=io_3d, orientations=ukf.orientations(),
                            used=upd.used, innovation_rejected=upd.rejected_innovation,
-                           off_body_rejected=off_body, skin_measured=skin_measured)
+                           off_body_rejected=off_body, skin_measured=skin_measured,
+                           lines_measured=lines_measured)
 
     def _silhouette(self, f: PoseUKF, name: str) -> bool:
         """Ask the silhouette where filter ``f``'s pose stands; move its root there when the
@@ -1117,9 +1190,7 @@ class FusionPipeline:
         # else the MOG2 mask (session 5: mid-session it no longer shows the subject)
         m = self.last_mask
         if self._colour is not None and self._colour.ready and self._frame_bgr is not None:
-            if self._sil_mask is None or self._sil_mask[0] != self._frame_index:
-                self._sil_mask = (self._frame_index, self._colour.mask(self._frame_bgr))
-            m = self._sil_mask[1]  # one mask for both filters' checks on a frame
+            m = self._colour_mask()  # one mask for both filters' checks on a frame
         dec = check_root(self._frame_index, self.camera, self.skeleton, f.orientations(),
                          f.root, m, f.floor_z, sp)
         entry = dec.as_dict()
