@@ -156,6 +156,13 @@ class FusionConfig:
         True, "measure the hands by their skin colour (the skin blob at each predicted hand) "
         "instead of their trackers' answers; gloves, sleeves over the hands and grey cameras "
         "switch it off by themselves")
+    # the elbows measured across their forearm's silhouette line (edge.fusion.arm_silhouette;
+    # PipelineParams.arm_lines, on by default since session 15): off for clothing whose sleeves
+    # are the room's colour, or to compare
+    arm_lines: bool = _spec(
+        True, "measure each elbow across the centre line of its forearm where the forearm is "
+        "seen against the room (its edges on the subject's colours) instead of its tracker's "
+        "answer")
     # The paper (Sec. II-C) gives the three gate conditions but not their values. The defaults
     # are the gate's own (edge.fusion.gating.GateParams, chosen on the training scenario), so
     # there is one source of truth; the pixel conditions are fractions of the subject's projected

@@ -205,9 +205,12 @@ class PipelineParams:
     tracker seeds 0-7): ours 22.4 -> 15.9 px, IMU-only 22.5 -> 20.6, joints below IMU-only
     291 -> 408 of 480; worse on other skin tones in one scenario of two (fusion README).
     ``arm_lines``: the elbows from the arms' silhouettes on the subject colour mask
-    (:mod:`edge.fusion.arm_silhouette`; None: off; needs ``colour``): where a forearm is seen
-    against the room, its centre line measures the elbow across that line, and the measurement
-    replaces the elbow tracker's answer in both filters' updates.
+    (:mod:`edge.fusion.arm_silhouette`; on by default since session 15, None: off; needs
+    ``colour``): where a forearm is seen against the room, its centre line measures the elbow
+    across that line, and the measurement replaces the elbow tracker's answer in both filters'
+    updates. Eighty 400-frame runs (ten scenarios, tracker seeds 0-7), paired against the same
+    code without it: ours -1.07 +- 0.41 px (better on 54), joints below IMU-only 450 against
+    421 of 480 (fusion README).
     """
 
     tracker: str = "lsst"
@@ -237,7 +240,7 @@ class PipelineParams:
     agreed_variance: float | None = None
     disagreed_variance: float | None = None
     skin: SkinParams | None = field(default_factory=SkinParams)
-    arm_lines: ArmLineParams | None = None
+    arm_lines: ArmLineParams | None = field(default_factory=ArmLineParams)
 
     def __post_init__(self) -> None:
         if self.solve_lag_frames < 0:

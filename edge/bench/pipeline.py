@@ -47,6 +47,9 @@ def main(words: list[str], argv: list[str]) -> int:
                    help="particles per tracker (default: the pipeline's default)")
     p.add_argument("--no-skin", action="store_true",
                    help="without the skin hand cue (PipelineParams.skin), to see its cost")
+    p.add_argument("--no-arm-lines", action="store_true",
+                   help="without the forearm line elbow cue (PipelineParams.arm_lines), to see "
+                   "its cost")
     args = p.parse_args(argv)
 
     import cv2
@@ -67,6 +70,8 @@ def main(words: list[str], argv: list[str]) -> int:
         params = PipelineParams(tracker=args.tracker, n_particles=args.particles)
     if args.no_skin:
         params = replace(params, skin=None)
+    if args.no_arm_lines:
+        params = replace(params, arm_lines=None)
     pipe = FusionPipeline(d["subject"], params, with_imu_only=False)
     boxes = boxes_from_points(d["truth_px"][0], d["subject"], params.box_m)
     pipe.start(d["images"][0], d["t"][0], d["q"][0], boxes)
@@ -101,6 +106,7 @@ def main(words: list[str], argv: list[str]) -> int:
         "ratio_vs_mil6": mmed / med, "frames_timed": len(times), "tracker": args.tracker,
         "n_particles": params.n_particles, "mog_downscale": params.mog_downscale,
         "skin": params.skin is not None,
+        "arm_lines": params.arm_lines is not None,
         "frame_size": list(d["images"][0].shape[1::-1]), "target_fps": 50.0,
         "calibration_frames": pipe.calibration_info.get("at_frame"),
     }

@@ -4,8 +4,8 @@ line on the subject colour mask says on which line the elbow lies (session 15;
 
 Why: the IMUs give each segment's orientation, but their heading drifts, and after the shoulders
 and hands are measured the elbow is what is left: the elbow trackers are the weakest answers
-(median 15-45 px off on the rig's right elbows), and the hand's own axis is too noisy (fusion
-README, session 14). A forearm held away from the body is a bar of shirt colour on the room's:
+(the gate-accepted right-elbow answers a median 16-47 px off on three of four rig scenarios),
+and the hand's own axis is too noisy (fusion README, session 14). A forearm held away from the body is a bar of shirt colour on the room's:
 its two edges are sharp on the colour mask, and the elbow lies on the bar's centre line.
 
 How (:func:`segment_line`): at a few places along the predicted segment (``fractions`` of its
@@ -25,9 +25,9 @@ information added), so the update moves the elbow across the arm's line and hard
 Measured in the pipeline (tracker seed 0, 400 frames, distance of the true elbow from the line;
 the prediction's line at the same frames): forearms short_test 0.6-1.0 px against 3.2-4.0,
 punch_walking 1.2-3.5 against 8.7-9.9, bend_scoop_lift 0.7-1.9 against 6.0-6.9, h_bend_b 1.8-7.9
-against 12.2-13.3; found on 3-50 % of frames. Upper arms were worse than the prediction on two of
+against 12.2-13.3; found on 3-56 % of frames. Upper arms were worse than the prediction on two of
 those four scenarios (they meet the torso), so only the forearms are measured by default
-(``segments``).
+(``segments``; the eighty-run comparison is in edge/fusion/README.md).
 """
 
 from __future__ import annotations

@@ -280,7 +280,8 @@ def joints2d_messages(t_ns: int, camera: str, joints2d: Mapping[str, Sequence[fl
 
     Tracked points are green when their gate accepted the update, red when it did not, orange
     when it did but the part was refused after it (``refused_by``), cyan for a hand the UKF
-    took from its skin (``measured_by`` "skin", whatever its tracker's gate said), grey when no
+    took from its skin or an elbow from its forearm's line (``measured_by`` "skin" or "lines",
+    whatever its tracker's gate said), grey when no
     gate decision was given; IMU predictions are blue.
     """
     utc = t_ns + utc_offset_ns
@@ -305,8 +306,8 @@ def joints2d_messages(t_ns: int, camera: str, joints2d: Mapping[str, Sequence[fl
         c = tracked.outline_colors.add(a=1.0)
         if j not in gts:
             c.r = c.g = c.b = 0.7
-        elif gts[j].get("measured_by") == "skin" and gts[j].get("used", True):
-            c.g = c.b = 1.0  # measured by the hand's skin: cyan
+        elif gts[j].get("measured_by") in ("skin", "lines") and gts[j].get("used", True):
+            c.g = c.b = 1.0  # measured by the hand's skin or the forearm's line: cyan
         elif gts[j].get("accepted", False) and gts[j].get("used", True):
             c.g = 1.0
         elif gts[j].get("accepted", False):

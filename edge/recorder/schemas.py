@@ -121,8 +121,9 @@ MESSAGES: tuple[Message, ...] = (
               "after the gate: 'innovation' (UKF innovation check) or 'off_body' (not on the "
               "subject's colours); empty otherwise"),
         Field("measured_by", "string", 11,
-              "what the UKF was given for the part: 'tracker' (its answer) or 'skin' (a hand's "
-              "skin-colour blob; the gate fields then judge its tracker)"),
+              "what the UKF was given for the part: 'tracker' (its answer), 'skin' (a hand's "
+              "skin-colour blob) or 'lines' (an elbow across its forearm's silhouette line); "
+              "for the last two the gate fields judge its tracker"),
     )),
     Message("FusedPose", "The fused upper-body pose at one camera frame.", (
         Field("timestamp", _TS, 1, "pose time, UTC"),

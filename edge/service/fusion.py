@@ -125,6 +125,8 @@ class LiveFusion:
                                 learn_after_calibration=cfg.fusion.learn_after_calibration)
         if not cfg.fusion.skin_hands:
             params = replace(params, skin=None)
+        if not cfg.fusion.arm_lines:
+            params = replace(params, arm_lines=None)
         if cfg.camera is not None:
             # the lens's field of view (load_config checked it is 0 or 30-120 deg)
             hfov = cfg.camera.hfov_deg
@@ -257,9 +259,11 @@ def file_bootstrap(path: Path, subject: SubjectMeasurements) -> tuple[Bootstrap,
 
 
 def _gate_dict(g: Any, result: Any) -> dict[str, Any]:
-    # a hand measured by its skin (PipelineParams.skin): the gate judged its tracker, whose
-    # answer the UKF was not given, so only the innovation check can have refused the part
-    skin = g.joint in getattr(result, "skin_measured", ())
+    # a hand measured by its skin (PipelineParams.skin) or an elbow by its forearm's line
+    # (PipelineParams.arm_lines): the gate judged its tracker, whose answer the UKF was not
+    # given, so only the innovation check can have refused the part
+    lines = g.joint in getattr(result, "lines_measured", ())
+    skin = lines or g.joint in getattr(result, "skin_measured", ())
     refused = ("innovation" if g.joint in getattr(result, "innovation_rejected", ()) else
                "off_body" if (not skin and g.joint in getattr(result, "off_body_rejected", ()))
                else "")
@@ -270,7 +274,8 @@ def _gate_dict(g: Any, result: Any) -> dict[str, Any]:
             "appearance_change": float(g.appearance_change),
             "position_diff_px": float(abs(g.position_change - g.imu_position_change)),
             "distances_change_px": float(g.distance_change), "used": used,
-            "refused_by": refused, "measured_by": "skin" if skin else "tracker"}
+            "refused_by": refused,
+            "measured_by": "lines" if lines else "skin" if skin else "tracker"}
 
 
 def publish_result(rec: Any, frame: Frame, result: Any) -> None:

@@ -58,9 +58,10 @@ def _run(rig_inputs, on_body: float | None):
     # default after calibration) the thrown answer is mostly re-aligned onto the hand before
     # the colour check sees it (measured: only the right elbow was refused at frame 50)
     # skin=None: a hand measured by its skin (on by default since session 12) is used whatever
-    # its tracker answered, and this test is about the trackers' answers
+    # its tracker answered, and this test is about the trackers' answers; arm_lines=None for
+    # the same reason (an elbow measured by its forearm's line, on since session 15)
     params = PipelineParams(gate=wide, colour=ColourParams(on_body_widths=on_body), drift=None,
-                            skin=None)
+                            skin=None, arm_lines=None)
     thrown: dict[str, _Thrown] = {}
 
     def factory(joint: str, seed: int) -> object:

@@ -411,7 +411,10 @@ def test_structure_shaped_noise_reaches_both_filters_and_weights_down_a_flat_par
 
     monkeypatch.setattr(PoseUKF, "update", spy)
     p = StructureParams(max_factor=16.0)
-    pipe = FusionPipeline(syn.SUBJECT, PipelineParams(structure=p), tracker_factory=factory)
+    # arm_lines=None: an elbow measured by its forearm's line (on since session 15) carries the
+    # line's covariance, not its patch's shape; this test is about the trackers' answers
+    pipe = FusionPipeline(syn.SUBJECT, PipelineParams(structure=p, arm_lines=None),
+                          tracker_factory=factory)
     bg = syn.background(seed=1)
     rng = np.random.default_rng(0)
     flat = JOINTS.index("left_hand")
@@ -525,8 +528,10 @@ def test_drift_checked_parts_are_weighted_by_their_check(monkeypatch):
     m, cam, q, J, uv = _scene(n=70, seed=4)
     seen: list[tuple[dict, dict, np.ndarray, np.ndarray]] = []
     real_update = PoseUKF.update
+    # arm_lines=None: an elbow measured by its forearm's line (on since session 15) is not its
+    # tracker's answer, so its tracker's check does not weight it
     pipe = FusionPipeline(syn.SUBJECT, PipelineParams(n_particles=40, agreed_variance=0.25,
-                                                      disagreed_variance=3.0))
+                                                      disagreed_variance=3.0, arm_lines=None))
 
     def spy(self, observations, feet=None, shapes=None, **kw):
         seen.append(({j: np.array(s) for j, s in (shapes or {}).items()}, dict(observations),

@@ -231,3 +231,17 @@ def test_skin_hands_switch(tmp_path: Path) -> None:
     assert LiveFusion.from_config(cfg).pipeline.params.skin is None
     with pytest.raises(ConfigError, match="skin_hands"):
         load_config(write(tmp_path, FULL), env={}, overrides={"fusion.skin_hands": "maybe"})
+
+
+def test_arm_lines_switch(tmp_path: Path) -> None:
+    # fusion.arm_lines: the forearm line elbow cue, on by default like PipelineParams.arm_lines
+    from edge.pipeline import PipelineParams
+    from edge.service.fusion import LiveFusion
+
+    cfg = load_config(write(tmp_path, FULL), env={})
+    assert cfg.fusion.arm_lines and PipelineParams().arm_lines is not None
+    assert LiveFusion.from_config(cfg).pipeline.params.arm_lines is not None
+    cfg = load_config(write(tmp_path, FULL), env={}, overrides={"fusion.arm_lines": False})
+    assert LiveFusion.from_config(cfg).pipeline.params.arm_lines is None
+    with pytest.raises(ConfigError, match="arm_lines"):
+        load_config(write(tmp_path, FULL), env={}, overrides={"fusion.arm_lines": "maybe"})

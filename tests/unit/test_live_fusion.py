@@ -127,6 +127,15 @@ def test_gate_log_says_which_accepted_parts_were_used() -> None:
     assert d["right_hand"]["measured_by"] == "skin"
     assert d["right_hand"]["refused_by"] == "innovation"
     assert d["left_elbow"]["measured_by"] == "tracker"
+    # an elbow measured by its forearm's line (PipelineParams.arm_lines), whose tracker answer
+    # the colour check refused: used, and refused_by says nothing of its tracker
+    ln = FrameResult(42, 0, True, np.zeros((6, 2)), np.zeros((6, 2)), np.ones(6), gates,
+                     used=("left_elbow",), off_body_rejected=("left_elbow",),
+                     lines_measured=("left_elbow",))
+    d = {g.joint: _gate_dict(g, ln) for g in gates}
+    assert d["left_elbow"]["measured_by"] == "lines" and d["left_elbow"]["used"]
+    assert d["left_elbow"]["refused_by"] == ""
+    assert d["right_elbow"]["measured_by"] == "tracker"
     # while calibrating (no UKF) an accepted part counts as used (it goes to the camera)
     cal = FrameResult(5, 0, False, np.zeros((6, 2)), np.zeros((6, 2)), np.ones(6), gates)
     assert _gate_dict(gates[0], cal)["used"] and not _gate_dict(gates[3], cal)["used"]

@@ -113,6 +113,13 @@ def test_pose_and_joint_messages() -> None:
     cols = ann.points[0].outline_colors
     assert (cols[0].r, cols[0].g, cols[0].b) == (1.0, 0.0, 0.0)
     assert (cols[1].r, cols[1].g, cols[1].b) == (0.0, 1.0, 1.0)
+    # an elbow measured by its forearm's line: cyan too, and said so in the pose's gates
+    lines = {"left_elbow": {"accepted": False, "used": True, "measured_by": "lines"}}
+    _, _, fused = E.pose_messages(10, q, j, lines, 100)
+    assert {x.joint: x for x in fused.gates}["left_elbow"].measured_by == "lines"
+    ann, _ = E.joints2d_messages(10, "cam", {"left_elbow": (100, 200)}, None, None, lines, 0)
+    c = ann.points[0].outline_colors[0]
+    assert (c.r, c.g, c.b) == (0.0, 1.0, 1.0)
 
 
 def test_event_and_log_encoders() -> None:
