@@ -5,8 +5,9 @@ line on the subject colour mask says on which line the elbow lies (session 15;
 Why: the IMUs give each segment's orientation, but their heading drifts, and after the shoulders
 and hands are measured the elbow is what is left: the elbow trackers are the weakest answers
 (the gate-accepted right-elbow answers a median 16-47 px off on three of four rig scenarios),
-and the hand's own axis is too noisy (fusion README, session 14). A forearm held away from the body is a bar of shirt colour on the room's:
-its two edges are sharp on the colour mask, and the elbow lies on the bar's centre line.
+and the hand's own axis is too noisy (fusion README, session 14). A forearm held away from the
+body is a bar of shirt colour on the room's: its two edges are sharp on the colour mask, and the
+elbow lies on the bar's centre line.
 
 How (:func:`segment_line`): at a few places along the predicted segment (``fractions`` of its
 image length, the ends left out: there it meets the hand or the torso), a profile across it reads
