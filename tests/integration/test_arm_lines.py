@@ -12,7 +12,7 @@ import pytest
 
 from edge.fusion import evaluate as ev
 from edge.fusion.arm_silhouette import ArmLineParams, segment_line
-from edge.pipeline import FusionPipeline, PipelineParams, boxes_from_points
+from edge.pipeline import PipelineParams
 from edge.types import JOINTS
 from edge.vision.colour import ColourModel
 
@@ -55,29 +55,23 @@ def test_the_forearm_line_passes_near_the_true_elbow(rig_inputs) -> None:
         np.median(near), np.median(off))
 
 
-def _run(frames, truth, subject, arm_lines: ArmLineParams | None):
-    params = PipelineParams(arm_lines=arm_lines)
-    pipe = FusionPipeline(subject, params, with_imu_only=False)
-    fused, cal, measured = [], [], 0
-    for k, t_ns, image, q in frames:
-        if k == 0:
-            res = pipe.start(image, t_ns, q, boxes_from_points(truth[0], subject, params.box_m))
-        else:
-            res = pipe.step(image, t_ns, q)
-        fused.append(res.fused_px)
-        cal.append(res.calibrated)
+def _run(run_rig_pipeline, frames, truth, subject, arm_lines: ArmLineParams | None):
+    pipe, results, fused, cal = run_rig_pipeline(frames, truth, subject,
+                                                 PipelineParams(arm_lines=arm_lines))
+    measured = 0
+    for res in results:
         assert set(res.lines_measured) <= {"left_elbow", "right_elbow"}
         assert all(j in res.used or j in res.innovation_rejected for j in res.lines_measured)
         measured += len(res.lines_measured)
     assert measured == int(pipe.arm_lines_used.sum())
-    return pipe, np.array(fused), np.array(cal)
+    return pipe, fused, cal
 
 
-def test_fused_right_elbow_is_nearer_the_truth_with_the_cue(rig_inputs) -> None:
+def test_fused_right_elbow_is_nearer_the_truth_with_the_cue(rig_inputs, run_rig_pipeline) -> None:
     rig, inp, frames = rig_inputs
     truth = inp["truth_px"][:N]
-    off_pipe, off, cal = _run(frames, truth, rig.subject, None)
-    on_pipe, on, cal_on = _run(frames, truth, rig.subject, ArmLineParams())
+    off_pipe, off, cal = _run(run_rig_pipeline, frames, truth, rig.subject, None)
+    on_pipe, on, cal_on = _run(run_rig_pipeline, frames, truth, rig.subject, ArmLineParams())
     assert np.array_equal(cal, cal_on)  # the calibration window does not use the cue
     assert off_pipe.arm_lines_used.sum() == 0
     fused_frames = int(cal.sum()) - 1

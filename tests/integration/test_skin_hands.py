@@ -62,31 +62,24 @@ def test_the_blob_is_the_projected_hand_centre(rig_inputs) -> None:
         assert np.median(err[h]) < 8.0, (h, np.median(err[h]))
 
 
-def _run(frames, truth, subject, skin: SkinParams | None):
-    params = PipelineParams(skin=skin)
-    pipe = FusionPipeline(subject, params, with_imu_only=False)
-    fused, cal, measured = [], [], 0
-    for k, t_ns, image, q in frames:
-        if k == 0:
-            res = pipe.start(image, t_ns, q, boxes_from_points(truth[0], subject, params.box_m))
-        else:
-            res = pipe.step(image, t_ns, q)
-        fused.append(res.fused_px)
-        cal.append(res.calibrated)
+def _run(run_rig_pipeline, frames, truth, subject, skin: SkinParams | None):
+    pipe, results, fused, cal = run_rig_pipeline(frames, truth, subject, PipelineParams(skin=skin))
+    measured = 0
+    for res in results:
         # FrameResult says which hands the skin measured; each was fused or refused by the
         # innovation check
         assert set(res.skin_measured) <= {"left_hand", "right_hand"}
         assert all(j in res.used or j in res.innovation_rejected for j in res.skin_measured)
         measured += len(res.skin_measured)
     assert measured == int(pipe.skin_used.sum())
-    return pipe, np.array(fused), np.array(cal)
+    return pipe, fused, cal
 
 
-def test_fused_hands_are_nearer_the_truth_with_the_cue(rig_inputs) -> None:
+def test_fused_hands_are_nearer_the_truth_with_the_cue(rig_inputs, run_rig_pipeline) -> None:
     rig, inp, frames = rig_inputs
     truth = inp["truth_px"][:N]
-    off_pipe, off, cal = _run(frames, truth, rig.subject, None)
-    on_pipe, on, cal_on = _run(frames, truth, rig.subject, SkinParams())
+    off_pipe, off, cal = _run(run_rig_pipeline, frames, truth, rig.subject, None)
+    on_pipe, on, cal_on = _run(run_rig_pipeline, frames, truth, rig.subject, SkinParams())
     assert np.array_equal(cal, cal_on)  # the calibration window does not use the cue
     assert not off_pipe.skin_hands.any() and off_pipe.skin_used.sum() == 0
     assert on_pipe.skin_hands.all()
