@@ -977,14 +977,15 @@ class FusionPipeline:
             if cue.uv is None:
                 self.skin_refused[cue.reason] = self.skin_refused.get(cue.reason, 0) + 1
                 continue
+            # the wrist this centroid means by the predicted pose's wrist -> middle offset
+            wrist = cue.uv - (centres[h] - wrists[h])
+            self._skin_wrists[j] = wrist  # where the arm line cue's forearm ends
             if extend is not None:
                 # the centroid itself, half a hand past the wrist: each filter projects its own
                 obs[j] = (float(cue.uv[0]), float(cue.uv[1]), 1.0)
                 extend[j] = 0.5 * hand_m
             else:
-                z = cue.uv - (centres[h] - wrists[h])
-                obs[j] = (float(z[0]), float(z[1]), 1.0)
-            self._skin_wrists[j] = cue.uv - (centres[h] - wrists[h])
+                obs[j] = (float(wrist[0]), float(wrist[1]), 1.0)
             shapes[j] = shape
             if axes is not None and sp.axis_sd_rad is not None and \
                     cue.elongation >= sp.axis_min_elongation:
