@@ -58,7 +58,12 @@ from edge.camera_model import (
     FreeRootSolution,
 )
 from edge.fusion import gating
-from edge.fusion.arm_silhouette import ArmLineParams, elbow_from_lines, segment_line
+from edge.fusion.arm_silhouette import (
+    ArmLineParams,
+    SegmentLine,
+    elbow_from_lines,
+    segment_line,
+)
 from edge.fusion.calib_guide import CalibrationGuide, GuideParams
 from edge.fusion.gating import GateDecision, GateParams
 from edge.fusion.ground import (
@@ -497,6 +502,8 @@ class FusionPipeline:
         #: found the reason (edge.fusion.arm_silhouette.segment_line)
         self.arm_lines_used = np.zeros(2, dtype=np.int64)
         self.arm_lines_refused: dict[str, int] = {}
+        #: this frame's forearm lines per elbow they measured (the IMU-only filter's update)
+        self._elbow_lines: dict[str, list[SegmentLine]] = {}
         #: the parts the subject colour check applies to (ColourParams.on_body_widths): those
         #: on the subject's colours on the first frame
         self.on_body_parts = np.ones(len(JOINTS), dtype=bool)
@@ -1037,6 +1044,7 @@ class FusionPipeline:
             if not lines:
                 continue
             z, cov = elbow_from_lines(e_uv, lines, ap)
+            self._elbow_lines[ej] = lines
             obs[ej] = (float(z[0]), float(z[1]), 1.0)
             shapes[ej] = cov / sigma_min_px ** 2
             self.arm_lines_used[a] += 1
@@ -1056,6 +1064,7 @@ class FusionPipeline:
             self._motion_mask = None
         ukf.predict(dt, q)
         self._skin_wrists = {}
+        self._elbow_lines = {}
         joints = ukf.predicted_joints()
         pred = self.camera.project(joints[list(TRACKED_ROWS)])
         sig = np.array([ukf._prior_px_sd(i, joints) for i in range(len(JOINTS))])
@@ -1162,8 +1171,16 @@ class FusionPipeline:
                 self._lock_run = 0
         if self._imu_only is not None:
             self._imu_only.predict(dt, q)
-            self._imu_only.update({j: obs[j] for j in upd.used if j in obs},
-                                  feet=self._feet_cue(self._imu_only), shapes=shapes,
+            io_obs = {j: obs[j] for j in upd.used if j in obs}
+            if self._elbow_lines and p.arm_lines is not None:
+                # an elbow measured by its forearm's line: this filter's own elbow moved onto
+                # the line (ours' point would hold it to ours' elbow along the line)
+                io_pred = self.camera.project(self._imu_only.predicted_joints()[list(TRACKED_ROWS)])
+                for j, lines in self._elbow_lines.items():
+                    if j in io_obs:
+                        z, _ = elbow_from_lines(io_pred[JOINTS.index(j)], lines, p.arm_lines)
+                        io_obs[j] = (float(z[0]), float(z[1]), 1.0)
+            self._imu_only.update(io_obs, feet=self._feet_cue(self._imu_only), shapes=shapes,
                                   extend_m=extend)
             if check:
                 self._silhouette(self._imu_only, "imu_only")

@@ -12,7 +12,7 @@ import pytest
 
 from edge.fusion import evaluate as ev
 from edge.fusion.arm_silhouette import ArmLineParams, segment_line
-from edge.pipeline import PipelineParams
+from edge.pipeline import FusionPipeline, PipelineParams, boxes_from_points
 from edge.types import JOINTS
 from edge.vision.colour import ColourModel
 
@@ -80,3 +80,44 @@ def test_fused_right_elbow_is_nearer_the_truth_with_the_cue(rig_inputs, run_rig_
     e_on = np.linalg.norm(on[cal] - truth[cal], axis=-1)[:, RE].mean()
     # measured (tracker seed 0): 10.0 -> 5.3 px, the right elbow measured on 46 of 70 frames
     assert e_on < 0.75 * e_off, (e_on, e_off)
+
+
+def test_the_imu_only_filter_moves_its_own_elbow_onto_the_line(rig_inputs, monkeypatch) -> None:
+    # the IMU-only ablation takes the same forearm line, but its measurement is its own
+    # predicted elbow moved onto it, not ours' (which would hold it to ours' elbow along it)
+    from edge.fusion.ukf import PoseUKF
+
+    rig, inp, frames = rig_inputs
+    truth = inp["truth_px"]
+    seen: list[tuple[int, dict]] = []
+    real_update = PoseUKF.update
+
+    def spy(self, observations, *a, **kw):
+        seen.append((id(self), dict(observations)))
+        return real_update(self, observations, *a, **kw)
+
+    monkeypatch.setattr(PoseUKF, "update", spy)
+    params = PipelineParams()
+    pipe = FusionPipeline(rig.subject, params)  # with the IMU-only filter
+    checked, apart = 0, 0
+    for k, t_ns, image, q in frames[:80]:
+        if k == 0:
+            pipe.start(image, t_ns, q, boxes_from_points(truth[0], rig.subject, params.box_m))
+            continue
+        seen.clear()
+        res = pipe.step(image, t_ns, q)
+        if not res.lines_measured:
+            continue
+        ours = [o for f, o in seen if f == id(pipe.ukf)]
+        io = [o for f, o in seen if f != id(pipe.ukf)]
+        assert len(ours) == 1 and len(io) == 1
+        for j in res.lines_measured:
+            if j not in res.used:
+                continue
+            (line,) = pipe._elbow_lines[j]  # the forearm's, the default's only segment
+            zo, zi = np.array(ours[0][j][:2]), np.array(io[0][j][:2])
+            assert line.distance(zo) < 1e-6 and line.distance(zi) < 1e-6
+            checked += 1
+            apart += int(np.linalg.norm(zo - zi) > 0.5)
+    assert checked >= 10, checked
+    assert apart >= 0.5 * checked, (apart, checked)  # the two predictions differ along it
